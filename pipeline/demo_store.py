@@ -1,0 +1,241 @@
+"""The canonical demo store ``artifacts/demos.zarr`` (zarr v3): dataclasses, validation, write, read.
+
+Layout (documented in README.md, "Demo store schema")::
+
+    demos.zarr/                      attrs: schema, schema_version, episodes, train, heldout, camera,
+                                            eef_from_cam, eef_from_cam_known, world_from_goal,
+                                            source, conventions, extra
+      episodes/<name>/images         [T, H, W, 3] uint8   eye-in-hand RGB, top row first
+      episodes/<name>/world_from_eef [T, 4, 4]    float64 eef pose in the robot base frame
+      episodes/<name>/gripper        [T, G]       float32 gripper state (source units)
+      episodes/<name>/actions        [T, A]       float32 actions as recorded by the source
+      episodes/<name>/timestamps     [T]          float64 seconds from the episode start
+      episodes/<name>/depth          [T, H, W]    float32 optional, metres along camera +z
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from pipeline.io import atomic_output, to_jsonable
+from safeset.conventions import conventions_dict, is_rigid
+
+SCHEMA = "safeset.demos"
+SCHEMA_VERSION = 1
+_EPISODE_ARRAYS = ("images", "world_from_eef", "gripper", "actions", "timestamps")
+
+
+class DemoError(ValueError):
+    """Bad demo input: the message names the file, episode and key."""
+
+    def __init__(self, message: str, *, file: str | Path | None = None, episode: str | None = None,
+                 key: str | None = None) -> None:
+        where = []
+        if file is not None:
+            where.append(f"file '{file}'")
+        if episode is not None:
+            where.append(f"episode '{episode}'")
+        if key is not None:
+            where.append(f"key '{key}'")
+        super().__init__((", ".join(where) + ": " if where else "") + message)
+        self.file, self.episode, self.key = file, episode, key
+
+
+@dataclass
+class Episode:
+    """One demonstration, in the canonical conventions (see ``safeset.conventions``)."""
+
+    name: str
+    images: np.ndarray  # [T, H, W, 3] uint8
+    world_from_eef: np.ndarray  # [T, 4, 4] float64
+    gripper: np.ndarray  # [T, G] float32
+    actions: np.ndarray  # [T, A] float32
+    timestamps: np.ndarray  # [T] float64, seconds
+    depth: np.ndarray | None = None  # [T, H, W] float32, metres along camera +z
+
+    @property
+    def length(self) -> int:
+        return int(self.world_from_eef.shape[0])
+
+
+@dataclass
+class DemoDataset:
+    """A set of episodes from one eye-in-hand camera, plus dataset-level calibration and provenance."""
+
+    episodes: list[Episode]
+    K: np.ndarray  # [3, 3] pinhole intrinsics of the eye-in-hand camera
+    image_size: tuple[int, int]  # (W, H)
+    camera_name: str
+    eef_from_cam: np.ndarray | None  # [4, 4]; None means unknown (the sfm stage estimates it)
+    heldout: list[str]  # names of held-out episodes; the rest are training episodes
+    source: dict[str, Any]  # kind, path, content_hash
+    world_from_goal: np.ndarray | None = None  # [4, 4] goal object pose when the source has it
+    extra: dict[str, Any] = field(default_factory=dict)  # source-specific metadata (JSON-able)
+
+    @property
+    def train(self) -> list[str]:
+        held = set(self.heldout)
+        return [e.name for e in self.episodes if e.name not in held]
+
+    def episode(self, name: str) -> Episode:
+        for e in self.episodes:
+            if e.name == name:
+                return e
+        raise KeyError(f"no episode named '{name}'")
+
+
+def validate_episode(ep: Episode, image_size: tuple[int, int] | None = None,
+                     file: str | Path | None = None) -> None:
+    """Raise :class:`DemoError` naming the episode and key for the first problem found."""
+
+    def fail(key: str, msg: str) -> None:
+        raise DemoError(msg, file=file, episode=ep.name, key=key)
+
+    T = ep.world_from_eef.shape[0] if ep.world_from_eef.ndim >= 1 else 0
+    if T == 0:
+        fail("world_from_eef", "episode has length 0")
+    img = ep.images
+    if img.dtype != np.uint8:
+        fail("images", f"images must be uint8, got {img.dtype}")
+    if img.ndim != 4 or img.shape[-1] != 3:
+        fail("images", f"images must have shape [T, H, W, 3], got {tuple(img.shape)}")
+    if image_size is not None and (img.shape[2], img.shape[1]) != tuple(image_size):
+        fail("images", f"image size (W, H)={(img.shape[2], img.shape[1])} differs from the dataset's {tuple(image_size)}")
+    if ep.world_from_eef.shape != (T, 4, 4):
+        fail("world_from_eef", f"expected shape [T, 4, 4], got {tuple(ep.world_from_eef.shape)}")
+    if not np.all(np.isfinite(ep.world_from_eef)):
+        t = int(np.argwhere(~np.isfinite(ep.world_from_eef).all(axis=(1, 2)))[0, 0])
+        fail("world_from_eef", f"pose at frame {t} contains NaN or inf")
+    if not is_rigid(ep.world_from_eef, atol=1e-5):
+        fail("world_from_eef", "poses are not rigid transforms (rotation not orthonormal)")
+    for key in ("images", "gripper", "actions", "timestamps"):
+        n = getattr(ep, key).shape[0]
+        if n != T:
+            fail(key, f"has {n} frames but world_from_eef has {T}")
+    if ep.depth is not None and ep.depth.shape != img.shape[:3]:
+        fail("depth", f"depth shape {tuple(ep.depth.shape)} does not match images {tuple(img.shape[:3])}")
+    for key in ("gripper", "actions", "timestamps"):
+        if not np.all(np.isfinite(getattr(ep, key))):
+            fail(key, "contains NaN or inf")
+    if np.any(np.diff(ep.timestamps) < 0):
+        fail("timestamps", "timestamps decrease")
+
+
+def validate_dataset(ds: DemoDataset, file: str | Path | None = None) -> None:
+    """Validate every episode and the dataset-level fields; raise :class:`DemoError` on the first problem."""
+    if not ds.episodes:
+        raise DemoError("no episodes", file=file)
+    names = [e.name for e in ds.episodes]
+    if len(set(names)) != len(names):
+        raise DemoError(f"duplicate episode names in {names}", file=file)
+    K = np.asarray(ds.K)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DemoError(f"intrinsics K must be a finite 3x3 with positive focal lengths, got {K.tolist()}",
+                        file=file, key="K")
+    if ds.eef_from_cam is not None and not is_rigid(ds.eef_from_cam, atol=1e-5):
+        raise DemoError("eef_from_cam is not a rigid 4x4 transform", file=file, key="eef_from_cam")
+    unknown = set(ds.heldout) - set(names)
+    if unknown:
+        raise DemoError(f"held-out episodes {sorted(unknown)} are not in the dataset", file=file, key="heldout")
+    for ep in ds.episodes:
+        validate_episode(ep, ds.image_size, file=file)
+
+
+def write_demo_store(ds: DemoDataset, path: str | Path) -> Path:
+    """Validate ``ds`` and write it to ``path`` atomically (temp dir, then rename)."""
+    validate_dataset(ds)
+    path = Path(path)
+    with atomic_output(path) as tmp:
+        root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+        eps = root.create_group("episodes")
+        for ep in ds.episodes:
+            g = eps.create_group(ep.name)
+            T, H, W, _ = ep.images.shape
+            g.create_array("images", data=ep.images, chunks=(min(T, 16), H, W, 3))
+            g.create_array("world_from_eef", data=np.asarray(ep.world_from_eef, np.float64))
+            g.create_array("gripper", data=np.asarray(ep.gripper, np.float32).reshape(T, -1))
+            g.create_array("actions", data=np.asarray(ep.actions, np.float32).reshape(T, -1))
+            g.create_array("timestamps", data=np.asarray(ep.timestamps, np.float64))
+            if ep.depth is not None:
+                g.create_array("depth", data=np.asarray(ep.depth, np.float32), chunks=(min(T, 16), H, W))
+        root.attrs.update(to_jsonable({
+            "schema": SCHEMA,
+            "schema_version": SCHEMA_VERSION,
+            "episodes": [e.name for e in ds.episodes],
+            "train": ds.train,
+            "heldout": list(ds.heldout),
+            "camera": {"name": ds.camera_name, "K": np.asarray(ds.K, np.float64),
+                       "width": int(ds.image_size[0]), "height": int(ds.image_size[1])},
+            "eef_from_cam": None if ds.eef_from_cam is None else np.asarray(ds.eef_from_cam, np.float64),
+            "eef_from_cam_known": ds.eef_from_cam is not None,
+            "world_from_goal": None if ds.world_from_goal is None else np.asarray(ds.world_from_goal, np.float64),
+            "source": ds.source,
+            "conventions": conventions_dict(),
+            "extra": ds.extra,
+        }))
+    return path
+
+
+def read_demo_store(path: str | Path, load_images: bool = True) -> DemoDataset:
+    """Read a demo store written by :func:`write_demo_store`.
+
+    Args:
+        path: the ``demos.zarr`` directory.
+        load_images: if False, ``images`` (and ``depth``) are lazy zarr arrays instead of numpy arrays.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DemoError("demo store does not exist (run `dvc repro demos`)", file=path)
+    try:
+        root = zarr.open_group(str(path), mode="r")
+    except Exception as exc:  # zarr raises several types for a foreign directory
+        raise DemoError(f"not a zarr group: {exc}", file=path) from exc
+    attrs = dict(root.attrs)
+    if attrs.get("schema") != SCHEMA:
+        raise DemoError(f"not a safeset demo store (schema={attrs.get('schema')!r})", file=path)
+    if attrs.get("schema_version") != SCHEMA_VERSION:
+        raise DemoError(f"schema_version {attrs.get('schema_version')} is not {SCHEMA_VERSION}", file=path)
+    episodes = []
+    for name in attrs["episodes"]:
+        g = root[f"episodes/{name}"]
+        arrays = {}
+        for key in _EPISODE_ARRAYS:
+            if key not in g:
+                raise DemoError("missing array", file=path, episode=name, key=key)
+            arr = g[key]
+            arrays[key] = arr[...] if (load_images or key != "images") else arr
+        depth = None
+        if "depth" in g:
+            depth = g["depth"][...] if load_images else g["depth"]
+        episodes.append(Episode(name=name, depth=depth, **arrays))
+    cam = attrs["camera"]
+    return DemoDataset(
+        episodes=episodes,
+        K=np.asarray(cam["K"], np.float64),
+        image_size=(int(cam["width"]), int(cam["height"])),
+        camera_name=cam["name"],
+        eef_from_cam=None if attrs["eef_from_cam"] is None else np.asarray(attrs["eef_from_cam"], np.float64),
+        heldout=list(attrs["heldout"]),
+        source=dict(attrs["source"]),
+        world_from_goal=None if attrs["world_from_goal"] is None else np.asarray(attrs["world_from_goal"]),
+        extra=dict(attrs.get("extra", {})),
+    )
+
+
+def choose_heldout(names: list[str], fraction: float, seed: int) -> list[str]:
+    """A seeded held-out subset: round(fraction * n) episodes, at least one when n > 1 and fraction > 0."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"heldout_fraction must be in [0, 1), got {fraction}")
+    n = len(names)
+    k = int(round(fraction * n))
+    if fraction > 0 and n > 1:
+        k = max(k, 1)
+    k = min(k, n - 1)
+    rng = np.random.default_rng(seed)
+    idx = sorted(rng.choice(n, size=k, replace=False).tolist()) if k > 0 else []
+    return [names[i] for i in idx]

@@ -1,0 +1,57 @@
+"""Calibration options shared by every demo source."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.demo_store import DemoError
+from safeset.conventions import is_rigid
+
+
+@dataclass
+class CameraConfig:
+    """Calibration of the eye-in-hand camera, for sources that store none (robomimic, LeRobot)."""
+
+    name: str = ""
+    """Camera name to record; empty keeps the source's own name (e.g. the image key)."""
+    fovy_deg: float | None = None
+    """Vertical field of view in degrees, used to build K when neither the source nor `K` gives it."""
+    K: list[list[float]] | None = None
+    """Explicit 3x3 intrinsics in pixels; overrides `fovy_deg` and the source's own K."""
+    eef_from_cam: list[list[float]] | None = None
+    """4x4 camera pose in the eef frame (OpenCV axes). None: unknown, estimated later by the sfm stage."""
+
+    def __post_init__(self) -> None:
+        if self.fovy_deg is not None and not 0.0 < self.fovy_deg < 180.0:
+            raise ValueError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
+        if self.K is not None and np.asarray(self.K).shape != (3, 3):
+            raise ValueError(f"camera.K must be 3x3, got {self.K}")
+        if self.eef_from_cam is not None and not is_rigid(np.asarray(self.eef_from_cam, float), atol=1e-5):
+            raise ValueError(f"camera.eef_from_cam must be a rigid 4x4 transform, got {self.eef_from_cam}")
+
+    def intrinsics(self, width: int, height: int, source_K: np.ndarray | None = None,
+                   file: str | None = None) -> np.ndarray:
+        """K [3, 3] from, in order: the explicit `K`, the source's K, `fovy_deg`; else a clear error."""
+        if self.K is not None:
+            return np.asarray(self.K, np.float64)
+        if source_K is not None:
+            return np.asarray(source_K, np.float64)
+        if self.fovy_deg is not None:
+            return intrinsics_from_fovy(self.fovy_deg, width, height)
+        raise DemoError("the source stores no camera intrinsics: set demos.camera.K or demos.camera.fovy_deg "
+                        "in params.yaml", file=file, key="camera")
+
+    def extrinsics(self, source_eef_from_cam: np.ndarray | None = None) -> np.ndarray | None:
+        """eef_from_cam [4, 4] from the explicit value, else the source's, else None (unknown)."""
+        if self.eef_from_cam is not None:
+            return np.asarray(self.eef_from_cam, np.float64)
+        return source_eef_from_cam
+
+
+def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray:
+    """Square-pixel pinhole K [3, 3] with the principal point at the image centre (MuJoCo's model)."""
+    f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2)
+    return np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])

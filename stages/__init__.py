@@ -1,0 +1,1 @@
+"""One module per DVC stage: a config dataclass and ``run(cfg) -> Path``."""
