@@ -1,0 +1,161 @@
+"""Stage `demos`: read demonstrations from a source into the canonical demo store.
+
+Sources: `synthetic` (the embedded default), `robomimic` (HDF5), `lerobot` (dataset folder, v2.1 or
+v3.0), `mcap` (ROS 2). Writes `artifacts/demos.zarr`, `artifacts/demos/metrics.json`, a preview
+plot, and for the synthetic source the ground truth (scene meshes, object poses, K, eef_from_cam).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline.demo_store import DemoDataset, DemoError, choose_heldout, write_demo_store
+from pipeline.io import atomic_output, write_json
+from pipeline.sources.common import CameraConfig
+from pipeline.sources.lerobot import LerobotConfig
+from pipeline.sources.mcap import McapConfig
+from pipeline.sources.robomimic import RobomimicConfig
+from pipeline.sources.synthetic import SyntheticConfig
+from stages.common import main
+
+log = logging.getLogger("safeset.demos")
+
+SOURCES = ("synthetic", "robomimic", "lerobot", "mcap")
+
+
+@dataclass
+class DemosConfig:
+    """Read demonstrations into `artifacts/demos.zarr`."""
+
+    source: Literal["synthetic", "robomimic", "lerobot", "mcap"] = "synthetic"
+    """Where the demos come from: the embedded synthetic tabletop, a robomimic HDF5 file, a LeRobot dataset
+    folder, or a ROS 2 MCAP file (or folder of them, one episode each)."""
+    path: str = ""
+    """The source file or folder (unused for `synthetic`)."""
+    heldout_fraction: float = 0.2
+    """Fraction of episodes held out for calibration and checks, when the source defines no split."""
+    split_seed: int = 0
+    """Seed of the held-out episode choice."""
+    out: Path = Path("artifacts/demos.zarr")
+    """The demo store to write."""
+    report_dir: Path = Path("artifacts/demos")
+    """Where metrics.json, the preview plot and (synthetic) the ground truth go."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    """Camera calibration for sources that store none."""
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    """Options of the `synthetic` source."""
+    robomimic: RobomimicConfig = field(default_factory=RobomimicConfig)
+    """Options of the `robomimic` source."""
+    lerobot: LerobotConfig = field(default_factory=LerobotConfig)
+    """Options of the `lerobot` source."""
+    mcap: McapConfig = field(default_factory=McapConfig)
+    """Options of the `mcap` source."""
+
+    def __post_init__(self) -> None:
+        if self.source not in SOURCES:
+            raise ValueError(f"demos.source must be one of {list(SOURCES)}, got {self.source!r}")
+        if self.source != "synthetic" and not self.path:
+            raise ValueError(f"demos.path must name the {self.source} file or folder")
+        if not 0.0 <= self.heldout_fraction < 1.0:
+            raise ValueError(f"demos.heldout_fraction must be in [0, 1), got {self.heldout_fraction}")
+        self.out, self.report_dir = Path(self.out), Path(self.report_dir)
+
+
+def read_source(cfg: DemosConfig) -> DemoDataset:
+    """Read the configured source into a validated :class:`DemoDataset` (held-out split not yet applied)."""
+    if cfg.source == "synthetic":
+        from pipeline.sources.synthetic import make_synthetic
+
+        ds = make_synthetic(cfg.synthetic)
+        digest = hashlib.sha256(json.dumps(asdict(cfg.synthetic), sort_keys=True, default=str).encode())
+        ds.source = {"kind": "synthetic", "path": "", "content_hash": digest.hexdigest()}
+        return ds
+    path = Path(cfg.path)
+    if not path.exists():
+        raise DemoError("does not exist", file=path)
+    if cfg.source == "robomimic":
+        from pipeline.sources.robomimic import read_robomimic
+
+        return read_robomimic(path, cfg.robomimic, cfg.camera)
+    if cfg.source == "lerobot":
+        from pipeline.sources.lerobot import read_lerobot
+
+        return read_lerobot(path, cfg.lerobot, cfg.camera)
+    from pipeline.sources.mcap import read_mcap
+
+    return read_mcap(path, cfg.mcap, cfg.camera)
+
+
+def run(cfg: DemosConfig) -> Path:
+    """Read the source, choose the held-out split, write the demo store, metrics and preview."""
+    t0 = time.perf_counter()
+    ds = read_source(cfg)
+    if not ds.heldout:
+        ds.heldout = choose_heldout([e.name for e in ds.episodes], cfg.heldout_fraction, cfg.split_seed)
+    write_demo_store(ds, cfg.out)
+    cfg.report_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.source == "synthetic":
+        _write_ground_truth(ds, cfg.synthetic, cfg.report_dir / "ground_truth")
+    _write_preview(ds, cfg.report_dir / "preview.png")
+    lengths = [e.length for e in ds.episodes]
+    metrics = {
+        "source": cfg.source,
+        "episodes": len(ds.episodes),
+        "train_episodes": len(ds.train),
+        "heldout_episodes": len(ds.heldout),
+        "frames": int(sum(lengths)),
+        "frames_per_episode_min": int(min(lengths)),
+        "frames_per_episode_max": int(max(lengths)),
+        "image_width": ds.image_size[0],
+        "image_height": ds.image_size[1],
+        "eef_from_cam_known": ds.eef_from_cam is not None,
+        "wall_time_s": round(time.perf_counter() - t0, 2),
+    }
+    write_json(cfg.report_dir / "metrics.json", metrics)
+    log.info("wrote %d episodes (%d frames) from %s", metrics["episodes"], metrics["frames"], cfg.source)
+    return cfg.out
+
+
+def _write_ground_truth(ds: DemoDataset, syn: SyntheticConfig, directory: Path) -> None:
+    """Scene meshes (PLY) and scene.json (object poses, K, eef_from_cam, scene config) for the checks."""
+    from pipeline.synthetic import SceneConfig, TabletopScene
+
+    scene_cfg = SceneConfig.from_dict(ds.extra["synthetic"]["scene"])
+    scene = TabletopScene(scene_cfg)
+    with atomic_output(directory) as tmp:
+        scene.export(tmp)
+        truth = {
+            "scene": scene_cfg.to_dict(),
+            "objects": {f"box_{i}": {"world_from_box": T, "size": size, "color": color, "label": label}
+                        for i, (T, size, color, label) in enumerate(scene.boxes)},
+            "world_from_goal": scene.world_from_goal,
+            "K": ds.K,
+            "image_size": list(ds.image_size),
+            "eef_from_cam": ds.eef_from_cam,
+            "gripper_in_view": syn.gripper_in_view,
+        }
+        write_json(tmp / "scene.json", truth)
+
+
+def _write_preview(ds: DemoDataset, path: Path, n_frames: int = 6, n_episodes: int = 4) -> None:
+    """A grid of frames: rows are episodes, columns evenly spaced frames."""
+    from PIL import Image
+
+    rows = []
+    for ep in ds.episodes[:n_episodes]:
+        idx = np.linspace(0, ep.length - 1, n_frames).round().astype(int)
+        rows.append(np.concatenate([np.asarray(ep.images[i]) for i in idx], axis=1))
+    with atomic_output(path) as tmp:
+        Image.fromarray(np.concatenate(rows, axis=0)).save(tmp, format="PNG")
+
+
+if __name__ == "__main__":
+    main(run, DemosConfig, "demos", __doc__.splitlines()[0])
