@@ -11,7 +11,7 @@ z forward); depth is the z coordinate in the camera frame (not the ray length).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -60,8 +60,6 @@ class SceneConfig:
     """Rotation of the distractor cube about world z."""
     distractor_color: tuple[float, float, float] = (0.10, 0.25, 0.85)
     """RGB albedo of the distractor cube in [0, 1]."""
-    extra_objects: list[dict[str, Any]] = field(default_factory=list)
-    """Further boxes: dicts with position, size (3,), yaw_deg, color; used for OOD clutter."""
     texture_px: int = 1024
     """Texture resolution of the table (walls use half)."""
 
@@ -194,9 +192,6 @@ class TabletopScene:
         if cfg.distractor:
             boxes.append((world_from_box(cfg.distractor_position, cfg.distractor_yaw_deg), np.array([s, s, s]),
                           np.asarray(cfg.distractor_color), LABEL_DISTRACTOR))
-        for obj in cfg.extra_objects:
-            boxes.append((world_from_box(obj["position"], obj.get("yaw_deg", 0.0)), np.asarray(obj["size"], float),
-                          np.asarray(obj["color"], float), LABEL_DISTRACTOR))
         self.boxes = boxes
 
         self._scene = o3d.t.geometry.RaycastingScene()

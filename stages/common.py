@@ -33,8 +33,18 @@ def from_dict(cls: type[C], data: dict[str, Any], where: str) -> C:
     for name, value in data.items():
         tp = hints[name]
         sub = _dataclass_in(tp)
-        kwargs[name] = from_dict(sub, value, f"{where}.{name}") if sub and isinstance(value, dict) else value
+        if sub and isinstance(value, dict):
+            value = from_dict(sub, value, f"{where}.{name}")
+        elif isinstance(value, list) and _is_tuple(tp):
+            value = tuple(value)  # YAML has no tuples
+        kwargs[name] = value
     return cls(**kwargs)
+
+
+def _is_tuple(tp: Any) -> bool:
+    if typing.get_origin(tp) is tuple:
+        return True
+    return any(typing.get_origin(a) is tuple for a in typing.get_args(tp))
 
 
 def _dataclass_in(tp: Any) -> type | None:
@@ -73,8 +83,8 @@ def setup_logging() -> None:
 def main(run: Any, cls: type[C], stage: str, description: str) -> None:
     """The ``__main__`` body of every stage: parse, run, turn a bad-input error into one line and exit 1."""
     setup_logging()
-    cfg = cli(cls, stage, description)
     try:
+        cfg = cli(cls, stage, description)
         out = run(cfg)
     except (ValueError, FileNotFoundError, KeyError) as exc:
         log.error("%s failed: %s", stage, exc)

@@ -2,7 +2,8 @@
 
 Sources: `synthetic` (the embedded default), `robomimic` (HDF5), `lerobot` (dataset folder, v2.1 or
 v3.0), `mcap` (ROS 2). Writes `artifacts/demos.zarr`, `artifacts/demos/metrics.json`, a preview
-plot, and for the synthetic source the ground truth (scene meshes, object poses, K, eef_from_cam).
+plot, and `artifacts/demos/scene/` (calibration; for the synthetic source also the ground truth: scene
+meshes, object poses, K, eef_from_cam).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ class DemosConfig:
     out: Path = Path("artifacts/demos.zarr")
     """The demo store to write."""
     report_dir: Path = Path("artifacts/demos")
-    """Where metrics.json, the preview plot and (synthetic) the ground truth go."""
+    """Where metrics.json, the preview plot and scene/ (calibration, synthetic ground truth) go."""
     camera: CameraConfig = field(default_factory=CameraConfig)
     """Camera calibration for sources that store none."""
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
@@ -102,8 +103,7 @@ def run(cfg: DemosConfig) -> Path:
         ds.heldout = choose_heldout([e.name for e in ds.episodes], cfg.heldout_fraction, cfg.split_seed)
     write_demo_store(ds, cfg.out)
     cfg.report_dir.mkdir(parents=True, exist_ok=True)
-    if cfg.source == "synthetic":
-        _write_ground_truth(ds, cfg.synthetic, cfg.report_dir / "ground_truth")
+    _write_scene(ds, cfg.report_dir / "scene")
     _write_preview(ds, cfg.report_dir / "preview.png")
     lengths = [e.length for e in ds.episodes]
     metrics = {
@@ -124,25 +124,29 @@ def run(cfg: DemosConfig) -> Path:
     return cfg.out
 
 
-def _write_ground_truth(ds: DemoDataset, syn: SyntheticConfig, directory: Path) -> None:
-    """Scene meshes (PLY) and scene.json (object poses, K, eef_from_cam, scene config) for the checks."""
-    from pipeline.synthetic import SceneConfig, TabletopScene
-
-    scene_cfg = SceneConfig.from_dict(ds.extra["synthetic"]["scene"])
-    scene = TabletopScene(scene_cfg)
+def _write_scene(ds: DemoDataset, directory: Path) -> None:
+    """``scene.json`` with the calibration, and for the synthetic source the ground truth later checks use:
+    scene meshes (PLY), object poses, the scene config."""
+    info = {
+        "source": ds.source,
+        "K": ds.K,
+        "image_size": list(ds.image_size),
+        "eef_from_cam": ds.eef_from_cam,
+        "world_from_goal": ds.world_from_goal,
+        "synthetic": ds.source["kind"] == "synthetic",
+    }
     with atomic_output(directory) as tmp:
-        scene.export(tmp)
-        truth = {
-            "scene": scene_cfg.to_dict(),
-            "objects": {f"box_{i}": {"world_from_box": T, "size": size, "color": color, "label": label}
-                        for i, (T, size, color, label) in enumerate(scene.boxes)},
-            "world_from_goal": scene.world_from_goal,
-            "K": ds.K,
-            "image_size": list(ds.image_size),
-            "eef_from_cam": ds.eef_from_cam,
-            "gripper_in_view": syn.gripper_in_view,
-        }
-        write_json(tmp / "scene.json", truth)
+        tmp.mkdir()
+        if info["synthetic"]:
+            from pipeline.synthetic import SceneConfig, TabletopScene
+
+            scene = TabletopScene(SceneConfig.from_dict(ds.extra["synthetic"]["scene"]))
+            scene.export(tmp)
+            info["scene"] = scene.cfg.to_dict()
+            info["gripper_in_view"] = ds.extra["synthetic"]["gripper_in_view"]
+            info["objects"] = {f"box_{i}": {"world_from_box": T, "size": size, "color": color, "label": label}
+                               for i, (T, size, color, label) in enumerate(scene.boxes)}
+        write_json(tmp / "scene.json", info)
 
 
 def _write_preview(ds: DemoDataset, path: Path, n_frames: int = 6, n_episodes: int = 4) -> None:

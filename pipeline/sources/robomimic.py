@@ -107,7 +107,7 @@ def read_robomimic(path: Path, cfg: RobomimicConfig, camera: CameraConfig) -> De
         raise DemoError(f"not a readable HDF5 file ({exc})", file=path) from exc
     with fh:
         try:
-            data = fh["data"] if "data" in fh else None
+            data = fh.get("data")
         except _H5_ERRORS as exc:
             raise DemoError(f"cannot read the file's root group ({exc})", file=path, key="data") from exc
         if not isinstance(data, h5py.Group):
@@ -214,6 +214,8 @@ def _read_array(group: h5py.Group, key: str, path: Path, episode: str) -> np.nda
         if not isinstance(obj, h5py.Dataset):
             raise DemoError("expected a dataset, found a group", file=path, episode=episode, key=key)
         return np.asarray(obj[()])
+    except DemoError:
+        raise
     except _H5_ERRORS as exc:
         raise DemoError(f"cannot read ({type(exc).__name__}: {exc})", file=path, episode=episode, key=key) from exc
 

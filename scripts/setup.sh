@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Set up safeset on a fresh Debian/Ubuntu machine with Python 3.11: system libraries, then a virtual
+# environment (.venv, or $SAFESET_VENV) with the package and its pipeline + test extras from pyproject.
+# Usage: bash scripts/setup.sh [--fresh]     (--fresh deletes and rebuilds the environment)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+venv="${SAFESET_VENV:-.venv}"
+python="${PYTHON:-python3.11}"
+command -v "$python" >/dev/null || python=python3
+
+# open3d needs libusb and libgomp; they are the only system libraries the pipeline needs.
+if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || ! ldconfig -p 2>/dev/null | grep -q libgomp.so.1; then
+  sudo_cmd=""
+  [ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
+  $sudo_cmd apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libusb-1.0-0 libgomp1 >/dev/null
+fi
+
+if [ "${1:-}" = "--fresh" ]; then
+  rm -rf "$venv"
+fi
+if [ ! -x "$venv/bin/python" ]; then
+  "$python" -m venv "$venv"
+fi
+"$venv/bin/python" -m pip install -q --upgrade pip
+"$venv/bin/python" -m pip install -q -e ".[dev]"
+echo "safeset: environment ready in $venv ($("$venv/bin/python" --version))"
