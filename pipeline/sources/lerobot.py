@@ -63,7 +63,7 @@ class LerobotConfig:
 
     image_key: str = ""
     """Camera feature, e.g. ``observation.images.wrist`` (dtype video or image); empty: the dataset's only
-    camera feature."""
+    colour camera feature (depth-map videos are not counted)."""
     state_key: str = "observation.state"
     """Feature holding the eef pose (and possibly the gripper) as a float vector per frame."""
     position_indices: list[int] = field(default_factory=lambda: [0, 1, 2])
@@ -168,6 +168,8 @@ def read_lerobot(path: Path, cfg: LerobotConfig, camera: CameraConfig) -> DemoDa
             tables[ref.data_file] = _read_table(root / ref.data_file)
         episodes.append(_read_episode(root, ref, tables[ref.data_file], cfg, image_key, image_dtype, float(fps),
                                       tol, expected_hw, version))
+    order = np.argsort([ref.index for ref in refs], kind="stable")  # files were read grouped; report by index
+    refs, episodes = [refs[i] for i in order], [episodes[i] for i in order]
 
     W, H = episodes[0].images.shape[2], episodes[0].images.shape[1]
     names = {ref.index: ref.name for ref in refs}
@@ -215,6 +217,9 @@ def _load_info(info_path: Path) -> dict[str, Any]:
 def _image_key(features: dict[str, Any], cfg: LerobotConfig, info_path: Path) -> str:
     cams = sorted(k for k, v in features.items() if isinstance(v, dict) and v.get("dtype") in ("video", "image"))
     if not cfg.image_key:
+        rgb = [k for k in cams if not (features[k].get("info") or {}).get("video.is_depth_map", False)]
+        if len(rgb) == 1:
+            return rgb[0]
         if len(cams) != 1:
             raise DemoError(f"set demos.lerobot.image_key to one of the camera features {cams}",
                             file=info_path, key="image_key")

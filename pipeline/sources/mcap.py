@@ -201,8 +201,11 @@ def _stamp(ros: Any, log_time_ns: int, use_header: bool) -> float:
 
 
 def _collect(file: Path, episode: str, topics: list[str]) -> tuple[dict[str, list[tuple[int, Any, str]]], set[str]]:
-    """All decoded messages of ``topics`` as {topic: [(log_time_ns, message, schema_name)]}, plus every
-    topic the file has."""
+    """Decoded messages and the topics in the file.
+
+    Returns:
+        {topic: [(log_time_ns, message, schema_name)]} for ``topics``, and the set of every topic in the file.
+    """
     out: dict[str, list[tuple[int, Any, str]]] = {t: [] for t in topics}
     present: set[str] = set()
     current = None
