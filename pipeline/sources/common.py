@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,3 +56,8 @@ def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray
     """Square-pixel pinhole K [3, 3] with the principal point at the image centre (MuJoCo's model)."""
     f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2)
     return np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
+
+
+def natural_key(name: str) -> list[int | str]:
+    """Sort key that orders embedded numbers numerically: demo_2 before demo_10."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]

@@ -31,7 +31,6 @@ Convention: quaternions (x, y, z, w), as geometry_msgs orders them; see :mod:`sa
 from __future__ import annotations
 
 import io
-import re
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +43,7 @@ from PIL import Image
 
 from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_dataset
 from pipeline.io import hash_path
-from pipeline.sources.common import CameraConfig
+from pipeline.sources.common import CameraConfig, natural_key
 from safeset.conventions import invert_pose, normalize_quat, pose_from_pos_quat, so3_log
 
 POSE_SOURCES = ("tf", "pose_topic")
@@ -98,10 +97,6 @@ class McapConfig:
         if not self.sync_tolerance_s > 0:
             raise ValueError(f"mcap.sync_tolerance_s must be positive, got {self.sync_tolerance_s}")
 
-
-def natural_key(name: str) -> list[Any]:
-    """Sort key that orders embedded numbers numerically: ep_2 before ep_10."""
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
 
 
 def read_mcap(path: Path, cfg: McapConfig, camera: CameraConfig) -> DemoDataset:

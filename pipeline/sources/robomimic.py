@@ -23,7 +23,6 @@ Convention: images are returned top row first (flipped on read when ``flip_image
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ import numpy as np
 
 from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_dataset
 from pipeline.io import hash_path
-from pipeline.sources.common import CameraConfig, intrinsics_from_fovy
+from pipeline.sources.common import CameraConfig, intrinsics_from_fovy, natural_key
 from safeset.conventions import normalize_quat, pose_from_pos_quat
 
 # h5py raises these for truncated files, bad offsets and failed filters.
@@ -78,10 +77,6 @@ class RobomimicConfig:
         if not 0.0 < self.fovy_deg < 180.0:
             raise ValueError(f"robomimic.fovy_deg must be in (0, 180), got {self.fovy_deg}")
 
-
-def natural_key(name: str) -> list[Any]:
-    """Sort key that orders embedded numbers numerically: demo_2 before demo_10."""
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
 
 
 def read_robomimic(path: Path, cfg: RobomimicConfig, camera: CameraConfig) -> DemoDataset:
