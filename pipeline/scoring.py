@@ -1,0 +1,444 @@
+"""Scores of candidate poses: FOV, low-dimensional margins, h, the threshold tau, render gating.
+
+h(xi) = min(FOV * RECOG - tau, kappa * m_low)   (DESIGN.md correction 1)
+
+FOV and m_low are geometric and cheap; RECOG needs a render and an encoder pass. Since RECOG is in
+[0, 1], ``min(FOV - tau, kappa * m_low)`` is an upper bound of h: where it is negative the sign of h
+is known without rendering (gating). Among the remaining nodes a coarse sub-lattice is rendered
+first, the rest get RECOG predicted from their nearest rendered neighbours, and only nodes whose
+predicted h lies near zero are rendered too (adaptive refinement near the zero level set).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from safeset.conventions import invert_pose
+
+log = logging.getLogger("safeset.scoring")
+
+# A view scorer maps camera poses [B, 4, 4] to (RECOG [B] in [0, 1], depth at the goal pixel [B]).
+ViewScorer = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def project_goal(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel (u, v) [N, 2] and camera depth z [N] of the goal point in each camera [N, 4, 4]."""
+    cam_from_world = invert_pose(world_from_cam)
+    p = (cam_from_world[:, :3, :3] @ goal) + cam_from_world[:, :3, 3]
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (p @ K.T)[:, :2] / z[:, None]
+    return uv, z
+
+
+def fov_score(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray, width: int, height: int,
+              sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """FOV [N] in [0, 1]: a Gaussian of the goal's pixel distance from the image centre.
+
+    Zero behind the camera or outside the image. ``sigma`` is a fraction of the image size.
+    Returns (fov [N], uv [N, 2], z [N]).
+    """
+    uv, z = project_goal(world_from_cam, goal, K)
+    du = (uv[:, 0] - width / 2) / (sigma * width)
+    dv = (uv[:, 1] - height / 2) / (sigma * height)
+    inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    fov = np.where(inside, np.exp(-0.5 * (du * du + dv * dv)), 0.0)
+    return np.nan_to_num(fov), uv, z
+
+
+@dataclass
+class LowDimConstraints:
+    """Low-dimensional constraints on the eef pose, each turned into a normalized signed margin."""
+
+    d_min: float  # distance from eef to goal, lower bound (m)
+    d_max: float  # upper bound (m)
+    z_min: float  # table clearance: lowest allowed eef height (m)
+    theta_max_deg: float  # largest angle between the approach axis and the direction to the goal
+    table_scale: float = 0.05  # height (m) at which the clearance margin reaches 1
+    near_goal: float = 0.03  # within this distance the approach-axis angle is not defined: margin 1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def approach_angle_deg(world_from_eef: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Angle [N] between the eef approach axis (+z) and the direction to the goal, and the distance [N]."""
+    v = goal - world_from_eef[:, :3, 3]
+    d = np.linalg.norm(v, axis=1)
+    cos = np.einsum("ni,ni->n", world_from_eef[:, :3, 2], v) / np.maximum(d, 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), d
+
+
+def fit_low_dim(world_from_eef: np.ndarray, goal: np.ndarray, distance_margin: float = 0.05,
+                height_margin: float = 0.01, angle_margin_deg: float = 10.0) -> LowDimConstraints:
+    """Constraints that every demo pose [N, 4, 4] satisfies, widened by the margins."""
+    angle, d = approach_angle_deg(world_from_eef, goal)
+    far = d >= LowDimConstraints.near_goal
+    theta = float(angle[far].max()) if np.any(far) else 0.0
+    return LowDimConstraints(
+        d_min=float(max(0.0, d.min() - distance_margin)),
+        d_max=float(d.max() + distance_margin),
+        z_min=float(world_from_eef[:, 2, 3].min() - height_margin),
+        theta_max_deg=min(180.0, theta + angle_margin_deg),
+    )
+
+
+def low_dim_margin(world_from_eef: np.ndarray, goal: np.ndarray, c: LowDimConstraints) -> np.ndarray:
+    """m_low [N]: the smallest normalized signed margin (>= 0 inside every constraint, 1 = well inside)."""
+    angle, d = approach_angle_deg(world_from_eef, goal)
+    half = max((c.d_max - c.d_min) / 2, 1e-6)
+    m_dist = np.minimum(d - c.d_min, c.d_max - d) / half
+    m_table = (world_from_eef[:, 2, 3] - c.z_min) / c.table_scale
+    m_angle = np.where(d < c.near_goal, 1.0, (c.theta_max_deg - angle) / max(c.theta_max_deg, 1e-6))
+    return np.minimum(np.minimum(m_dist, m_table), np.minimum(m_angle, 1.0))
+
+
+def combine_h(fov: np.ndarray, recog: np.ndarray, m_low: np.ndarray, tau: float, kappa: float) -> np.ndarray:
+    """h = min(FOV * RECOG - tau, kappa * m_low)."""
+    return np.minimum(fov * recog - tau, kappa * m_low)
+
+
+def calibrate_tau(s_heldout: np.ndarray, inside_fraction: float, tau_min: float = 0.0) -> float:
+    """tau such that ``inside_fraction`` of held-out FOV*RECOG values [K] are >= tau (at least tau_min)."""
+    if not 0.0 < inside_fraction <= 1.0:
+        raise ValueError(f"inside_fraction must be in (0, 1], got {inside_fraction}")
+    if len(s_heldout) == 0:
+        raise ValueError("no held-out demo states to calibrate tau on")
+    return float(max(tau_min, np.quantile(s_heldout, 1.0 - inside_fraction, method="lower")))
+
+
+def grid_gradient(h: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """Central differences (one-sided at the edges) of h [n0..n5]: grad [n0..n5, 6]."""
+    grads = np.gradient(h, *[float(s) for s in step], edge_order=1)
+    return np.stack(grads, axis=-1)
+
+
+class ChunkCache:
+    """Content-addressed cache of view scores, so a killed run restarts without redoing chunks.
+
+    The key of a chunk is a hash of the scorer's identity (input hashes) and the chunk's camera poses.
+    """
+
+    def __init__(self, directory: Path | None, identity: str):
+        self.dir = Path(directory) if directory else None
+        self.identity = identity
+        self.hits = 0
+        if self.dir:
+            self.dir.mkdir(parents=True, exist_ok=True)
+
+    def _key(self, poses: np.ndarray) -> str:
+        h = hashlib.sha256(self.identity.encode())
+        h.update(np.ascontiguousarray(poses, np.float64).tobytes())
+        return h.hexdigest()[:32]
+
+    def get(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        if not self.dir:
+            return None
+        f = self.dir / f"{self._key(poses)}.npz"
+        if not f.exists():
+            return None
+        try:
+            with np.load(f) as z:
+                self.hits += 1
+                return z["recog"], z["depth"]
+        except (OSError, ValueError, KeyError):  # a chunk cut short by a kill: recompute it
+            return None
+
+    def put(self, poses: np.ndarray, recog: np.ndarray, depth: np.ndarray) -> None:
+        if not self.dir:
+            return
+        final = self.dir / f"{self._key(poses)}.npz"
+        tmp = final.with_suffix(".tmp.npz")
+        np.savez(tmp, recog=recog, depth=depth)
+        tmp.replace(final)
+
+
+def score_views(scorer: ViewScorer, world_from_cam: np.ndarray, chunk: int, cache: ChunkCache,
+                progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """RECOG [N] and goal-pixel depth [N] of camera poses [N, 4, 4], in cached chunks."""
+    recog = np.empty(len(world_from_cam))
+    depth = np.empty(len(world_from_cam))
+    for s in range(0, len(world_from_cam), chunk):
+        poses = world_from_cam[s:s + chunk]
+        got = cache.get(poses)
+        if got is None:
+            got = scorer(poses)
+            cache.put(poses, *got)
+        recog[s:s + len(poses)], depth[s:s + len(poses)] = got
+        if progress:
+            progress(len(poses))
+    return recog, depth
+
+
+def cover_nodes(idx: np.ndarray, radius: int) -> np.ndarray:
+    """A subset of nodes [N, 6] such that every node is within ``radius`` (inf-norm) of one: bool [N].
+
+    Greedy over the (radius + 1)-strided sub-lattices: nodes of one sub-lattice are more than
+    ``radius`` apart, so each pass picks, all at once, those not yet covered.
+    """
+    from scipy.spatial import cKDTree
+
+    s = radius + 1
+    chosen = np.zeros(len(idx), bool)
+    covered = np.zeros(len(idx), bool)
+    residues = np.asarray(idx) % s
+    offsets = np.array(np.meshgrid(*[np.arange(s)] * idx.shape[1], indexing="ij")).reshape(idx.shape[1], -1).T
+    for off in offsets:
+        pick = ~covered & np.all(residues == off, axis=1)
+        if not pick.any():
+            continue
+        chosen |= pick
+        tree = cKDTree(idx[pick].astype(float))
+        d, _ = tree.query(idx[~covered].astype(float), k=1, p=np.inf, distance_upper_bound=radius + 1e-9)
+        covered[np.flatnonzero(~covered)[np.isfinite(d)]] = True
+        if covered.all():
+            break
+    return chosen
+
+
+def neighbour_fill(known_idx: np.ndarray, known_val: np.ndarray, known_h: np.ndarray, query_idx: np.ndarray,
+                   radius: float, k: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predict values at query nodes [Q, 6] from known nodes within ``radius`` (grid index space, inf-norm).
+
+    Returns (inverse-distance weighted value [Q], found [Q] bool, mixed [Q] bool) where ``mixed`` marks
+    queries whose axis neighbours (L1 distance 1) include known nodes with h of both signs: they sit
+    next to the zero level set.
+    """
+    from scipy.spatial import cKDTree
+
+    Q = len(query_idx)
+    if len(known_idx) == 0 or Q == 0:
+        return np.zeros(Q), np.zeros(Q, bool), np.zeros(Q, bool)
+    tree = cKDTree(known_idx.astype(float))
+    q = query_idx.astype(float)
+    k = min(k, len(known_idx))
+    dist, j = tree.query(q, k=k, p=np.inf, distance_upper_bound=radius + 1e-9)
+    dist, j = dist.reshape(Q, k), j.reshape(Q, k)
+    valid = np.isfinite(dist)
+    jj = np.where(valid, j, 0)
+    w = np.where(valid, 1.0 / (1.0 + dist), 0.0)
+    found = valid.any(axis=1)
+    value = (w * known_val[jj]).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-12)
+    d1, j1 = tree.query(q, k=min(2 * query_idx.shape[1], len(known_idx)), p=1, distance_upper_bound=1 + 1e-9)
+    d1, j1 = d1.reshape(Q, -1), j1.reshape(Q, -1)
+    v1 = np.isfinite(d1)
+    jj1 = np.where(v1, j1, 0)
+    pos1 = (v1 & (known_h[jj1] >= 0)).any(axis=1)
+    neg1 = (v1 & (known_h[jj1] < 0)).any(axis=1)
+    mixed = pos1 & neg1
+    return value, found, mixed
+
+
+@dataclass
+class ScoreParams:
+    """Parameters of the support scoring (mirrored by the `score` stage config)."""
+
+    fov_sigma: float = 0.35
+    kappa: float = 0.5
+    inside_fraction: float = 0.95
+    tau_min: float = 0.05
+    gate_band: float = 0.05
+    coarse_radius: int = 1
+    refine_band: float = 0.05
+    max_refine_rounds: int = 20
+    chunk_size: int = 64
+    n_verify: int = 200
+    occlusion_tol: float = 0.05
+    seed: int = 0
+
+
+@dataclass
+class SupportScores:
+    """Scores at the support nodes of the grid, and the calibration on held-out demo states."""
+
+    support_idx: np.ndarray  # [M, 6] int node indices
+    fov: np.ndarray  # [M] FOV (0 where the goal is occluded in a render)
+    recog: np.ndarray  # [M] RECOG: rendered, predicted from rendered neighbours, or 1 where gated out
+    m_low: np.ndarray  # [M] low-dimensional margin
+    status: np.ndarray  # [M] uint8: 0 gated out (h < 0 whatever RECOG), 1 predicted, 2 rendered
+    tau: float  # threshold calibrated on held-out demo states
+    heldout_s: np.ndarray  # [K] FOV * RECOG at the held-out demo states (rendered)
+    heldout_m: np.ndarray  # [K] m_low at the held-out demo states
+    verify_checked: int  # nodes rendered only to verify the gating
+    verify_sign_changes: int  # of those, how many had h of another sign than stored
+    renders: int  # views rendered for the grid (excluding held-out calibration and verification)
+
+    def h(self, kappa: float, tau: float | None = None) -> np.ndarray:
+        return combine_h(self.fov, self.recog, self.m_low, self.tau if tau is None else tau, kappa)
+
+
+STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED = 0, 1, 2
+
+
+def score_support(
+    support_idx: np.ndarray,  # [M, 6]
+    xi_to_cam: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    node_xi: Callable[[np.ndarray], np.ndarray],
+    goal: np.ndarray,  # [3]
+    K: np.ndarray,  # [3, 3]
+    image_size: tuple[int, int],
+    constraints: LowDimConstraints,
+    heldout_world_from_eef: np.ndarray,  # [K, 4, 4]
+    eef_from_cam: np.ndarray,  # [4, 4]
+    scorer: ViewScorer,
+    params: ScoreParams,
+    cache: ChunkCache,
+    progress: Callable[[int], None] | None = None,
+) -> SupportScores:
+    """Score the support nodes with gating and adaptive refinement (see the module docstring).
+
+    ``node_xi`` maps node indices [N, 6] to coordinates; ``xi_to_cam`` maps coordinates [N, 6] to
+    (world_from_eef [N, 4, 4], world_from_cam [N, 4, 4]).
+    """
+    W, H = image_size
+    p = params
+
+    def geometry(world_from_eef: np.ndarray, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        fov, _, z = fov_score(world_from_cam, goal, K, W, H, p.fov_sigma)
+        return fov, z, low_dim_margin(world_from_eef, goal, constraints)
+
+    def rendered(world_from_cam: np.ndarray, fov: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        recog, depth = score_views(scorer, world_from_cam, p.chunk_size, cache, progress)
+        occluded = np.isfinite(depth) & (depth < z - p.occlusion_tol)
+        return np.where(occluded, 0.0, fov), recog
+
+    # Calibrate tau on renders at held-out demo states (DESIGN.md corrections 1 and 4).
+    h_cam = heldout_world_from_eef @ eef_from_cam
+    fov_h, z_h, m_h = geometry(heldout_world_from_eef, h_cam)
+    fov_h, recog_h = rendered(h_cam, fov_h, z_h)
+    s_h = fov_h * recog_h
+    tau = calibrate_tau(s_h, p.inside_fraction, p.tau_min)
+
+    world_from_eef, world_from_cam = xi_to_cam(node_xi(support_idx))
+    fov, z, m_low = geometry(world_from_eef, world_from_cam)
+    recog = np.ones(len(support_idx))
+    status = np.full(len(support_idx), STATUS_GATED, np.uint8)
+    upper = combine_h(fov, 1.0, m_low, tau, p.kappa)
+    gated = upper >= -p.gate_band
+
+    coarse = np.zeros(len(support_idx), bool)
+    coarse[np.flatnonzero(gated)[cover_nodes(support_idx[gated], p.coarse_radius)]] = True
+    fov[coarse], recog[coarse] = rendered(world_from_cam[coarse], fov[coarse], z[coarse])
+    status[coarse] = STATUS_RENDERED
+    # Refine near the zero level set until every unrendered node's prediction is settled: its rendered
+    # neighbours agree on the sign of h and the predicted h is not within the band of zero.
+    rendered_mask = coarse.copy()
+    fov_pred = fov.copy()
+    for _ in range(p.max_refine_rounds):
+        todo = gated & ~rendered_mask
+        if not todo.any():
+            break
+        known = rendered_mask
+        h_known = combine_h(fov[known], recog[known], m_low[known], tau, p.kappa)
+        pred, found, mixed = neighbour_fill(support_idx[known], recog[known], h_known, support_idx[todo],
+                                            p.coarse_radius)
+        occl, _, _ = neighbour_fill(support_idx[known], (fov[known] == 0).astype(float), h_known,
+                                    support_idx[todo], p.coarse_radius)
+        f_pred = np.where(occl > 0.5, 0.0, fov[todo])
+        h_pred = combine_h(f_pred, pred, m_low[todo], tau, p.kappa)
+        uncertain = (np.abs(h_pred) < p.refine_band) | mixed | ~found
+        t_idx = np.flatnonzero(todo)
+        recog[t_idx], fov_pred[t_idx] = pred, f_pred
+        new = t_idx[uncertain]
+        if len(new) == 0:
+            break
+        fov[new], recog[new] = rendered(world_from_cam[new], fov[new], z[new])
+        rendered_mask[new] = True
+    status[rendered_mask] = STATUS_RENDERED
+    keep = gated & ~rendered_mask
+    fov[keep] = fov_pred[keep]
+    status[keep] = STATUS_PREDICTED
+    refine = rendered_mask & ~coarse
+
+    # Verify the gating on a random subset of nodes that were not rendered.
+    rng = np.random.default_rng(p.seed)
+    unrendered = np.flatnonzero(status != STATUS_RENDERED)
+    check = rng.choice(unrendered, size=min(p.n_verify, len(unrendered)), replace=False) if len(unrendered) else unrendered
+    changes = 0
+    if len(check):
+        fov_c, z_c, _ = geometry(world_from_eef[check], world_from_cam[check])
+        fov_v, recog_v = rendered(world_from_cam[check], fov_c, z_c)
+        h_true = combine_h(fov_v, recog_v, m_low[check], tau, p.kappa)
+        h_stored = combine_h(fov[check], recog[check], m_low[check], tau, p.kappa)
+        changes = int(np.sum((h_true >= 0) != (h_stored >= 0)))
+    log.info("support %d: gated in %d, coarse %d, refined %d, predicted %d, verified %d (sign changes %d)",
+             len(support_idx), int(gated.sum()), int(coarse.sum()), int(refine.sum()), int(keep.sum()), len(check),
+             changes)
+    return SupportScores(support_idx, fov, recog, m_low, status, tau, s_h, m_h, int(len(check)), changes,
+                         int(np.sum(status == STATUS_RENDERED)))
+
+
+@dataclass
+class DenseGrid:
+    """Dense grid arrays [n0..n5] (and grad [n0..n5, 6]) ready for ``safeset.schema.write_safeset``."""
+
+    h: np.ndarray
+    grad_h: np.ndarray
+    fov: np.ndarray
+    recog: np.ndarray
+    m_low: np.ndarray
+    support: np.ndarray
+
+
+def assemble_grid(shape: tuple[int, ...], step: np.ndarray, scores: SupportScores, kappa: float, tau: float,
+                  h_out: float) -> DenseGrid:
+    """Scatter support scores into dense arrays; h_out off the support; central-difference gradient.
+
+    h is clipped below at ``h_out`` so that h_out <= min(h) (the outside value is the lowest).
+    """
+    idx = tuple(scores.support_idx.T)
+    support = np.zeros(shape, bool)
+    support[idx] = True
+    h = np.full(shape, h_out, np.float64)
+    h[idx] = np.maximum(scores.h(kappa, tau), h_out)
+    comps = []
+    for vals in (scores.fov, scores.recog, scores.m_low):
+        a = np.zeros(shape, np.float32)
+        a[idx] = vals
+        comps.append(a)
+    grad = grid_gradient(h, step)
+    grad[~support] = 0.0
+    return DenseGrid(h, grad, *comps, support)
+
+
+def interpolate(h: np.ndarray, lower: np.ndarray, step: np.ndarray, xi: np.ndarray, h_out: float) -> np.ndarray:
+    """Multilinear interpolation of a dense grid [n0..n5] at coordinates xi [K, 6]; h_out off the grid."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    axes = [lower[i] + step[i] * np.arange(h.shape[i]) for i in range(h.ndim)]
+    return RegularGridInterpolator(axes, h, bounds_error=False, fill_value=h_out)(xi)
+
+
+def calibrate_tau_on_grid(shape: tuple[int, ...], lower: np.ndarray, step: np.ndarray, scores: SupportScores,
+                          kappa: float, h_out: float, heldout_xi: np.ndarray, inside_fraction: float,
+                          tau_min: float, iters: int = 30) -> tuple[float, float]:
+    """The largest tau (>= tau_min, <= the node-level tau) whose *interpolated* h keeps
+    ``inside_fraction`` of held-out demo states inside; returns (tau, achieved fraction).
+
+    The node-level tau of :func:`calibrate_tau` is exact at the states themselves; interpolation between
+    nodes loses a little, so bisection lowers tau until the grid the robot uses meets the target.
+    """
+
+    def fraction(tau: float) -> float:
+        g = assemble_grid(shape, step, scores, kappa, tau, h_out)
+        return float(np.mean(interpolate(g.h, lower, step, heldout_xi, h_out) >= 0))
+
+    hi = scores.tau
+    if fraction(hi) >= inside_fraction:
+        return hi, fraction(hi)
+    lo = tau_min
+    if fraction(lo) < inside_fraction:
+        return lo, fraction(lo)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if fraction(mid) >= inside_fraction:
+            lo = mid
+        else:
+            hi = mid
+    return lo, fraction(lo)

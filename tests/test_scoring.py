@@ -1,0 +1,185 @@
+"""Candidate scoring and grid assembly with an analytic FOV/RECOG substitute (a test double)."""
+
+import numpy as np
+import pytest
+
+from pipeline.candidates import (CandidateConfig, LatticeConfig, generate_candidates, grid_axes, node_xi, pose_to_xi,
+                                 support_mask, xi_to_pose)
+from pipeline.goal import average_quaternion, estimate_goal, grasp_index
+from pipeline.scoring import (STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED, ChunkCache, ScoreParams,
+                              assemble_grid, calibrate_tau, combine_h, fit_low_dim, fov_score, interpolate,
+                              low_dim_margin, score_support)
+from pipeline.sources.synthetic import grasp_pose
+from safeset.conventions import look_at, make_pose, matrix_to_quat, so3_exp
+
+GRAD_RTOL = 1e-9  # central differences of the stored grid: exact up to round-off
+
+
+def test_grasp_index_and_goal(tiny_synthetic) -> None:
+    cfg, ds = tiny_synthetic
+    goal = estimate_goal(ds)
+    assert goal.source == "object"
+    np.testing.assert_allclose(goal.position, ds.world_from_goal[:3, 3])
+    np.testing.assert_allclose(goal.R_ref, grasp_pose(ds.world_from_goal)[:3, :3], atol=1e-9)
+    g = np.r_[np.full(5, 0.08), np.linspace(0.08, 0.05, 5)][:, None]
+    assert grasp_index(g) == 6
+    assert grasp_index(np.ones((7, 2))) == 6
+
+
+def test_average_quaternion_sign_invariant() -> None:
+    rng = np.random.default_rng(0)
+    R0 = so3_exp([0.3, -0.2, 1.0])
+    qs = np.stack([matrix_to_quat(R0 @ so3_exp(rng.normal(0, 0.02, 3))) for _ in range(50)])
+    qs[::2] *= -1  # q and -q are the same rotation
+    mean = average_quaternion(qs)
+    np.testing.assert_allclose(mean, matrix_to_quat(R0), atol=0.01)
+
+
+def test_fov_score_centre_edge_behind() -> None:
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    goal = np.zeros(3)
+    cams = np.stack([look_at([0, 0, 1.0], goal), look_at([0, 0, -1.0], [0, 0, -2.0]),
+                     make_pose(so3_exp([0, 0.7, 0]), [0, 0, -1.0])])
+    fov, uv, z = fov_score(cams, goal, K, 64, 64, sigma=0.35)
+    assert fov[0] == pytest.approx(1.0)
+    assert fov[1] == 0.0  # goal behind the camera
+    assert z[2] > 0 and not (0 <= uv[2, 0] < 64) and fov[2] == 0.0  # in front but outside the image
+
+
+def test_low_dim_margins_signs(tiny_synthetic) -> None:
+    _, ds = tiny_synthetic
+    poses = np.concatenate([e.world_from_eef for e in ds.episodes])
+    goal = ds.world_from_goal[:3, 3]
+    c = fit_low_dim(poses, goal)
+    assert np.all(low_dim_margin(poses, goal, c) >= 0)
+    far = make_pose(np.eye(3), goal + [0, 0, c.d_max + 0.1])[None]
+    low = make_pose(np.eye(3), [goal[0], goal[1], c.z_min - 0.01])[None]
+    away = grasp_pose(ds.world_from_goal).copy()
+    away[:3, 3] = goal + [0, 0, 0.2]
+    away[:3, :3] = so3_exp([np.pi / 2 + 0.3, 0, 0]) @ away[:3, :3]  # approach axis points away from the goal
+    for T in (far, low, away[None]):
+        assert low_dim_margin(T, goal, c)[0] < 0
+
+
+def test_candidates_and_support(tiny_synthetic) -> None:
+    _, ds = tiny_synthetic
+    goal = estimate_goal(ds)
+    seeds = np.concatenate([e.world_from_eef[::3] for e in ds.episodes])
+    cands = generate_candidates(seeds, goal.position, CandidateConfig(n_rpy=2))
+    per_seed = 1 + 4 * 2 + 2 + 8
+    assert len(cands) == len(seeds) * per_seed
+    xi = pose_to_xi(cands, goal.R_ref)
+    np.testing.assert_allclose(xi_to_pose(xi, goal.R_ref), cands, atol=1e-9)
+    # spherical perturbations keep the distance to the goal
+    d_seed = np.linalg.norm(seeds[0, :3, 3] - goal.position)
+    d_sph = np.linalg.norm(cands[len(seeds):len(seeds) + 8, :3, 3] - goal.position, axis=1)
+    np.testing.assert_allclose(d_sph, d_seed, atol=1e-9)
+    axes = grid_axes(xi, LatticeConfig())
+    mask = support_mask(xi, axes, dilation=0)
+    base = np.floor((xi - np.array(axes.lower)) / np.array(axes.step)).astype(int)
+    assert mask[tuple(base.T)].all() and mask[tuple((base + 1).T)].all()
+    assert 0 < mask.mean() < 0.5
+
+
+def _analytic_world(ds, params):
+    """A scorer whose RECOG falls off with the angle between the view axis and the goal direction."""
+    goal = estimate_goal(ds)
+
+    def scorer(world_from_cam):
+        v = goal.position - world_from_cam[:, :3, 3]
+        cos = np.einsum("ni,ni->n", world_from_cam[:, :3, 2], v) / np.linalg.norm(v, axis=1)
+        ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+        return np.exp(-0.5 * (ang / 20.0) ** 2), np.full(len(world_from_cam), np.inf)
+
+    return goal, scorer
+
+
+def test_score_support_gating_and_grid(tiny_synthetic, tmp_path) -> None:
+    """Gating renders far fewer views than the support, changes no sign, and the grid matches h."""
+    _, ds = tiny_synthetic
+    params = ScoreParams(n_verify=300, chunk_size=256)
+    goal, scorer = _analytic_world(ds, params)
+    seeds = np.concatenate([ds.episode(n).world_from_eef[::2] for n in ds.train])
+    cands = generate_candidates(seeds, goal.position, CandidateConfig(n_rpy=3))
+    xi = pose_to_xi(cands, goal.R_ref)
+    axes = grid_axes(xi, LatticeConfig(pos_step=0.04, rot_step_deg=15.0))
+    support = support_mask(xi, axes, dilation=0)
+    idx = np.argwhere(support)
+    constraints = fit_low_dim(seeds, goal.position)
+    heldout = np.concatenate([ds.episode(n).world_from_eef for n in ds.heldout or ds.train[:1]])
+
+    def xi_to_cam(x):
+        T = xi_to_pose(x, goal.R_ref)
+        return T, T @ ds.eef_from_cam
+
+    calls = []
+
+    def counting(poses):
+        calls.append(len(poses))
+        return scorer(poses)
+
+    scores = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
+                           constraints, heldout, ds.eef_from_cam, counting, params, ChunkCache(tmp_path / "c", "id"))
+    assert scores.verify_sign_changes == 0 and scores.verify_checked > 0
+    # Gating skips every node whose h-upper-bound is negative; refinement renders only part of the rest.
+    # (The 5x target is checked on the embedded default, whose support is larger than this tiny one.)
+    assert np.sum(scores.status == STATUS_GATED) > 0 and np.sum(scores.status == STATUS_PREDICTED) > 0
+    assert scores.renders < np.sum(scores.status != STATUS_GATED) < len(idx)
+    assert set(np.unique(scores.status)) <= {STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED}
+    rendered = scores.status == STATUS_RENDERED
+    T, Tc = xi_to_cam(node_xi(idx[rendered], axes))
+    np.testing.assert_allclose(scores.recog[rendered], scorer(Tc)[0], atol=1e-12)
+    h_nodes = scores.h(params.kappa)
+    assert np.any(h_nodes >= 0) and np.any(h_nodes < 0)
+
+    # A rerun with the same cache renders nothing new (resumable).
+    n_calls = len(calls)
+    cache = ChunkCache(tmp_path / "c", "id")
+    again = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
+                          constraints, heldout, ds.eef_from_cam, counting, params, cache)
+    assert len(calls) == n_calls and cache.hits > 0
+    np.testing.assert_array_equal(again.recog, scores.recog)
+
+    g = assemble_grid(axes.shape, np.array(axes.step), scores, params.kappa, scores.tau, h_out=-1.0)
+    np.testing.assert_allclose(g.h[tuple(idx.T)], np.maximum(h_nodes, -1.0))
+    assert np.all(g.h[~g.support] == -1.0)
+    # Stored gradient = central differences of the stored h at an interior support node.
+    interior = [i for i in idx if np.all(i > 0) and np.all(i < np.array(axes.shape) - 1)]
+    i0 = tuple(interior[len(interior) // 2])
+    for a in range(6):
+        e = np.zeros(6, int)
+        e[a] = 1
+        fd = (g.h[tuple(np.array(i0) + e)] - g.h[tuple(np.array(i0) - e)]) / (2 * axes.step[a])
+        assert g.grad_h[i0 + (a,)] == pytest.approx(fd, rel=GRAD_RTOL, abs=1e-12)
+
+
+def test_zero_level_set_of_analytic_h() -> None:
+    """With FOV*RECOG replaced by a known function the interpolated grid reproduces its zero level set."""
+    from pipeline.scoring import SupportScores
+
+    shape = (9, 9, 9, 3, 3, 3)
+    step = np.array([0.05] * 3 + [0.1] * 3)
+    lower = np.array([-0.2] * 3 + [-0.1] * 3)
+    idx = np.argwhere(np.ones(shape, bool))
+    xi = lower + idx * step
+    r = np.linalg.norm(xi[:, :3], axis=1)
+    s = np.clip(1.0 - r / 0.3, 0, 1)  # S = FOV*RECOG, zero level of S - tau at r = 0.3 (1 - tau)
+    scores = SupportScores(idx, s, np.ones(len(idx)), np.ones(len(idx)), np.full(len(idx), 2, np.uint8), 0.5,
+                           np.array([]), np.array([]), 0, 0, len(idx))
+    g = assemble_grid(shape, step, scores, kappa=1.0, tau=0.5, h_out=-1.0)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-0.18, 0.18, size=(2000, 6)) * np.r_[1, 1, 1, 0.5, 0.5, 0.5]
+    h = interpolate(g.h, lower, step, q, -1.0)
+    r_q = np.linalg.norm(q[:, :3], axis=1)
+    inside_true = r_q <= 0.15
+    clear = np.abs(r_q - 0.15) > 0.04  # a grid cell from the boundary the sign must be right
+    assert np.all((h >= 0)[clear] == inside_true[clear])
+
+
+def test_calibrate_tau() -> None:
+    s = np.linspace(0, 1, 101)
+    assert calibrate_tau(s, 0.95) == pytest.approx(0.05)
+    assert calibrate_tau(s, 0.95, tau_min=0.2) == 0.2
+    assert np.mean(combine_h(s, 1.0, np.ones_like(s), calibrate_tau(s, 0.95), 1.0) >= 0) >= 0.95
+    with pytest.raises(ValueError, match="inside_fraction"):
+        calibrate_tau(s, 0.0)
