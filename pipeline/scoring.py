@@ -61,7 +61,7 @@ class LowDimConstraints:
     z_min: float  # table clearance: lowest allowed eef height (m)
     theta_max_deg: float  # largest angle between the approach axis and the direction to the goal
     table_scale: float = 0.05  # height (m) at which the clearance margin reaches 1
-    near_goal: float = 0.03  # within this distance the approach-axis angle is not defined: margin 1
+    near_goal: float = 0.08  # the approach-axis margin fades to 1 as the eef reaches the goal, over this distance
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -75,28 +75,58 @@ def approach_angle_deg(world_from_eef: np.ndarray, goal: np.ndarray) -> tuple[np
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), d
 
 
-def fit_low_dim(world_from_eef: np.ndarray, goal: np.ndarray, distance_margin: float = 0.05,
-                height_margin: float = 0.01, angle_margin_deg: float = 10.0) -> LowDimConstraints:
-    """Constraints that every demo pose [N, 4, 4] satisfies, widened by the margins."""
+@dataclass
+class LowDimConfig:
+    """Low-dimensional constraints: fitted from the demos with margins; any bound can be overridden."""
+
+    distance_margin: float = 0.05
+    """Slack (m) beyond the demos' range of eef-goal distances."""
+    height_margin: float = 0.02
+    """Slack (m) below the demos' lowest eef height (about a grid step, so interpolation keeps them inside)."""
+    angle_margin_deg: float = 10.0
+    """Slack beyond the demos' largest approach-axis angle."""
+    d_min: float | None = None
+    """Override the fitted lower distance bound (m)."""
+    d_max: float | None = None
+    """Override the fitted upper distance bound (m)."""
+    z_min: float | None = None
+    """Override the fitted lowest eef height (m)."""
+    theta_max_deg: float | None = None
+    """Override the fitted largest approach-axis angle."""
+
+
+def fit_low_dim(world_from_eef: np.ndarray, goal: np.ndarray, cfg: LowDimConfig | None = None
+                ) -> LowDimConstraints:
+    """Constraints that every demo pose [N, 4, 4] satisfies, widened by the margins of ``cfg``."""
+    cfg = cfg or LowDimConfig()
     angle, d = approach_angle_deg(world_from_eef, goal)
-    far = d >= LowDimConstraints.near_goal
-    theta = float(angle[far].max()) if np.any(far) else 0.0
-    return LowDimConstraints(
-        d_min=float(max(0.0, d.min() - distance_margin)),
-        d_max=float(d.max() + distance_margin),
-        z_min=float(world_from_eef[:, 2, 3].min() - height_margin),
-        theta_max_deg=min(180.0, theta + angle_margin_deg),
+    # The faded margin 1 - (angle / theta_max) * w, w = min(d / near_goal, 1), is >= 0 iff theta_max >= angle * w.
+    theta = float(np.max(angle * np.minimum(d / LowDimConstraints.near_goal, 1.0)))
+    fitted = LowDimConstraints(
+        d_min=float(d.min() - cfg.distance_margin),  # negative when demos reach the goal: no lower bound
+        d_max=float(d.max() + cfg.distance_margin),
+        z_min=float(world_from_eef[:, 2, 3].min() - cfg.height_margin),
+        theta_max_deg=min(180.0, theta + cfg.angle_margin_deg),
     )
+    for name in ("d_min", "d_max", "z_min", "theta_max_deg"):
+        if getattr(cfg, name) is not None:
+            setattr(fitted, name, float(getattr(cfg, name)))
+    return fitted
 
 
 def low_dim_margin(world_from_eef: np.ndarray, goal: np.ndarray, c: LowDimConstraints) -> np.ndarray:
-    """m_low [N]: the smallest normalized signed margin (>= 0 inside every constraint, 1 = well inside)."""
+    """m_low [N] in [-1, 1]: the smallest normalized signed margin (>= 0 inside every constraint)."""
     angle, d = approach_angle_deg(world_from_eef, goal)
     half = max((c.d_max - c.d_min) / 2, 1e-6)
     m_dist = np.minimum(d - c.d_min, c.d_max - d) / half
     m_table = (world_from_eef[:, 2, 3] - c.z_min) / c.table_scale
-    m_angle = np.where(d < c.near_goal, 1.0, (c.theta_max_deg - angle) / max(c.theta_max_deg, 1e-6))
-    return np.minimum(np.minimum(m_dist, m_table), np.minimum(m_angle, 1.0))
+    # The angle to the goal is undefined at the goal and changes fast beside it: fade the constraint out
+    # linearly over `near_goal` so that m_low stays Lipschitz there.
+    # Each margin is clipped to [-1, 1]: beyond that "how far outside" carries no information, and the
+    # clip keeps h's slope bounded where constraints change fast.
+    m_angle = np.clip((c.theta_max_deg - angle) / max(c.theta_max_deg, 1e-6), -1.0, 1.0)
+    m_angle = 1.0 - (1.0 - m_angle) * np.minimum(d / c.near_goal, 1.0)
+    return np.minimum(np.minimum(np.clip(m_dist, -1, 1), np.clip(m_table, -1, 1)), m_angle)
 
 
 def combine_h(fov: np.ndarray, recog: np.ndarray, m_low: np.ndarray, tau: float, kappa: float) -> np.ndarray:
@@ -237,20 +267,40 @@ def neighbour_fill(known_idx: np.ndarray, known_val: np.ndarray, known_h: np.nda
 
 @dataclass
 class ScoreParams:
-    """Parameters of the support scoring (mirrored by the `score` stage config)."""
+    """How support nodes are scored."""
 
     fov_sigma: float = 0.35
+    """Std of the FOV Gaussian around the image centre, as a fraction of the image size."""
     kappa: float = 0.5
+    """Weight of the low-dimensional margin in h = min(FOV*RECOG - tau, kappa*m_low)."""
     inside_fraction: float = 0.95
+    """Fraction of held-out demo states that must lie inside the safe set (calibrates tau)."""
     tau_min: float = 0.05
+    """Lower bound of tau, so the safe set never becomes everything the camera can see."""
     gate_band: float = 0.05
+    """Render nodes whose h upper bound min(FOV - tau, kappa*m_low) is at least -gate_band."""
     coarse_radius: int = 1
+    """First render a cover of the gated nodes: every node within this many steps of a rendered one."""
     refine_band: float = 0.05
+    """Then also render nodes whose predicted h is within this band of zero, or next to a sign change."""
     max_refine_rounds: int = 20
+    """Rounds of refinement near the zero level set."""
     chunk_size: int = 64
+    """Views rendered and embedded per batch; also the unit of resumption."""
     n_verify: int = 200
+    """Unrendered nodes rendered afterwards to check that gating and prediction changed no sign of h."""
     occlusion_tol: float = 0.05
+    """The goal counts as occluded where the rendered depth at its pixel is nearer by more than this (m)."""
     seed: int = 0
+    """Seed of the verification subset."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.inside_fraction <= 1.0:
+            raise ValueError(f"scoring.inside_fraction must be in (0, 1], got {self.inside_fraction}")
+        if self.fov_sigma <= 0 or self.kappa <= 0:
+            raise ValueError(f"scoring.fov_sigma and kappa must be > 0, got {self.fov_sigma}, {self.kappa}")
+        if self.chunk_size < 1 or self.coarse_radius < 0:
+            raise ValueError("scoring.chunk_size must be >= 1 and coarse_radius >= 0")
 
 
 @dataclass
@@ -386,6 +436,13 @@ class DenseGrid:
     support: np.ndarray
 
 
+def dense_h(shape: tuple[int, ...], scores: SupportScores, kappa: float, tau: float, h_out: float) -> np.ndarray:
+    """h [n0..n5] on the support, clipped below at h_out, and h_out elsewhere."""
+    h = np.full(shape, h_out, np.float64)
+    h[tuple(scores.support_idx.T)] = np.maximum(scores.h(kappa, tau), h_out)
+    return h
+
+
 def assemble_grid(shape: tuple[int, ...], step: np.ndarray, scores: SupportScores, kappa: float, tau: float,
                   h_out: float) -> DenseGrid:
     """Scatter support scores into dense arrays; h_out off the support; central-difference gradient.
@@ -395,8 +452,7 @@ def assemble_grid(shape: tuple[int, ...], step: np.ndarray, scores: SupportScore
     idx = tuple(scores.support_idx.T)
     support = np.zeros(shape, bool)
     support[idx] = True
-    h = np.full(shape, h_out, np.float64)
-    h[idx] = np.maximum(scores.h(kappa, tau), h_out)
+    h = dense_h(shape, scores, kappa, tau, h_out)
     comps = []
     for vals in (scores.fov, scores.recog, scores.m_low):
         a = np.zeros(shape, np.float32)
@@ -426,8 +482,8 @@ def calibrate_tau_on_grid(shape: tuple[int, ...], lower: np.ndarray, step: np.nd
     """
 
     def fraction(tau: float) -> float:
-        g = assemble_grid(shape, step, scores, kappa, tau, h_out)
-        return float(np.mean(interpolate(g.h, lower, step, heldout_xi, h_out) >= 0))
+        h = dense_h(shape, scores, kappa, tau, h_out)
+        return float(np.mean(interpolate(h, lower, step, heldout_xi, h_out) >= 0))
 
     hi = scores.tau
     if fraction(hi) >= inside_fraction:

@@ -3,12 +3,32 @@
 import numpy as np
 import pytest
 
-from pipeline.candidates import (CandidateConfig, LatticeConfig, generate_candidates, grid_axes, node_xi, pose_to_xi,
-                                 support_mask, xi_to_pose)
+from pipeline.candidates import (
+    CandidateConfig,
+    LatticeConfig,
+    generate_candidates,
+    grid_axes,
+    node_xi,
+    pose_to_xi,
+    support_mask,
+    xi_to_pose,
+)
 from pipeline.goal import average_quaternion, estimate_goal, grasp_index
-from pipeline.scoring import (STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED, ChunkCache, ScoreParams,
-                              assemble_grid, calibrate_tau, combine_h, fit_low_dim, fov_score, interpolate,
-                              low_dim_margin, score_support)
+from pipeline.scoring import (
+    STATUS_GATED,
+    STATUS_PREDICTED,
+    STATUS_RENDERED,
+    ChunkCache,
+    ScoreParams,
+    assemble_grid,
+    calibrate_tau,
+    combine_h,
+    fit_low_dim,
+    fov_score,
+    interpolate,
+    low_dim_margin,
+    score_support,
+)
 from pipeline.sources.synthetic import grasp_pose
 from safeset.conventions import look_at, make_pose, matrix_to_quat, so3_exp
 

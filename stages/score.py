@@ -1,0 +1,180 @@
+"""Stage `score`: sample candidate poses around the demos and score the grid nodes they support.
+
+FOV (goal projection, occlusion from the splat's depth), RECOG (splat render -> frozen policy encoder ->
+calibrated recognizability) and the low-dimensional margins, with tau calibrated on held-out demo
+states. Renders only where the sign of h is not already known (gating), refines near the zero
+level set, and verifies on a random subset that this changed no sign. Resumable: finished chunks
+of views are cached under `cache_dir` and reused by a restarted run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.candidates import (
+    CandidateConfig,
+    LatticeConfig,
+    generate_candidates,
+    grid_axes,
+    node_xi,
+    pose_to_xi,
+    support_mask,
+    xi_to_pose,
+)
+from pipeline.demo_store import read_demo_store
+from pipeline.goal import estimate_goal
+from pipeline.io import atomic_output, hash_path, write_json
+from pipeline.scoring import ChunkCache, LowDimConfig, ScoreParams, ViewScorer, fit_low_dim, score_support
+from safeset.conventions import matrix_to_quat
+from stages.common import main
+
+log = logging.getLogger("safeset.score")
+
+
+@dataclass
+class ScoreConfig:
+    """Score candidate poses into `artifacts/score/`."""
+
+    demos: Path = Path("artifacts/demos.zarr")
+    """The demo store."""
+    alignment: Path = Path("artifacts/sfm/alignment.json")
+    """The sfm stage's alignment (its `eef_from_cam` is used when the demo store's is unknown)."""
+    splat: Path = Path("artifacts/splat/splat.ply")
+    """The Gaussian splat in the robot frame (the view synthesizer)."""
+    recog: Path = Path("artifacts/embed/recog.npz")
+    """The embed stage's RECOG statistics (they name the frozen encoder)."""
+    out_dir: Path = Path("artifacts/score")
+    """Where scores.npz, score.json and metrics.json go."""
+    cache_dir: Path = Path("artifacts/score_cache")
+    """Finished chunks of views, so a killed run restarts where it stopped."""
+    candidates: CandidateConfig = field(default_factory=CandidateConfig)
+    """Candidate sampling around the demo poses."""
+    lattice: LatticeConfig = field(default_factory=LatticeConfig)
+    """Steps and margins of the 6-D grid."""
+    low_dim: LowDimConfig = field(default_factory=LowDimConfig)
+    """Low-dimensional constraints."""
+    scoring: ScoreParams = field(default_factory=ScoreParams)
+    """FOV, h, tau calibration, gating and refinement."""
+
+    def __post_init__(self) -> None:
+        for name in ("demos", "alignment", "splat", "recog", "out_dir", "cache_dir"):
+            setattr(self, name, Path(getattr(self, name)))
+
+
+def load_eef_from_cam(alignment: Path, demo_eef_from_cam: np.ndarray | None) -> np.ndarray:
+    """The camera mount to use: the sfm stage's (given or estimated), else the demo store's."""
+    if alignment.exists():
+        data = json.loads(alignment.read_text())
+        if data.get("eef_from_cam") is not None:
+            return np.asarray(data["eef_from_cam"], float)
+    if demo_eef_from_cam is None:
+        raise ValueError(f"eef_from_cam is unknown: run the sfm stage to estimate it ({alignment} is missing)")
+    return np.asarray(demo_eef_from_cam, float)
+
+
+def build_view_scorer(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray
+                      ) -> tuple[ViewScorer, dict]:
+    """Splat renderer + frozen encoder + calibrated RECOG, and their identities for provenance."""
+    from pipeline.recog import load_recog
+    from pipeline.splat import SplatRenderer
+    from pipeline.views import make_view_scorer
+
+    if not cfg.splat.exists():
+        raise FileNotFoundError(f"{cfg.splat} is missing: run `dvc repro splat`")
+    recog = load_recog(cfg.recog)
+    encoder = recog.load_encoder()
+    renderer = SplatRenderer.from_ply(str(cfg.splat))
+    ident = {"encoder_id": encoder.encoder_id, "encoder_hash": encoder.weights_hash,
+             "splat_hash": hash_path(cfg.splat), "recog_hash": hash_path(cfg.recog)}
+    return make_view_scorer(renderer, encoder.embed, recog.score, K, size[0], size[1], goal), ident
+
+
+def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | None = None) -> Path:
+    """Score the support of the grid spanned by candidates around the training demos.
+
+    ``scorer`` replaces the splat + encoder view scorer (tests pass an analytic or ground-truth one).
+    """
+    t0 = time.perf_counter()
+    ds = read_demo_store(cfg.demos)
+    eef_from_cam = load_eef_from_cam(cfg.alignment, ds.eef_from_cam)
+    goal = estimate_goal(ds)
+    if scorer is None:
+        scorer, identity = build_view_scorer(cfg, ds.K, ds.image_size, goal.position)
+    identity = dict(identity or {})
+    identity["demos_hash"] = ds.source.get("content_hash", "")
+
+    train_poses = np.concatenate([ds.episode(n).world_from_eef for n in ds.train])
+    heldout_names = ds.heldout or ds.train
+    heldout_poses = np.concatenate([ds.episode(n).world_from_eef for n in heldout_names])
+    constraints = fit_low_dim(train_poses, goal.position, cfg.low_dim)
+    # Seeds are every demo's poses (held-out ones too: the grid must cover them to be checked on them).
+    seeds = np.concatenate([e.world_from_eef[:: cfg.candidates.demo_stride] for e in ds.episodes])
+    cands = generate_candidates(seeds, goal.position, cfg.candidates)
+    xi = pose_to_xi(cands, goal.R_ref)
+    axes = grid_axes(xi, cfg.lattice)
+    support = support_mask(xi, axes, cfg.lattice.support_dilation)
+    idx = np.argwhere(support)
+    log.info("%d candidates span a %s grid (%d nodes); %d support nodes", len(cands), axes.shape, axes.n_nodes,
+             len(idx))
+
+    def xi_to_cam(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        T = xi_to_pose(x, goal.R_ref)
+        return T, T @ eef_from_cam
+
+    cache = ChunkCache(cfg.cache_dir, json.dumps({**identity, "K": ds.K.tolist(), "size": list(ds.image_size),
+                                                   "eef_from_cam": eef_from_cam.tolist()}, sort_keys=True))
+    t_render = time.perf_counter()
+    with tqdm(desc="views", unit="view") as bar:
+        scores = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
+                               constraints, heldout_poses, eef_from_cam, scorer, cfg.scoring, cache, bar.update)
+        views = bar.n
+    render_s = time.perf_counter() - t_render
+
+    with atomic_output(cfg.out_dir) as tmp:
+        tmp.mkdir()
+        np.savez_compressed(
+            tmp / "scores.npz", lower=np.array(axes.lower), step=np.array(axes.step), shape=np.array(axes.shape),
+            support_idx=scores.support_idx.astype(np.int32), fov=scores.fov, recog=scores.recog,
+            m_low=scores.m_low, status=scores.status, tau=scores.tau, heldout_s=scores.heldout_s,
+            heldout_m=scores.heldout_m, heldout_xi=pose_to_xi(heldout_poses, goal.R_ref),
+            train_xi=pose_to_xi(train_poses, goal.R_ref),
+            episode_lengths=np.array([ds.episode(n).length for n in heldout_names]))
+        write_json(tmp / "score.json", {
+            "goal_position": goal.position, "goal_source": goal.source, "world_from_ref": goal.world_from_ref,
+            "reference_quat_xyzw": matrix_to_quat(goal.R_ref), "eef_from_cam": eef_from_cam,
+            "constraints": constraints.to_dict(), "kappa": cfg.scoring.kappa, "tau": scores.tau,
+            "inside_fraction": cfg.scoring.inside_fraction, "tau_min": cfg.scoring.tau_min,
+            "identity": identity, "heldout_episodes": heldout_names,
+            "params": asdict(cfg),
+        })
+        write_json(tmp / "metrics.json", {
+            "candidates": len(cands),
+            "grid_nodes": axes.n_nodes,
+            "support_nodes": len(idx),
+            "renders": scores.renders,
+            "render_reduction": round(len(idx) / max(scores.renders, 1), 2),
+            "gated_out": int(np.sum(scores.status == 0)),
+            "predicted": int(np.sum(scores.status == 1)),
+            "verify_checked": scores.verify_checked,
+            "verify_sign_changes": scores.verify_sign_changes,
+            "views_scored": views,
+            "views_from_cache_chunks": cache.hits,
+            "renders_per_s": round(views / max(render_s, 1e-9), 2),
+            "tau": round(scores.tau, 4),
+            "wall_time_s": round(time.perf_counter() - t0, 2),
+        })
+    log.info("scored %d support nodes with %d renders (%.1fx fewer); %d/%d verification sign changes",
+             len(idx), scores.renders, len(idx) / max(scores.renders, 1), scores.verify_sign_changes,
+             scores.verify_checked)
+    return cfg.out_dir
+
+
+if __name__ == "__main__":
+    main(run, ScoreConfig, "score", __doc__.splitlines()[0])

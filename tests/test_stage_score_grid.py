@@ -1,0 +1,91 @@
+"""Stages `score` and `grid` end to end on tiny synthetic demos, with an analytic view scorer."""
+
+import json
+
+import numpy as np
+import pytest
+
+import safeset
+from pipeline.candidates import LatticeConfig
+from pipeline.scoring import ScoreParams
+from pipeline.sources.synthetic import SyntheticConfig
+from stages import demos, grid, score
+
+RECOG_SIGMA_DEG = 30.0  # the analytic RECOG: a Gaussian of the angle between view axis and goal direction
+
+
+def analytic_scorer(goal):
+    def scorer(world_from_cam):
+        v = goal - world_from_cam[:, :3, 3]
+        cos = np.einsum("ni,ni->n", world_from_cam[:, :3, 2], v) / np.linalg.norm(v, axis=1)
+        ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+        return np.exp(-0.5 * (ang / RECOG_SIGMA_DEG) ** 2), np.full(len(world_from_cam), np.inf)
+
+    return scorer
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("pipe")
+    syn = SyntheticConfig(n_demos=5, frames=12, width=32, height=32, supersample=1)
+    demos.run(demos.DemosConfig(synthetic=syn, out=tmp / "demos.zarr", report_dir=tmp / "demos"))
+    from pipeline.demo_store import read_demo_store
+
+    ds = read_demo_store(tmp / "demos.zarr")
+    scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score",
+                             cache_dir=tmp / "cache", lattice=LatticeConfig(pos_step=0.04, rot_step_deg=15.0),
+                             scoring=ScoreParams(chunk_size=512, n_verify=200))
+    score.run(scfg, scorer=analytic_scorer(ds.world_from_goal[:3, 3]), identity={"encoder_id": "analytic"})
+    gcfg = grid.GridStageConfig(scores=tmp / "score", out=tmp / "safeset.zarr", report_dir=tmp / "grid",
+                                extra_layouts=["zip"])
+    grid.run(gcfg)
+    return tmp, ds
+
+
+def test_artifact_and_metrics(built) -> None:
+    tmp, ds = built
+    m = json.loads((tmp / "grid" / "metrics.json").read_text())
+    assert m["demo_inside_fraction"] >= 0.95
+    assert m["unseen_outside_fraction"] == 1.0
+    assert m["inside_nodes"] > 0 and m["safe_set_volume"] > 0
+    assert (tmp / "grid" / "slices.png").exists()
+    sm = json.loads((tmp / "score" / "metrics.json").read_text())
+    assert sm["verify_sign_changes"] == 0 and sm["renders"] < sm["support_nodes"]
+    ss = safeset.load(tmp / "safeset.zarr")
+    # The grasp pose itself (end of every demo) is inside; far above the table is outside.
+    end = ds.episodes[0].world_from_eef[-1]
+    from safeset.conventions import matrix_to_quat
+
+    q = matrix_to_quat(end[:3, :3])
+    assert ss.h(end[:3, 3], q) >= 0
+    assert ss.h(end[:3, 3] + [0, 0, 1.0], q) < 0
+    # Directory and zip layouts give identical values.
+    zz = safeset.load(tmp / "safeset.zarr.zip")
+    rng = np.random.default_rng(0)
+    pts = end[:3, 3] + rng.normal(0, 0.05, size=(50, 3))
+    np.testing.assert_array_equal(ss.h_batch(pts, np.tile(q, (50, 1))), zz.h_batch(pts, np.tile(q, (50, 1))))
+
+
+def test_score_resumes_from_cache(built) -> None:
+    tmp, ds = built
+    calls = []
+    base = analytic_scorer(ds.world_from_goal[:3, 3])
+
+    def counting(poses):
+        calls.append(len(poses))
+        return base(poses)
+
+    scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score2",
+                             cache_dir=tmp / "cache", lattice=LatticeConfig(pos_step=0.04, rot_step_deg=15.0),
+                             scoring=ScoreParams(chunk_size=512, n_verify=200))
+    score.run(scfg, scorer=counting, identity={"encoder_id": "analytic"})
+    assert calls == []  # every chunk came from the first run's cache
+    a = np.load(tmp / "score" / "scores.npz")
+    b = np.load(tmp / "score2" / "scores.npz")
+    np.testing.assert_array_equal(a["recog"], b["recog"])
+
+
+def test_grid_rejects_missing_scores(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match="dvc repro score"):
+        grid.run(grid.GridStageConfig(scores=tmp_path / "nope", out=tmp_path / "s.zarr", report_dir=tmp_path / "g"))
+    assert not (tmp_path / "s.zarr").exists()
