@@ -162,7 +162,8 @@ def _box(world_from_box: np.ndarray, size: np.ndarray) -> o3d.geometry.TriangleM
 class TabletopScene:
     """The procedural tabletop, ray cast with open3d's RaycastingScene on the CPU."""
 
-    def __init__(self, cfg: SceneConfig, eef_from_cam: np.ndarray | None = None, gripper_in_view: bool = False):
+    def __init__(self, cfg: SceneConfig, eef_from_cam: np.ndarray | None = None, gripper_in_view: bool = False,
+                 extra_boxes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None):
         """Build the scene.
 
         Args:
@@ -170,6 +171,8 @@ class TabletopScene:
             eef_from_cam: [4, 4] camera mount; with ``gripper_in_view`` the gripper fingers are placed in
                 the eef frame and seen by the camera in every frame, as on a real eye-in-hand rig.
             gripper_in_view: render the two gripper fingers.
+            extra_boxes: further objects (world_from_box [4, 4], size [3], colour [3]), labelled as
+                distractors: the clutter of the evaluation's out-of-distribution conditions.
         """
         self.cfg = cfg
         rng = np.random.default_rng(cfg.seed)
@@ -192,6 +195,8 @@ class TabletopScene:
         if cfg.distractor:
             boxes.append((world_from_box(cfg.distractor_position, cfg.distractor_yaw_deg), np.array([s, s, s]),
                           np.asarray(cfg.distractor_color), LABEL_DISTRACTOR))
+        for T, size, color in extra_boxes or []:
+            boxes.append((np.asarray(T, float), np.asarray(size, float), np.asarray(color, float), LABEL_DISTRACTOR))
         self.boxes = boxes
 
         self._scene = o3d.t.geometry.RaycastingScene()

@@ -89,3 +89,40 @@ def test_grid_rejects_missing_scores(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match="dvc repro score"):
         grid.run(grid.GridStageConfig(scores=tmp_path / "nope", out=tmp_path / "s.zarr", report_dir=tmp_path / "g"))
     assert not (tmp_path / "s.zarr").exists()
+
+
+class GoToGrasp:
+    """A scripted policy: a proportional controller to the grasp pose (what a good BC policy does)."""
+
+    def __init__(self, grasp, gain=1.5):
+        self.grasp, self.gain = grasp, gain
+
+    def act(self, image, world_from_eef, gripper):
+        from safeset.conventions import so3_log
+
+        v = self.gain * (self.grasp[:3, 3] - world_from_eef[:3, 3])
+        w = self.gain * so3_log(self.grasp[:3, :3] @ world_from_eef[:3, :3].T)
+        return np.concatenate([v, w, [0.08]])
+
+
+def test_evaluate_every_condition(built) -> None:
+    from pipeline.sources.synthetic import grasp_pose
+    from pipeline.world import WorldConfig
+    from stages import evaluate
+
+    tmp, ds = built
+    cfg = evaluate.EvaluateConfig(demos=tmp / "demos.zarr", safeset=tmp / "safeset.zarr", out_dir=tmp / "eval",
+                                  rollouts=2, seeds=1, world=WorldConfig(horizon=20), novel_objects=2)
+    evaluate.run(cfg, policy=GoToGrasp(grasp_pose(ds.world_from_goal)))
+    m = json.loads((tmp / "eval" / "metrics.json").read_text())
+    for cond in evaluate.CONDITIONS:
+        for mode in ("raw", "safe"):
+            r = m[cond][mode]
+            assert set(r) >= {"success_rate", "success_std", "intervention_rate", "violation_rate"}
+            assert 0 <= r["success_rate"] <= 1 and 0 <= r["violation_rate"] <= 1
+        assert m[cond]["raw"]["intervention_rate"] == 0
+        assert (tmp / "eval" / f"rollouts_{cond}.png").exists()
+    # The scripted policy succeeds from the demos' start distribution, and the filter keeps it inside S.
+    assert m["clean"]["raw"]["success_rate"] == 1.0
+    assert m["clean"]["safe"]["violation_rate"] <= 0.05
+    assert "| Clean |" in (tmp / "eval" / "table.md").read_text()

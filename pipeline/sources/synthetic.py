@@ -7,6 +7,7 @@ are world-frame eef twists (v, omega) plus the gripper command, as the runtime f
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -111,18 +112,25 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
     return 10 * s**3 - 15 * s**4 + 6 * s**5
 
 
+def start_pose(rng: np.random.Generator, cfg: SyntheticConfig, world_from_goal: np.ndarray) -> np.ndarray:
+    """A random start ``world_from_eef`` [4, 4] looking at the goal, from the config's start ranges."""
+    goal = world_from_goal[:3, 3]
+    r = rng.uniform(*cfg.start_distance)
+    el = np.deg2rad(rng.uniform(*cfg.start_elevation_deg))
+    az = np.deg2rad(rng.uniform(*cfg.start_azimuth_deg))
+    p = goal + r * np.array([-np.cos(el) * np.cos(az), -np.cos(el) * np.sin(az), np.sin(el)])
+    R = _swing_to(grasp_pose(world_from_goal)[:3, :3], goal - p)
+    return make_pose(so3_exp(rng.normal(0, np.deg2rad(cfg.start_rotation_noise_deg), 3)) @ R, p)
+
+
 def scripted_demo(rng: np.random.Generator, cfg: SyntheticConfig, world_from_goal: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
     """One approach-and-grasp: ``world_from_eef`` [T, 4, 4] and gripper opening [T, 1]."""
     T = cfg.frames
     goal = world_from_goal[:3, 3]
     grasp = grasp_pose(world_from_goal)
-    r = rng.uniform(*cfg.start_distance)
-    el = np.deg2rad(rng.uniform(*cfg.start_elevation_deg))
-    az = np.deg2rad(rng.uniform(*cfg.start_azimuth_deg))
-    start_p = goal + r * np.array([-np.cos(el) * np.cos(az), -np.cos(el) * np.sin(az), np.sin(el)])
-    start_R = _swing_to(grasp[:3, :3], goal - start_p)
-    start_R = so3_exp(rng.normal(0, np.deg2rad(cfg.start_rotation_noise_deg), 3)) @ start_R
+    start = start_pose(rng, cfg, world_from_goal)
+    start_p, start_R = start[:3, 3], start[:3, :3]
     pre_p = goal + np.array([0.0, 0.0, cfg.pregrasp_height])
 
     n_move = int(round(0.65 * T))
@@ -189,6 +197,7 @@ def make_synthetic(cfg: SyntheticConfig, progress: bool = True) -> DemoDataset:
         source={"kind": "synthetic", "path": "", "content_hash": ""},
         world_from_goal=scene.world_from_goal,
         extra={"synthetic": {
+            "config": dataclasses.asdict(cfg),
             "scene": scene_cfg.to_dict(),
             "gripper_in_view": cfg.gripper_in_view,
             "action_space": "world twist (v [m/s], omega [rad/s]) + gripper opening [m]",
