@@ -1,0 +1,211 @@
+"""The CBF filter as an exact quadratic program with one half-space and optional box bounds.
+
+Solves::
+
+    min_u  sum_i w_i (u_i - n_i)^2    s.t.  g^T u >= b,   lo <= u <= hi
+
+with diagonal positive weights ``w``. For S = {h >= 0} the CBF condition is ``g^T u >= -alpha h``,
+so ``b = -alpha h`` (DESIGN.md correction 5: the paper's sign is flipped).
+
+Method: the KKT conditions give ``u(lam) = clip(n + lam * g / w, lo, hi)`` for a multiplier ``lam >= 0``,
+and ``phi(lam) = g^T u(lam)`` is piecewise linear and nondecreasing with breakpoints where a coordinate
+enters or leaves its bounds. If ``phi(0) >= b`` the constraint is inactive; otherwise the optimum is at
+the ``lam`` with ``phi(lam) = b``, found exactly by a binary search over the sorted breakpoints and a
+linear solve on the bracketing segment. If even ``lam -> inf`` cannot reach ``b`` the problem is
+infeasible, and the answer is the bounded action that increases ``g^T u`` most (its maximizer over the
+box, with zero-gradient coordinates kept at the clipped nominal).
+
+Everything runs on Python floats: for 6 coordinates that is faster than numpy's per-call overhead.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from operator import mul, truediv
+from typing import Literal, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+QPStatus = Literal["inactive", "active", "infeasible", "no_gradient"]
+
+_INF = math.inf
+
+
+class QPResult(NamedTuple):
+    """Solution of :func:`solve_cbf_qp`.
+
+    Attributes:
+        u: [n] the filtered action.
+        multiplier: the KKT multiplier lam >= 0 of the half-space (inf when infeasible, 0 when inactive).
+        status: "inactive" (u is the clipped nominal), "active" (on the half-space), "infeasible" (no
+            bounded u satisfies it; u maximizes g^T u), "no_gradient" (g = 0 and b > 0, or g so small
+            that the step overflows; u is the clipped nominal and the caller decides what to do).
+    """
+
+    u: list[float]
+    multiplier: float
+    status: QPStatus
+
+
+def solve_cbf_qp_lists(
+    u_nom: Sequence[float],
+    g: Sequence[float],
+    b: float,
+    w: Sequence[float] | None = None,
+    lo: Sequence[float] | None = None,
+    hi: Sequence[float] | None = None,
+) -> QPResult:
+    """Core of :func:`solve_cbf_qp` on validated Python sequences (no checks: finite, w > 0, lo <= hi)."""
+    n = len(u_nom)
+    s = list(g) if w is None else list(map(truediv, g, w))  # direction of u as lam grows: W^-1 g
+    gs = sum(map(mul, g, s))  # g^T W^-1 g
+    if lo is None and hi is None:
+        c0 = sum(map(mul, g, u_nom))
+        if c0 >= b:
+            return QPResult(list(u_nom), 0.0, "inactive")
+        if gs == 0.0:
+            return QPResult(list(u_nom), 0.0, "no_gradient")
+        lam = (b - c0) / gs
+        u = [ui + lam * si for ui, si in zip(u_nom, s, strict=True)]
+        if not math.isfinite(sum(u)):  # g is so small (subnormal) that the step overflows: no usable gradient
+            return QPResult(list(u_nom), 0.0, "no_gradient")
+        return QPResult(u, lam, "active")
+
+    lo = [-_INF] * n if lo is None else lo
+    hi = [_INF] * n if hi is None else hi
+    u0 = [li if ui < li else hj if ui > hj else ui for ui, li, hj in zip(u_nom, lo, hi, strict=True)]
+    c0 = sum(map(mul, g, u0))
+    if c0 >= b:
+        return QPResult(u0, 0.0, "inactive")
+    if gs == 0.0:
+        return QPResult(u0, 0.0, "no_gradient")
+
+    # The common case: the unbounded step from an in-box nominal stays in the box.
+    if u0 == list(u_nom):
+        lam = (b - c0) / gs
+        u = [ui + lam * si for ui, si in zip(u_nom, s, strict=True)]
+        if all(li <= ui <= hj for ui, li, hj in zip(u, lo, hi, strict=True)):
+            return QPResult(u, lam, "active")
+
+    # The best the box allows: lam -> inf.
+    u_best = [hj if gi > 0 else li if gi < 0 else ui for gi, ui, li, hj in zip(g, u0, lo, hi, strict=True)]
+    c_max = sum(gi * ui for gi, ui in zip(g, u_best, strict=True) if gi != 0.0)
+    if not c_max >= b:
+        return QPResult(u_best, _INF, "infeasible")
+
+    # Breakpoints where a coordinate enters or leaves its bounds; phi is linear between them.
+    bps = {0.0}
+    for ui, si, li, hj in zip(u_nom, s, lo, hi, strict=True):
+        if si != 0.0:
+            for bound in (li, hj):
+                if math.isfinite(bound):
+                    t = (bound - ui) / si
+                    if 0.0 < t < _INF:  # a breakpoint at inf (tiny si) is no breakpoint
+                        bps.add(t)
+    grid = sorted(bps)
+
+    def u_at(lam: float) -> list[float]:
+        return [li if x < li else hj if x > hj else x
+                for x, li, hj in zip([ui + lam * si for ui, si in zip(u_nom, s, strict=True)], lo, hi, strict=True)]
+
+    # Binary search for the first breakpoint with phi >= b (phi(grid[0] = 0) = c0 < b).
+    k_lo, k_hi = 0, len(grid)  # invariant: phi(grid[k_lo]) < b <= phi(grid[k_hi]), grid[len] meaning inf
+    phi_lo, phi_hi = c0, _INF
+    while k_hi - k_lo > 1:
+        mid = (k_lo + k_hi) // 2
+        v = sum(map(mul, g, u_at(grid[mid])))
+        if v >= b:
+            k_hi, phi_hi = mid, v
+        else:
+            k_lo, phi_lo = mid, v
+    lam0 = grid[k_lo]
+    if k_hi < len(grid):
+        lam1 = grid[k_hi]
+        lam = lam0 + (b - phi_lo) * (lam1 - lam0) / (phi_hi - phi_lo)
+        lam = min(max(lam, lam0), lam1)
+    else:
+        # Last segment, up to inf: past the last breakpoint a coordinate either moves for good or is
+        # saturated, so test the coordinates at any lam beyond it.
+        lam_t = 2.0 * lam0 + 1.0
+        slope = sum(gi * si for gi, ui, si, li, hj in zip(g, u_nom, s, lo, hi, strict=True) if li < ui + lam_t * si < hj)
+        if slope <= 0.0:  # only reachable through rounding when c_max == b
+            return QPResult(u_best, _INF, "active")
+        lam = lam0 + (b - phi_lo) / slope
+    u = u_at(lam)
+    if not math.isfinite(sum(u)):  # the moving coordinates' gradient is too small to reach b in floats
+        return QPResult(u0, 0.0, "no_gradient")
+    return QPResult(u, lam, "active")
+
+
+def _floats(name: str, x: ArrayLike | float, n: int, allow_inf: bool = False) -> list[float]:
+    """``x`` ([n], or a scalar broadcast to n) as Python floats; NaN (and inf unless allowed) rejected."""
+    try:
+        if isinstance(x, np.ndarray):
+            v = [float(x)] * n if x.ndim == 0 else x.tolist()
+        elif isinstance(x, (int, float, np.generic)):
+            v = [float(x)] * n
+        else:
+            v = [float(e) for e in x]  # type: ignore[union-attr]
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be {n} numbers or a scalar, got {x!r}") from exc
+    if len(v) != n or not all(isinstance(e, (int, float)) for e in v):
+        raise ValueError(f"{name} must have shape ({n},), got {np.shape(x)}")
+    if any(e != e for e in v) or (not allow_inf and not all(math.isfinite(e) for e in v)):
+        raise ValueError(f"{name} contains NaN{'' if allow_inf else ' or inf'}: {v}")
+    return v
+
+
+def check_bounds(n: int, weights: ArrayLike | None, u_min: ArrayLike | float | None,
+                 u_max: ArrayLike | float | None,
+                 ) -> tuple[list[float] | None, list[float] | None, list[float] | None]:
+    """Validate weights (finite, > 0) and bounds (u_min <= u_max, +-inf allowed); return Python lists."""
+    w = lo = hi = None
+    if weights is not None:
+        w = _floats("weights", weights, n)
+        if not all(e > 0 for e in w):
+            raise ValueError(f"weights must be > 0, got {w}")
+    if u_min is not None:
+        lo = _floats("u_min", u_min, n, allow_inf=True)
+        if _INF in lo:
+            raise ValueError(f"u_min must not be +inf, got {lo}")
+    if u_max is not None:
+        hi = _floats("u_max", u_max, n, allow_inf=True)
+        if -_INF in hi:
+            raise ValueError(f"u_max must not be -inf, got {hi}")
+    if lo is not None and hi is not None and any(a > c for a, c in zip(lo, hi, strict=True)):
+        raise ValueError(f"u_min must be <= u_max, got u_min={lo}, u_max={hi}")
+    return w, lo, hi
+
+
+def solve_cbf_qp(
+    u_nom: ArrayLike,  # [n]
+    g: ArrayLike,  # [n]
+    b: float,
+    *,
+    weights: ArrayLike | None = None,  # [n]
+    u_min: ArrayLike | None = None,  # [n] or scalar
+    u_max: ArrayLike | None = None,  # [n] or scalar
+) -> tuple[NDArray[np.float64], float, QPStatus]:
+    """Exact solution of ``min ||u - u_nom||^2_W  s.t.  g^T u >= b, u_min <= u <= u_max``.
+
+    Args:
+        u_nom: [n] nominal action.
+        g: [n] constraint row.
+        b: right-hand side (``-alpha * h`` for the CBF filter).
+        weights: [n] diagonal of W, > 0 (default ones).
+        u_min: [n] or scalar lower bounds (-inf allowed), default none.
+        u_max: [n] or scalar upper bounds (+inf allowed), default none.
+
+    Returns:
+        (u [n], multiplier, status); see :class:`QPResult`.
+    """
+    un = _floats("u_nom", u_nom, len(np.ravel(u_nom)) if np.ndim(u_nom) == 1 else -1)
+    n = len(un)
+    ga = _floats("g", g, n)
+    if not math.isfinite(b):
+        raise ValueError(f"b must be finite, got {b}")
+    w, lo, hi = check_bounds(n, weights, u_min, u_max)
+    res = solve_cbf_qp_lists(un, ga, float(b), w, lo, hi)
+    return np.array(res.u), res.multiplier, res.status

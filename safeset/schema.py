@@ -1,0 +1,629 @@
+"""The safe-set artifact ``artifacts/safeset.zarr``: schema constants, writer, reader and integrity checks.
+
+The ``grid`` stage writes it with :func:`write_safeset`; the runtime (:func:`safeset.load`) reads it.
+Both sides use this module, so the schema is written down once.
+
+Layout (zarr v3 group; a directory store or a single ``.zip`` file)::
+
+    safeset.zarr/            attrs: see :func:`write_safeset` (schema, schema_version, axes, ...)
+      h         [n0..n5]     float32  h(xi) at the grid nodes; h_out where support is False
+      grad_h    [n0..n5, 6]  float32  dh/dxi = (dh/dp, dh/dphi); 0 where support is False
+      support   [n0..n5]     bool     node has candidate support
+      fov       [n0..n5]     float32  optional component: FOV score in [0, 1]
+      recog     [n0..n5]     float32  optional component: RECOG score in (0, 1]
+      m_low     [n0..n5]     float32  optional component: smallest normalized low-dim margin
+
+Convention:
+    The grid is over xi = (p, phi): p the end-effector position in the world (robot base) frame in
+    metres, phi = Log(R_ref^T R) the rotation vector of the end-effector orientation R relative to the
+    reference (goal) orientation R_ref, in radians. Node ``k`` of axis ``a`` sits at
+    ``lower[a] + k * step[a]``. Quaternions are (x, y, z, w) (see :mod:`safeset.conventions`).
+
+Storage: arrays are chunked and compressed, and chunks equal to the fill value are not written (the
+fill value of ``h`` is ``h_out``, of ``grad_h`` and the components 0, of ``support`` False), so an
+artifact's size follows its support. By default a chunk spans the whole phi extent and a small
+cube of positions, which is also the unit the runtime keeps in memory.
+
+Integrity: every array has a checksum in ``attrs["checksums"]``: SHA-256 over a header (shape, dtype,
+chunk shape, fill value) and, in C order of chunk coordinates, the coordinates and little-endian
+C-order bytes of every chunk that is not entirely the fill value. It depends on the data and the
+chunk grid only, so it survives recompression and directory <-> zip conversion, and the reader can
+check it from the stored chunks alone, without materializing the dense grid.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import hashlib
+import itertools
+import json
+import math
+import os
+import shutil
+import tempfile
+import zipfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import zarr
+from numpy.typing import ArrayLike, NDArray
+
+from safeset._atomic import atomic_output
+from safeset.conventions import QUAT_NORM_TOL, conventions_dict
+
+SCHEMA = "safeset.safeset"
+SCHEMA_VERSION = 1
+SUPPORTED_SCHEMA_VERSIONS = (1,)
+CHECKSUM_ALGORITHM = "sha256-nonempty-chunks-v1"
+
+AXIS_NAMES = ("p_x", "p_y", "p_z", "phi_x", "phi_y", "phi_z")
+AXIS_UNITS = ("m", "m", "m", "rad", "rad", "rad")
+NDIM = 6
+
+REQUIRED_ARRAYS = ("h", "grad_h", "support")
+COMPONENT_ARRAYS = ("fov", "recog", "m_low")
+ALL_ARRAYS = REQUIRED_ARRAYS + COMPONENT_ARRAYS
+
+# Aim for chunks of about this many grid nodes (h: 256 KiB in float32, grad_h: 1.5 MiB).
+_TARGET_CHUNK_NODES = 1 << 16
+
+Layout = Literal["directory", "zip"]
+
+
+class ArtifactError(ValueError):
+    """A missing, truncated, corrupt or foreign safe-set artifact; the message names file and key."""
+
+    def __init__(self, message: str, *, path: str | Path | None = None, key: str | None = None) -> None:
+        where = []
+        if path is not None:
+            where.append(f"artifact '{path}'")
+        if key is not None:
+            where.append(f"key '{key}'")
+        super().__init__((", ".join(where) + ": " if where else "") + message)
+        self.path, self.key = path, key
+
+
+class ArtifactNotFoundError(ArtifactError, FileNotFoundError):
+    """The artifact path does not exist."""
+
+
+@dataclass(frozen=True)
+class GridAxes:
+    """The regular 6-D grid over xi = (p, phi).
+
+    Attributes:
+        lower: [6] coordinate of node 0 on each axis (m for p, rad for phi).
+        step: [6] node spacing on each axis, > 0.
+        shape: [6] number of nodes on each axis, >= 2.
+    """
+
+    lower: tuple[float, ...]
+    step: tuple[float, ...]
+    shape: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        if not (len(self.lower) == len(self.step) == len(self.shape) == NDIM):
+            raise ValueError(f"axes need {NDIM} entries each, got lower={self.lower}, step={self.step}, "
+                             f"shape={self.shape}")
+        if not all(math.isfinite(x) for x in self.lower):
+            raise ValueError(f"axes.lower must be finite, got {self.lower}")
+        if not all(math.isfinite(s) and s > 0 for s in self.step):
+            raise ValueError(f"axes.step must be finite and > 0, got {self.step}")
+        if not all(int(n) == n and n >= 2 for n in self.shape):
+            raise ValueError(f"axes.shape must be integers >= 2 (a cell needs two nodes), got {self.shape}")
+
+    @classmethod
+    def create(cls, lower: ArrayLike, step: ArrayLike, shape: ArrayLike) -> GridAxes:
+        """Build from array-likes of 6 entries each."""
+        return cls(tuple(float(x) for x in np.ravel(lower)), tuple(float(x) for x in np.ravel(step)),
+                   tuple(int(n) for n in np.ravel(shape)))
+
+    @property
+    def upper(self) -> tuple[float, ...]:
+        """[6] coordinate of the last node on each axis."""
+        return tuple(lo + (n - 1) * s for lo, s, n in zip(self.lower, self.step, self.shape, strict=True))
+
+    @property
+    def n_nodes(self) -> int:
+        return math.prod(self.shape)
+
+    def nodes(self, axis: int) -> NDArray[np.float64]:
+        """Node coordinates [shape[axis]] along one axis."""
+        return self.lower[axis] + self.step[axis] * np.arange(self.shape[axis], dtype=np.float64)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"names": list(AXIS_NAMES), "units": list(AXIS_UNITS), "lower": list(self.lower),
+                "step": list(self.step), "shape": list(self.shape)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> GridAxes:
+        return cls.create(d["lower"], d["step"], d["shape"])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Checksums
+
+
+def _checksum_header(shape: tuple[int, ...], dtype: np.dtype, chunks: tuple[int, ...], fill: Any) -> bytes:
+    fill_json = bool(fill) if dtype == np.bool_ else float(fill)
+    header = {"algorithm": CHECKSUM_ALGORITHM, "shape": list(shape), "dtype": dtype.newbyteorder("<").str,
+              "chunks": list(chunks), "fill_value": fill_json}
+    return json.dumps(header, sort_keys=True).encode()
+
+
+class ChunkHasher:
+    """Accumulates an array checksum from its chunks, fed in C order of chunk coordinates.
+
+    Chunks entirely equal to the fill value are skipped, whether or not they were stored.
+    """
+
+    def __init__(self, shape: tuple[int, ...], dtype: np.dtype, chunks: tuple[int, ...], fill: Any) -> None:
+        self._sha = hashlib.sha256(_checksum_header(shape, np.dtype(dtype), chunks, fill))
+        self._dtype = np.dtype(dtype).newbyteorder("<")
+        self._fill = fill
+        self._last: tuple[int, ...] | None = None
+
+    def update(self, coords: tuple[int, ...], data: np.ndarray) -> bool:
+        """Feed one chunk; returns False (and hashes nothing) when it is entirely the fill value."""
+        if self._last is not None and coords <= self._last:
+            raise RuntimeError(f"chunks must be fed in increasing C order, got {coords} after {self._last}")
+        self._last = coords
+        if is_fill(data, self._fill):
+            return False
+        self._sha.update(np.asarray(coords, dtype="<i8").tobytes())
+        self._sha.update(np.ascontiguousarray(data, dtype=self._dtype).view(np.uint8).data)
+        return True
+
+    def hexdigest(self) -> str:
+        return "sha256:" + self._sha.hexdigest()
+
+
+def is_fill(data: np.ndarray, fill: Any) -> bool:
+    """True if every element of ``data`` equals the fill value."""
+    return bool(np.all(data == fill))
+
+
+def chunk_slices(coords: tuple[int, ...], chunks: tuple[int, ...], shape: tuple[int, ...]) -> tuple[slice, ...]:
+    """The region of the array covered by the chunk at ``coords`` (edge chunks are clipped)."""
+    return tuple(slice(c * s, min((c + 1) * s, n)) for c, s, n in zip(coords, chunks, shape, strict=True))
+
+
+def chunk_grid_shape(shape: tuple[int, ...], chunks: tuple[int, ...]) -> tuple[int, ...]:
+    return tuple(-(-n // c) for n, c in zip(shape, chunks, strict=True))
+
+
+def array_checksum(data: np.ndarray, chunks: tuple[int, ...], fill: Any) -> str:
+    """Checksum of a dense array as it would be stored with chunk shape ``chunks`` (see module doc)."""
+    hasher = ChunkHasher(data.shape, data.dtype, chunks, fill)
+    for coords in itertools.product(*(range(n) for n in chunk_grid_shape(data.shape, chunks))):
+        hasher.update(coords, data[chunk_slices(coords, chunks, data.shape)])
+    return hasher.hexdigest()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Writer
+
+
+def default_chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
+    """Chunks spanning the whole phi extent and a cube of positions with about 2^16 nodes in all."""
+    n_phi = math.prod(shape[3:])
+    side = max(1, round((_TARGET_CHUNK_NODES / n_phi) ** (1 / 3)))
+    return tuple(min(side, n) for n in shape[:3]) + tuple(shape[3:])
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, float) and not math.isfinite(x):
+        raise ValueError(f"attribute value {x} is not finite (JSON cannot store it)")
+    return x
+
+
+def _finite_scalar(name: str, value: Any) -> float:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return v
+
+
+def write_safeset(
+    path: str | Path,
+    *,
+    h: ArrayLike,  # [n0..n5]
+    grad_h: ArrayLike,  # [n0..n5, 6]
+    support: ArrayLike,  # [n0..n5] bool
+    lower: ArrayLike,  # [6]
+    step: ArrayLike,  # [6]
+    reference_quat_xyzw: ArrayLike,  # [4]
+    tau: float,
+    kappa: float,
+    h_out: float,
+    alpha: float,
+    fov: ArrayLike | None = None,  # [n0..n5]
+    recog: ArrayLike | None = None,  # [n0..n5]
+    m_low: ArrayLike | None = None,  # [n0..n5]
+    encoder_id: str = "",
+    encoder_hash: str = "",
+    input_hashes: Mapping[str, str] | None = None,
+    params: Mapping[str, Any] | None = None,
+    provenance: Mapping[str, Any] | None = None,
+    chunks: tuple[int, ...] | None = None,
+    dtype: str | np.dtype = "float32",
+    layout: Layout = "directory",
+    clevel: int = 5,
+) -> Path:
+    """Validate and write a safe-set artifact atomically (temp path, then rename).
+
+    ``h`` and ``grad_h`` are set to ``h_out`` and 0 wherever ``support`` is False, so that nodes without
+    candidate support are outside the safe set and need no storage.
+
+    Args:
+        path: destination, e.g. ``artifacts/safeset.zarr`` (directory) or ``safeset.zarr.zip`` (zip).
+        h: [n0..n5] safe-set function at the nodes, finite.
+        grad_h: [n0..n5, 6] dh/dxi at the nodes, (dh/dp, dh/dphi), finite.
+        support: [n0..n5] bool, nodes with candidate support.
+        lower: [6] coordinate of node 0 per axis (p in m, phi in rad).
+        step: [6] node spacing per axis.
+        reference_quat_xyzw: [4] R_ref as a unit (x, y, z, w) quaternion; phi = Log(R_ref^T R).
+        tau: the FOV*RECOG threshold of h (DESIGN.md correction 1).
+        kappa: weight of the low-dimensional margin in h.
+        h_out: value of h outside the support and outside the grid, < 0 and <= min(h).
+        alpha: suggested CBF rate alpha (1/s), > 0.
+        fov: [n0..n5] optional FOV component.
+        recog: [n0..n5] optional RECOG component.
+        m_low: [n0..n5] optional low-dimensional margin component.
+        encoder_id: which visual encoder scored the views (e.g. checkpoint name).
+        encoder_hash: content hash of that encoder.
+        input_hashes: content hashes of the stage inputs, by name.
+        params: the parameters that produced the grid (JSON-able).
+        provenance: anything else worth keeping (JSON-able), e.g. git revision, stage name.
+        chunks: grid chunk shape [6]; default :func:`default_chunks`.
+        dtype: float dtype of h, grad_h and the components ("float32" or "float64").
+        layout: "directory" (a zarr directory store) or "zip" (one zip file holding the same store).
+        clevel: Blosc/zstd compression level.
+
+    Returns:
+        ``path``.
+    """
+    path = Path(path)
+    if layout not in ("directory", "zip"):
+        raise ValueError(f"layout must be 'directory' or 'zip', got {layout!r}")
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float32, np.float64):
+        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+    h_arr = np.array(h, dtype=dtype)  # a copy in the stored dtype: masked below
+    if h_arr.ndim != NDIM:
+        raise ValueError(f"h must be a {NDIM}-D grid, got shape {h_arr.shape}")
+    shape = tuple(int(n) for n in h_arr.shape)
+    axes = GridAxes.create(lower, step, shape)
+    grad_arr = np.array(grad_h, dtype=dtype)
+    if grad_arr.shape != shape + (6,):
+        raise ValueError(f"grad_h must have shape {shape + (6,)}, got {grad_arr.shape}")
+    support_arr = np.asarray(support)
+    if support_arr.shape != shape or support_arr.dtype != np.bool_:
+        raise ValueError(f"support must be a bool array of shape {shape}, got {support_arr.dtype} {support_arr.shape}")
+    q = np.asarray(reference_quat_xyzw, dtype=np.float64).ravel()
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1) > QUAT_NORM_TOL:
+        raise ValueError(f"reference_quat_xyzw must be a finite unit quaternion (x, y, z, w), got {q.tolist()}")
+    q = q / np.linalg.norm(q)
+    tau, kappa = _finite_scalar("tau", tau), _finite_scalar("kappa", kappa)
+    h_out, alpha = _finite_scalar("h_out", h_out), _finite_scalar("alpha", alpha)
+    if h_out >= 0:
+        raise ValueError(f"h_out must be < 0 (outside the safe set), got {h_out}")
+    if alpha <= 0:
+        raise ValueError(f"alpha must be > 0, got {alpha}")
+    outside = ~support_arr
+    h_arr[outside] = h_out
+    grad_arr[outside] = 0.0
+    for name, arr in (("h", h_arr), ("grad_h", grad_arr)):
+        if not np.all(np.isfinite(arr)):
+            bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+            raise ValueError(f"{name} is not finite at node {bad}")
+    if np.any(h_arr < np.asarray(h_out, dtype)):
+        raise ValueError(f"h_out={h_out} must not exceed min(h)={float(h_arr.min())}: outside is the worst value")
+    components: dict[str, np.ndarray] = {}
+    for name, comp in (("fov", fov), ("recog", recog), ("m_low", m_low)):
+        if comp is None:
+            continue
+        c = np.asarray(comp, dtype=np.float64)
+        if c.shape != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {c.shape}")
+        if not np.all(np.isfinite(c)):
+            raise ValueError(f"{name} contains NaN or inf")
+        components[name] = c
+    chunks = default_chunks(shape) if chunks is None else tuple(int(c) for c in chunks)
+    if len(chunks) != NDIM or any(c < 1 for c in chunks):
+        raise ValueError(f"chunks must be {NDIM} positive integers, got {chunks}")
+
+    arrays: dict[str, tuple[np.ndarray, tuple[int, ...], Any]] = {
+        "h": (h_arr, chunks, dtype.type(h_out)),
+        "grad_h": (grad_arr, chunks + (6,), dtype.type(0)),
+        "support": (support_arr, chunks, False),
+    }
+    for name, c in components.items():
+        arrays[name] = (c.astype(dtype), chunks, dtype.type(0))
+    checksums = {name: array_checksum(a, ch, fill) for name, (a, ch, fill) in arrays.items()}
+    attrs = _jsonable({
+        "schema": SCHEMA,
+        "schema_version": SCHEMA_VERSION,
+        "axes": axes.to_dict(),
+        "state": "xi = (p, phi): p eef position in the world frame (m), phi = Log(R_ref^T R) (rad)",
+        "conventions": conventions_dict(),
+        "reference_quat_xyzw": q.tolist(),
+        "tau": tau,
+        "kappa": kappa,
+        "h_out": h_out,
+        "alpha": alpha,
+        "encoder": {"id": str(encoder_id), "hash": str(encoder_hash)},
+        "input_hashes": dict(input_hashes or {}),
+        "params": dict(params or {}),
+        "provenance": dict(provenance or {}),
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "checksum_algorithm": CHECKSUM_ALGORITHM,
+        "checksums": checksums,
+    })
+
+    with atomic_output(path) as tmp:
+        if layout == "directory":
+            _write_group(tmp, arrays, attrs, clevel)
+        else:
+            staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=tmp.parent))
+            try:
+                _write_group(staging / "g.zarr", arrays, attrs, clevel)
+                _zip_directory(staging / "g.zarr", tmp)
+            finally:
+                shutil.rmtree(staging, ignore_errors=True)
+    return path
+
+
+def _write_group(path: Path, arrays: Mapping[str, tuple[np.ndarray, tuple[int, ...], Any]],
+                 attrs: dict[str, Any], clevel: int) -> None:
+    from zarr.codecs import BloscCodec
+
+    root = zarr.open_group(str(path), mode="w", zarr_format=3)
+    for name, (data, chunks, fill) in arrays.items():
+        root.create_array(
+            name, data=data, chunks=chunks, fill_value=fill,
+            compressors=BloscCodec(cname="zstd", clevel=clevel, shuffle="shuffle"),
+            config={"write_empty_chunks": False},
+        )
+    root.attrs.update(attrs)
+
+
+def _zip_directory(src: Path, dst: Path) -> None:
+    # Chunks are already compressed: store them as they are, so the zip can be read without inflating.
+    with zipfile.ZipFile(dst, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for dirpath, _, files in sorted(os.walk(src)):
+            for fname in sorted(files):
+                full = Path(dirpath) / fname
+                zf.write(full, full.relative_to(src).as_posix())
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Reader
+
+
+@dataclass
+class Artifact:
+    """An open artifact: the zarr group, its validated attributes and where it came from."""
+
+    path: Path
+    layout: Layout
+    group: Any  # zarr.Group
+    attrs: dict[str, Any]
+    axes: GridAxes
+    stored_keys: frozenset[str]
+
+    def array(self, name: str) -> Any:
+        """The zarr array ``name``, raising :class:`ArtifactError` if it is absent."""
+        try:
+            return self.group[name]
+        except KeyError:
+            raise ArtifactError(f"array '{name}' is missing", path=self.path, key=name) from None
+
+    def stored_chunks(self, name: str) -> list[tuple[int, ...]]:
+        """Coordinates of the chunks of ``name`` present in the store, in C order."""
+        arr = self.array(name)
+        grid = chunk_grid_shape(arr.shape, arr.chunks)
+        out = []
+        for coords in itertools.product(*(range(n) for n in grid)):
+            if f"{name}/{arr.metadata.encode_chunk_key(coords)}" in self.stored_keys:
+                out.append(coords)
+        return out
+
+    def iter_chunks(self, name: str, coords: list[tuple[int, ...]] | None = None,
+                    ) -> Iterator[tuple[tuple[int, ...], np.ndarray]]:
+        """Yield (chunk coordinates, decoded data) for the given chunks of ``name`` (default: the stored
+        ones), in C order.
+
+        Chunks sharing their first coordinate are read together (one zarr call over their bounding
+        box, so zarr decodes them concurrently); at most one such slab is in memory at a time.
+
+        Raises:
+            ArtifactError: if a chunk cannot be read or decoded (truncated or corrupt file).
+        """
+        arr = self.array(name)
+        chunks, shape = tuple(arr.chunks), tuple(arr.shape)
+        for _, group in itertools.groupby(self.stored_chunks(name) if coords is None else coords,
+                                          key=lambda c: c[0]):
+            cs = list(group)
+            first = tuple(min(c[k] for c in cs) for k in range(len(shape)))
+            last = tuple(max(c[k] for c in cs) for k in range(len(shape)))
+            region = tuple(slice(a * s, min((b + 1) * s, n)) for a, b, s, n in zip(first, last, chunks, shape,
+                                                                                      strict=True))
+            try:
+                slab = np.asarray(arr[region])
+            except Exception as exc:  # codecs raise assorted types on truncated input
+                raise ArtifactError(f"chunks {cs[0]}..{cs[-1]} of array '{name}' cannot be decoded, the artifact "
+                                    f"is truncated or corrupt ({type(exc).__name__}: {exc})",
+                                    path=self.path, key=name) from exc
+            for c in cs:
+                sub = tuple(slice((ck - fk) * s, min((ck - fk + 1) * s, n - fk * s))
+                            for ck, fk, s, n in zip(c, first, chunks, shape, strict=True))
+                yield c, slab[sub]
+
+    def checksum_hasher(self, name: str) -> ChunkHasher:
+        arr = self.array(name)
+        return ChunkHasher(tuple(arr.shape), np.dtype(arr.dtype), tuple(arr.chunks), arr.fill_value)
+
+    def check_checksum(self, name: str, digest: str) -> None:
+        """Raise :class:`ArtifactError` unless ``digest`` matches the recorded checksum of ``name``."""
+        expected = self.attrs.get("checksums", {}).get(name)
+        if expected is None:
+            raise ArtifactError(f"no checksum recorded for array '{name}'", path=self.path, key="checksums")
+        if digest != expected:
+            raise ArtifactError(f"checksum mismatch for array '{name}': stored chunks hash to {digest}, "
+                                f"attributes say {expected} (missing, truncated or modified chunks)",
+                                path=self.path, key=name)
+
+    def verify(self, names: tuple[str, ...] | None = None) -> None:
+        """Check the checksums of ``names`` (default: every array present), streaming chunk by chunk."""
+        for name in self.array_names() if names is None else names:
+            hasher = self.checksum_hasher(name)
+            for coords, data in self.iter_chunks(name):
+                hasher.update(coords, data)
+            self.check_checksum(name, hasher.hexdigest())
+
+    def array_names(self) -> tuple[str, ...]:
+        return tuple(n for n in ALL_ARRAYS if f"{n}/zarr.json" in self.stored_keys)
+
+
+def _list_keys(path: Path, layout: Layout) -> frozenset[str]:
+    if layout == "zip":
+        with zipfile.ZipFile(path) as zf:
+            return frozenset(n for n in zf.namelist() if not n.endswith("/"))
+    root = str(path)
+    keys = []
+    for dirpath, _, files in os.walk(root):
+        rel = os.path.relpath(dirpath, root).replace(os.sep, "/")
+        prefix = "" if rel == "." else rel + "/"
+        keys.extend(prefix + f for f in files)
+    return frozenset(keys)
+
+
+@contextlib.contextmanager
+def open_artifact(path: str | Path) -> Iterator[Artifact]:
+    """Open and validate an artifact's metadata (directory store or zip file); closes the store after.
+
+    Checks the schema name and version, the axes and scalar attributes, and the shapes, dtypes and
+    chunking of the arrays. It reads no chunk data: see :meth:`Artifact.verify`.
+
+    Raises:
+        ArtifactNotFoundError: if ``path`` does not exist.
+        ArtifactError: if it is not a zarr v3 group, not a safe-set artifact, of an unsupported schema
+            version, or inconsistent.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ArtifactNotFoundError("does not exist (the grid stage writes it: `dvc repro grid`)", path=path)
+    store: Any
+    layout: Layout
+    if path.is_dir():
+        layout = "directory"
+        store = zarr.storage.LocalStore(path, read_only=True)
+    elif zipfile.is_zipfile(path):
+        layout = "zip"
+        try:
+            store = zarr.storage.ZipStore(path, mode="r")
+        except (zipfile.BadZipFile, OSError) as exc:
+            raise ArtifactError(f"unreadable zip file ({exc})", path=path) from exc
+    else:
+        raise ArtifactError("neither a zarr directory store nor a zip file (truncated zip?)", path=path)
+    try:
+        try:
+            keys = _list_keys(path, layout)
+        except (zipfile.BadZipFile, OSError) as exc:
+            raise ArtifactError(f"cannot list the store ({exc})", path=path) from exc
+        if "zarr.json" not in keys:
+            raise ArtifactError("no zarr.json at the root: not a zarr v3 store", path=path)
+        try:
+            group = zarr.open_group(store, mode="r", zarr_format=3)
+            attrs = dict(group.attrs)
+        except Exception as exc:  # zarr raises assorted types for foreign or damaged metadata
+            raise ArtifactError(f"not a readable zarr v3 group ({type(exc).__name__}: {exc})", path=path) from exc
+        axes = _validate_attrs(attrs, path)
+        art = Artifact(path=path, layout=layout, group=group, attrs=attrs, axes=axes, stored_keys=keys)
+        _validate_arrays(art)
+        yield art
+    finally:
+        with contextlib.suppress(Exception):
+            store.close()
+
+
+def _validate_attrs(attrs: dict[str, Any], path: Path) -> GridAxes:
+    schema = attrs.get("schema")
+    if schema != SCHEMA:
+        raise ArtifactError(f"not a safe-set artifact (schema={schema!r}, expected {SCHEMA!r})", path=path,
+                            key="schema")
+    version = attrs.get("schema_version")
+    if version not in SUPPORTED_SCHEMA_VERSIONS:
+        newer = isinstance(version, int) and version > max(SUPPORTED_SCHEMA_VERSIONS)
+        hint = "; upgrade safeset" if newer else ""
+        raise ArtifactError(f"schema_version {version!r} is not supported (this runtime reads "
+                            f"{list(SUPPORTED_SCHEMA_VERSIONS)}){hint}", path=path, key="schema_version")
+    for key in ("axes", "reference_quat_xyzw", "tau", "kappa", "h_out", "alpha", "checksums", "conventions"):
+        if key not in attrs:
+            raise ArtifactError("attribute is missing", path=path, key=key)
+    try:
+        axes = GridAxes.from_dict(attrs["axes"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"bad grid axes: {exc}", path=path, key="axes") from exc
+    for key in ("tau", "kappa", "h_out", "alpha"):
+        if not isinstance(attrs[key], (int, float)) or not math.isfinite(attrs[key]):
+            raise ArtifactError(f"must be a finite number, got {attrs[key]!r}", path=path, key=key)
+    if attrs["h_out"] >= 0:
+        raise ArtifactError(f"h_out must be < 0, got {attrs['h_out']}", path=path, key="h_out")
+    q = np.asarray(attrs["reference_quat_xyzw"], dtype=np.float64)
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1) > QUAT_NORM_TOL:
+        raise ArtifactError(f"not a unit quaternion: {attrs['reference_quat_xyzw']}", path=path,
+                            key="reference_quat_xyzw")
+    if attrs["conventions"].get("quaternion_order") != "xyzw":
+        raise ArtifactError(f"unexpected quaternion order {attrs['conventions'].get('quaternion_order')!r}",
+                            path=path, key="conventions")
+    return axes
+
+
+def _validate_arrays(art: Artifact) -> None:
+    shape = art.axes.shape
+    for name in REQUIRED_ARRAYS:
+        if f"{name}/zarr.json" not in art.stored_keys:
+            raise ArtifactError(f"array '{name}' is missing", path=art.path, key=name)
+    for name in art.array_names():
+        try:
+            arr = art.group[name]
+        except Exception as exc:
+            raise ArtifactError(f"array '{name}' has unreadable metadata ({type(exc).__name__}: {exc})",
+                                path=art.path, key=name) from exc
+        expect = shape + (6,) if name == "grad_h" else shape
+        if tuple(arr.shape) != expect:
+            raise ArtifactError(f"array '{name}' has shape {tuple(arr.shape)}, expected {expect} from the axes",
+                                path=art.path, key=name)
+        kind = np.dtype(arr.dtype).kind
+        if (name == "support") != (kind == "b") or kind not in "fb":
+            raise ArtifactError(f"array '{name}' has unexpected dtype {arr.dtype}", path=art.path, key=name)
+    h_chunks, g_chunks = tuple(art.group["h"].chunks), tuple(art.group["grad_h"].chunks)
+    if g_chunks != h_chunks + (6,):
+        raise ArtifactError(f"grad_h chunks {g_chunks} must be h chunks {h_chunks} + (6,)", path=art.path,
+                            key="grad_h")
+    h_arr = art.group["h"]
+    if h_arr.fill_value != np.asarray(art.attrs["h_out"], dtype=h_arr.dtype):
+        raise ArtifactError(f"h fill value {art.group['h'].fill_value} differs from h_out {art.attrs['h_out']}",
+                            path=art.path, key="h")
+
+
+def verify_artifact(path: str | Path) -> None:
+    """Check an artifact's metadata and the checksum of every array; raise :class:`ArtifactError` if bad."""
+    with open_artifact(path) as art:
+        art.verify()
