@@ -40,8 +40,8 @@ class EvaluateConfig:
     """The demo store (its synthetic scene config defines the world)."""
     safeset: Path = Path("artifacts/safeset.zarr")
     """The safe-set artifact the filter uses."""
-    policy: Path = Path("artifacts/policy")
-    """The policy to evaluate (the policy stage's output folder)."""
+    policy: Path = Path("artifacts/policy/model")
+    """The policy to evaluate (the policy stage's saved model folder)."""
     out_dir: Path = Path("artifacts/eval")
     """Where metrics.json, table.md and the rollout plots go."""
     conditions: tuple[str, ...] = CONDITIONS

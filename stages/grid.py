@@ -47,8 +47,8 @@ class GridStageConfig:
     """Orientation offsets (about the reference x axis) of the zero-level-set plots."""
     unseen_tilt_deg: float = 60.0
     """Held-out demo poses tilted this much (goal out of view) must be outside: reported as a metric."""
-    extra_layouts: list[str] = field(default_factory=list)
-    """Also write these layouts beside `out` (e.g. ["zip"] writes safeset.zarr.zip)."""
+    extra_layouts: list[str] = field(default_factory=lambda: ["zip"])
+    """Also write these layouts beside `out`: "zip" writes `<out>.zip`, one file to ship (the DVC artifact)."""
 
     def __post_init__(self) -> None:
         if self.h_out >= 0:
