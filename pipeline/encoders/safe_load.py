@@ -1,0 +1,69 @@
+"""Loading checkpoint files without running their code unless the user opts in.
+
+safetensors files and ``torch.load(weights_only=True)`` cannot execute code. A pickled checkpoint (Cheng
+Chi's diffusion_policy ``.ckpt`` stores an OmegaConf config and dill pickles) can, so it loads only with
+an explicit ``allow_pickle=True`` and a logged warning.
+"""
+
+from __future__ import annotations
+
+import logging
+import pickle
+from pathlib import Path
+from typing import Any
+
+import torch
+
+log = logging.getLogger("safeset.encoders")
+
+
+class PickleRefusedError(ValueError):
+    """A checkpoint needs full unpickling (it may run code) and ``allow_pickle`` was not given."""
+
+
+def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
+    """The contents of a weights file: a safetensors dict, or what ``torch.load`` returns.
+
+    Args:
+        path: ``.safetensors``, or a torch file (``.pt``, ``.pth``, ``.ckpt``, ``.bin``).
+        allow_pickle: load a file that weights-only loading refuses with full pickle (it can run arbitrary
+            code: only for files you trust). A warning is logged when it is used.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        PickleRefusedError: the file needs pickle and ``allow_pickle`` is False.
+        ValueError: the file is not a readable checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file '{path}' does not exist")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        try:
+            return load_file(str(path), device="cpu")
+        except Exception as exc:  # safetensors raises its own error types
+            raise ValueError(f"file '{path}': not a readable safetensors file ({exc})") from exc
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if not allow_pickle:
+            raise PickleRefusedError(
+                f"file '{path}': weights-only loading refuses it ({reason}). It is a pickled checkpoint, and "
+                "unpickling can run arbitrary code: set allow_pickle: true for this encoder only if you "
+                "trust the file") from None
+    except (RuntimeError, EOFError, OSError) as exc:
+        raise ValueError(f"file '{path}': not a readable torch checkpoint ({exc})") from exc
+    log.warning("loading '%s' with full pickle (allow_pickle=true): this can run code stored in the file", path)
+    try:
+        import dill  # diffusion_policy saves with pickle_module=dill
+
+        pickle_module: Any = dill
+    except ImportError:
+        pickle_module = pickle
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False, pickle_module=pickle_module)
+    except ModuleNotFoundError as exc:
+        raise ValueError(f"file '{path}': unpickling needs the Python module '{exc.name}' "
+                         f"(for diffusion_policy checkpoints: pip install omegaconf dill)") from exc

@@ -1,0 +1,307 @@
+"""Stage `embed`: embedding statistics of the demo views under the policy's frozen encoder, and calibrated RECOG.
+
+Embeds every demo frame and a render at every demo pose with the encoder the `policy` stage names
+(`artifacts/policy/model/encoder.json`); fits the mean and Ledoit-Wolf shrunk precision on the training
+episodes' real frames; calibrates RECOG on renders at the held-out episodes' poses (so the rendering gap
+does not make every candidate view "unrecognizable"); measures the gap and the AUROC of D^2 between
+held-out demo views and views at strongly perturbed poses. Renders come from the splat
+(`artifacts/splat/splat.ply`) when it exists, else (synthetic demos only) from the ground-truth scene.
+Writes `artifacts/embed/recog.npz` (see `pipeline.recog.load_recog`), `embeddings.npz`, `metrics.json`
+and `d2_hist.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline.io import atomic_output, write_json
+from stages.common import main
+
+log = logging.getLogger("safeset.embed")
+
+
+@dataclass
+class EmbedConfig:
+    """Embedding statistics and calibrated RECOG into `artifacts/embed/`."""
+
+    demos: Path = Path("artifacts/demos.zarr")
+    """The demo store."""
+    policy: Path = Path("artifacts/policy/model")
+    """The policy stage's checkpoint folder; its encoder.json names the encoder to freeze."""
+    splat: Path = Path("artifacts/splat/splat.ply")
+    """The Gaussian splat (used whenever it exists and `renderer` is auto or splat)."""
+    alignment: Path = Path("artifacts/sfm/alignment.json")
+    """The sfm stage's alignment; its `eef_from_cam` is used when present, else the demo store's."""
+    out_dir: Path = Path("artifacts/embed")
+    """Where recog.npz, embeddings.npz, metrics.json and d2_hist.png go."""
+    tap: Literal["feature", "pooled"] = "feature"
+    """`feature`: the policy's own image feature (what it sees); `pooled`: the 512-d pooled backbone feature
+    (the paper's choice)."""
+    renderer: Literal["auto", "splat", "ground_truth"] = "auto"
+    """auto: the splat if it exists, else the synthetic scene's ground truth (synthetic demos only)."""
+    method: Literal["loglogistic", "chi2", "paper"] = "loglogistic"
+    """D^2 -> RECOG map: log-logistic survival anchored at `anchor_quantile`, a scaled chi-square p-value,
+    or the paper's exp(-D^2/2) (underflows for 64-d and larger embeddings; kept for comparison)."""
+    anchor_quantile: float = 0.95
+    """loglogistic: the quantile of the held-out renders' D^2 that scores 0.5."""
+    composite_static: bool = True
+    """Paste the pixels that are static in every demo frame (the wrist camera's gripper) into renders, which
+    lack them; the score stage gets the same via `Recog.load_encoder()`."""
+    static_std_max: float = 3.0
+    """A pixel is static if its std over the training frames (0-255 units, every channel) is at most this."""
+    render_stride: int = 1
+    """Render every k-th demo frame (k = 1: all of them)."""
+    n_perturbed: int = 200
+    """Views at strongly perturbed poses for the AUROC check (half rotated, half moved)."""
+    perturb_rotation_deg: tuple[float, float] = (30.0, 60.0)
+    """Range of the rotation perturbation; a view must also be this far (lower bound) in rotation, or
+    `perturb_translation_m` in position, from every demo pose."""
+    perturb_translation_m: tuple[float, float] = (0.15, 0.25)
+    """Range of the translation perturbation."""
+    gt_supersample: int = 1
+    """Rays per pixel side of the ground-truth renderer."""
+    batch_size: int = 64
+    """Images per encoder forward pass."""
+    seed: int = 0
+    """Seed of the perturbations."""
+    threads: int = 1
+    """torch CPU threads (0: torch's default); one is fastest when other processes share the cores."""
+
+    def __post_init__(self) -> None:
+        for name in ("demos", "policy", "splat", "alignment", "out_dir"):
+            setattr(self, name, Path(getattr(self, name)))
+        if not 0.0 < self.anchor_quantile < 1.0:
+            raise ValueError(f"embed.anchor_quantile must be in (0, 1), got {self.anchor_quantile}")
+        if self.threads < 0:
+            raise ValueError(f"embed.threads must be >= 0, got {self.threads}")
+        for name in ("render_stride", "batch_size", "gt_supersample"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"embed.{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_perturbed < 2:
+            raise ValueError(f"embed.n_perturbed must be >= 2, got {self.n_perturbed}")
+        for name in ("perturb_rotation_deg", "perturb_translation_m"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"embed.{name} must be (low, high) with 0 < low <= high, got {(lo, hi)}")
+        if self.method not in ("loglogistic", "chi2", "paper"):
+            raise ValueError(f"embed.method must be loglogistic, chi2 or paper, got {self.method!r}")
+
+
+def load_encoder_for(cfg: EmbedConfig):
+    """The frozen encoder the policy stage names, with this stage's tap; checks the recorded hash."""
+    from pipeline.encoders import EncoderSpec, load_encoder
+
+    pointer_file = cfg.policy / "encoder.json"
+    if not pointer_file.is_file():
+        raise FileNotFoundError(f"{pointer_file} is missing: run `dvc repro policy`")
+    pointer = json.loads(pointer_file.read_text())
+    spec = EncoderSpec.from_dict({**pointer["spec"], "tap": cfg.tap})
+    encoder = load_encoder(spec)
+    if pointer.get("weights_hash") and encoder.weights_hash != pointer["weights_hash"]:
+        raise ValueError(f"file '{pointer_file}': the checkpoint's weights changed since the policy stage recorded "
+                         f"them (sha256 {encoder.weights_hash[:12]} != {pointer['weights_hash'][:12]})")
+    return encoder
+
+
+def make_renderer(cfg: EmbedConfig, ds):
+    """(renderer, name): the splat when it exists, else the synthetic ground truth."""
+    use_splat = cfg.renderer == "splat" or (cfg.renderer == "auto" and cfg.splat.exists())
+    if use_splat:
+        if not cfg.splat.exists():
+            raise FileNotFoundError(f"embed.renderer is splat but {cfg.splat} is missing: run `dvc repro splat`")
+        from pipeline.splat import SplatRenderer
+
+        return SplatRenderer.from_ply(str(cfg.splat)), "splat"
+    synthetic = ds.extra.get("synthetic", {})
+    if "scene" not in synthetic:
+        raise ValueError(f"no splat at {cfg.splat} and the demos are not synthetic (no ground-truth scene to "
+                         "render): run the splat stage first")
+    from pipeline.recog import GroundTruthRenderer
+
+    return GroundTruthRenderer(synthetic["scene"], supersample=cfg.gt_supersample), "ground_truth"
+
+
+def eef_from_cam_for(cfg: EmbedConfig, ds) -> np.ndarray:
+    """The camera mount: the sfm stage's (given or estimated) when present, else the demo store's."""
+    if cfg.alignment.exists():
+        data = json.loads(cfg.alignment.read_text())
+        if data.get("eef_from_cam") is not None:
+            return np.asarray(data["eef_from_cam"], float)
+    if ds.eef_from_cam is None:
+        raise ValueError(f"eef_from_cam is unknown: the demo store has none and {cfg.alignment} is missing "
+                         "(run the sfm stage to estimate it)")
+    return np.asarray(ds.eef_from_cam, float)
+
+
+def run(cfg: EmbedConfig) -> Path:
+    """Embed, fit, calibrate, check; returns the statistics file `out_dir/recog.npz`."""
+    from tqdm import tqdm
+
+    from pipeline.demo_store import read_demo_store
+    from pipeline.recog import Recog, auroc, calibrate, fit_gaussian, perturbed_poses, static_pixels
+
+    t0 = time.perf_counter()
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    ds = read_demo_store(cfg.demos)
+    if not ds.heldout:
+        raise ValueError(f"file '{cfg.demos}': no held-out episodes to calibrate RECOG on "
+                         "(set demos.heldout_fraction > 0)")
+    encoder = load_encoder_for(cfg)
+    renderer, renderer_name = make_renderer(cfg, ds)
+    eef_from_cam = eef_from_cam_for(cfg, ds)
+    W, H = ds.image_size
+    K = np.asarray(ds.K, float)
+    held = set(ds.heldout)
+    log.info("encoder %s (%s tap), renderer %s, %d train + %d held-out episodes", encoder.encoder_id, cfg.tap,
+             renderer_name, len(ds.train), len(ds.heldout))
+
+    # Real demo frames.
+    real_imgs, real_ep, real_t, poses = [], [], [], []
+    for i, ep in enumerate(ds.episodes):
+        real_imgs.append(np.asarray(ep.images))
+        real_ep.append(np.full(ep.length, i))
+        real_t.append(np.arange(ep.length))
+        poses.append(np.asarray(ep.world_from_eef, float))
+    real_imgs_a = np.concatenate(real_imgs)
+    real_ep_a, real_t_a, poses_a = np.concatenate(real_ep), np.concatenate(real_t), np.concatenate(poses)
+    is_held = np.array([ds.episodes[e].name in held for e in real_ep_a])
+    real_emb = encoder.embed(real_imgs_a, batch_size=cfg.batch_size, progress=True)
+    stats = fit_gaussian(real_emb[~is_held])
+    log.info("fitted %d-d Gaussian on %d frames (Ledoit-Wolf shrinkage %.3f)", stats.mean.size, stats.n,
+             stats.shrinkage)
+
+    static = static_pixels(real_imgs_a[~is_held], cfg.static_std_max) if cfg.composite_static else None
+    mask, fill = static if static is not None else (None, None)
+    recog = Recog(stats=stats, calibration=calibrate(np.ones(2), "paper"), encoder=encoder.info(),
+                  static_mask=mask, static_fill=fill)
+
+    # Renders at demo poses (every render_stride-th frame) and at strongly perturbed poses.
+    sel = np.flatnonzero(real_t_a % cfg.render_stride == 0)
+    sel = np.union1d(sel, np.flatnonzero(is_held))  # every held-out pose: they calibrate RECOG
+    cams = poses_a[sel] @ eef_from_cam
+    rng = np.random.default_rng(cfg.seed)
+    cam_z = (poses_a @ eef_from_cam)[:, 2, 3]
+    # Stay above the lowest demo camera: no views from inside the table.
+    pert_eef, pert_kind = perturbed_poses(rng, poses_a[is_held], poses_a, cfg.n_perturbed, cfg.perturb_rotation_deg,
+                                          cfg.perturb_translation_m, min_z=cam_z.min(), eef_from_cam=eef_from_cam)
+    pert_cam = pert_eef @ eef_from_cam
+    if len(pert_eef) < 2:
+        raise ValueError("could not sample perturbed poses far from every demo pose; widen embed.perturb_*")
+    all_cams = np.concatenate([cams, pert_cam])
+    renders = []
+    chunk = 32
+    for s in tqdm(range(0, len(all_cams), chunk), desc=f"embed: {renderer_name} renders"):
+        renders.append(np.asarray(renderer.render_uint8(all_cams[s:s + chunk], K, W, H)))
+    renders_a = recog.composite(np.concatenate(renders))
+    render_emb_all = encoder.embed(renders_a, batch_size=cfg.batch_size, progress=True)
+    render_emb, pert_emb = render_emb_all[:len(sel)], render_emb_all[len(sel):]
+    render_held = is_held[sel]
+
+    d2_real = recog.d2(real_emb)
+    d2_render = recog.d2(render_emb)
+    d2_pert = recog.d2(pert_emb)
+    d2_cal = d2_render[render_held]
+    recog.calibration = calibrate(d2_cal, cfg.method, cfg.anchor_quantile)
+    cal_on_real = calibrate(d2_real[is_held], cfg.method, cfg.anchor_quantile)
+    paper = calibrate(d2_cal, "paper")
+
+    med = {k: float(np.median(v)) for k, v in {
+        "train_real": d2_real[~is_held], "heldout_real": d2_real[is_held], "train_render": d2_render[~render_held],
+        "heldout_render": d2_cal, "perturbed": d2_pert}.items()}
+    score = recog.calibration.score
+    metrics = {
+        "dimension": int(stats.mean.size),
+        "tap": cfg.tap,
+        "encoder_id": encoder.encoder_id,
+        "renderer": renderer_name,
+        "frames": int(len(real_emb)),
+        "frames_fit": int(stats.n),
+        "frames_heldout": int(is_held.sum()),
+        "renders": int(len(sel)),
+        "renders_heldout": int(render_held.sum()),
+        "perturbed_views": int(len(pert_emb)),
+        "perturbed_rotated": int((pert_kind == 0).sum()),
+        "perturbed_moved": int((pert_kind == 1).sum()),
+        "shrinkage": round(stats.shrinkage, 6),
+        "method": cfg.method,
+        "static_mask_fraction": round(float(mask.mean()), 4) if mask is not None else 0.0,
+        "d2_median": {k: round(v, 3) for k, v in med.items()},
+        # The rendering gap: how much less familiar a render at a held-out demo pose looks than the real frame.
+        "rendering_gap": round(med["heldout_render"] / max(med["heldout_real"], 1e-12), 4),
+        "rendering_gap_d2": round(med["heldout_render"] - med["heldout_real"], 3),
+        "recog_heldout_render_median": round(float(np.median(score(d2_cal))), 4),
+        "recog_heldout_real_median": round(float(np.median(score(d2_real[is_held]))), 4),
+        "recog_perturbed_median": round(float(np.median(score(d2_pert))), 6),
+        # What calibrating on real frames would have given the renders: the gap the render calibration removes.
+        "recog_heldout_render_median_if_calibrated_on_real": round(float(np.median(cal_on_real.score(d2_cal))), 4),
+        "paper_recog_heldout_render_median": float(np.median(paper.score(d2_cal))),
+        "paper_underflow_fraction": round(float(np.mean(np.exp(-0.5 * d2_cal).astype(np.float32) == 0)), 4),
+        "auroc": round(auroc(d2_cal, d2_pert), 4),
+        "auroc_rotated": round(auroc(d2_cal, d2_pert[pert_kind == 0]), 4) if (pert_kind == 0).any() else None,
+        "auroc_moved": round(auroc(d2_cal, d2_pert[pert_kind == 1]), 4) if (pert_kind == 1).any() else None,
+        "auroc_real_vs_perturbed": round(auroc(d2_real[is_held], d2_pert), 4),
+        "calibration": recog.calibration.params,
+    }
+    recog.extra = {"renderer": renderer_name, "tap": cfg.tap, "image_size": [W, H], "method": cfg.method,
+                   "metrics": {k: metrics[k] for k in ("rendering_gap", "auroc", "shrinkage")}}
+
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    recog.save(cfg.out_dir / "recog.npz")
+    with atomic_output(cfg.out_dir / "embeddings.npz") as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(
+            fh, real=real_emb, real_episode=real_ep_a, real_frame=real_t_a, real_heldout=is_held, real_d2=d2_real,
+            render=render_emb, render_index=sel, render_d2=d2_render, perturbed=pert_emb,
+            perturbed_world_from_eef=pert_eef, perturbed_kind=pert_kind, perturbed_d2=d2_pert,
+            episode_names=np.array([e.name for e in ds.episodes]))
+    _plot_hist(cfg.out_dir / "d2_hist.png", {
+        "train frames (fit)": d2_real[~is_held], "held-out frames": d2_real[is_held],
+        f"held-out {renderer_name} renders (calibration)": d2_cal, "perturbed renders": d2_pert},
+        recog, metrics)
+    metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
+    write_json(cfg.out_dir / "metrics.json", metrics)
+    log.info("RECOG: D^2 median held-out real %.1f, render %.1f (gap x%.2f), perturbed %.1f; AUROC %.3f",
+             med["heldout_real"], med["heldout_render"], metrics["rendering_gap"], med["perturbed"], metrics["auroc"])
+    return cfg.out_dir / "recog.npz"
+
+
+def _plot_hist(path: Path, groups: dict[str, np.ndarray], recog, metrics: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    all_d2 = np.concatenate([g for g in groups.values() if g.size])
+    lo, hi = np.log10(max(all_d2.min(), 1e-3)), np.log10(max(all_d2.max(), 1e-2))
+    bins = np.linspace(lo, hi + 1e-6, 40)
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    for name, g in groups.items():
+        if g.size:
+            ax.hist(np.log10(np.maximum(g, 1e-3)), bins=bins, alpha=0.5, density=True, label=f"{name} ({g.size})")
+    x = np.logspace(lo, hi, 200)
+    ax2 = ax.twinx()
+    ax2.plot(np.log10(x), recog.calibration.score64(x), "k-", lw=1.5, label="RECOG")
+    ax2.set_ylim(0, 1.05)
+    ax2.set_ylabel("RECOG")
+    ax.set_xlabel("log10 D^2")
+    ax.set_ylabel("density")
+    ax.set_title(f"D^2 ({metrics['dimension']}-d, {metrics['tap']}); AUROC {metrics['auroc']:.3f}, "
+                 f"gap x{metrics['rendering_gap']:.2f}")
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main(run, EmbedConfig, "embed", __doc__.splitlines()[0])

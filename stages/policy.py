@@ -1,0 +1,159 @@
+"""Stage `policy`: train the embedded default's visuomotor BC policy, or point at a given checkpoint.
+
+With `checkpoint` empty (the embedded default) it trains a small behaviour-cloning policy on the
+training episodes (ResNet-18 + GroupNorm + spatial softmax, MLP head on image feature + eef state,
+predicting the demos' eef velocity actions) and writes it to `artifacts/policy/model/`
+(`config.json`, `model.safetensors`). With a checkpoint it checks that its encoder loads and records
+it instead. Either way `artifacts/policy/model/encoder.json` names the encoder the `embed` stage
+freezes (kind, path, options, weights hash). Also writes `metrics.json` and the loss curves
+`loss_train.csv`, `loss_val.csv`.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline.encoders import KINDS, EncoderOptions, EncoderSpec
+from pipeline.io import atomic_output, write_json
+from pipeline.policy import BCModelConfig, BCTrainConfig
+from stages.common import main
+
+log = logging.getLogger("safeset.policy")
+
+
+@dataclass
+class PolicyConfig:
+    """Train the BC policy (or record a given checkpoint) into `artifacts/policy/`."""
+
+    demos: Path = Path("artifacts/demos.zarr")
+    """The demo store."""
+    out_dir: Path = Path("artifacts/policy")
+    """Where model/ (checkpoint + encoder.json), metrics.json and the loss curves go."""
+    checkpoint: str = ""
+    """A trained policy to use instead of training one (file or folder); empty: train the BC policy."""
+    checkpoint_kind: Literal["lerobot", "diffusion_policy", "robomimic", "torchvision", "torchscript",
+                             "policy"] = "lerobot"
+    """Format of `checkpoint` (see pipeline/encoders/formats.py)."""
+    checkpoint_options: EncoderOptions = field(default_factory=EncoderOptions)
+    """How to read `checkpoint`'s encoder: camera, pickle opt-in, EMA, preprocessing overrides."""
+    model: BCModelConfig = field(default_factory=BCModelConfig)
+    """Architecture of the trained BC policy."""
+    train: BCTrainConfig = field(default_factory=BCTrainConfig)
+    """Optimisation of the trained BC policy."""
+
+    def __post_init__(self) -> None:
+        self.demos, self.out_dir = Path(self.demos), Path(self.out_dir)
+        if self.checkpoint_kind not in KINDS:
+            raise ValueError(f"policy.checkpoint_kind must be one of {list(KINDS)}, got {self.checkpoint_kind!r}")
+
+
+def run(cfg: PolicyConfig) -> Path:
+    """Train (or record) the policy; returns the checkpoint folder `out_dir/model`."""
+    t0 = time.perf_counter()
+    model_dir = cfg.out_dir / "model"
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    history: list[dict] = []
+    if cfg.checkpoint:
+        metrics = _record_checkpoint(cfg, model_dir)
+    else:
+        metrics, history = _train(cfg, model_dir)
+    _write_curves(cfg.out_dir, history)
+    metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
+    metrics["cpu_count"] = os.cpu_count()
+    metrics["load_average_1min"] = round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
+    write_json(cfg.out_dir / "metrics.json", metrics)
+    return model_dir
+
+
+def _record_checkpoint(cfg: PolicyConfig, model_dir: Path) -> dict:
+    from dataclasses import asdict
+
+    from pipeline.encoders import load_encoders
+
+    spec = EncoderSpec(kind=cfg.checkpoint_kind, path=cfg.checkpoint, **asdict(cfg.checkpoint_options))
+    encoders = load_encoders(spec)  # fails early, naming the file, if the checkpoint does not load
+    info = {"spec": spec.to_dict(), "weights_hash": encoders[0].weights_hash,
+            "cameras": [e.spec.camera for e in encoders if e.spec], "trained_here": False}
+    with atomic_output(model_dir) as tmp:
+        tmp.mkdir()
+        write_json(tmp / "encoder.json", info)
+    log.info("using %s checkpoint %s (encoder %s, %d-d feature)", spec.kind, spec.path, encoders[0].encoder_id,
+             encoders[0].dim)
+    return {"trained": False, "checkpoint": cfg.checkpoint, "checkpoint_kind": spec.kind,
+            "encoder_id": encoders[0].encoder_id, "feature_dim": encoders[0].dim}
+
+
+def _train(cfg: PolicyConfig, model_dir: Path) -> tuple[dict, list[dict]]:
+    from pipeline.demo_store import read_demo_store
+    from pipeline.io import hash_path
+    from pipeline.policy import frames_of, train_bc
+
+    ds = read_demo_store(cfg.demos)
+    if ds.episodes[0].actions.shape[1] != 7:
+        log.warning("actions have %d dims, not the synthetic demos' 7 (v, omega, gripper): the policy predicts "
+                    "them as recorded", ds.episodes[0].actions.shape[1])
+    train = frames_of(ds, ds.train, cfg.model.state)
+    val = frames_of(ds, ds.heldout, cfg.model.state)
+    log.info("training the BC policy on %d frames (%d episodes), %d held-out frames; torch threads %s",
+             len(train), len(ds.train), len(val), cfg.train.threads or "default")
+    t0 = time.perf_counter()
+    info = {"demos_hash": hash_path(cfg.demos / "zarr.json") if (cfg.demos / "zarr.json").exists() else "",
+            "source": ds.source, "train_episodes": ds.train, "heldout_episodes": ds.heldout,
+            "action_space": ds.extra.get("synthetic", {}).get("action_space", "as recorded")}
+    policy, history = train_bc(train, val, cfg.model, cfg.train, dataset_info=info)
+    train_time = time.perf_counter() - t0
+    with atomic_output(model_dir) as tmp:
+        tmp.mkdir()
+        policy.save(tmp)
+        spec = EncoderSpec(kind="policy", path=str(model_dir))
+        write_json(tmp / "encoder.json", {"spec": spec.to_dict(), "weights_hash": hash_path(tmp / "model.safetensors"),
+                                          "cameras": [""], "trained_here": True})
+    last = history[-1] if history else {}
+    e2e = [r for r in history if r["phase"] == "end_to_end"]
+    # Per-dimension error on the held-out frames, in the actions' own units.
+    heldout_rmse = None
+    if len(val):
+        pred = policy.act_batch(val.images, _poses(ds, ds.heldout), _grippers(ds, ds.heldout))
+        heldout_rmse = np.sqrt(np.mean((pred - val.actions) ** 2, axis=0)).round(5).tolist()
+    metrics = {
+        "trained": True, "train_frames": len(train), "heldout_frames": len(val),
+        "steps": cfg.train.steps, "head_steps": cfg.train.head_steps,
+        "final_train_loss": last.get("train_loss"), "final_val_loss": last.get("val_loss"),
+        "end_to_end_val_loss": e2e[-1]["val_loss"] if e2e else None,
+        "heldout_action_rmse": heldout_rmse,
+        "train_time_s": round(train_time, 2),
+        "feature_dim": cfg.model.feature_dim,
+    }
+    log.info("trained in %.1f s: train loss %s, held-out loss %s", train_time, metrics["final_train_loss"],
+             metrics["final_val_loss"])
+    return metrics, history
+
+
+def _poses(ds, names: list[str]) -> np.ndarray:
+    return np.concatenate([np.asarray(ds.episode(n).world_from_eef) for n in names])
+
+
+def _grippers(ds, names: list[str]) -> np.ndarray:
+    return np.concatenate([np.asarray(ds.episode(n).gripper) for n in names])
+
+
+def _write_curves(out_dir: Path, history: list[dict]) -> None:
+    for name, key in (("loss_train.csv", "train_loss"), ("loss_val.csv", "val_loss")):
+        with atomic_output(out_dir / name) as tmp, open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["step", key, "phase"])
+            for row in history:
+                if row[key] is not None:
+                    w.writerow([row["step"], row[key], row["phase"]])
+
+
+if __name__ == "__main__":
+    main(run, PolicyConfig, "policy", __doc__.splitlines()[0])

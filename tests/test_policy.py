@@ -1,0 +1,116 @@
+"""The BC policy: training, checkpoint round trip, inference API, and its encoder as a frozen encoder."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from pipeline.encoders import EncoderSpec, load_encoder  # noqa: E402
+from pipeline.policy import BCModelConfig, BCPolicy, BCTrainConfig, frames_of, state_vector, train_bc  # noqa: E402
+
+SMALL = BCModelConfig(resize=None, crop=(40, 40), num_keypoints=8, feature_dim=16, hidden=(32,))
+PARITY_ATOL = 1e-5
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_synthetic, tmp_path_factory):
+    _, ds = tiny_synthetic
+    names = [e.name for e in ds.episodes]
+    train, val = frames_of(ds, names[:2], SMALL.state), frames_of(ds, names[2:], SMALL.state)
+    cfg = BCTrainConfig(steps=6, batch_size=8, head_steps=150, head_batch_size=16, head_lr=3e-3, log_every=3,
+                        threads=1)
+    policy, history = train_bc(train, val, SMALL, cfg, progress=False)
+    folder = tmp_path_factory.mktemp("bc")
+    policy.save(folder)
+    return ds, policy, history, folder
+
+
+def test_train_history_and_loss_decreases(trained) -> None:
+    _, _, history, _ = trained
+    assert [r["phase"] for r in history][:2] == ["end_to_end", "end_to_end"]
+    assert history[-1]["phase"] == "head" and history[-1]["step"] == 6 + 150
+    assert all(r["val_loss"] is not None and np.isfinite(r["val_loss"]) for r in history)
+    assert history[-1]["train_loss"] < history[0]["train_loss"]
+
+
+def test_act_api_and_roundtrip(trained) -> None:
+    ds, policy, _, folder = trained
+    ep = ds.episodes[2]
+    a = policy.act(ep.images[3], ep.world_from_eef[3], ep.gripper[3])
+    assert a.shape == (7,) and a.dtype == np.float64 and np.all(np.isfinite(a))
+    batch = policy.act_batch(ep.images, ep.world_from_eef, ep.gripper)
+    np.testing.assert_allclose(batch[3], a, atol=1e-6)
+    loaded = BCPolicy.load(folder)
+    np.testing.assert_array_equal(loaded.act_batch(ep.images, ep.world_from_eef, ep.gripper), batch)
+    assert policy.act(ep.images[3], ep.world_from_eef[3], float(ep.gripper[3, 0])).shape == (7,)
+    cfg = json.loads((folder / "config.json").read_text())
+    assert cfg["format"] == "safeset.bc_policy" and cfg["image_hw"] == [48, 48] and cfg["action_dim"] == 7
+
+
+def test_policy_encoder_is_what_the_policy_sees(trained) -> None:
+    ds, policy, _, folder = trained
+    images = np.asarray(ds.episodes[0].images)
+    enc = load_encoder(EncoderSpec(kind="policy", path=str(folder)))
+    with torch.no_grad():
+        ref = policy.net.features(torch.from_numpy(images)).numpy()
+    np.testing.assert_allclose(enc.embed(images), ref, atol=PARITY_ATOL)
+    assert enc.dim == SMALL.feature_dim and enc.encoder_id == f"policy:{folder.name}:feature"
+    pooled = load_encoder(EncoderSpec(kind="policy", path=str(folder), tap="pooled"))
+    assert pooled.dim == 512
+
+
+def test_state_vector_layout() -> None:
+    T = np.eye(4)[None].repeat(2, 0)
+    T[1, :3, 3] = [1.0, 2.0, 3.0]
+    s = state_vector(T, np.array([[0.5], [0.25]]), ("position", "rotation", "gripper"))
+    assert s.shape == (2, 10)
+    np.testing.assert_allclose(s[1], [1, 2, 3, 1, 0, 0, 0, 1, 0, 0.25])
+
+
+def test_bad_config_and_checkpoint(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="velocity"):
+        BCModelConfig(state=("velocity",))
+    with pytest.raises(ValueError, match="-1"):
+        BCTrainConfig(steps=-1)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        BCPolicy.load(tmp_path)
+
+
+def test_policy_stage(tiny_synthetic, tmp_path: Path) -> None:
+    from pipeline.demo_store import write_demo_store
+    from stages.policy import PolicyConfig, run
+
+    _, ds = tiny_synthetic
+    store = tmp_path / "demos.zarr"
+    write_demo_store(dataclasses.replace(ds, heldout=[ds.episodes[-1].name]), store)
+    cfg = PolicyConfig(demos=store, out_dir=tmp_path / "policy", model=SMALL,
+                       train=BCTrainConfig(steps=2, batch_size=4, head_steps=4, log_every=1))
+    model_dir = run(cfg)
+    for f in ("config.json", "model.safetensors", "encoder.json"):
+        assert (model_dir / f).is_file()
+    metrics = json.loads((tmp_path / "policy" / "metrics.json").read_text())
+    assert metrics["trained"] and metrics["train_frames"] == 24 and metrics["heldout_frames"] == 12
+    assert len(metrics["heldout_action_rmse"]) == 7
+    assert (tmp_path / "policy" / "loss_train.csv").read_text().startswith("step,train_loss")
+    pointer = json.loads((model_dir / "encoder.json").read_text())
+    assert pointer["spec"]["kind"] == "policy" and pointer["trained_here"]
+    # Pointing the stage at an existing checkpoint records it instead of training.
+    cfg2 = PolicyConfig(demos=store, out_dir=tmp_path / "external", checkpoint=str(model_dir),
+                        checkpoint_kind="policy")
+    pointer2 = json.loads((run(cfg2) / "encoder.json").read_text())
+    assert not pointer2["trained_here"] and pointer2["weights_hash"] == pointer["weights_hash"]
+    assert not json.loads((tmp_path / "external" / "metrics.json").read_text())["trained"]
