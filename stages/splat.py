@@ -1,0 +1,370 @@
+"""Stage `splat`: fit a Gaussian splat of the demo scene in the robot frame, with held-out and novel-pose checks.
+
+Reads the demo store and the sfm stage's outputs (aligned points, camera mount, gripper mask), trains on
+every training-episode frame except every k-th (held out), and writes `artifacts/splat/splat.ply` (a
+standard 3DGS PLY in the robot frame, training cameras in its header), `metrics.json`, the training
+curve and side-by-side real-vs-render images. For the embedded synthetic default it also renders
+*novel* poses (±10 cm, ±15° off the demo paths) with the ground-truth ray caster and reports their PSNR.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from pipeline.demo_store import DemoDataset, DemoError, read_demo_store
+from pipeline.io import atomic_output, write_json
+from pipeline.masks import MaskConfig, load_mask, resolve_mask
+from pipeline.splat.init import filter_points, points_from_depth, points_in_frusta, splat_from_points, voxel_dedup
+from pipeline.splat.metrics import perturb_poses, psnr, side_by_side, ssim, to_uint8
+from pipeline.splat.model import GaussianSplat, save_ply
+from pipeline.splat.render import render, resolve_backend
+from pipeline.splat.train import TrainConfig, Views, train
+from stages.common import main
+
+log = logging.getLogger("safeset.splat")
+
+INIT_PATHS = ("auto", "sfm", "depth", "random")
+
+
+@dataclass
+class SplatConfig:
+    """Fit the Gaussian splat `artifacts/splat/splat.ply`."""
+
+    demos: Path = Path("artifacts/demos.zarr")
+    """The demo store."""
+    sfm_dir: Path = Path("artifacts/sfm")
+    """The sfm stage's outputs: points.ply (robot frame), alignment.json (eef_from_cam), mask.png."""
+    out_dir: Path = Path("artifacts/splat")
+    """Where splat.ply, metrics.json, training.csv and compare/ go."""
+    init: Literal["auto", "sfm", "depth", "random"] = "auto"
+    """Initial Gaussians: `sfm` points, back-projected dataset `depth`, `random` in the camera frusta, or
+    `auto` (sfm when it has at least `min_sfm_points`, else depth when the dataset has it, else random)."""
+    min_sfm_points: int = 500
+    """`auto` uses the SfM points only when at least this many survive outlier filtering."""
+    init_max_points: int = 20000
+    """At most this many initial Gaussians."""
+    init_voxel: float = 0.005
+    """`depth`: one point per voxel of this size (metres) before subsampling."""
+    init_frame_stride: int = 4
+    """`depth`: back-project every n-th training frame."""
+    init_pixel_stride: int = 4
+    """`depth`: back-project every n-th pixel in each direction."""
+    init_opacity: float = 0.1
+    """Opacity of every initial Gaussian."""
+    random_far: float = 1.0
+    """`random`: points are drawn up to this camera depth (metres)."""
+    sh_degree: int = 0
+    """Spherical-harmonic degree of the colours (0 = view-independent; 1 for scenes with specularities)."""
+    heldout_every: int = 8
+    """Every k-th frame of each training episode is held out from training and scored (0 = none)."""
+    train_on_heldout_episodes: bool = False
+    """Also train on the demo store's held-out episodes (by default they stay unseen for later calibration)."""
+    mask_from_sfm: bool = True
+    """Use the sfm stage's mask.png when it exists; otherwise (or when False) `mask` decides."""
+    mask: MaskConfig = field(default_factory=MaskConfig)
+    """Gripper mask excluded from the loss when no sfm mask is used (auto-detected static pixels, a file, or none)."""
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """RGB in [0, 1] behind the Gaussians (the synthetic renderer's misses are black)."""
+    backend: Literal["auto", "cpu", "cuda"] = "auto"
+    """Rasterizer for training and evaluation: `cuda` (gsplat), `cpu` (pure PyTorch) or `auto`."""
+    threads: int = 1
+    """Torch CPU threads (0 = torch's default). One thread is as fast for 128 px images and far faster when
+    other processes share the cores."""
+    novel_views: int = 24
+    """Synthetic default only: novel poses rendered with the ground-truth ray caster and scored."""
+    novel_translation: float = 0.10
+    """Novel poses: largest eef offset (metres) from a demo pose."""
+    novel_rotation_deg: float = 15.0
+    """Novel poses: largest eef rotation (degrees) from a demo pose."""
+    novel_supersample: int = 2
+    """Rays per pixel side of the ground-truth novel renders (the synthetic source's anti-aliasing)."""
+    novel_seed: int = 0
+    """Seed of the novel poses."""
+    compare_images: int = 6
+    """Side-by-side images written per kind (held-out, novel)."""
+    seed: int = 0
+    """Seed of the initialisation subsampling."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Optimisation options."""
+
+    def __post_init__(self) -> None:
+        if self.init not in INIT_PATHS:
+            raise ValueError(f"splat.init must be one of {list(INIT_PATHS)}, got {self.init!r}")
+        if self.backend not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"splat.backend must be 'auto', 'cpu' or 'cuda', got {self.backend!r}")
+        if self.sh_degree not in (0, 1):
+            raise ValueError(f"splat.sh_degree must be 0 or 1, got {self.sh_degree}")
+        if self.heldout_every == 1 or self.heldout_every < 0:
+            raise ValueError(f"splat.heldout_every must be 0 (none) or >= 2, got {self.heldout_every}")
+        for name in ("init_max_points", "init_frame_stride", "init_pixel_stride"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"splat.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.init_opacity < 1.0:
+            raise ValueError(f"splat.init_opacity must be in (0, 1), got {self.init_opacity}")
+        if len(self.background) != 3 or not all(0.0 <= c <= 1.0 for c in self.background):
+            raise ValueError(f"splat.background must be 3 values in [0, 1], got {self.background}")
+        if self.threads < 0:
+            raise ValueError(f"splat.threads must be >= 0, got {self.threads}")
+        self.demos, self.sfm_dir, self.out_dir = Path(self.demos), Path(self.sfm_dir), Path(self.out_dir)
+
+
+@dataclass
+class _Frames:
+    images: np.ndarray  # [F, H, W, 3] uint8
+    world_from_cam: np.ndarray  # [F, 4, 4]
+    world_from_eef: np.ndarray  # [F, 4, 4]
+    depth: np.ndarray | None  # [F, H, W]
+    names: list[str]  # "episode:t"
+
+
+def _frames(ds: DemoDataset, episodes: list[str], eef_from_cam: np.ndarray, keep: Any) -> _Frames:
+    """Frames of ``episodes`` whose index t satisfies ``keep(t)``."""
+    imgs, w2e, deps, names = [], [], [], []
+    has_depth = all(ds.episode(n).depth is not None for n in episodes)
+    for name in episodes:
+        ep = ds.episode(name)
+        idx = [t for t in range(ep.length) if keep(t)]
+        imgs.append(np.asarray(ep.images)[idx])
+        w2e.append(ep.world_from_eef[idx])
+        if has_depth:
+            deps.append(np.asarray(ep.depth)[idx])
+        names += [f"{name}:{t}" for t in idx]
+    world_from_eef = np.concatenate(w2e) if w2e else np.zeros((0, 4, 4))
+    H, W = ds.image_size[1], ds.image_size[0]
+    return _Frames(images=np.concatenate(imgs) if imgs else np.zeros((0, H, W, 3), np.uint8),
+                   world_from_cam=world_from_eef @ eef_from_cam, world_from_eef=world_from_eef,
+                   depth=np.concatenate(deps) if has_depth and deps else None, names=names)
+
+
+def _eef_from_cam(cfg: SplatConfig, ds: DemoDataset) -> tuple[np.ndarray, str]:
+    path = cfg.sfm_dir / "alignment.json"
+    if path.is_file():
+        info = json.loads(path.read_text())
+        if info.get("eef_from_cam") is not None:
+            T = np.asarray(info["eef_from_cam"], np.float64)
+            if T.shape != (4, 4):
+                raise ValueError(f"'{path}': eef_from_cam must be 4x4, got shape {T.shape}")
+            return T, "sfm"
+    if ds.eef_from_cam is None:
+        raise DemoError("eef_from_cam is unknown and the sfm stage wrote none (run `dvc repro sfm`)",
+                        file=cfg.demos, key="eef_from_cam")
+    return np.asarray(ds.eef_from_cam, np.float64), "dataset"
+
+
+def _mask(cfg: SplatConfig, ds: DemoDataset, images: np.ndarray) -> tuple[np.ndarray, str]:
+    path = cfg.sfm_dir / "mask.png"
+    if cfg.mask_from_sfm and path.is_file():
+        return load_mask(path, ds.image_size), "sfm"
+    return resolve_mask(cfg.mask, images, ds.image_size), cfg.mask.source
+
+
+def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(path))
+    pts = np.asarray(pcd.points, np.float64)
+    cols = np.asarray(pcd.colors, np.float64) if pcd.has_colors() else np.full_like(pts, 0.5)
+    return pts, cols
+
+
+def _initial_points(cfg: SplatConfig, ds: DemoDataset, frames: _Frames, exclude: np.ndarray,
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, str, dict[str, int]]:
+    """Points and colours to start from, the path that ran, and counts for the metrics."""
+    W, H = ds.image_size
+    info: dict[str, int] = {}
+    order = ["sfm", "depth", "random"] if cfg.init == "auto" else [cfg.init]
+    for path in order:
+        if path == "sfm":
+            ply = cfg.sfm_dir / "points.ply"
+            if not ply.is_file():
+                if cfg.init == "sfm":
+                    raise FileNotFoundError(f"splat.init='sfm' but '{ply}' does not exist (run `dvc repro sfm`)")
+                continue
+            pts, cols = _read_points(ply)
+            info["sfm_points"] = len(pts)
+            pts, cols = filter_points(pts, cols, frames.world_from_cam, ds.K, W, H)
+            info["sfm_points_kept"] = len(pts)
+            if len(pts) >= max(cfg.min_sfm_points if cfg.init == "auto" else 4, 4):
+                pts, cols = voxel_dedup(pts, cols, 0.0, cfg.init_max_points, rng)
+                return pts, cols, "sfm", info
+            if cfg.init == "sfm":
+                raise ValueError(f"splat.init='sfm' but only {len(pts)} SfM points survive filtering in '{ply}'")
+            log.warning("only %d SfM points after filtering (< %d): falling back", len(pts), cfg.min_sfm_points)
+        elif path == "depth":
+            if frames.depth is None:
+                if cfg.init == "depth":
+                    raise DemoError("splat.init='depth' but the demo store has no depth", file=cfg.demos, key="depth")
+                continue
+            s = slice(None, None, cfg.init_frame_stride)
+            pts, cols = points_from_depth(frames.images[s], frames.depth[s], frames.world_from_cam[s], ds.K,
+                                          exclude=exclude, pixel_stride=cfg.init_pixel_stride)
+            info["depth_points"] = len(pts)
+            pts, cols = voxel_dedup(pts, cols, cfg.init_voxel, cfg.init_max_points, rng)
+            if len(pts) >= 4:
+                return pts, cols, "depth", info
+        else:
+            pts, cols = points_in_frusta(frames.world_from_cam, ds.K, W, H, cfg.init_max_points, 0.05,
+                                         cfg.random_far, rng)
+            return pts, cols, "random", info
+    raise AssertionError("unreachable: random always succeeds")
+
+
+def _render_all(splat: GaussianSplat, world_from_cam: np.ndarray, K: np.ndarray, W: int, H: int, backend: str,
+                desc: str, batch: int = 8) -> torch.Tensor:
+    out = []
+    with torch.no_grad():
+        for i in tqdm(range(0, len(world_from_cam), batch), desc=desc, leave=False, mininterval=2.0):
+            out.append(render(splat, world_from_cam[i:i + batch], K, W, H, backend=backend).rgb.cpu())
+    return torch.cat(out) if out else torch.zeros(0, H, W, 3)
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    from PIL import Image
+
+    with atomic_output(path) as tmp:
+        Image.fromarray(image).save(tmp, format="PNG")
+
+
+def _diff(a: torch.Tensor, b: torch.Tensor, exclude: np.ndarray | None = None) -> np.ndarray:
+    """|a - b| x 4 as a uint8 image for the side-by-side plots; excluded (masked) pixels are mid grey."""
+    d = to_uint8(((a - b).abs() * 4).clamp(0, 1))
+    if exclude is not None:
+        d[exclude] = 128
+    return d
+
+
+def run(cfg: SplatConfig) -> Path:
+    """Initialise, train and evaluate the splat; write splat.ply, metrics, training curve and comparisons."""
+    threads = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return _run(cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(cfg: SplatConfig) -> Path:
+    t_start = time.perf_counter()
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    backend = resolve_backend(cfg.backend)
+    ds = read_demo_store(cfg.demos)
+    W, H = ds.image_size
+    K = np.asarray(ds.K, np.float64)
+    eef_from_cam, mount_source = _eef_from_cam(cfg, ds)
+
+    episodes = ds.train + (list(ds.heldout) if cfg.train_on_heldout_episodes else [])
+    if not episodes:
+        raise DemoError("no training episodes", file=cfg.demos, key="train")
+    k = cfg.heldout_every
+    train_frames = _frames(ds, episodes, eef_from_cam, lambda t: k == 0 or t % k != k // 2)
+    held_frames = _frames(ds, episodes, eef_from_cam, lambda t: k != 0 and t % k == k // 2)
+    if len(train_frames.names) == 0:
+        raise DemoError(f"no training frames with heldout_every={k}", file=cfg.demos)
+    all_images = np.concatenate([np.asarray(ds.episode(n).images) for n in [e.name for e in ds.episodes]])
+    exclude, mask_source = _mask(cfg, ds, all_images)
+    log.info("%d training frames, %d held out; mask: %s (%d px); camera mount from %s", len(train_frames.names),
+             len(held_frames.names), mask_source, int(exclude.sum()), mount_source)
+
+    pts, cols, init_path, init_info = _initial_points(cfg, ds, train_frames, exclude, rng)
+    init = splat_from_points(pts, cols, cfg.sh_degree, opacity=cfg.init_opacity)
+    log.info("init '%s': %d Gaussians", init_path, init.num_gaussians)
+
+    views = Views(images=torch.from_numpy(train_frames.images).float() / 255.0,
+                  world_from_cam=torch.from_numpy(train_frames.world_from_cam).float(),
+                  K=torch.from_numpy(K).float(), exclude=torch.from_numpy(exclude) if exclude.any() else None)
+    background = torch.tensor(cfg.background, dtype=torch.float32)
+    t_train = time.perf_counter()
+    splat, history = train(init, views, cfg.train, progress=True, backend=backend, background=background)
+    train_time = time.perf_counter() - t_train
+
+    c2w = train_frames.world_from_cam
+    splat.camera_centers = torch.from_numpy(c2w[:, :3, 3]).float()
+    splat.camera_axes = torch.from_numpy(c2w[:, :3, 2]).float()
+    splat.meta = {"eef_from_cam": eef_from_cam, "eef_from_cam_source": mount_source, "K": K, "width": W,
+                  "height": H, "background": list(cfg.background), "init": init_path,
+                  "source": ds.source.get("kind", "")}
+
+    # Held-out frames of the training episodes (masked like the loss).
+    keep = torch.from_numpy(~exclude)
+    metrics: dict[str, Any] = {"heldout_psnr": None, "heldout_ssim": None, "heldout_episode_psnr": None,
+                               "novel_psnr": None, "novel_ssim": None}
+    compares: dict[str, np.ndarray] = {}
+    if held_frames.names:
+        gt = torch.from_numpy(held_frames.images).float() / 255.0
+        out = _render_all(splat, held_frames.world_from_cam, K, W, H, backend, "held-out renders")
+        metrics["heldout_psnr"] = round(psnr(out, gt, keep), 3)
+        metrics["heldout_ssim"] = round(ssim(out, gt, keep), 4)
+        pick = np.linspace(0, len(gt) - 1, min(cfg.compare_images, len(gt))).round().astype(int)
+        for j, i in enumerate(pick):
+            compares[f"heldout_{j:02d}.png"] = side_by_side(held_frames.images[i], to_uint8(out[i]),
+                                                             _diff(out[i], gt[i], exclude))
+    if ds.heldout and not cfg.train_on_heldout_episodes:
+        ep_frames = _frames(ds, list(ds.heldout), eef_from_cam, lambda t: t % 4 == 0)
+        gt = torch.from_numpy(ep_frames.images).float() / 255.0
+        out = _render_all(splat, ep_frames.world_from_cam, K, W, H, backend, "held-out episode renders")
+        metrics["heldout_episode_psnr"] = round(psnr(out, gt, keep), 3)
+
+    # Novel poses off the demo paths, against the ground-truth ray caster (synthetic default only).
+    if ds.source.get("kind") == "synthetic" and cfg.novel_views > 0:
+        from pipeline.synthetic import SceneConfig, TabletopScene
+
+        scene = TabletopScene(SceneConfig.from_dict(ds.extra["synthetic"]["scene"]))
+        w2e = perturb_poses(train_frames.world_from_eef, cfg.novel_views, cfg.novel_translation,
+                            cfg.novel_rotation_deg, np.random.default_rng(cfg.novel_seed))
+        novel = w2e @ eef_from_cam
+        gt_u8 = scene.render(novel, K, W, H, supersample=cfg.novel_supersample).rgb
+        gt = torch.from_numpy(gt_u8).float() / 255.0
+        out = _render_all(splat, novel, K, W, H, backend, "novel renders")
+        metrics["novel_psnr"] = round(psnr(out, gt), 3)
+        metrics["novel_ssim"] = round(ssim(out, gt), 4)
+        for j in range(min(cfg.compare_images, len(gt))):
+            compares[f"novel_{j:02d}.png"] = side_by_side(gt_u8[j], to_uint8(out[j]), _diff(out[j], gt[j]))
+
+    out_dir = cfg.out_dir
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_ply(splat, out_dir / "splat.ply")
+    with atomic_output(out_dir / "compare") as tmp:
+        tmp.mkdir()
+        for name, image in compares.items():
+            _write_png(tmp / name, image)
+    with atomic_output(out_dir / "training.csv") as tmp, open(tmp, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=["iteration", "loss", "gaussians", "time_s"])
+        writer.writeheader()
+        writer.writerows(history)
+    metrics.update({
+        "gaussians": splat.num_gaussians,
+        "iterations": cfg.train.iterations,
+        "train_time_s": round(train_time, 2),
+        "wall_time_s": round(time.perf_counter() - t_start, 2),
+        "init": init_path,
+        "init_gaussians": init.num_gaussians,
+        **{f"init_{k}": v for k, v in init_info.items()},
+        "train_frames": len(train_frames.names),
+        "heldout_frames": len(held_frames.names),
+        "mask_source": mask_source,
+        "mask_pixels": int(exclude.sum()),
+        "eef_from_cam_source": mount_source,
+        "backend": backend,
+        "threads": torch.get_num_threads(),
+        "final_loss": round(history[-1]["loss"], 5) if history else None,
+    })
+    write_json(out_dir / "metrics.json", metrics)
+    log.info("splat: %d Gaussians, held-out PSNR %s dB, novel PSNR %s dB, %.0f s training", splat.num_gaussians,
+             metrics["heldout_psnr"], metrics["novel_psnr"], train_time)
+    return out_dir / "splat.ply"
+
+
+if __name__ == "__main__":
+    main(run, SplatConfig, "splat", __doc__.splitlines()[0])

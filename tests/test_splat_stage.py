@@ -1,0 +1,141 @@
+"""Stage `splat` end to end on small synthetic demo stores: quality against ground truth, init paths, errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.demo_store import DemoError, choose_heldout, read_demo_store, write_demo_store
+from pipeline.splat import SplatRenderer, load_ply
+from pipeline.splat.metrics import psnr
+from pipeline.splat.train import TrainConfig
+from stages.splat import SplatConfig, run
+
+HELDOUT_PSNR_MIN = 25.0  # dB, issue: held-out frames of the embedded default
+NOVEL_PSNR_MIN = 22.0  # dB, issue: novel poses (±10 cm, ±15°) vs the ground-truth ray caster
+RELOAD_PSNR_TOL = 0.2  # dB, the PLY round trip must not change what the stage measured
+
+
+def _store(path: Path, **synthetic) -> Path:
+    from pipeline.sources.synthetic import SyntheticConfig, make_synthetic
+
+    ds = make_synthetic(SyntheticConfig(**synthetic), progress=False)
+    ds.heldout = choose_heldout([e.name for e in ds.episodes], 0.2, 0)
+    return write_demo_store(ds, path)
+
+
+@pytest.fixture(scope="module")
+def small_store(tmp_path_factory) -> Path:
+    """6 demos x 20 frames at 64x64, anti-aliased like the default (a scaled-down embedded default)."""
+    return _store(tmp_path_factory.mktemp("splat_small") / "demos.zarr", n_demos=6, frames=20, width=64, height=64,
+                  supersample=2)
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory, tiny_synthetic) -> Path:
+    _, ds = tiny_synthetic
+    ds.heldout = choose_heldout([e.name for e in ds.episodes], 0.2, 0)
+    return write_demo_store(ds, tmp_path_factory.mktemp("splat_tiny") / "demos.zarr")
+
+
+@pytest.mark.slow
+def test_small_default_meets_quality_targets(small_store: Path, tmp_path: Path) -> None:
+    cfg = SplatConfig(demos=small_store, sfm_dir=tmp_path / "no_sfm", out_dir=tmp_path / "splat", heldout_every=4,
+                      init_max_points=8000, init_frame_stride=2, init_pixel_stride=2, novel_views=12,
+                      train=TrainConfig(iterations=500, max_gaussians=15000))
+    out = run(cfg)
+    metrics = json.loads((tmp_path / "splat" / "metrics.json").read_text())
+    assert metrics["init"] == "depth" and metrics["mask_source"] == "auto" and metrics["mask_pixels"] > 0
+    assert metrics["heldout_psnr"] >= HELDOUT_PSNR_MIN, metrics
+    assert metrics["novel_psnr"] >= NOVEL_PSNR_MIN, metrics
+    assert metrics["gaussians"] > metrics["init_gaussians"]  # densification ran
+    assert metrics["iterations"] == 500 and metrics["train_time_s"] > 0
+    compare = sorted(p.name for p in (tmp_path / "splat" / "compare").iterdir())
+    assert "heldout_00.png" in compare and "novel_00.png" in compare
+    assert (tmp_path / "splat" / "training.csv").read_text().startswith("iteration,loss,gaussians,time_s")
+
+    # The written PLY renders what the stage scored: re-measure the held-out PSNR through the public API.
+    renderer = SplatRenderer.from_ply(str(out), backend="cpu")
+    assert renderer.splat.num_gaussians == metrics["gaussians"]
+    assert renderer.splat.camera_centers.shape[0] == metrics["train_frames"]
+    ds = read_demo_store(small_store)
+    ep = ds.episode(ds.train[0])
+    idx = [t for t in range(ep.length) if t % 4 == 2]
+    rendered = renderer.render_uint8(ep.world_from_eef[idx] @ renderer.eef_from_cam)
+    from pipeline.masks import static_mask
+
+    keep = torch.from_numpy(~static_mask(np.concatenate([e.images for e in ds.episodes])))
+    got = psnr(torch.from_numpy(rendered).float() / 255, torch.from_numpy(ep.images[idx]).float() / 255, keep)
+    assert got >= HELDOUT_PSNR_MIN - 1.0  # one episode's frames scatter around the pooled metric
+    conf = renderer.render(ep.world_from_eef[idx] @ renderer.eef_from_cam).confidence
+    assert float(conf.coverage.min()) > 0.95 and float(conf.camera_distance.max()) < 0.05
+
+
+def _tiny_cfg(store: Path, tmp_path: Path, **kw) -> SplatConfig:
+    kw.setdefault("train", TrainConfig(iterations=12, densify_start=5, densify_every=5))
+    return SplatConfig(demos=store, sfm_dir=tmp_path / "sfm", out_dir=tmp_path / "splat", heldout_every=4,
+                       init_max_points=1500, novel_views=2, compare_images=1, **kw)
+
+
+def _metrics(tmp_path: Path) -> dict:
+    return json.loads((tmp_path / "splat" / "metrics.json").read_text())
+
+
+def test_init_auto_without_sfm_uses_depth_then_random(tiny_store: Path, tmp_path: Path) -> None:
+    run(_tiny_cfg(tiny_store, tmp_path))
+    m = _metrics(tmp_path)
+    assert m["init"] == "depth" and m["eef_from_cam_source"] == "dataset"
+    assert m["heldout_psnr"] is not None and m["novel_psnr"] is not None
+    run(_tiny_cfg(tiny_store, tmp_path, init="random"))
+    assert _metrics(tmp_path)["init"] == "random"
+
+
+def test_init_from_sfm_outputs(tiny_store: Path, tmp_path: Path) -> None:
+    """Points, camera mount and mask from the sfm stage's files are used when present."""
+    import open3d as o3d
+
+    from pipeline.masks import save_mask
+    from pipeline.splat.init import points_from_depth
+
+    ds = read_demo_store(tiny_store)
+    ep = ds.episode(ds.train[0])
+    pts, cols = points_from_depth(ep.images, ep.depth, ep.world_from_eef @ ds.eef_from_cam, ds.K, pixel_stride=3)
+    sfm = tmp_path / "sfm"
+    sfm.mkdir()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.colors = o3d.utility.Vector3dVector(cols)
+    o3d.io.write_point_cloud(str(sfm / "points.ply"), pcd)
+    (sfm / "alignment.json").write_text(json.dumps({"eef_from_cam": ds.eef_from_cam.tolist()}))
+    mask = np.zeros((ds.image_size[1], ds.image_size[0]), bool)
+    mask[-5:, :6] = True
+    save_mask(sfm / "mask.png", mask)
+    run(_tiny_cfg(tiny_store, tmp_path, min_sfm_points=50))
+    m = _metrics(tmp_path)
+    assert m["init"] == "sfm" and m["init_sfm_points"] == len(pts) and m["init_sfm_points_kept"] >= 50
+    assert m["mask_source"] == "sfm" and m["mask_pixels"] == int(mask.sum())
+    assert m["eef_from_cam_source"] == "sfm"
+    splat = load_ply(tmp_path / "splat" / "splat.ply")
+    np.testing.assert_allclose(splat.meta["eef_from_cam"], ds.eef_from_cam, atol=1e-12)
+
+
+def test_explicit_init_errors_name_the_missing_input(tiny_store: Path, tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="points.ply"):
+        run(_tiny_cfg(tiny_store, tmp_path, init="sfm"))
+    ds = read_demo_store(tiny_store)
+    for ep in ds.episodes:
+        ep.depth = None
+    no_depth = write_demo_store(ds, tmp_path / "no_depth.zarr")
+    with pytest.raises(DemoError, match="no depth"):
+        run(_tiny_cfg(no_depth, tmp_path, init="depth"))
+    assert not (tmp_path / "splat" / "splat.ply").exists()
+
+
+@pytest.mark.parametrize("bad", [{"init": "colmap"}, {"sh_degree": 3}, {"heldout_every": 1},
+                                 {"init_opacity": 1.0}, {"background": (0.0, 2.0, 0.0)}, {"backend": "metal"}])
+def test_config_validation_names_the_value(bad: dict) -> None:
+    with pytest.raises(ValueError, match=str(next(iter(bad.values())))[:4].replace("(", r"\(")):
+        SplatConfig(**bad)
