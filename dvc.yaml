@@ -20,6 +20,191 @@ stages:
     plots:
       - artifacts/demos/preview.png:
           cache: false
+  policy:
+    cmd: python -m stages.policy
+    deps:
+      - stages/policy.py
+      - stages/common.py
+      - pipeline/policy.py
+      - pipeline/encoders
+      - pipeline/demo_store.py
+      - pipeline/io.py
+      - artifacts/demos.zarr
+    params:
+      - policy
+    outs:
+      - artifacts/policy/model
+    metrics:
+      - artifacts/policy/metrics.json:
+          cache: false
+    plots:
+      - artifacts/policy/loss_train.csv:
+          cache: false
+          x: step
+          y: train_loss
+      - artifacts/policy/loss_val.csv:
+          cache: false
+          x: step
+          y: val_loss
+  embed:
+    cmd: python -m stages.embed
+    deps:
+      - stages/embed.py
+      - stages/common.py
+      - pipeline/recog.py
+      - pipeline/encoders
+      - pipeline/policy.py
+      - pipeline/demo_store.py
+      - pipeline/io.py
+      - pipeline/synthetic.py
+      - safeset/conventions.py
+      - artifacts/demos.zarr
+      - artifacts/policy/model
+      - artifacts/sfm/alignment.json
+    params:
+      - embed
+    outs:
+      - artifacts/embed/recog.npz
+      - artifacts/embed/embeddings.npz
+    metrics:
+      - artifacts/embed/metrics.json:
+          cache: false
+    plots:
+      - artifacts/embed/d2_hist.png:
+          cache: false
+  sfm:
+    cmd: python -m stages.sfm
+    deps:
+      - stages/sfm.py
+      - stages/common.py
+      - pipeline/sfm.py
+      - pipeline/sim3.py
+      - pipeline/masks.py
+      - pipeline/demo_store.py
+      - pipeline/io.py
+      - safeset/conventions.py
+      - artifacts/demos.zarr
+    params:
+      - sfm
+    outs:
+      - artifacts/sfm/model
+      - artifacts/sfm/points.ply
+      - artifacts/sfm/alignment.json
+      - artifacts/sfm/mask.png
+    metrics:
+      - artifacts/sfm/metrics.json:
+          cache: false
+  splat:
+    cmd: python -m stages.splat
+    deps:
+      - stages/splat.py
+      - stages/common.py
+      - pipeline/splat
+      - pipeline/masks.py
+      - pipeline/demo_store.py
+      - pipeline/io.py
+      - pipeline/synthetic.py
+      - safeset/conventions.py
+      - artifacts/demos.zarr
+      - artifacts/sfm/points.ply
+      - artifacts/sfm/alignment.json
+      - artifacts/sfm/mask.png
+    params:
+      - splat
+    outs:
+      - artifacts/splat/splat.ply
+    metrics:
+      - artifacts/splat/metrics.json:
+          cache: false
+    plots:
+      - artifacts/splat/compare:
+          cache: false
+      - artifacts/splat/training.csv:
+          cache: false
+          x: iteration
+          y: loss
+  score:
+    cmd: python -m stages.score
+    deps:
+      - stages/score.py
+      - stages/common.py
+      - pipeline/candidates.py
+      - pipeline/scoring.py
+      - pipeline/goal.py
+      - pipeline/views.py
+      - pipeline/recog.py
+      - pipeline/encoders
+      - pipeline/splat
+      - pipeline/demo_store.py
+      - safeset/conventions.py
+      - safeset/schema.py
+      - artifacts/demos.zarr
+      - artifacts/sfm/alignment.json
+      - artifacts/splat/splat.ply
+      - artifacts/embed/recog.npz
+      - artifacts/policy/model
+    params:
+      - score
+    outs:
+      - artifacts/score/scores.npz
+      - artifacts/score/score.json
+      - artifacts/score_cache:
+          persist: true
+          cache: false
+    metrics:
+      - artifacts/score/metrics.json:
+          cache: false
+  grid:
+    cmd: python -m stages.grid
+    deps:
+      - stages/grid.py
+      - stages/common.py
+      - pipeline/scoring.py
+      - safeset
+      - artifacts/score/scores.npz
+      - artifacts/score/score.json
+    params:
+      - grid
+    outs:
+      - artifacts/safeset.zarr
+      - artifacts/safeset.zarr.zip
+    metrics:
+      - artifacts/grid/metrics.json:
+          cache: false
+    plots:
+      - artifacts/grid/slices.png:
+          cache: false
+  evaluate:
+    cmd: python -m stages.evaluate
+    deps:
+      - stages/evaluate.py
+      - stages/common.py
+      - pipeline/world.py
+      - pipeline/synthetic.py
+      - pipeline/policy.py
+      - safeset
+      - artifacts/demos.zarr
+      - artifacts/safeset.zarr
+      - artifacts/policy/model
+    params:
+      - evaluate
+    outs:
+      - artifacts/eval/table.md:
+          cache: false
+    metrics:
+      - artifacts/eval/metrics.json:
+          cache: false
+    plots:
+      - artifacts/eval/rollouts_clean.png:
+          cache: false
+      - artifacts/eval/rollouts_cluttered.png:
+          cache: false
+      - artifacts/eval/rollouts_ood1.png:
+          cache: false
+      - artifacts/eval/rollouts_ood2.png:
+          cache: false
+      - artifacts/eval/rollouts_ood3.png:
+          cache: false
 
 artifacts:
   safeset:

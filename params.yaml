@@ -114,3 +114,280 @@ demos:
     use_header_stamp: true
     eef_from_cam_from_tf: true
 
+policy:
+  demos: artifacts/demos.zarr
+  out_dir: artifacts/policy
+  checkpoint: ''
+  checkpoint_kind: lerobot
+  checkpoint_options:
+    camera: ''
+    allow_pickle: false
+    use_ema: true
+    input_size: null
+    crop_size: null
+    mean: null
+    std: null
+    flip_vertical: false
+  model:
+    resize:
+    - 96
+    - 96
+    crop:
+    - 84
+    - 84
+    backbone: resnet18
+    num_keypoints: 32
+    feature_dim: 64
+    hidden:
+    - 256
+    - 256
+    state:
+    - position
+    - rotation
+    - gripper
+  train:
+    steps: 200
+    batch_size: 32
+    lr: 0.0003
+    head_steps: 100
+    head_batch_size: 128
+    head_lr: 0.0003
+    weight_decay: 0.0001
+    log_every: 20
+    seed: 0
+    threads: 1
+
+embed:
+  demos: artifacts/demos.zarr
+  policy: artifacts/policy/model
+  splat: artifacts/splat/splat.ply
+  alignment: artifacts/sfm/alignment.json
+  out_dir: artifacts/embed
+  tap: feature
+  renderer: auto
+  method: loglogistic
+  anchor_quantile: 0.95
+  composite_static: true
+  static_std_max: 3.0
+  render_stride: 1
+  n_perturbed: 200
+  perturb_rotation_deg:
+  - 30.0
+  - 60.0
+  perturb_translation_m:
+  - 0.15
+  - 0.25
+  gt_supersample: 1
+  batch_size: 64
+  seed: 0
+  threads: 1
+
+sfm:
+  demos: artifacts/demos.zarr
+  out_dir: artifacts/sfm
+  mode: auto
+  trust_calibration: true
+  auto_max_epipolar_ratio: 2.0
+  episodes: all
+  frame_stride: 1
+  min_frame_motion_m: 0.002
+  min_frame_motion_deg: 0.5
+  mask:
+    source: auto
+    path: ''
+    threshold: 4.0
+    dilate_px: 1
+  features:
+    upscale: 2
+    max_num_features: 2048
+    peak_threshold: 0.004
+    edge_threshold: 10.0
+    first_octave: -1
+    min_keypoints: 30
+  matching:
+    method: auto
+    exhaustive_max_images: 60
+    overlap: 8
+    quadratic_overlap: true
+    pose_prior_neighbors: 6
+    pose_prior_max_distance_m: 0.12
+    pose_prior_max_angle_deg: 35.0
+    max_ratio: 0.8
+    min_num_inliers: 15
+  mapper:
+    init_min_num_inliers: 100
+    abs_pose_min_num_inliers: 30
+    ba_global_ratio: 1.3
+    multiple_models: true
+    min_tri_angle_deg: 3.0
+    max_reproj_error_px: 1.0
+    min_observations_per_image: 15
+    num_threads: 1
+    attempts: 2
+    min_inlier_fraction: 0.9
+  sim3_max_error_m: 0.01
+  refine_alignment: true
+  handeye_pairs: 3000
+  handeye_min_rotation_deg: 5.0
+  min_registration_rate: 0.9
+  max_alignment_rmse_m: 0.01
+  min_alignment_inlier_fraction: 0.8
+  num_threads: -1
+  seed: 0
+  work_dir: ''
+
+score:
+  demos: artifacts/demos.zarr
+  alignment: artifacts/sfm/alignment.json
+  splat: artifacts/splat/splat.ply
+  recog: artifacts/embed/recog.npz
+  out_dir: artifacts/score
+  cache_dir: artifacts/score_cache
+  candidates:
+    demo_stride: 2
+    sphere_deltas_deg:
+    - -24.0
+    - -12.0
+    - 12.0
+    - 24.0
+    n_rpy: 6
+    rpy_max_deg: 30.0
+    cube_side: 0.08
+    cube_side_near: 0.03
+    cube_ramp: 0.25
+    seed: 0
+  lattice:
+    pos_step: 0.03
+    rot_step_deg: 12.0
+    margin_nodes: 2
+    support_dilation: 1
+  low_dim:
+    distance_margin: 0.05
+    height_margin: 0.02
+    angle_margin_deg: 10.0
+    d_min: null
+    d_max: null
+    z_min: null
+    theta_max_deg: null
+  scoring:
+    fov_sigma: 0.35
+    kappa: 0.5
+    inside_fraction: 0.95
+    tau_min: 0.05
+    gate_band: 0.05
+    coarse_radius: 1
+    refine_band: 0.05
+    max_refine_rounds: 20
+    chunk_size: 64
+    n_verify: 200
+    occlusion_tol: 0.05
+    seed: 0
+
+grid:
+  scores: artifacts/score
+  out: artifacts/safeset.zarr
+  report_dir: artifacts/grid
+  h_out: -1.0
+  alpha: 2.0
+  layout: directory
+  slice_offsets_deg:
+  - -15.0
+  - -5.0
+  - 5.0
+  - 15.0
+  unseen_tilt_deg: 60.0
+  extra_layouts:
+  - zip
+
+evaluate:
+  demos: artifacts/demos.zarr
+  safeset: artifacts/safeset.zarr
+  policy: artifacts/policy/model
+  out_dir: artifacts/eval
+  conditions:
+  - clean
+  - cluttered
+  - ood1
+  - ood2
+  - ood3
+  rollouts: 4
+  seeds: 2
+  seed: 100
+  world:
+    horizon: 50
+    v_max: 0.25
+    w_max: 1.0
+    success_pos_tol: 0.03
+    success_rot_tol_deg: 15.0
+  alpha: null
+  ood_start_distance:
+  - 0.38
+  - 0.48
+  ood_start_azimuth_deg:
+  - -75.0
+  - 75.0
+  ood_start_rotation_noise_deg: 10.0
+  push_at: 0.3
+  push_distance:
+  - 0.04
+  - 0.08
+  push_rotation_deg:
+  - 10.0
+  - 20.0
+  recovery_steps: 5
+  novel_objects: 3
+
+
+splat:
+  demos: artifacts/demos.zarr
+  sfm_dir: artifacts/sfm
+  out_dir: artifacts/splat
+  init: auto
+  min_sfm_points: 500
+  init_max_points: 20000
+  init_voxel: 0.005
+  init_frame_stride: 4
+  init_pixel_stride: 4
+  init_opacity: 0.1
+  random_far: 1.0
+  sh_degree: 0
+  heldout_every: 8
+  train_on_heldout_episodes: false
+  mask_from_sfm: true
+  mask:
+    source: auto
+    path: ''
+    threshold: 4.0
+    dilate_px: 1
+  background:
+  - 0.0
+  - 0.0
+  - 0.0
+  backend: auto
+  threads: 1
+  novel_views: 24
+  novel_translation: 0.1
+  novel_rotation_deg: 15.0
+  novel_supersample: 2
+  novel_seed: 0
+  compare_images: 6
+  seed: 0
+  train:
+    iterations: 1000
+    batch_views: 1
+    ssim_lambda: 0.2
+    lr_means: 0.00016
+    lr_quats: 0.001
+    lr_scales: 0.005
+    lr_opacities: 0.05
+    lr_sh0: 0.0025
+    lr_shN: 0.000125
+    densify_start: 100
+    densify_stop_fraction: 0.6
+    densify_every: 100
+    grad_threshold: 0.0002
+    dense_scale: 0.01
+    prune_opacity: 0.005
+    prune_scale: 0.1
+    max_gaussians: 40000
+    seed: 0

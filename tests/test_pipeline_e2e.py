@@ -14,7 +14,24 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = {"demos": {"synthetic": {"n_demos": 3, "frames": 8, "width": 32, "height": 32, "supersample": 1}}}
+TINY = {
+    "demos": {"synthetic": {"n_demos": 3, "frames": 8, "width": 32, "height": 32, "supersample": 1}},
+    # 32 px demos upsampled to 64 so the ResNet's last map is 2x2; a few steps: this checks plumbing only.
+    "policy": {"model": {"resize": [64, 64], "crop": [56, 56], "num_keypoints": 8, "feature_dim": 16,
+                         "hidden": [32]},
+               "train": {"steps": 2, "batch_size": 4, "head_steps": 2, "log_every": 1}},
+    "embed": {"n_perturbed": 10},
+    # 32 px frames: upscale 4x for SIFT; far-away first frames see too little texture to observe points.
+    "sfm": {"features": {"upscale": 4}, "min_registration_rate": 0.5},
+    # A few steps on 14 frames of 32 px: plumbing (init, train, PLY, metrics, plots), not quality.
+    "splat": {"init_max_points": 2000, "novel_views": 2, "compare_images": 2,
+              "train": {"iterations": 30, "densify_start": 10, "densify_every": 10}},
+    # A coarse lattice and few candidates: a few hundred support nodes, tens of renders.
+    "score": {"candidates": {"demo_stride": 4, "sphere_deltas_deg": [-20.0, 20.0], "n_rpy": 1},
+              "lattice": {"pos_step": 0.08, "rot_step_deg": 30.0, "support_dilation": 0},
+              "scoring": {"n_verify": 10, "chunk_size": 32, "max_refine_rounds": 2}},
+    "evaluate": {"rollouts": 1, "seeds": 1, "world": {"horizon": 4}, "novel_objects": 1},
+}
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -60,6 +77,31 @@ def test_dvc_repro_tiny(repo_copy: Path) -> None:
     assert (repo_copy / "artifacts" / "demos.zarr" / "zarr.json").exists()
     metrics = json.loads((repo_copy / "artifacts" / "demos" / "metrics.json").read_text())
     assert metrics["episodes"] == 3 and metrics["frames"] == 24
+    for f in ("config.json", "model.safetensors", "encoder.json"):
+        assert (repo_copy / "artifacts" / "policy" / "model" / f).exists()
+    assert json.loads((repo_copy / "artifacts" / "policy" / "metrics.json").read_text())["trained"]
+    assert (repo_copy / "artifacts" / "embed" / "recog.npz").exists()
+    embed = json.loads((repo_copy / "artifacts" / "embed" / "metrics.json").read_text())
+    assert embed["dimension"] == 16 and embed["frames"] == 24 and 0.0 <= embed["auroc"] <= 1.0
+    for f in ("model/images.bin", "points.ply", "alignment.json", "mask.png"):
+        assert (repo_copy / "artifacts" / "sfm" / f).exists()
+    sfm = json.loads((repo_copy / "artifacts" / "sfm" / "metrics.json").read_text())
+    assert sfm["points3d"] > 0 and sfm["registration_rate"] >= 0.5
+    assert (repo_copy / "artifacts" / "splat" / "splat.ply").exists()
+    splat = json.loads((repo_copy / "artifacts" / "splat" / "metrics.json").read_text())
+    assert splat["iterations"] == 30 and splat["gaussians"] > 0 and splat["heldout_psnr"] is not None
+    assert (repo_copy / "artifacts" / "splat" / "compare" / "heldout_00.png").exists()
+    score = json.loads((repo_copy / "artifacts" / "score" / "metrics.json").read_text())
+    assert score["support_nodes"] > 0 and score["renders"] > 0
+    grid = json.loads((repo_copy / "artifacts" / "grid" / "metrics.json").read_text())
+    assert 0.0 <= grid["demo_inside_fraction"] <= 1.0
+    import safeset
+
+    ss = safeset.load(repo_copy / "artifacts" / "safeset.zarr.zip")
+    assert ss.tau == grid["tau"]
+    ev = json.loads((repo_copy / "artifacts" / "eval" / "metrics.json").read_text())
+    assert set(ev) >= {"clean", "cluttered", "ood1", "ood2", "ood3"}
+    assert (repo_copy / "artifacts" / "eval" / "table.md").exists()
     shown = _dvc(["metrics", "show", "--json"], repo_copy)
     assert shown.returncode == 0 and '"episodes": 3' in shown.stdout.replace(":3", ": 3")
     # A second repro finds everything up to date.

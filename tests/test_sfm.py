@@ -1,0 +1,263 @@
+"""The sfm stage on small synthetic demos, against the scene's ground truth (camera poses, mount, gripper)."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.demo_store import DemoDataset, write_demo_store
+from pipeline.masks import MaskConfig, iou, load_mask, resolve_mask, save_mask, static_mask
+from pipeline.sfm import (
+    FeatureOptions,
+    Frames,
+    SfmError,
+    collect_frames,
+    drop_stationary,
+    pose_prior_pairs,
+    sequential_pairs,
+)
+from pipeline.sources.synthetic import SyntheticConfig, make_synthetic
+from pipeline.synthetic import LABEL_GRIPPER, SceneConfig, TabletopScene
+from safeset.conventions import make_pose, so3_exp
+from stages.sfm import SfmConfig, run
+
+# Tolerances of issue 3 (the embedded default's checks).
+CENTER_RMSE_TOL_M = 0.005
+ROTATION_TOL_DEG = 0.5
+MIN_REGISTRATION = 0.9
+EXTRINSIC_T_TOL_M = 0.01
+EXTRINSIC_R_TOL_DEG = 1.0
+MASK_IOU_MIN = 0.9
+# Points triangulated at exact poses lie near the true surfaces; head-on approaches leave some tracks
+# with little parallax, hence a tolerance on the median and on a fraction, not on every point.
+POINT_MEDIAN_DIST_TOL_M = 0.005
+POINT_WITHIN_1CM_FRACTION = 0.75
+
+# Small enough for a test (4 demos x 16 frames), but on the default's code path: 128 px, anti-aliased,
+# gripper in view, more images than exhaustive matching takes, so sequential + pose-prior pairs run.
+SCENE = SyntheticConfig(n_demos=4, frames=16, width=128, height=128, supersample=2)
+
+
+@pytest.fixture(scope="module")
+def sfm_demos() -> DemoDataset:
+    ds = make_synthetic(SCENE, progress=False)
+    ds.heldout = [ds.episodes[-1].name]
+    return ds
+
+
+def _store(ds: DemoDataset, tmp_path: Path, **changes) -> Path:
+    ds = copy.copy(ds)
+    for k, v in changes.items():
+        setattr(ds, k, v)
+    return write_demo_store(ds, tmp_path / "demos.zarr")
+
+
+def _run(store: Path, tmp_path: Path, **cfg) -> tuple[Path, dict, dict]:
+    out = run(SfmConfig(demos=store, out_dir=tmp_path / "sfm", **cfg))
+    return out, json.loads((out / "metrics.json").read_text()), json.loads((out / "alignment.json").read_text())
+
+
+def _check_artifacts(out: Path, ds: DemoDataset, n_images: int) -> None:
+    import open3d as o3d
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "model"))
+    cam = next(iter(rec.cameras.values()))
+    assert (cam.width, cam.height) == ds.image_size  # rescaled back from the upscaled extraction
+    np.testing.assert_allclose(cam.calibration_matrix(), ds.K, atol=1e-9)
+    assert rec.num_images() == n_images
+    pcd = o3d.io.read_point_cloud(str(out / "points.ply"))
+    assert len(pcd.points) == rec.num_points3D() > 0 and pcd.has_colors()
+    mask = load_mask(out / "mask.png", ds.image_size)
+    assert 0.0 < mask.mean() < 0.3
+
+
+def test_static_mask_matches_gripper_labels(sfm_demos: DemoDataset) -> None:
+    ds = sfm_demos
+    images = np.concatenate([e.images for e in ds.episodes])
+    scene = TabletopScene(SceneConfig.from_dict(ds.extra["synthetic"]["scene"]), eef_from_cam=ds.eef_from_cam,
+                          gripper_in_view=True)
+    W, H = ds.image_size
+    truth = scene.render(ds.episodes[0].world_from_eef[0] @ ds.eef_from_cam, ds.K, W, H, 1).label == LABEL_GRIPPER
+    assert truth.any()
+    assert iou(static_mask(images), truth) >= MASK_IOU_MIN
+    # The stage's default mask is dilated a pixel: a superset that still overlaps the gripper closely.
+    dilated = resolve_mask(MaskConfig(), images, ds.image_size)
+    assert dilated[truth].all() and iou(dilated, truth) >= MASK_IOU_MIN - 0.15
+
+
+def test_static_mask_bad_input() -> None:
+    frozen = np.full((5, 8, 8, 3), 100, np.uint8)
+    with pytest.raises(ValueError, match="static"):
+        static_mask(frozen)
+    with pytest.raises(ValueError, match=r"\[N, H, W, 3\]"):
+        static_mask(np.zeros((5, 8, 8), np.uint8))
+
+
+def test_pair_selection() -> None:
+    n_ep, T = 3, 20
+    rng = np.random.default_rng(0)
+    poses = make_pose(so3_exp(rng.normal(scale=0.05, size=(n_ep * T, 3))), rng.normal(scale=0.02, size=(n_ep * T, 3)))
+    frames = Frames([f"e{e}/{t:05d}.png" for e in range(n_ep) for t in range(T)], np.zeros((n_ep * T, 2, 2, 3), np.uint8),
+                    poses, np.repeat(np.arange(n_ep), T), np.tile(np.arange(T), n_ep))
+    seq = sequential_pairs(frames, overlap=3, quadratic=True)
+    assert all(i < j and frames.episode[i] == frames.episode[j] for i, j in seq)
+    steps = {int(frames.frame[j] - frames.frame[i]) for i, j in seq}
+    assert steps == {1, 2, 3, 4, 8, 16}
+    prior = pose_prior_pairs(poses, frames.episode, neighbors=2, max_distance_m=1.0, max_angle_deg=90.0)
+    assert prior and all(i < j and frames.episode[i] != frames.episode[j] for i, j in prior)
+    assert pose_prior_pairs(poses, frames.episode, neighbors=2, max_distance_m=1e-9, max_angle_deg=90.0) == set()
+
+
+def test_config_names_bad_values() -> None:
+    with pytest.raises(ValueError, match="'bogus'"):
+        SfmConfig(mode="bogus")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="1.5"):
+        SfmConfig(min_registration_rate=1.5)
+
+
+@pytest.mark.slow
+def test_auto_uses_known_poses_when_calibrated(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+    """The default path: calibration given and consistent, cameras fixed at the robot poses."""
+    ds = sfm_demos
+    out, metrics, align = _run(_store(ds, tmp_path), tmp_path)
+    assert align["mode"] == "known_poses" and "trusted" in align["mode_reason"]
+    assert align["calibration_check"]["ratio"] < 1.5
+    assert metrics["registration_rate"] >= MIN_REGISTRATION
+    assert metrics["mean_reprojection_error_px"] < 1.0 and metrics["matching_pairs"] > 0
+    assert align["eef_from_cam_estimated"] is False
+    np.testing.assert_allclose(align["eef_from_cam"], ds.eef_from_cam, atol=1e-12)
+    assert metrics["frames_skipped"] > 0  # the demos hold still at the grasp
+    assert metrics["images"] + metrics["frames_skipped"] == sum(e.length for e in ds.episodes)
+    _check_artifacts(out, ds, metrics["images"])
+    import open3d as o3d
+
+    pts = np.asarray(o3d.io.read_point_cloud(str(out / "points.ply")).points, np.float32)
+    surfaces = o3d.t.geometry.RaycastingScene()
+    for mesh in TabletopScene(SceneConfig.from_dict(ds.extra["synthetic"]["scene"])).meshes().values():
+        surfaces.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    dist = surfaces.compute_distance(o3d.core.Tensor(pts)).numpy()
+    assert np.median(dist) <= POINT_MEDIAN_DIST_TOL_M
+    assert np.mean(dist < 0.01) >= POINT_WITHIN_1CM_FRACTION
+
+
+@pytest.mark.slow
+def test_incremental_aligns_to_robot_frame(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+    ds = sfm_demos
+    out, metrics, align = _run(_store(ds, tmp_path), tmp_path, mode="incremental")
+    assert align["mode"] == "incremental"
+    assert metrics["registration_rate"] >= MIN_REGISTRATION
+    assert metrics["alignment_rmse_m"] <= CENTER_RMSE_TOL_M
+    assert align["camera_center_rmse_m"] <= CENTER_RMSE_TOL_M
+    assert align["rotation_error_deg"] <= ROTATION_TOL_DEG
+    gt = align["ground_truth"]  # the written model against the true camera poses
+    assert gt["camera_center_rmse_m"] <= CENTER_RMSE_TOL_M and gt["rotation_error_deg"] <= ROTATION_TOL_DEG
+    S = np.asarray(align["robot_from_sfm"])
+    assert np.linalg.det(S[:3, :3]) ** (1 / 3) == pytest.approx(align["scale"])
+    _check_artifacts(out, ds, metrics["images"])
+
+
+@pytest.mark.slow
+def test_hand_eye_when_calibration_withheld(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+    ds = sfm_demos
+    X_true = ds.eef_from_cam
+    out, metrics, align = _run(_store(ds, tmp_path, eef_from_cam=None), tmp_path)
+    assert align["mode"] == "incremental" and "unknown" in align["mode_reason"]
+    assert align["eef_from_cam_estimated"] is True and metrics["eef_from_cam_estimated"] is True
+    assert metrics["registration_rate"] >= MIN_REGISTRATION
+    assert align["camera_center_rmse_m"] <= CENTER_RMSE_TOL_M
+    assert align["rotation_error_deg"] <= ROTATION_TOL_DEG
+    X = np.asarray(align["eef_from_cam"])
+    assert np.linalg.norm(X[:3, 3] - X_true[:3, 3]) <= EXTRINSIC_T_TOL_M
+    R_err = np.degrees(np.arccos(np.clip((np.trace(X[:3, :3].T @ X_true[:3, :3]) - 1) / 2, -1, 1)))
+    assert R_err <= EXTRINSIC_R_TOL_DEG
+    he = align["hand_eye"]
+    assert he["rotation_residual_deg"] < 1.0 and he["translation_residual_m"] < 0.01
+
+
+@pytest.mark.slow
+def test_auto_falls_back_when_calibration_is_wrong(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+    """A mount 2 cm / 3 deg off: the robot poses do not explain the matches, so auto maps and estimates it."""
+    ds = sfm_demos
+    X_true = ds.eef_from_cam
+    X_bad = X_true @ make_pose(so3_exp(np.deg2rad([3.0, 0.0, 0.0])), [0.02, 0.0, 0.0])
+    _, metrics, align = _run(_store(ds, tmp_path, eef_from_cam=X_bad), tmp_path)
+    assert align["mode"] == "incremental" and "disagrees" in align["mode_reason"]
+    assert align["calibration_check"]["ratio"] > 2.0
+    assert align["eef_from_cam_estimated"] is True
+    X = np.asarray(align["eef_from_cam"])
+    assert np.linalg.norm(X[:3, 3] - X_true[:3, 3]) <= EXTRINSIC_T_TOL_M
+    assert align["hand_eye"]["given_translation_difference_m"] == pytest.approx(0.02, abs=EXTRINSIC_T_TOL_M)
+
+
+def test_textureless_frames_fail_cleanly(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+    """Flat frames (a different uniform colour each): no features, one clear error, no artifact."""
+    ds = copy.deepcopy(sfm_demos)
+    rng = np.random.default_rng(0)
+    for ep in ds.episodes:
+        ep.images = np.broadcast_to(rng.integers(40, 220, size=(ep.length, 1, 1, 3)), ep.images.shape).astype(np.uint8)
+    store = _store(ds, tmp_path)
+    with pytest.raises(SfmError, match="too few features"):
+        run(SfmConfig(demos=store, out_dir=tmp_path / "sfm"))
+    assert not (tmp_path / "sfm").exists()
+
+
+@pytest.mark.slow
+def test_unregistrable_frames_fail_quality_gate(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+    """Half the frames are noise that matches nothing: the gate fails, saying what to try; no artifact."""
+    ds = copy.deepcopy(sfm_demos)
+    rng = np.random.default_rng(1)
+    for ep in ds.episodes[::2]:
+        ep.images = rng.integers(0, 256, size=ep.images.shape, dtype=np.uint8)
+    store = _store(ds, tmp_path)
+    with pytest.raises(SfmError, match="quality gate.*Try"):
+        run(SfmConfig(demos=store, out_dir=tmp_path / "sfm", mode="known_poses", mask=MaskConfig(source="none"),
+                      features=FeatureOptions(max_num_features=300)))
+    assert not (tmp_path / "sfm").exists()
+
+
+def test_known_poses_needs_calibration(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+    store = _store(sfm_demos, tmp_path, eef_from_cam=None)
+    with pytest.raises(SfmError, match="known_poses needs eef_from_cam"):
+        run(SfmConfig(demos=store, out_dir=tmp_path / "sfm", mode="known_poses"))
+    assert not (tmp_path / "sfm").exists()
+
+
+def test_drop_stationary_keeps_first_of_each_pause() -> None:
+    T = 10
+    poses = np.repeat(np.eye(4)[None], 2 * T, axis=0)
+    poses[:T, 0, 3] = np.minimum(np.arange(T), 6) * 0.01  # moves 1 cm per frame, then holds from frame 6
+    poses[T:, 0, 3] = poses[:T, 0, 3]  # a second demo on the same path
+    poses[T + 3, :3, :3] = so3_exp([0.0, 0.0, np.deg2rad(2.0)])  # same place, turned: kept
+    frames = Frames([f"e{i // T}/{i % T:05d}.png" for i in range(2 * T)], np.zeros((2 * T, 2, 2, 3), np.uint8), poses,
+                    np.repeat([0, 1], T), np.tile(np.arange(T), 2))
+    kept, skipped = drop_stationary(frames, 0.002, 0.5)
+    assert kept.names == [f"e0/{t:05d}.png" for t in range(7)] + ["e1/00003.png"]
+    assert skipped == 2 * T - 8
+    assert drop_stationary(frames, 0.0, 0.0)[1] == 0
+
+
+def test_collect_frames_names_and_stride(sfm_demos: DemoDataset) -> None:
+    fr = collect_frames(sfm_demos.episodes[:2], stride=5)
+    assert fr.names[:4] == [f"{sfm_demos.episodes[0].name}/{t:05d}.png" for t in (0, 5, 10, 15)]
+    assert len(fr) == len(fr.images) == len(fr.world_from_eef) == 8
+    np.testing.assert_array_equal(fr.world_from_eef[1], sfm_demos.episodes[0].world_from_eef[5])
+    np.testing.assert_array_equal(fr.episode, np.repeat([0, 1], 4))
+
+
+def test_mask_from_file_round_trip(tmp_path: Path) -> None:
+    mask = np.zeros((12, 16), bool)
+    mask[8:, :4] = True
+    save_mask(tmp_path / "m.png", mask)
+    got = resolve_mask(MaskConfig(source="file", path=str(tmp_path / "m.png"), dilate_px=0), np.zeros((2, 12, 16, 3),
+                       np.uint8), (16, 12))
+    np.testing.assert_array_equal(got, mask)
+    assert not resolve_mask(MaskConfig(source="none"), np.zeros((2, 12, 16, 3), np.uint8), (16, 12)).any()
+    with pytest.raises(ValueError, match="16x12.*20x12"):
+        load_mask(tmp_path / "m.png", (20, 12))
+    with pytest.raises(ValueError, match="mask.path"):
+        MaskConfig(source="file")

@@ -1,0 +1,150 @@
+"""Sim(3) estimation and hand-eye calibration against known ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.sim3 import (
+    Sim3,
+    estimate_sim3_robust,
+    hand_eye_scaled,
+    refine_hand_eye,
+    rotation_angle_deg,
+    umeyama,
+)
+from safeset.conventions import make_pose, so3_exp
+
+EXACT_TOL = 1e-9  # noiseless recovery, relative
+NOISE_M = 1e-3  # inlier noise of the outlier test (1 mm)
+OUTLIER_FRACTION = 0.3
+ROBUST_T_TOL_M = 2e-3  # recovered translation / scale error with 1 mm noise and 30% outliers
+ROBUST_R_TOL_DEG = 0.2
+HANDEYE_T_TOL_M = 1e-6  # noiseless hand-eye
+HANDEYE_R_TOL_DEG = 1e-6
+NOISY_HANDEYE_T_TOL_M = 5e-3  # 1 mm / 0.1 deg pose noise
+NOISY_HANDEYE_R_TOL_DEG = 0.3
+
+
+def random_sim3(rng: np.random.Generator) -> Sim3:
+    return Sim3(float(rng.uniform(0.05, 20.0)), so3_exp(rng.normal(size=3)), rng.normal(size=3) * 3)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_umeyama_recovers_random_sim3_exactly(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    truth = random_sim3(rng)
+    src = rng.normal(size=(20, 3))
+    est = umeyama(src, truth.apply(src))
+    assert est.scale == pytest.approx(truth.scale, rel=EXACT_TOL)
+    np.testing.assert_allclose(est.rotation, truth.rotation, atol=EXACT_TOL)
+    np.testing.assert_allclose(est.translation, truth.translation, atol=EXACT_TOL * 10 * truth.scale)
+    # Round trip: the matrix form and the inverse agree with apply().
+    np.testing.assert_allclose(Sim3.from_matrix(est.matrix).matrix, est.matrix, atol=1e-12)
+    np.testing.assert_allclose(est.inverse().apply(est.apply(src)), src, atol=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["pycolmap", "numpy"])
+def test_robust_sim3_exact_without_noise(backend: str) -> None:
+    rng = np.random.default_rng(10)
+    truth = random_sim3(rng)
+    src = rng.normal(size=(50, 3))
+    fit = estimate_sim3_robust(src, truth.apply(src), max_error=1e-6 * truth.scale, backend=backend)
+    assert fit.num_inliers == 50
+    np.testing.assert_allclose(fit.sim3.matrix, truth.matrix, atol=EXACT_TOL * 100 * truth.scale)
+
+
+@pytest.mark.parametrize("backend", ["pycolmap", "numpy"])
+@pytest.mark.parametrize("seed", range(3))
+def test_robust_sim3_with_30_percent_outliers(backend: str, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    truth = Sim3(float(rng.uniform(0.02, 0.2)), so3_exp(rng.normal(size=3)), rng.normal(size=3) * 0.5)
+    n = 200
+    src = rng.normal(size=(n, 3)) * 5  # SfM units; targets in metres spread ~ 0.1-1 m
+    tgt = truth.apply(src) + rng.normal(scale=NOISE_M, size=(n, 3))
+    out = rng.permutation(n)[: int(OUTLIER_FRACTION * n)]
+    tgt[out] += rng.uniform(-0.5, 0.5, size=(len(out), 3))
+    fit = estimate_sim3_robust(src, tgt, max_error=5 * NOISE_M, seed=seed, backend=backend)
+    truly_in = np.ones(n, bool)
+    truly_in[out] = False
+    assert np.mean(fit.inliers[truly_in]) > 0.95
+    assert not np.any(fit.inliers[out] & (np.linalg.norm(tgt[out] - truth.apply(src[out]), axis=1) > 0.05))
+    assert rotation_angle_deg(fit.sim3.rotation, truth.rotation) < ROBUST_R_TOL_DEG
+    probe = src[:50]
+    assert np.max(np.linalg.norm(fit.sim3.apply(probe) - truth.apply(probe), axis=1)) < ROBUST_T_TOL_M
+    assert fit.rmse < 2 * NOISE_M
+
+
+def test_sim3_backends_agree() -> None:
+    rng = np.random.default_rng(3)
+    truth = random_sim3(rng)
+    src = rng.normal(size=(80, 3))
+    tgt = truth.apply(src) + rng.normal(scale=1e-3, size=src.shape)
+    a = estimate_sim3_robust(src, tgt, 0.01, backend="pycolmap")
+    b = estimate_sim3_robust(src, tgt, 0.01, backend="numpy")
+    np.testing.assert_array_equal(a.inliers, b.inliers)
+    np.testing.assert_allclose(a.sim3.matrix, b.sim3.matrix, atol=1e-9)
+
+
+def test_sim3_rejects_degenerate_input() -> None:
+    with pytest.raises(ValueError, match="at least 3"):
+        umeyama(np.zeros((2, 3)), np.zeros((2, 3)))
+    line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="collinear"):
+        umeyama(line, line)
+
+
+def _motions(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Eef poses [n, 4, 4] turning about all axes, as demos that approach from several sides do."""
+    return make_pose(so3_exp(rng.normal(scale=0.4, size=(n, 3))), rng.normal(scale=0.15, size=(n, 3)))
+
+
+def test_hand_eye_recovers_mount_with_unknown_scale() -> None:
+    rng = np.random.default_rng(0)
+    X = make_pose(so3_exp([0.15, -0.3, 0.05]), [0.0, -0.04, -0.10])
+    world_from_eef = _motions(rng, 40)
+    sfm_from_world = Sim3(7.3, so3_exp(rng.normal(size=3)), rng.normal(size=3))  # SfM gauge, arbitrary scale
+    sfm_from_cam = sfm_from_world.transform_pose(world_from_eef @ X)
+    he = hand_eye_scaled(world_from_eef, sfm_from_cam)
+    assert np.linalg.norm(he.eef_from_cam[:3, 3] - X[:3, 3]) < HANDEYE_T_TOL_M
+    assert rotation_angle_deg(he.eef_from_cam[:3, :3], X[:3, :3]) < HANDEYE_R_TOL_DEG
+    assert he.scale == pytest.approx(1 / 7.3, rel=1e-9)  # metres per SfM unit
+    assert he.rotation_residual_deg < 1e-6 and he.translation_residual_m < 1e-9
+
+
+def test_hand_eye_with_noise_and_refinement() -> None:
+    rng = np.random.default_rng(1)
+    X = make_pose(so3_exp([0.1, 0.2, -0.1]), [0.02, -0.04, -0.10])
+    world_from_eef = _motions(rng, 120)
+    robot_from_sfm = Sim3(0.04, so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    sfm_from_cam = robot_from_sfm.inverse().transform_pose(world_from_eef @ X)
+    # SfM noise: 1 mm (in metres, before the scale) and 0.1 deg per camera, plus 5 gross outliers.
+    noise = make_pose(so3_exp(rng.normal(scale=np.deg2rad(0.1), size=(120, 3))),
+                      rng.normal(scale=1e-3 / robot_from_sfm.scale, size=(120, 3)))
+    sfm_from_cam = sfm_from_cam @ noise
+    sfm_from_cam[:5, :3, 3] += 5.0
+    he = hand_eye_scaled(world_from_eef, sfm_from_cam)
+    fit = estimate_sim3_robust(sfm_from_cam[:, :3, 3], (world_from_eef @ he.eef_from_cam)[:, :3, 3], 0.02)
+    inl = fit.inliers
+    assert not inl[:5].any()
+    X_ref, S_ref = refine_hand_eye(world_from_eef[inl], sfm_from_cam[inl], he.eef_from_cam, fit.sim3)
+    for est in (he.eef_from_cam, X_ref):
+        assert np.linalg.norm(est[:3, 3] - X[:3, 3]) < NOISY_HANDEYE_T_TOL_M
+        assert rotation_angle_deg(est[:3, :3], X[:3, :3]) < NOISY_HANDEYE_R_TOL_DEG
+    assert S_ref.scale == pytest.approx(robot_from_sfm.scale, rel=0.02)
+    # The refinement with a fixed mount keeps it and still fits the alignment.
+    X_fixed, S_fixed = refine_hand_eye(world_from_eef[inl], sfm_from_cam[inl], X, fit.sim3, refine_mount=False)
+    np.testing.assert_array_equal(X_fixed, X)
+    assert rotation_angle_deg(S_fixed.rotation, robot_from_sfm.rotation) < NOISY_HANDEYE_R_TOL_DEG
+
+
+def test_hand_eye_rejects_single_axis_rotations() -> None:
+    rng = np.random.default_rng(2)
+    X = make_pose(np.eye(3), [0.0, 0.0, 0.1])
+    angles = rng.uniform(-1, 1, size=30)
+    world_from_eef = make_pose(so3_exp(angles[:, None] * np.array([0.0, 0.0, 1.0])), rng.normal(size=(30, 3)))
+    sfm_from_cam = world_from_eef @ X
+    with pytest.raises(ValueError, match="one axis"):
+        hand_eye_scaled(world_from_eef, sfm_from_cam)
+    with pytest.raises(ValueError, match="motion pairs"):
+        hand_eye_scaled(world_from_eef, sfm_from_cam, min_rotation_deg=1e3)
