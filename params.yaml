@@ -241,6 +241,7 @@ score:
   alignment: artifacts/sfm/alignment.json
   splat: artifacts/splat/splat.ply
   recog: artifacts/embed/recog.npz
+  threads: 1
   out_dir: artifacts/score
   cache_dir: artifacts/score_cache
   candidates:
@@ -303,6 +304,7 @@ evaluate:
   demos: artifacts/demos.zarr
   safeset: artifacts/safeset.zarr
   policy: artifacts/policy/model
+  threads: 1
   out_dir: artifacts/eval
   conditions:
   - clean

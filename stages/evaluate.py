@@ -42,6 +42,8 @@ class EvaluateConfig:
     """The safe-set artifact the filter uses."""
     policy: Path = Path("artifacts/policy/model")
     """The policy to evaluate (the policy stage's saved model folder)."""
+    threads: int = 1
+    """Torch CPU threads for rendering and encoding (0 = torch's default); one is fastest on a shared CPU."""
     out_dir: Path = Path("artifacts/eval")
     """Where metrics.json, table.md and the rollout plots go."""
     conditions: tuple[str, ...] = CONDITIONS
@@ -153,7 +155,9 @@ def run(cfg: EvaluateConfig, policy: Any = None) -> Path:
     ss = safeset.load(cfg.safeset)
     if policy is None:
         from pipeline.policy import BCPolicy
+        from stages.score import _set_threads
 
+        _set_threads(cfg.threads)
         policy = BCPolicy.load(cfg.policy)
     ood_cfg = replace(syn_cfg, start_distance=cfg.ood_start_distance, start_azimuth_deg=cfg.ood_start_azimuth_deg,
                       start_rotation_noise_deg=cfg.ood_start_rotation_noise_deg)

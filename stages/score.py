@@ -50,6 +50,8 @@ class ScoreConfig:
     """The Gaussian splat in the robot frame (the view synthesizer)."""
     recog: Path = Path("artifacts/embed/recog.npz")
     """The embed stage's RECOG statistics (they name the frozen encoder)."""
+    threads: int = 1
+    """Torch CPU threads for rendering and encoding (0 = torch's default); one is fastest on a shared CPU."""
     out_dir: Path = Path("artifacts/score")
     """Where scores.npz, score.json and metrics.json go."""
     cache_dir: Path = Path("artifacts/score_cache")
@@ -79,6 +81,13 @@ def load_eef_from_cam(alignment: Path, demo_eef_from_cam: np.ndarray | None) -> 
     return np.asarray(demo_eef_from_cam, float)
 
 
+def _set_threads(n: int) -> None:
+    if n > 0:
+        import torch
+
+        torch.set_num_threads(n)
+
+
 def build_view_scorer(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray
                       ) -> tuple[ViewScorer, dict]:
     """Splat renderer + frozen encoder + calibrated RECOG, and their identities for provenance."""
@@ -106,6 +115,7 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
     eef_from_cam = load_eef_from_cam(cfg.alignment, ds.eef_from_cam)
     goal = estimate_goal(ds)
     if scorer is None:
+        _set_threads(cfg.threads)
         scorer, identity = build_view_scorer(cfg, ds.K, ds.image_size, goal.position)
     identity = dict(identity or {})
     identity["demos_hash"] = ds.source.get("content_hash", "")

@@ -8,7 +8,6 @@ import typing
 from pathlib import Path
 
 import pytest
-import yaml
 
 from pipeline.demo_store import DemoError, read_demo_store
 from pipeline.sources.synthetic import SyntheticConfig
@@ -87,19 +86,3 @@ def test_cli_bad_input_exits_nonzero_with_one_error(tmp_path) -> None:
     errors = [line for line in res.stderr.splitlines() if "ERROR" in line]
     assert len(errors) == 1 and "broken.hdf5" in errors[0]
     assert not (tmp_path / "demos.zarr").exists()
-
-
-def test_params_yaml_mirrors_config() -> None:
-    """Every config field appears in params.yaml under `demos`, and nothing else does."""
-    params = yaml.safe_load((ROOT / "params.yaml").read_text())["demos"]
-
-    def leaves(d, prefix=""):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                yield from leaves(v, f"{prefix}{k}.")
-            else:
-                yield prefix + k
-
-    assert sorted(leaves(params)) == sorted(_leaf_fields(DemosConfig))
-    cfg = from_dict(DemosConfig, params, "params.yaml:demos")
-    assert cfg.source == "synthetic"

@@ -1,0 +1,61 @@
+"""params.yaml mirrors every stage's config dataclass one to one, and dvc.yaml runs each stage module."""
+
+import dataclasses
+import importlib
+import typing
+from pathlib import Path
+
+import pytest
+import yaml
+
+from stages.common import from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGES = {
+    "demos": "stages.demos:DemosConfig",
+    "sfm": "stages.sfm:SfmConfig",
+    "splat": "stages.splat:SplatConfig",
+    "policy": "stages.policy:PolicyConfig",
+    "embed": "stages.embed:EmbedConfig",
+    "score": "stages.score:ScoreConfig",
+    "grid": "stages.grid:GridStageConfig",
+    "evaluate": "stages.evaluate:EvaluateConfig",
+}
+
+
+def _config(stage: str) -> type:
+    module, cls = STAGES[stage].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def _fields(cls, prefix=""):
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        sub = hints[f.name]
+        if dataclasses.is_dataclass(sub):
+            yield from _fields(sub, f"{prefix}{f.name}.")
+        else:
+            yield prefix + f.name
+
+
+def _leaves(d, prefix=""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _leaves(v, f"{prefix}{k}.")
+        else:
+            yield prefix + k
+
+
+@pytest.mark.parametrize("stage", list(STAGES))
+def test_params_mirror_config(stage: str) -> None:
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    assert sorted(_leaves(params[stage])) == sorted(_fields(_config(stage)))
+    from_dict(_config(stage), params[stage], f"params.yaml:{stage}")  # every value is accepted
+
+
+def test_dvc_yaml_runs_every_stage_module() -> None:
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    assert set(dvc) == set(STAGES)
+    for name, stage in dvc.items():
+        assert stage["cmd"] == f"python -m stages.{name}"
+        assert f"stages/{name}.py" in stage["deps"] and stage["params"] == [name]
