@@ -245,23 +245,21 @@ score:
   out_dir: artifacts/score
   cache_dir: artifacts/score_cache
   candidates:
-    demo_stride: 2
+    demo_stride: 4
     sphere_deltas_deg:
-    - -24.0
-    - -12.0
-    - 12.0
-    - 24.0
-    n_rpy: 6
+    - -20.0
+    - 20.0
+    n_rpy: 4
     rpy_max_deg: 30.0
     cube_side: 0.08
     cube_side_near: 0.03
     cube_ramp: 0.25
     seed: 0
   lattice:
-    pos_step: 0.03
-    rot_step_deg: 12.0
+    pos_step: 0.05
+    rot_step_deg: 20.0
     margin_nodes: 2
-    support_dilation: 1
+    support_dilation: 0
   low_dim:
     distance_margin: 0.05
     height_margin: 0.02
@@ -279,6 +277,7 @@ score:
     coarse_radius: 1
     refine_band: 0.05
     max_refine_rounds: 20
+    max_renders: 1500
     chunk_size: 64
     n_verify: 200
     occlusion_tol: 0.05

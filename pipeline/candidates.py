@@ -18,11 +18,11 @@ from safeset.schema import GridAxes
 class CandidateConfig:
     """How candidate poses are sampled around the demo poses (the paper's appendix)."""
 
-    demo_stride: int = 2
+    demo_stride: int = 4
     """Use every k-th frame of each training episode as a seed pose."""
-    sphere_deltas_deg: tuple[float, ...] = (-24.0, -12.0, 12.0, 24.0)
+    sphere_deltas_deg: tuple[float, ...] = (-20.0, 20.0)
     """Polar and azimuth perturbations of a seed's offset from the goal (rotating the pose about the goal)."""
-    n_rpy: int = 6
+    n_rpy: int = 4
     """Random roll-pitch-yaw offsets per seed."""
     rpy_max_deg: float = 30.0
     """Largest random roll-pitch-yaw offset (uniform per axis)."""
@@ -106,13 +106,13 @@ def xi_to_pose(xi: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
 class LatticeConfig:
     """Steps and margins of the 6-D grid spanned by the candidates."""
 
-    pos_step: float = 0.03
+    pos_step: float = 0.05
     """Node spacing of the position axes (m)."""
-    rot_step_deg: float = 12.0
+    rot_step_deg: float = 20.0
     """Node spacing of the rotation-vector axes (degrees)."""
     margin_nodes: int = 2
     """Nodes added beyond the candidates' extent on each side of each axis."""
-    support_dilation: int = 1
+    support_dilation: int = 0
     """Nodes within this many steps (per axis) of a candidate's cell are support."""
 
     def __post_init__(self) -> None:

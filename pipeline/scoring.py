@@ -285,6 +285,9 @@ class ScoreParams:
     """Then also render nodes whose predicted h is within this band of zero, or next to a sign change."""
     max_refine_rounds: int = 20
     """Rounds of refinement near the zero level set."""
+    max_renders: int = 1500
+    """Render budget of the grid (cover + refinement); when refinement would exceed it, the nodes nearest
+    the zero level set are rendered first and the rest keep their predicted RECOG (reported)."""
     chunk_size: int = 64
     """Views rendered and embedded per batch; also the unit of resumption."""
     n_verify: int = 200
@@ -380,6 +383,7 @@ def score_support(
     # neighbours agree on the sign of h and the predicted h is not within the band of zero.
     rendered_mask = coarse.copy()
     fov_pred = fov.copy()
+    budget_hit = False
     for _ in range(p.max_refine_rounds):
         todo = gated & ~rendered_mask
         if not todo.any():
@@ -396,6 +400,12 @@ def score_support(
         t_idx = np.flatnonzero(todo)
         recog[t_idx], fov_pred[t_idx] = pred, f_pred
         new = t_idx[uncertain]
+        budget = p.max_renders - int(rendered_mask.sum())
+        if len(new) > budget:
+            # Closest to the zero level set first: unsupported and mixed-sign neighbourhoods count as zero.
+            urgency = np.where(mixed[uncertain] | ~found[uncertain], 0.0, np.abs(h_pred[uncertain]))
+            new = new[np.argsort(urgency, kind="stable")[:max(budget, 0)]]
+            budget_hit = True
         if len(new) == 0:
             break
         fov[new], recog[new] = rendered(world_from_cam[new], fov[new], z[new])
@@ -417,9 +427,9 @@ def score_support(
         h_true = combine_h(fov_v, recog_v, m_low[check], tau, p.kappa)
         h_stored = combine_h(fov[check], recog[check], m_low[check], tau, p.kappa)
         changes = int(np.sum((h_true >= 0) != (h_stored >= 0)))
-    log.info("support %d: gated in %d, coarse %d, refined %d, predicted %d, verified %d (sign changes %d)",
+    log.info("support %d: gated in %d, coarse %d, refined %d, predicted %d, verified %d (sign changes %d)%s",
              len(support_idx), int(gated.sum()), int(coarse.sum()), int(refine.sum()), int(keep.sum()), len(check),
-             changes)
+             changes, "; render budget reached" if budget_hit else "")
     return SupportScores(support_idx, fov, recog, m_low, status, tau, s_h, m_h, int(len(check)), changes,
                          int(np.sum(status == STATUS_RENDERED)))
 

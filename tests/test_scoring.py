@@ -85,8 +85,9 @@ def test_candidates_and_support(tiny_synthetic) -> None:
     _, ds = tiny_synthetic
     goal = estimate_goal(ds)
     seeds = np.concatenate([e.world_from_eef[::3] for e in ds.episodes])
-    cands = generate_candidates(seeds, goal.position, CandidateConfig(n_rpy=2))
-    per_seed = 1 + 4 * 2 + 2 + 8
+    cc = CandidateConfig(n_rpy=2, sphere_deltas_deg=(-24.0, -12.0, 12.0, 24.0))
+    cands = generate_candidates(seeds, goal.position, cc)
+    per_seed = 1 + 2 * len(cc.sphere_deltas_deg) + cc.n_rpy + 8  # seed, polar + azimuth, rpy, cube corners
     assert len(cands) == len(seeds) * per_seed
     xi = pose_to_xi(cands, goal.R_ref)
     np.testing.assert_allclose(xi_to_pose(xi, goal.R_ref), cands, atol=1e-9)
@@ -94,7 +95,7 @@ def test_candidates_and_support(tiny_synthetic) -> None:
     d_seed = np.linalg.norm(seeds[0, :3, 3] - goal.position)
     d_sph = np.linalg.norm(cands[len(seeds):len(seeds) + 8, :3, 3] - goal.position, axis=1)
     np.testing.assert_allclose(d_sph, d_seed, atol=1e-9)
-    axes = grid_axes(xi, LatticeConfig())
+    axes = grid_axes(xi, LatticeConfig(pos_step=0.03, rot_step_deg=12.0))
     mask = support_mask(xi, axes, dilation=0)
     base = np.floor((xi - np.array(axes.lower)) / np.array(axes.step)).astype(int)
     assert mask[tuple(base.T)].all() and mask[tuple((base + 1).T)].all()
@@ -117,7 +118,7 @@ def _analytic_world(ds, params):
 def test_score_support_gating_and_grid(tiny_synthetic, tmp_path) -> None:
     """Gating renders far fewer views than the support, changes no sign, and the grid matches h."""
     _, ds = tiny_synthetic
-    params = ScoreParams(n_verify=300, chunk_size=256)
+    params = ScoreParams(n_verify=300, chunk_size=256, max_renders=10**6)
     goal, scorer = _analytic_world(ds, params)
     seeds = np.concatenate([ds.episode(n).world_from_eef[::2] for n in ds.train])
     cands = generate_candidates(seeds, goal.position, CandidateConfig(n_rpy=3))
@@ -203,3 +204,24 @@ def test_calibrate_tau() -> None:
     assert np.mean(combine_h(s, 1.0, np.ones_like(s), calibrate_tau(s, 0.95), 1.0) >= 0) >= 0.95
     with pytest.raises(ValueError, match="inside_fraction"):
         calibrate_tau(s, 0.0)
+
+
+def test_render_budget_is_respected(tiny_synthetic, tmp_path) -> None:
+    """With a small budget the nodes nearest the zero level set are rendered and the rest predicted."""
+    _, ds = tiny_synthetic
+    params = ScoreParams(n_verify=0, chunk_size=256, max_renders=150)
+    goal, scorer = _analytic_world(ds, params)
+    seeds = np.concatenate([ds.episode(n).world_from_eef[::2] for n in ds.train])
+    xi = pose_to_xi(generate_candidates(seeds, goal.position, CandidateConfig(n_rpy=3)), goal.R_ref)
+    axes = grid_axes(xi, LatticeConfig(pos_step=0.04, rot_step_deg=15.0))
+    idx = np.argwhere(support_mask(xi, axes, dilation=0))
+    heldout = ds.episode(ds.train[0]).world_from_eef
+
+    def xi_to_cam(x):
+        T = xi_to_pose(x, goal.R_ref)
+        return T, T @ ds.eef_from_cam
+
+    scores = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
+                           fit_low_dim(seeds, goal.position), heldout, ds.eef_from_cam, scorer, params,
+                           ChunkCache(None, "id"))
+    assert scores.renders <= 150 and np.sum(scores.status == STATUS_PREDICTED) > 0

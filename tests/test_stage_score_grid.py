@@ -34,7 +34,7 @@ def built(tmp_path_factory):
     ds = read_demo_store(tmp / "demos.zarr")
     scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score",
                              cache_dir=tmp / "cache", lattice=LatticeConfig(pos_step=0.04, rot_step_deg=15.0),
-                             scoring=ScoreParams(chunk_size=512, n_verify=200))
+                             scoring=ScoreParams(chunk_size=512, n_verify=200, max_renders=10**6))
     score.run(scfg, scorer=analytic_scorer(ds.world_from_goal[:3, 3]), identity={"encoder_id": "analytic"})
     gcfg = grid.GridStageConfig(scores=tmp / "score", out=tmp / "safeset.zarr", report_dir=tmp / "grid",
                                 extra_layouts=["zip"])
@@ -77,7 +77,7 @@ def test_score_resumes_from_cache(built) -> None:
 
     scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score2",
                              cache_dir=tmp / "cache", lattice=LatticeConfig(pos_step=0.04, rot_step_deg=15.0),
-                             scoring=ScoreParams(chunk_size=512, n_verify=200))
+                             scoring=ScoreParams(chunk_size=512, n_verify=200, max_renders=10**6))
     score.run(scfg, scorer=counting, identity={"encoder_id": "analytic"})
     assert calls == []  # every chunk came from the first run's cache
     a = np.load(tmp / "score" / "scores.npz")
