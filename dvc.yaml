@@ -61,6 +61,8 @@ stages:
       - artifacts/demos.zarr
       - artifacts/policy/model
       - artifacts/sfm/alignment.json
+      - artifacts/splat/splat.ply
+      - pipeline/splat
     params:
       - embed
     outs:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 
 import pytest
 
@@ -16,3 +17,17 @@ def tiny_synthetic():
 
     cfg = SyntheticConfig(n_demos=3, frames=12, width=48, height=48, supersample=1)
     return cfg, make_synthetic(cfg, progress=False)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """One torch thread for modules that use torch: on shared CI cores, OpenMP spin-waiting makes two
+    threads several times slower than one."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -14,13 +14,6 @@ torch = pytest.importorskip("torch")
 AUROC_MIN = 0.9
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 @pytest.fixture(scope="module")
 def small_pipeline(tmp_path_factory):

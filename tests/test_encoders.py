@@ -19,14 +19,6 @@ from pipeline.encoders.nets import resnet_trunk  # noqa: E402
 PARITY_ATOL = 1e-5
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The CI cores are shared: one torch thread avoids OpenMP spin-waiting (several times faster then).
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def _images(n: int, h: int, w: int, seed: int = 0) -> np.ndarray:
     # Smooth random images: uniform noise makes every spatial-softmax keypoint sit at the centre.

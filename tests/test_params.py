@@ -59,3 +59,10 @@ def test_dvc_yaml_runs_every_stage_module() -> None:
     for name, stage in dvc.items():
         assert stage["cmd"] == f"python -m stages.{name}"
         assert f"stages/{name}.py" in stage["deps"] and stage["params"] == [name]
+
+
+def test_stages_that_read_the_splat_run_after_it() -> None:
+    """embed and score render with the splat, so DVC must order them after the splat stage."""
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    for name in ("embed", "score"):
+        assert "artifacts/splat/splat.ply" in dvc[name]["deps"], name

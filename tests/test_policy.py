@@ -18,13 +18,6 @@ SMALL = BCModelConfig(resize=None, crop=(40, 40), num_keypoints=8, feature_dim=1
 PARITY_ATOL = 1e-5
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 @pytest.fixture(scope="module")
 def trained(tiny_synthetic, tmp_path_factory):
