@@ -66,3 +66,15 @@ def test_stages_that_read_the_splat_run_after_it() -> None:
     dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
     for name in ("embed", "score"):
         assert "artifacts/splat/splat.ply" in dvc[name]["deps"], name
+
+
+@pytest.mark.parametrize("stage", [s for s in STAGES if s != "demos"])  # demos: tests/test_stage_demos.py
+def test_help_documents_every_parameter(stage: str) -> None:
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", f"stages.{stage}", "--help"], cwd=ROOT, capture_output=True,
+                         text=True, check=True, env={"COLUMNS": "200", "PATH": "/usr/bin:/bin"})
+    text = res.stdout.replace("-", "_")
+    missing = [name for name in _fields(_config(stage)) if f"__{name}" not in text]
+    assert not missing, f"not in `python -m stages.{stage} --help`: {missing}"
