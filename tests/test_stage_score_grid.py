@@ -6,12 +6,15 @@ import numpy as np
 import pytest
 
 import safeset
-from pipeline.candidates import LatticeConfig
+from pipeline.candidates import CandidateConfig, LatticeConfig
 from pipeline.scoring import ScoreParams
 from pipeline.sources.synthetic import SyntheticConfig
 from stages import demos, grid, score
 
-RECOG_SIGMA_DEG = 30.0  # the analytic RECOG: a Gaussian of the angle between view axis and goal direction
+RECOG_SIGMA_DEG = 30.0
+# Dense candidates and a dilated support: 5 tiny demos must still cover the held-out episode's cells.
+CANDIDATES = CandidateConfig(demo_stride=2, sphere_deltas_deg=(-24.0, -12.0, 12.0, 24.0), n_rpy=6)
+LATTICE = LatticeConfig(pos_step=0.04, rot_step_deg=15.0, support_dilation=1)  # the analytic RECOG: a Gaussian of the angle between view axis and goal direction
 
 
 def analytic_scorer(goal):
@@ -33,7 +36,7 @@ def built(tmp_path_factory):
 
     ds = read_demo_store(tmp / "demos.zarr")
     scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score",
-                             cache_dir=tmp / "cache", lattice=LatticeConfig(pos_step=0.04, rot_step_deg=15.0),
+                             cache_dir=tmp / "cache", candidates=CANDIDATES, lattice=LATTICE,
                              scoring=ScoreParams(chunk_size=512, n_verify=200, max_renders=10**6))
     score.run(scfg, scorer=analytic_scorer(ds.world_from_goal[:3, 3]), identity={"encoder_id": "analytic"})
     gcfg = grid.GridStageConfig(scores=tmp / "score", out=tmp / "safeset.zarr", report_dir=tmp / "grid",
@@ -76,7 +79,7 @@ def test_score_resumes_from_cache(built) -> None:
         return base(poses)
 
     scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score2",
-                             cache_dir=tmp / "cache", lattice=LatticeConfig(pos_step=0.04, rot_step_deg=15.0),
+                             cache_dir=tmp / "cache", candidates=CANDIDATES, lattice=LATTICE,
                              scoring=ScoreParams(chunk_size=512, n_verify=200, max_renders=10**6))
     score.run(scfg, scorer=counting, identity={"encoder_id": "analytic"})
     assert calls == []  # every chunk came from the first run's cache
