@@ -20,7 +20,7 @@ import numpy as np
 
 from pipeline.io import atomic_output, hash_path, write_json
 from pipeline.scoring import SupportScores, assemble_grid, calibrate_tau_on_grid
-from safeset.conventions import so3_exp
+from safeset.conventions import so3_exp, so3_log
 from safeset.schema import write_safeset
 from stages.common import main
 
@@ -110,8 +110,6 @@ def run(cfg: GridStageConfig) -> Path:
     # Views the policy cannot see: held-out demo poses tilted until the goal leaves the image.
     tilt = so3_exp([np.deg2rad(cfg.unseen_tilt_deg), 0.0, 0.0])
     R = R_ref[None] @ so3_exp(heldout_xi[:, 3:])
-    from safeset.conventions import so3_log
-
     unseen_xi = np.concatenate([heldout_xi[:, :3], so3_log(R_ref.T[None] @ (R @ tilt))], axis=1)
     h_unseen = ss.h_xi_batch(unseen_xi)
     cell = float(np.prod(step))
