@@ -277,7 +277,8 @@ score:
     coarse_radius: 1
     refine_band: 0.05
     max_refine_rounds: 20
-    max_renders: 1500
+    max_renders: 8000
+    unresolved: outside
     chunk_size: 64
     n_verify: 200
     occlusion_tol: 0.05

@@ -7,6 +7,11 @@ FOV and m_low are geometric and cheap; RECOG needs a render and an encoder pass.
 is known without rendering (gating). Among the remaining nodes a coarse sub-lattice is rendered
 first, the rest get RECOG predicted from their nearest rendered neighbours, and only nodes whose
 predicted h lies near zero are rendered too (adaptive refinement near the zero level set).
+
+If the render budget runs out before refinement settles, the nodes still uncertain are classified
+outside (RECOG 0, status "unresolved"): the budget may shrink the safe set but never grows it. A random
+verification subset of the nodes whose sign gating or prediction decided is rendered afterwards, and
+sign changes are counted, separately, for nodes stored inside but truly outside (unsafe).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -285,13 +291,17 @@ class ScoreParams:
     """Then also render nodes whose predicted h is within this band of zero, or next to a sign change."""
     max_refine_rounds: int = 20
     """Rounds of refinement near the zero level set."""
-    max_renders: int = 1500
+    max_renders: int = 8000
     """Render budget of the grid (cover + refinement); when refinement would exceed it, the nodes nearest
-    the zero level set are rendered first and the rest keep their predicted RECOG (reported)."""
+    the zero level set are rendered first and what is left follows ``unresolved`` (reported)."""
+    unresolved: Literal["outside", "predict"] = "outside"
+    """Nodes still uncertain when the budget runs out: "outside" (conservative: RECOG 0, so h < 0) or
+    "predict" (keep the RECOG predicted from rendered neighbours, which may be wrong either way)."""
     chunk_size: int = 64
     """Views rendered and embedded per batch; also the unit of resumption."""
     n_verify: int = 200
-    """Unrendered nodes rendered afterwards to check that gating and prediction changed no sign of h."""
+    """Unrendered nodes rendered afterwards to check that gating and prediction changed no sign of h:
+    three quarters drawn from the predicted nodes, the rest from the gated ones."""
     occlusion_tol: float = 0.05
     """The goal counts as occluded where the rendered depth at its pixel is nearer by more than this (m)."""
     seed: int = 0
@@ -304,6 +314,8 @@ class ScoreParams:
             raise ValueError(f"scoring.fov_sigma and kappa must be > 0, got {self.fov_sigma}, {self.kappa}")
         if self.chunk_size < 1 or self.coarse_radius < 0:
             raise ValueError("scoring.chunk_size must be >= 1 and coarse_radius >= 0")
+        if self.unresolved not in ("outside", "predict"):
+            raise ValueError(f"scoring.unresolved must be 'outside' or 'predict', got {self.unresolved!r}")
 
 
 @dataclass
@@ -314,19 +326,22 @@ class SupportScores:
     fov: np.ndarray  # [M] FOV (0 where the goal is occluded in a render)
     recog: np.ndarray  # [M] RECOG: rendered, predicted from rendered neighbours, or 1 where gated out
     m_low: np.ndarray  # [M] low-dimensional margin
-    status: np.ndarray  # [M] uint8: 0 gated out (h < 0 whatever RECOG), 1 predicted, 2 rendered
+    status: np.ndarray  # [M] uint8: 0 gated out (h < 0 whatever RECOG), 1 predicted, 2 rendered, 3 unresolved
     tau: float  # threshold calibrated on held-out demo states
     heldout_s: np.ndarray  # [K] FOV * RECOG at the held-out demo states (rendered)
     heldout_m: np.ndarray  # [K] m_low at the held-out demo states
     verify_checked: int  # nodes rendered only to verify the gating
     verify_sign_changes: int  # of those, how many had h of another sign than stored
     renders: int  # views rendered for the grid (excluding held-out calibration and verification)
+    verify_unsafe_sign_changes: int = 0  # of the changes, nodes stored inside (h >= 0) but truly outside
+    verify_checked_predicted: int = 0  # verified nodes whose RECOG was predicted (the rest were gated)
+    budget_reached: bool = False  # refinement stopped at max_renders with nodes still uncertain
 
     def h(self, kappa: float, tau: float | None = None) -> np.ndarray:
         return combine_h(self.fov, self.recog, self.m_low, self.tau if tau is None else tau, kappa)
 
 
-STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED = 0, 1, 2
+STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED, STATUS_UNRESOLVED = 0, 1, 2, 3
 
 
 def score_support(
@@ -384,6 +399,7 @@ def score_support(
     rendered_mask = coarse.copy()
     fov_pred = fov.copy()
     budget_hit = False
+    uncertain_left = np.zeros(len(support_idx), bool)  # still uncertain, not rendered (budget)
     for _ in range(p.max_refine_rounds):
         todo = gated & ~rendered_mask
         if not todo.any():
@@ -401,10 +417,13 @@ def score_support(
         recog[t_idx], fov_pred[t_idx] = pred, f_pred
         new = t_idx[uncertain]
         budget = p.max_renders - int(rendered_mask.sum())
+        uncertain_left[:] = False
         if len(new) > budget:
             # Closest to the zero level set first: unsupported and mixed-sign neighbourhoods count as zero.
             urgency = np.where(mixed[uncertain] | ~found[uncertain], 0.0, np.abs(h_pred[uncertain]))
-            new = new[np.argsort(urgency, kind="stable")[:max(budget, 0)]]
+            order = np.argsort(urgency, kind="stable")
+            uncertain_left[new[order[max(budget, 0):]]] = True
+            new = new[order[:max(budget, 0)]]
             budget_hit = True
         if len(new) == 0:
             break
@@ -414,24 +433,34 @@ def score_support(
     keep = gated & ~rendered_mask
     fov[keep] = fov_pred[keep]
     status[keep] = STATUS_PREDICTED
+    unresolved = keep & uncertain_left
+    if p.unresolved == "outside":
+        recog[unresolved] = 0.0  # h = min(-tau, kappa m_low) < 0: the budget never grows the safe set
+        status[unresolved] = STATUS_UNRESOLVED
     refine = rendered_mask & ~coarse
 
-    # Verify the gating on a random subset of nodes that were not rendered.
+    # Verify on a random subset of the nodes whose sign gating or prediction decided without a render.
     rng = np.random.default_rng(p.seed)
-    unrendered = np.flatnonzero(status != STATUS_RENDERED)
-    check = rng.choice(unrendered, size=min(p.n_verify, len(unrendered)), replace=False) if len(unrendered) else unrendered
-    changes = 0
+    pool_pred = np.flatnonzero(status == STATUS_PREDICTED)
+    pool_gated = np.flatnonzero(status == STATUS_GATED)
+    n_pred = min(len(pool_pred), p.n_verify - min(len(pool_gated), p.n_verify // 4))
+    n_gated = min(len(pool_gated), p.n_verify - n_pred)
+    check = np.concatenate([rng.choice(pool_pred, size=n_pred, replace=False),
+                            rng.choice(pool_gated, size=n_gated, replace=False)]).astype(np.int64)
+    changes = unsafe = 0
     if len(check):
         fov_c, z_c, _ = geometry(world_from_eef[check], world_from_cam[check])
         fov_v, recog_v = rendered(world_from_cam[check], fov_c, z_c)
         h_true = combine_h(fov_v, recog_v, m_low[check], tau, p.kappa)
         h_stored = combine_h(fov[check], recog[check], m_low[check], tau, p.kappa)
         changes = int(np.sum((h_true >= 0) != (h_stored >= 0)))
-    log.info("support %d: gated in %d, coarse %d, refined %d, predicted %d, verified %d (sign changes %d)%s",
-             len(support_idx), int(gated.sum()), int(coarse.sum()), int(refine.sum()), int(keep.sum()), len(check),
-             changes, "; render budget reached" if budget_hit else "")
+        unsafe = int(np.sum((h_stored >= 0) & (h_true < 0)))
+    log.info("support %d: gated in %d, coarse %d, refined %d, predicted %d, unresolved %d, verified %d "
+             "(sign changes %d, unsafe %d)%s", len(support_idx), int(gated.sum()), int(coarse.sum()),
+             int(refine.sum()), int(np.sum(status == STATUS_PREDICTED)), int(np.sum(status == STATUS_UNRESOLVED)),
+             len(check), changes, unsafe, "; render budget reached" if budget_hit else "")
     return SupportScores(support_idx, fov, recog, m_low, status, tau, s_h, m_h, int(len(check)), changes,
-                         int(np.sum(status == STATUS_RENDERED)))
+                         int(np.sum(status == STATUS_RENDERED)), unsafe, n_pred, budget_hit)
 
 
 @dataclass

@@ -31,7 +31,17 @@ from pipeline.candidates import (
 from pipeline.demo_store import read_demo_store
 from pipeline.goal import estimate_goal
 from pipeline.io import atomic_output, hash_path, write_json
-from pipeline.scoring import ChunkCache, LowDimConfig, ScoreParams, ViewScorer, fit_low_dim, score_support
+from pipeline.scoring import (
+    STATUS_GATED,
+    STATUS_PREDICTED,
+    STATUS_UNRESOLVED,
+    ChunkCache,
+    LowDimConfig,
+    ScoreParams,
+    ViewScorer,
+    fit_low_dim,
+    score_support,
+)
 from safeset.conventions import matrix_to_quat
 from stages.common import main
 
@@ -170,19 +180,23 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
             "support_nodes": len(idx),
             "renders": scores.renders,
             "render_reduction": round(len(idx) / max(scores.renders, 1), 2),
-            "gated_out": int(np.sum(scores.status == 0)),
-            "predicted": int(np.sum(scores.status == 1)),
+            "gated_out": int(np.sum(scores.status == STATUS_GATED)),
+            "predicted": int(np.sum(scores.status == STATUS_PREDICTED)),
+            "unresolved_outside": int(np.sum(scores.status == STATUS_UNRESOLVED)),
+            "render_budget_reached": scores.budget_reached,
             "verify_checked": scores.verify_checked,
+            "verify_checked_predicted": scores.verify_checked_predicted,
             "verify_sign_changes": scores.verify_sign_changes,
+            "verify_unsafe_sign_changes": scores.verify_unsafe_sign_changes,
             "views_scored": views,
             "views_from_cache_chunks": cache.hits,
             "renders_per_s": round(views / max(render_s, 1e-9), 2),
             "tau": round(scores.tau, 4),
             "wall_time_s": round(time.perf_counter() - t0, 2),
         })
-    log.info("scored %d support nodes with %d renders (%.1fx fewer); %d/%d verification sign changes",
+    log.info("scored %d support nodes with %d renders (%.1fx fewer); %d/%d verification sign changes (%d unsafe)",
              len(idx), scores.renders, len(idx) / max(scores.renders, 1), scores.verify_sign_changes,
-             scores.verify_checked)
+             scores.verify_checked, scores.verify_unsafe_sign_changes)
     return cfg.out_dir
 
 

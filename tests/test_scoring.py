@@ -1,5 +1,7 @@
 """Candidate scoring and grid assembly with an analytic FOV/RECOG substitute (a test double)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -18,6 +20,7 @@ from pipeline.scoring import (
     STATUS_GATED,
     STATUS_PREDICTED,
     STATUS_RENDERED,
+    STATUS_UNRESOLVED,
     ChunkCache,
     ScoreParams,
     assemble_grid,
@@ -221,7 +224,65 @@ def test_render_budget_is_respected(tiny_synthetic, tmp_path) -> None:
         T = xi_to_pose(x, goal.R_ref)
         return T, T @ ds.eef_from_cam
 
-    scores = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                           fit_low_dim(seeds, goal.position), heldout, ds.eef_from_cam, scorer, params,
-                           ChunkCache(None, "id"))
+    def run(**kw):
+        return score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
+                             fit_low_dim(seeds, goal.position), heldout, ds.eef_from_cam, scorer,
+                             replace(params, **kw), ChunkCache(None, "id"))
+
+    scores = run()
     assert scores.renders <= 150 and np.sum(scores.status == STATUS_PREDICTED) > 0
+    assert scores.budget_reached
+    # Nodes refinement could not settle within the budget are classified outside (conservative).
+    left = scores.status == STATUS_UNRESOLVED
+    assert left.any() and np.all(scores.h(params.kappa)[left] < 0)
+    # Kept as predictions instead, the same nodes carry the neighbours' RECOG, and some of them are inside.
+    predicted = run(unresolved="predict")
+    np.testing.assert_array_equal(predicted.status[left], STATUS_PREDICTED)
+    assert np.any(predicted.h(params.kappa)[left] >= 0)
+    np.testing.assert_array_equal(predicted.recog[~left], scores.recog[~left])
+    # Against the ground truth (every gated-in node rendered), the budgeted grid loses inside nodes
+    # but does not add any that the prediction did not: its inside set is within the "predict" one.
+    inside, inside_pred = scores.h(params.kappa) >= 0, predicted.h(params.kappa) >= 0
+    assert np.all(inside <= inside_pred) and inside.sum() < inside_pred.sum()
+
+
+def test_verification_counts_unsafe_sign_changes(tiny_synthetic, tmp_path) -> None:
+    """The verification subset is drawn from predicted and gated nodes and tells unsafe changes apart."""
+    _, ds = tiny_synthetic
+    goal, scorer = _analytic_world(ds, None)
+    seeds = np.concatenate([ds.episode(n).world_from_eef[::2] for n in ds.train])
+    xi = pose_to_xi(generate_candidates(seeds, goal.position, CandidateConfig(n_rpy=3)), goal.R_ref)
+    axes = grid_axes(xi, LatticeConfig(pos_step=0.04, rot_step_deg=15.0))
+    idx = np.argwhere(support_mask(xi, axes, dilation=0))
+    heldout = ds.episode(ds.train[0]).world_from_eef
+
+    def xi_to_cam(x):
+        T = xi_to_pose(x, goal.R_ref)
+        return T, T @ ds.eef_from_cam
+
+    params = ScoreParams(n_verify=80, chunk_size=10**6, max_renders=10**6)
+    calls = []
+
+    def run(last_call_recog_zero: int | None = None):
+        def wrapped(poses):
+            calls.append(len(poses))
+            recog, depth = scorer(poses)
+            if last_call_recog_zero is not None and len(calls) == last_call_recog_zero:
+                recog = np.zeros_like(recog)  # the verification renders see an unrecognizable goal
+            return recog, depth
+
+        calls.clear()
+        return score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
+                             fit_low_dim(seeds, goal.position), heldout, ds.eef_from_cam, wrapped, params,
+                             ChunkCache(None, "id"))
+
+    honest = run()
+    assert honest.verify_checked == 80 and honest.verify_checked_predicted == 60
+    assert honest.verify_sign_changes == 0 and honest.verify_unsafe_sign_changes == 0
+    assert calls[-1] == 80  # the verification subset is the last batch of views
+    # Same nodes, but the truth (the verification renders) says RECOG = 0 everywhere: every verified node
+    # stored inside becomes an unsafe sign change, and no other kind of change happens.
+    lied = run(last_call_recog_zero=len(calls))
+    stored_inside = int(np.sum(lied.h(params.kappa)[lied.status == STATUS_PREDICTED] >= 0))
+    assert stored_inside > 0
+    assert lied.verify_unsafe_sign_changes == lied.verify_sign_changes > 0
