@@ -182,6 +182,7 @@ stages:
       - stages/evaluate.py
       - stages/common.py
       - pipeline/world.py
+      - pipeline/robosuite_world.py
       - pipeline/synthetic.py
       - pipeline/policy.py
       - safeset
@@ -192,6 +193,8 @@ stages:
       - evaluate
     outs:
       - artifacts/eval/table.md:
+          cache: false
+      - artifacts/eval/rollouts.json:
           cache: false
     metrics:
       - artifacts/eval/metrics.json:

@@ -289,7 +289,7 @@ grid:
   out: artifacts/safeset.zarr
   report_dir: artifacts/grid
   h_out: -1.0
-  alpha: 2.0
+  alpha: 10.0
   layout: directory
   slice_offsets_deg:
   - -15.0
@@ -306,6 +306,23 @@ evaluate:
   policy: artifacts/policy/model
   threads: 1
   out_dir: artifacts/eval
+  backend: tabletop
+  robosuite:
+    env_name: Lift
+    robot: Panda
+    camera: robot0_eye_in_hand
+    width: 84
+    height: 84
+    control_freq: 20.0
+    quat_key: robot0_eef_quat
+    env_seed: 0
+    ood_start_offset:
+    - 0.06
+    - 0.12
+    ood_start_rotation_deg: 15.0
+    ik_tol: 1.0e-05
+    ik_max_iters: 200
+    ik_damping: 0.001
   conditions:
   - clean
   - cluttered
@@ -337,6 +354,7 @@ evaluate:
   - 10.0
   - 20.0
   recovery_steps: 5
+  h_tol: 1.0e-06
   novel_objects: 3
 
 

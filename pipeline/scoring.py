@@ -412,7 +412,9 @@ def score_support(
                                     support_idx[todo], p.coarse_radius)
         f_pred = np.where(occl > 0.5, 0.0, fov[todo])
         h_pred = combine_h(f_pred, pred, m_low[todo], tau, p.kappa)
-        uncertain = (np.abs(h_pred) < p.refine_band) | mixed | ~found
+        # Nodes whose h upper bound is negative are outside whatever RECOG is: they help predict their
+        # neighbours (as part of the cover) but never need a render of their own.
+        uncertain = ((np.abs(h_pred) < p.refine_band) | mixed | ~found) & (upper[todo] >= 0)
         t_idx = np.flatnonzero(todo)
         recog[t_idx], fov_pred[t_idx] = pred, f_pred
         new = t_idx[uncertain]

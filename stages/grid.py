@@ -39,8 +39,10 @@ class GridStageConfig:
     """Where metrics.json and the slice plots go."""
     h_out: float = -1.0
     """h outside the support and the grid (must be < 0; h is clipped below at this value)."""
-    alpha: float = 2.0
-    """Suggested CBF rate alpha (1/s) stored with the artifact."""
+    alpha: float = 10.0
+    """Suggested CBF rate alpha (1/s) stored with the artifact: 1/dt of the demos' 10 Hz control, the largest
+    rate for which the discrete-time reading h_next >= (1 - alpha dt) h of the constraint holds (alpha dt <= 1);
+    slower rates leave a pushed eef outside S for many steps (h returns like exp(-alpha t))."""
     layout: Literal["directory", "zip"] = "directory"
     """Store layout: a zarr directory, or one zip file (fewer files for DVC remotes)."""
     slice_offsets_deg: tuple[float, ...] = (-15.0, -5.0, 5.0, 15.0)

@@ -1,0 +1,268 @@
+"""An optional evaluation world: robosuite's Lift task, driven kinematically behind the :class:`World` interface.
+
+For users whose demos are robomimic-format files from robosuite Lift (the ``robomimic`` demo source): the
+policy sees the rendered ``robot0_eye_in_hand`` image of the real scene (Panda arm, table, cube) while
+the eef follows the commanded twist exactly, as in :class:`pipeline.world.TabletopWorld`.
+
+Control: kinematic. Each step the target pose is integrated from the twist (p + v dt, Exp(omega dt) R,
+:func:`pipeline.world.step_pose`) and the arm joints are set to it by damped least-squares inverse
+kinematics on the MuJoCo model (no physics step; the cube stays where it was placed). Why not robosuite's
+OSC_POSE delta controller: the CBF filter's guarantee holds for x' = u, and OSC is a compliant torque
+controller whose tracking lags and overshoots the command (and scales and clips its delta input), so a
+violation would mix the filter's error with the controller's. Kinematic teleporting keeps the twist
+semantics exact up to the IK residual, which every step checks (:attr:`RobosuiteWorld.ik_error`); when
+a target is out of reach (joint limits) the eef stops at the nearest reachable pose and h is measured
+there, so nothing is hidden.
+
+Frame (``Convention:``): the eef pose is the one the robomimic reader stores, so a safe set built from
+those demos applies unchanged: position ``robot0_eef_pos`` (the gripper's grip site in MuJoCo's world
+frame) and orientation ``robot0_eef_quat`` (the hand body's orientation, robosuite <= 1.5's key) or, with
+``quat_key: robot0_eef_quat_site``, the grip site's. Images are flipped to top row first.
+
+Needs the ``sim`` extra (``robosuite==1.5.2``, ``mujoco==3.3.7``) and, without a display,
+``MUJOCO_GL=egl``; this module imports robosuite only when a world is built.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.world import WorldConfig, pose_error, step_pose
+from safeset.conventions import make_pose, so3_exp, so3_log
+
+QUAT_KEYS = ("robot0_eef_quat", "robot0_eef_quat_site")
+_IK_STEP_M, _IK_STEP_RAD = 0.03, 0.15  # largest task-space step of one IK iteration
+_OOD_TRIES = 20
+
+
+@dataclass
+class RobosuiteConfig:
+    """The robosuite Lift world of the evaluate stage's ``robosuite`` backend."""
+
+    env_name: str = "Lift"
+    """robosuite environment (single-arm, one cube: Lift)."""
+    robot: str = "Panda"
+    """Robot name as robosuite spells it."""
+    camera: str = "robot0_eye_in_hand"
+    """The policy's camera."""
+    width: int = 84
+    """Image width (px); robomimic's image datasets use 84."""
+    height: int = 84
+    """Image height (px)."""
+    control_freq: float = 20.0
+    """Control rate (Hz): dt = 1 / control_freq (robomimic's Lift demos were recorded at 20 Hz)."""
+    quat_key: str = "robot0_eef_quat"
+    """Which orientation defines the eef frame: robot0_eef_quat (hand body) or robot0_eef_quat_site."""
+    env_seed: int = 0
+    """Seed robosuite's generator is created with (each rollout reseeds it from the evaluation seed)."""
+    ood_start_offset: tuple[float, float] = (0.06, 0.12)
+    """OOD-I: the start moves this far (m) from the robot's randomized home, in a random upward direction."""
+    ood_start_rotation_deg: float = 15.0
+    """OOD-I: and turns by this much about a random axis."""
+    ik_tol: float = 1e-5
+    """IK converges when position (m) and rotation (rad) errors are below this."""
+    ik_max_iters: int = 200
+    """IK iterations per pose."""
+    ik_damping: float = 1e-3
+    """Damped least-squares lambda (keeps steps bounded near singularities)."""
+
+    def __post_init__(self) -> None:
+        if self.quat_key not in QUAT_KEYS:
+            raise ValueError(f"robosuite.quat_key must be one of {list(QUAT_KEYS)}, got {self.quat_key!r}")
+        if self.width < 1 or self.height < 1 or self.control_freq <= 0:
+            raise ValueError(f"robosuite: width, height and control_freq must be > 0, got {self.width}, "
+                             f"{self.height}, {self.control_freq}")
+        if self.ik_tol <= 0 or self.ik_max_iters < 1 or self.ik_damping < 0:
+            raise ValueError(f"robosuite: ik_tol > 0, ik_max_iters >= 1, ik_damping >= 0 needed, got "
+                             f"{self.ik_tol}, {self.ik_max_iters}, {self.ik_damping}")
+        lo, hi = self.ood_start_offset
+        if not 0 <= lo <= hi:
+            raise ValueError(f"robosuite.ood_start_offset must be 0 <= low <= high, got {self.ood_start_offset}")
+
+
+def _rz(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class RobosuiteWorld:
+    """robosuite Lift with a kinematic eef: the :class:`pipeline.world.World` interface.
+
+    Attributes:
+        grasp: [4, 4] this episode's grasp pose: the eef frame at the cube centre, the home (gripper down)
+            orientation turned about the vertical to the nearest pair of cube faces.
+        ik_error: (m, rad) residual of the last IK solve; ``max_ik_error`` the largest since :meth:`reset`.
+    """
+
+    def __init__(self, cfg: RobosuiteConfig, world_cfg: WorldConfig):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        try:
+            import mujoco
+            import robosuite
+        except ImportError as exc:
+            raise ImportError("evaluate.backend 'robosuite' needs the sim extra: pip install 'safeset[sim]' "
+                              "(robosuite==1.5.2, mujoco==3.3.7)") from exc
+        self._mj = mujoco
+        self.cfg, self.rs_cfg = world_cfg, cfg
+        self.dt = 1.0 / cfg.control_freq
+        self.env: Any = robosuite.make(
+            cfg.env_name, robots=cfg.robot, has_renderer=False, has_offscreen_renderer=True, use_camera_obs=False,
+            camera_names=cfg.camera, camera_heights=cfg.height, camera_widths=cfg.width,
+            control_freq=cfg.control_freq, hard_reset=False, seed=cfg.env_seed)
+        self.env.reset()
+        robot = self.env.robots[0]
+        arm = robot.arms[0]
+        self.m, self.d = self.env.sim.model._model, self.env.sim.data._data
+        self._qpos = np.asarray(robot._ref_joint_pos_indexes)
+        self._dof = np.asarray(robot._ref_joint_vel_indexes)
+        self._grip_qpos = np.asarray(robot._ref_gripper_joint_pos_indexes[arm])
+        self._site = int(robot.eef_site_id[arm])
+        self._hand = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name[arm])
+        jnt = [int(np.flatnonzero(self.m.jnt_qposadr == a)[0]) for a in self._qpos]
+        self._lo, self._hi = self.m.jnt_range[jnt, 0], self.m.jnt_range[jnt, 1]
+        self._cam = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_CAMERA, cfg.camera)
+        if self._cam < 0:
+            raise ValueError(f"robosuite.camera {cfg.camera!r} is not a camera of {cfg.env_name}")
+        self._home_q = np.asarray(robot.init_qpos, float)
+        self._set_q(self._home_q)
+        self._home_R = self._eef()[:3, :3]
+        self.grasp = np.eye(4)
+        self.ik_error, self.max_ik_error = (0.0, 0.0), (0.0, 0.0)
+        self.world_from_eef = self._eef()
+        self._new_grasp()
+
+    # --- state ---------------------------------------------------------------------------------------------
+
+    def _set_q(self, q: np.ndarray) -> None:
+        self.d.qpos[self._qpos] = q
+        self.d.qvel[:] = 0.0
+        self._mj.mj_kinematics(self.m, self.d)
+
+    def _eef(self) -> np.ndarray:
+        """The eef pose [4, 4] in the robomimic reader's convention, from the current kinematics."""
+        R = (self.d.xmat[self._hand] if self.rs_cfg.quat_key == "robot0_eef_quat" else self.d.site_xmat[self._site])
+        return make_pose(np.asarray(R, float).reshape(3, 3), np.asarray(self.d.site_xpos[self._site], float))
+
+    def _new_grasp(self) -> None:
+        """The grasp pose of the cube where robosuite placed it (see the class docstring)."""
+        cube = self.env.cube_body_id
+        p = np.asarray(self.d.xpos[cube], float)
+        cube_x = np.asarray(self.d.xmat[cube], float).reshape(3, 3)[:, 0]
+        home_x = self._home_R[:, 0]
+        turn = np.arctan2(cube_x[1], cube_x[0]) - np.arctan2(home_x[1], home_x[0])
+        turn = (turn + np.pi / 4) % (np.pi / 2) - np.pi / 4  # a cube looks the same every 90 degrees
+        self.grasp = make_pose(_rz(turn) @ self._home_R, p)
+
+    def _solve_ik(self, target: np.ndarray) -> None:
+        """Set the arm joints so that the eef reaches ``target`` [4, 4] (damped least squares, joint limits)."""
+        mj, cfg = self._mj, self.rs_cfg
+        jp, jr = np.zeros((3, self.m.nv)), np.zeros((3, self.m.nv))
+        q = self.d.qpos[self._qpos].copy()
+        err = np.zeros(6)
+        for _ in range(cfg.ik_max_iters):
+            cur = self._eef()
+            err[:3] = target[:3, 3] - cur[:3, 3]
+            err[3:] = so3_log(target[:3, :3] @ cur[:3, :3].T)  # world-frame rotation error
+            if max(np.linalg.norm(err[:3]), np.linalg.norm(err[3:])) < cfg.ik_tol:
+                break
+            mj.mj_jac(self.m, self.d, jp, jr, self.d.site_xpos[self._site], self._hand)
+            J = np.concatenate([jp[:, self._dof], jr[:, self._dof]])  # [6, 7]
+            # Far targets (a reset, a push) are approached in bounded steps, where the linearization holds.
+            e = err.copy()
+            e[:3] *= min(1.0, _IK_STEP_M / max(np.linalg.norm(e[:3]), 1e-12))
+            e[3:] *= min(1.0, _IK_STEP_RAD / max(np.linalg.norm(e[3:]), 1e-12))
+            dq = J.T @ np.linalg.solve(J @ J.T + cfg.ik_damping**2 * np.eye(6), e)
+            q = np.clip(q + dq, self._lo, self._hi)
+            self._set_q(q)
+        cur = self._eef()
+        self.ik_error = pose_error(cur, target)[0], float(np.deg2rad(pose_error(cur, target)[1]))
+        self.max_ik_error = tuple(max(a, b) for a, b in zip(self.max_ik_error, self.ik_error, strict=True))
+        self.world_from_eef = cur
+
+    # --- the World interface -------------------------------------------------------------------------------
+
+    def sample_start(self, rng: np.random.Generator, ood: bool = False) -> np.ndarray:
+        """A new episode: robosuite's randomized reset (cube placement, joint noise) from ``rng``.
+
+        Returns the start ``world_from_eef`` [4, 4]: the robot's randomized home, or for ``ood`` that pose
+        moved by :attr:`RobosuiteConfig.ood_start_offset` in a random upward direction and turned by
+        ``ood_start_rotation_deg`` about a random axis, resampled until the arm can reach it (IK
+        converges). Also sets :attr:`grasp` for the new cube.
+        """
+        # robosuite's placement sampler and joint noise share env.rng: reseed it in place.
+        self.env.rng.bit_generator.state = np.random.default_rng(rng.integers(2**63)).bit_generator.state
+        self.env.reset()
+        self._new_grasp()
+        start = self._eef()
+        if not ood:
+            return start
+        home_q = self.d.qpos[self._qpos].copy()
+        for _ in range(_OOD_TRIES):  # only starts the arm can reach: IK must converge to them
+            direction = rng.normal(size=3)
+            direction[2] = abs(direction[2])
+            direction /= np.linalg.norm(direction)
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            rot = so3_exp(axis * np.deg2rad(self.rs_cfg.ood_start_rotation_deg))
+            offset = rng.uniform(*self.rs_cfg.ood_start_offset) * direction
+            cand = make_pose(rot @ start[:3, :3], start[:3, 3] + offset)
+            self._solve_ik(cand)
+            if self._converged():
+                return cand
+            self._set_q(home_q)
+        raise RuntimeError(f"robosuite: no reachable OOD start in {_OOD_TRIES} tries; lower "
+                           f"robosuite.ood_start_offset {self.rs_cfg.ood_start_offset}")
+
+    def _converged(self) -> bool:
+        return max(self.ik_error) < 10 * self.rs_cfg.ik_tol
+
+    def reset(self, world_from_eef: np.ndarray) -> None:
+        """Start a rollout at ``world_from_eef`` [4, 4] (IK from the current joints; the cube stays)."""
+        self.max_ik_error = (0.0, 0.0)
+        self._solve_ik(np.asarray(world_from_eef, float))
+        self.max_ik_error = (0.0, 0.0)  # the start's own residual is reported by ik_error, not the rollout's
+
+    def observe(self) -> np.ndarray:
+        """The eye-in-hand image, uint8 [H, W, 3], top row first (robosuite renders bottom row first)."""
+        self._mj.mj_forward(self.m, self.d)
+        img = self.env.sim.render(width=self.rs_cfg.width, height=self.rs_cfg.height, camera_name=self.rs_cfg.camera)
+        return np.ascontiguousarray(img[::-1])
+
+    def step(self, twist: np.ndarray, gripper: np.ndarray | None = None) -> np.ndarray:
+        """Apply a world twist [6] for one period (clipped to the limits); returns the applied twist.
+
+        ``gripper`` [1], the opening width (m), sets the two finger joints (half each, clipped to range).
+        """
+        u = np.clip(np.asarray(twist, float)[:6], -self.cfg.u_max, self.cfg.u_max)
+        self._solve_ik(step_pose(self.world_from_eef, u, self.dt))
+        if gripper is not None and len(self._grip_qpos) == 2:
+            half = float(np.asarray(gripper).ravel()[0]) / 2
+            jnt = [int(np.flatnonzero(self.m.jnt_qposadr == a)[0]) for a in self._grip_qpos]
+            rng = self.m.jnt_range[jnt]
+            self.d.qpos[self._grip_qpos] = np.clip([half, -half], rng[:, 0], rng[:, 1])
+        return u
+
+    def push(self, dp: np.ndarray, drot: np.ndarray) -> None:
+        """An external disturbance: translate by dp [3] and rotate by the world rotation vector drot [3]."""
+        T = self.world_from_eef
+        self._solve_ik(make_pose(so3_exp(np.asarray(drot, float)) @ T[:3, :3], T[:3, 3] + np.asarray(dp, float)))
+
+    def success(self) -> bool:
+        """True when the eef is within the position and orientation tolerances of the grasp pose."""
+        d, ang = pose_error(self.world_from_eef, self.grasp)
+        return d <= self.cfg.success_pos_tol and ang <= self.cfg.success_rot_tol_deg
+
+    def eef_from_cam(self) -> np.ndarray:
+        """The camera mount [4, 4] in OpenCV axes (MuJoCo cameras look along -z with y up)."""
+        self._mj.mj_forward(self.m, self.d)  # camera poses come from mj_camlight, not mj_kinematics
+        world_from_cam = make_pose(np.asarray(self.d.cam_xmat[self._cam], float).reshape(3, 3) @ np.diag([1, -1, -1]),
+                                   np.asarray(self.d.cam_xpos[self._cam], float))
+        return np.linalg.inv(self._eef()) @ world_from_cam
+
+    def close(self) -> None:
+        """Free the renderer."""
+        self.env.close()
