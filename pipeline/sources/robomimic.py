@@ -5,8 +5,8 @@ Layout read (robomimic's documented dataset structure)::
     data/                         attrs: env_args (JSON string), total
       demo_<i>/                   attrs: num_samples
         obs/<camera>_image        [T, H, W, 3] uint8, rendered upside down by robosuite
-        obs/robot0_eef_pos        [T, 3] eef position in the robot base frame
-        obs/robot0_eef_quat       [T, 4] eef orientation, (x, y, z, w)
+        obs/robot0_eef_pos        [T, 3] grip-site position in MuJoCo's world frame (robosuite 1.5)
+        obs/robot0_eef_quat       [T, 4] hand-body orientation, (x, y, z, w)
         obs/robot0_gripper_qpos   [T, G] finger joint positions
         actions                   [T, A]
     mask/<filter_key>             [N] bytes demo names (e.g. "train", "valid")
@@ -15,6 +15,10 @@ robomimic stores no camera calibration: K comes from ``demos.camera`` or, failin
 robosuite eye-in-hand field of view (:attr:`RobomimicConfig.fovy_deg`); ``eef_from_cam`` is unknown
 unless ``demos.camera.eef_from_cam`` gives it. Depth (``<camera>_depth``) is not read: robosuite stores
 it normalized by the simulator's near/far planes, which the file does not record.
+
+The "robot frame" of the demo store is then MuJoCo's world frame (in Lift the arm's base sits at about
+(-0.56, 0, 0.912) in it); `pipeline.robosuite_world` uses the same frame, so a safe set built from such demos
+applies to it directly.
 
 Convention: images are returned top row first (flipped on read when ``flip_images``), quaternions
 (x, y, z, w) as robosuite writes them; see :mod:`safeset.conventions`.
@@ -46,7 +50,7 @@ class RobomimicConfig:
     camera_key: str = "robot0_eye_in_hand"
     """Camera name; images are read from ``obs/<camera_key>_image``."""
     pos_key: str = "robot0_eef_pos"
-    """Observation key of the eef position [T, 3] in the robot base frame (metres)."""
+    """Observation key of the eef position [T, 3] (metres; robosuite writes MuJoCo world coordinates)."""
     quat_key: str = "robot0_eef_quat"
     """Observation key of the eef orientation [T, 4], (x, y, z, w) as robosuite writes it."""
     gripper_key: str = "robot0_gripper_qpos"
