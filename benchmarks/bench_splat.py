@@ -5,11 +5,15 @@ plane and a back wall, footprints about a pixel wide, mostly opaque), for 1 and 
 inference (no grad, batches of 1 and 8 views) and as training steps (forward + backward). Ratios are
 against the 10k / 1-thread / batch-1 baseline measured in the same run. Training runs the `splat` stage
 with params.yaml's defaults on the default demo store and compares its time with the 5-minute target.
-With ``--splat`` a trained splat is also timed at its own training cameras. The load average is printed
-before and after: other processes on the same cores slow everything down.
+With ``--splat`` a trained splat is also timed at its own training cameras. The forward part compares,
+in the same run, the differentiable torch rasterizer with the numba forward-only path that no-grad CPU
+renders use (ms/view, batches of 8, per thread count), on the trained splat when it exists, else on a
+synthetic 50k one. The load average is printed before and after: other processes on the same cores slow
+everything down.
 
     python benchmarks/bench_splat.py                       # both parts
     python benchmarks/bench_splat.py --skip-train          # render throughput only
+    python benchmarks/bench_splat.py --skip-train --skip-render   # torch vs numba forward only
     python benchmarks/bench_splat.py --demos artifacts/demos.zarr --sfm-dir artifacts/sfm
 """
 
@@ -29,6 +33,7 @@ import torch
 
 from pipeline.splat import GaussianSplat
 from pipeline.splat.model import rgb_to_sh0
+from pipeline.splat.rasterize import ALPHA_MAX
 from pipeline.splat.render import rasterize_splat
 from safeset.conventions import invert_pose, look_at
 
@@ -126,6 +131,40 @@ def render_throughput(threads: list[int], sizes: list[int], trained: Path | None
               f"({size[0]}x{size[1]})")
 
 
+def forward_speed(threads: list[int], trained: Path | None) -> None:
+    """ms/view of torch ``rasterize`` vs the numba forward path, no grad, batches of 8, same splat and views."""
+    from pipeline.splat.render import forward_available
+
+    if not forward_available():
+        print("\nnumba is not installed: no forward path to compare")
+        return
+    from pipeline.splat.forward import rasterize_forward
+    from pipeline.splat.rasterize import rasterize
+
+    if trained is not None and trained.exists():
+        from pipeline.splat import load_ply
+
+        splat, what = load_ply(trained), f"{trained} at 8 of its training cameras"
+        c2w, K = trained_cameras(splat, 8)
+        W, H = int(splat.meta["width"]), int(splat.meta["height"])
+    else:
+        splat, what = tabletop_splat(50_000), "synthetic tabletop splat (no trained splat found)"
+        c2w, K = cameras(8)
+        W = H = SIZE
+    print(f"\n== No-grad CPU render: torch rasterize vs numba forward, {splat.num_gaussians} Gaussians, {W}x{H}, "
+          f"sh_degree {splat.sh_degree}; {what} ==")
+    print(f"{'threads':>7} {'torch ms/view':>13} {'numba ms/view':>13} {'ratio':>7} {'max |drgb|':>10}")
+    args = (splat.means, splat.quats, splat.scales, splat.opacities, splat.sh, c2w, K.expand(8, 3, 3), W, H)
+    kw = {"sh_degree": splat.sh_degree, "alpha_max": ALPHA_MAX}
+    with torch.no_grad():
+        for nt in threads:
+            torch.set_num_threads(nt)
+            t_torch = time_it(lambda: rasterize(*args, **kw), min_time=2.0) / 8
+            t_fast = time_it(lambda: rasterize_forward(*args, **kw), min_time=2.0) / 8
+            diff = float((rasterize(*args, **kw).rgb - rasterize_forward(*args, **kw)[0]).abs().max())
+            print(f"{nt:>7} {t_torch * 1e3:>13.1f} {t_fast * 1e3:>13.1f} {t_torch / t_fast:>7.2f} {diff:>10.2e}")
+
+
 def training_time(demos: Path | None, sfm_dir: Path) -> None:
     from pipeline.demo_store import choose_heldout, write_demo_store
     from stages.common import load_params
@@ -168,11 +207,14 @@ def main() -> None:
                     help="also time this trained splat at its own training cameras, when it exists")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--skip-render", action="store_true")
+    ap.add_argument("--skip-forward", action="store_true", help="skip the torch vs numba forward comparison")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     print(f"cores {os.cpu_count()}, torch {torch.__version__}, load average {os.getloadavg()[0]:.2f} (1-min)")
     if not args.skip_render:
         render_throughput(args.threads, args.gaussians, args.splat)
+    if not args.skip_forward:
+        forward_speed(args.threads, args.splat)
     if not args.skip_train:
         training_time(args.demos, args.sfm_dir)
 

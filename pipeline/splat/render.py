@@ -2,7 +2,10 @@
 
 Two backends with the same conventions and (to float precision) the same image:
 
-- ``"cpu"``: :mod:`pipeline.splat.rasterize`, pure PyTorch, differentiable, runs anywhere.
+- ``"cpu"``: :mod:`pipeline.splat.rasterize`, pure PyTorch, differentiable, runs anywhere. When nothing
+  needs gradients (``SplatRenderer.render``, or :func:`render` under no-grad or on leaves that do not
+  require grad) and numba is installed, :mod:`pipeline.splat.forward` renders the same image (to float32
+  rounding) several times faster.
 - ``"cuda"``: gsplat's ``rasterization`` (imported only when used; gsplat compiles its CUDA kernels on
   first use). ``"auto"`` picks it when CUDA is available and gsplat is installed.
 
@@ -73,6 +76,15 @@ def resolve_backend(backend: Backend) -> Literal["cpu", "cuda"]:
     return "cpu"
 
 
+def forward_available() -> bool:
+    """True when the numba forward path of the "cpu" backend can run (numba is importable)."""
+    return importlib.util.find_spec("numba") is not None
+
+
+def _needs_grad(*tensors: Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 def _as_tensor(x: np.ndarray | Tensor, device: torch.device, dtype: torch.dtype) -> Tensor:
     if isinstance(x, Tensor):
         return x.to(device=device, dtype=dtype)
@@ -134,7 +146,9 @@ def render(splat: GaussianSplat,
         world_from_cam: camera poses (OpenCV axes) in the robot base frame.
         K: pinhole intrinsics in pixels, shared or one per view.
         width, height: image size in pixels.
-        backend: "cpu", "cuda" or "auto" (cuda when available).
+        backend: "cpu", "cuda" or "auto" (cuda when available). On "cpu" the numba forward path renders
+            when no input requires grad (or grad is disabled) and numba is installed; otherwise the
+            differentiable torch rasterizer does.
         background: RGB in [0, 1] behind the Gaussians; default ``splat.meta["background"]`` or black.
         near: Gaussians closer than this camera z are culled.
 
@@ -156,7 +170,17 @@ def render(splat: GaussianSplat,
         splat = splat.to(device)
     bg = background if background is not None else splat.meta.get("background")
     bg_t = None if bg is None else torch.as_tensor(bg, dtype=torch.float32, device=device)
-    rgb, acc_depth, alpha, _ = rasterize_splat(splat, torch.linalg.inv(w2c), Ks, width, height, kind, bg_t, near)
+    leaves = (splat.means, splat.quats, splat.log_scales, splat.logit_opacities, splat.sh, w2c, Ks)
+    if kind == "cpu" and not _needs_grad(*leaves) and forward_available():
+        from pipeline.splat.forward import rasterize_forward
+
+        with torch.no_grad():
+            rgb, acc_depth, alpha = rasterize_forward(
+                splat.means, splat.quats, splat.scales, splat.opacities, splat.sh, torch.linalg.inv(w2c), Ks,
+                width, height, sh_degree=splat.sh_degree, background=bg_t, near=near, alpha_max=ALPHA_MAX)
+    else:
+        rgb, acc_depth, alpha, _ = rasterize_splat(splat, torch.linalg.inv(w2c), Ks, width, height, kind, bg_t,
+                                                   near)
     depth = torch.where(alpha >= DEPTH_MIN_ALPHA, acc_depth / alpha.clamp_min(1e-10),
                         torch.full_like(acc_depth, math.inf))
     return SplatRender(rgb=rgb.clamp(0.0, 1.0), depth=depth, alpha=alpha.clamp(0.0, 1.0),
