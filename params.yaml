@@ -275,7 +275,7 @@ score:
     tau_min: 0.05
     gate_band: 0.05
     coarse_radius: 1
-    refine_band: 0.05
+    refine_band: 0.3
     max_refine_rounds: 20
     max_renders: 8000
     unresolved: outside

@@ -287,8 +287,10 @@ class ScoreParams:
     """Render nodes whose h upper bound min(FOV - tau, kappa*m_low) is at least -gate_band."""
     coarse_radius: int = 1
     """First render a cover of the gated nodes: every node within this many steps of a rendered one."""
-    refine_band: float = 0.05
-    """Then also render nodes whose predicted h is within this band of zero, or next to a sign change."""
+    refine_band: float = 0.3
+    """Then also render nodes whose predicted h is within this band of zero, or next to a sign change. Wide
+    by default: on the embedded default RECOG changes by a median 0.12-0.33 between neighbouring nodes, and
+    narrower bands (0.05, 0.1, 0.2) leave 20, 9, 3 predicted nodes of 10 000 with the wrong sign."""
     max_refine_rounds: int = 20
     """Rounds of refinement near the zero level set."""
     max_renders: int = 8000
