@@ -260,7 +260,7 @@ def test_verification_counts_unsafe_sign_changes(tiny_synthetic, tmp_path) -> No
         T = xi_to_pose(x, goal.R_ref)
         return T, T @ ds.eef_from_cam
 
-    params = ScoreParams(n_verify=80, chunk_size=10**6, max_renders=10**6)
+    params = ScoreParams(n_verify=80, chunk_size=10**6, max_renders=10**6, refine_band=0.05)
     calls = []
 
     def run(last_call_recog_zero: int | None = None):
