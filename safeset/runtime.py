@@ -62,6 +62,9 @@ _BATCH_BLOCK = 8192
 _PARALLEL_LOCK = threading.Lock()
 # Corner order: bit 5 (most significant) is axis 0 ... bit 0 is axis 5, matching the contraction.
 _BITS3 = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+_F64 = np.dtype(np.float64)
+# FilterResult.status by the numba filter's status code (the low 3 bits; bit 3 means u != u_nominal)
+_STATUS: tuple[Status, ...] = ("ok", "intervened", "infeasible", "no_gradient", "outside")
 
 
 @dataclass(slots=True)
@@ -127,6 +130,43 @@ def _zero_action(lo: list[float] | None, hi: list[float] | None) -> list[float]:
     """The fail-closed action (stop), clipped to the bounds."""
     lo, hi = lo or _NEG_INF6, hi or _POS_INF6
     return [min(max(0.0, a), b) for a, b in zip(lo, hi, strict=True)]
+
+
+def _rate_or_none(default: float, alpha: Any, action: Any, dt: Any) -> float | None:
+    """alpha (twist) or alpha * dt (delta pose) when all are valid, else None (the reference path raises)."""
+    if alpha is None:
+        rate = default
+    else:
+        try:
+            rate = float(alpha)
+        except (TypeError, ValueError):
+            return None
+        if not (math.isfinite(rate) and rate >= 0.0):
+            return None
+    if action == "twist":
+        return rate
+    if action != "delta_pose" or dt is None:
+        return None
+    try:
+        d = float(dt)
+    except (TypeError, ValueError):
+        return None
+    return rate * d if math.isfinite(d) and d > 0.0 else None
+
+
+def _box_row(x: Any, default: float) -> Any:
+    """A weights/bounds argument as numpy may assign it to a [6] row; ValueError where only the reference
+    check (qp.check_bounds) can judge it (the numba filter then takes the reference path)."""
+    if x is None:
+        return default
+    if isinstance(x, (int, float)):
+        return x
+    if type(x) is np.ndarray:
+        if x.dtype is _F64 and x.shape == (6,):
+            return x
+    elif type(x) in (list, tuple) and len(x) == 6:
+        return x
+    raise ValueError
 
 
 def _finite_array(x: ArrayLike, shape_tail: tuple[int, ...], name: str) -> NDArray[np.float64]:
@@ -237,6 +277,7 @@ class SafeSet:
         self._gmax_np = np.array(self._gmax)
         self._upper_np = np.array(self._upper)
         self._nb: Any = None
+        self._nb1: Any = None  # single-pose kernels for this value dtype
         self.backend = "numpy"
         self._set_backend(backend)
 
@@ -256,28 +297,16 @@ class SafeSet:
             if backend == "numba":
                 raise ImportError("backend='numba' needs numba: pip install 'safeset[fast]'") from None
             return
-        nb_ = _numba
-        cfg = np.zeros(nb_.CFG_SIZE)
-        cfg[nb_.LO:nb_.LO + 6] = self._lo
-        cfg[nb_.INV:nb_.INV + 6] = self._inv
-        cfg[nb_.GMAX:nb_.GMAX + 6] = self._gmax
-        cfg[nb_.UPPER:nb_.UPPER + 6] = self._upper
-        cfg[nb_.REF:nb_.REF + 4] = self._ref
-        cfg[nb_.H_OUT] = self.h_out
-        cfg[nb_.ROT:nb_.ROT + 9] = self._R
-        cfg[nb_.TOL] = _BOUNDARY_TOL
-        ints = np.zeros(nb_.INTS_SIZE, dtype=np.int64)
-        ints[nb_.NMAX:nb_.NMAX + 6] = self._nmax
-        ints[nb_.PSTR:nb_.PSTR + 3] = self._p_strides
-        ints[nb_.FSTR:nb_.FSTR + 3] = self._phi_strides
-        ints[nb_.POFF:nb_.POFF + 8] = self._p_off
-        ints[nb_.FOFF:nb_.FOFF + 8] = self._phi_off
-        self._nb_model = (cfg, ints, self._block_offsets, self._values, self._h_values)
-        self._nb, self.backend = nb_, "numba"
+        if self._values.dtype not in (np.float32, np.float64):
+            if backend == "numba":
+                raise ValueError(f"backend='numba' needs float32 or float64 values, got {self._values.dtype}")
+            return
+        self._nb_model = _numba.pack_model(self._lo, self._inv, self._gmax, self._upper, self._ref, self.h_out,
+                                           self._R, _BOUNDARY_TOL, QUAT_NORM_TOL, self._nmax, self._p_strides,
+                                           self._phi_strides, self._block_offsets)
+        self._nb, self.backend = _numba, "numba"
+        self._nb1 = _numba.single_kernels(self._values.dtype)
         # Compile (or load from numba's cache) now rather than in the first control step.
-        out = np.empty(8)
-        nb_.pose_one(*self._lo[:3], 0.0, 0.0, 0.0, 1.0, True, *self._nb_model, out)
-        nb_.pose_one(*self._lo[:3], 0.0, 0.0, 0.0, 1.0, False, *self._nb_model, out)
         self.h_and_grad_batch(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
         self.h_batch(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
         self.h_xi_batch(np.zeros((1, 6)))
@@ -373,13 +402,21 @@ class SafeSet:
         return [g[0], g[1], g[2], R[0] * ax + R[1] * ay + R[2] * az, R[3] * ax + R[4] * ay + R[5] * az,
                 R[6] * ax + R[7] * ay + R[8] * az]
 
+    def _h_grad_nb(self, pos: Any, quat_xyzw: Any) -> NDArray[np.float64]:
+        """[7] = (h, twist gradient) at a pose with the numba kernel; bad input raises as the reference does."""
+        out = np.empty(7)
+        try:
+            if (pos.dtype is _F64 and quat_xyzw.dtype is _F64 and pos.flags.writeable and quat_xyzw.flags.writeable
+                    and self._nb1.h_grad_one(pos, quat_xyzw, self._nb_model, self._values, out) >= 0):
+                return out
+        except (AttributeError, TypeError):  # not float64 arrays: checked and converted below
+            pass
+        p, q = np.array(_floats(pos, 3, "pos")), np.array(_quat(quat_xyzw))
+        self._nb1.h_grad_one(p, q, self._nb_model, self._values, out)
+        return out
+
     def _h_grad_one(self, pos: Any, quat_xyzw: Any) -> tuple[float, list[float], bool]:
         p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
-        if self._nb is not None:
-            out = np.empty(8)
-            self._nb.pose_one(p[0], p[1], p[2], q[0], q[1], q[2], q[3], True, *self._nb_model, out)
-            v = out.tolist()
-            return v[0], v[1:7], v[7] != 0.0
         xi = self._xi_one(p, q)
         v, outside = self._eval_xi_one(xi, True)
         return v[0], self._twist_row(xi, v[1:]), outside
@@ -394,19 +431,32 @@ class SafeSet:
         Raises:
             ValueError: if an input is NaN or inf, has the wrong shape, or the quaternion is far from unit.
         """
+        nb_ = self._nb
+        if nb_ is not None:
+            try:
+                if (pos.dtype is _F64 and quat_xyzw.dtype is _F64  # type: ignore[union-attr]
+                        and pos.flags.writeable and quat_xyzw.flags.writeable):  # type: ignore[union-attr]
+                    v = self._nb1.h_one(pos, quat_xyzw, self._nb_model, self._h_values)
+                    if v == v:  # NaN: the kernel's checks failed; the reference checks below raise
+                        return v  # type: ignore[no-any-return]
+            except (AttributeError, TypeError):  # not float64 arrays: checked and converted below
+                pass
         p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
-        if self._nb is not None:
-            out = np.empty(8)
-            self._nb.pose_one(p[0], p[1], p[2], q[0], q[1], q[2], q[3], False, *self._nb_model, out)
-            return float(out[0])
+        if nb_ is not None:
+            return self._nb1.h_one(np.array(p), np.array(q), self._nb_model, self._h_values)  # type: ignore[no-any-return]
         return self._eval_xi_one(self._xi_one(p, q), False)[0][0]
 
     def grad(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> NDArray[np.float64]:
         """Gradient of h [6] at a pose in twist coordinates: (d/dv, d/domega), omega in the world frame."""
+        if self._nb is not None:
+            return self._h_grad_nb(pos, quat_xyzw)[1:]
         return np.array(self._h_grad_one(pos, quat_xyzw)[1])
 
     def h_and_grad(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> tuple[float, NDArray[np.float64]]:
         """(h, grad [6]) at a pose, from one interpolation."""
+        if self._nb is not None:
+            out = self._h_grad_nb(pos, quat_xyzw)
+            return out.item(0), out[1:]
         h, g, _ = self._h_grad_one(pos, quat_xyzw)
         return h, np.array(g)
 
@@ -461,6 +511,13 @@ class SafeSet:
         Returns:
             :class:`FilterResult`.
         """
+        if self._nb is not None:
+            rate_nb = _rate_or_none(self.alpha, alpha, action, dt)
+            if rate_nb is not None:
+                res = self._filter_nb(pos, quat_xyzw, u_nominal, rate_nb, weights, u_min, u_max)
+                if res is not None:
+                    return res
+        # The reference path: check everything in order (raising on the first bad value), then solve.
         un = _floats(u_nominal, 6, "u_nominal")
         if alpha is None:
             rate = self.alpha
@@ -474,61 +531,59 @@ class SafeSet:
             rate *= float(dt)  # grad^T (u / dt) >= -alpha h  <=>  grad^T u >= -alpha dt h
         elif action != "twist":
             raise ValueError(f"action must be 'twist' or 'delta_pose', got {action!r}")
-        if self._nb is not None:
-            return self._filter_nb(pos, quat_xyzw, un, rate, weights, u_min, u_max)
         w = lo = hi = None
         if weights is not None or u_min is not None or u_max is not None:
             w, lo, hi = _qp.check_bounds(6, weights, u_min, u_max)
+        if self._nb is not None:  # all checked: the compiled filter on clean arrays
+            p, q = np.array(_floats(pos, 3, "pos")), np.array(_quat(quat_xyzw))
+            res = self._filter_nb(p, q, np.array(un), rate, w, lo, hi)
+            if res is not None:
+                return res
         h, g, outside = self._h_grad_one(pos, quat_xyzw)
-        res = _qp.solve_cbf_qp_lists(un, g, -rate * h, w, lo, hi)
-        u = res.u
+        res_qp = _qp.solve_cbf_qp_lists(un, g, -rate * h, w, lo, hi)
+        u = res_qp.u
         status: Status
-        if res.status == "no_gradient":
+        if res_qp.status == "no_gradient":
             u = _zero_action(lo, hi)
             status = "no_gradient"
-        elif res.status == "infeasible":
+        elif res_qp.status == "infeasible":
             status = "infeasible"
         elif outside:
             status = "outside"
-        elif res.status == "active":
+        elif res_qp.status == "active":
             status = "intervened"
         else:
             status = "ok"
-        return FilterResult(np.array(u), h, u != un, status, np.array(g), res.multiplier)
+        return FilterResult(np.array(u), h, u != un, status, np.array(g), res_qp.multiplier)
 
-    def _filter_nb(self, pos: Any, quat_xyzw: Any, un: list[float], rate: float, weights: Any, u_min: Any,
-                   u_max: Any) -> FilterResult:
-        """:meth:`filter` in one compiled call (the same logic as qp.solve_cbf_qp_lists)."""
-        p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
-        out = np.empty(16)
-        if weights is None and u_min is None and u_max is None:
-            self._nb.filter_one(p[0], p[1], p[2], q[0], q[1], q[2], q[3], un[0], un[1], un[2], un[3], un[4],
-                                un[5], rate, *self._nb_model, out)
-        else:
-            # The kernel validates weights and bounds; on a bad value the reference check names it.
-            qp_in = np.empty((4, 6))
-            try:
-                qp_in[0] = un
-                qp_in[1] = 1.0 if weights is None else weights
-                qp_in[2] = -math.inf if u_min is None else u_min
-                qp_in[3] = math.inf if u_max is None else u_max
-            except (TypeError, ValueError):
-                _qp.check_bounds(6, weights, u_min, u_max)
-                raise
-            self._nb.filter_box(p[0], p[1], p[2], q[0], q[1], q[2], q[3], qp_in, rate, *self._nb_model, out)
-            if out[14] == 4.0:
-                _qp.check_bounds(6, weights, u_min, u_max)
-                raise ValueError(f"invalid weights or bounds: {qp_in[1:].tolist()}")  # not reached
-        code = out[14]
-        status: Status
-        if code == 3.0:
-            u = np.zeros(6) if u_min is None and u_max is None else np.clip(0.0, qp_in[2], qp_in[3])
-            status = "no_gradient"
-        else:
-            u = out[7:13]
-            status = ("infeasible" if code == 2.0 else "outside" if out[15] != 0.0
-                      else "intervened" if code == 1.0 else "ok")
-        return FilterResult(u, float(out[0]), u.tolist() != un, status, out[1:7], float(out[13]))
+    def _filter_nb(self, pos: Any, quat_xyzw: Any, u_nominal: Any, rate: float, weights: Any, u_min: Any,
+                   u_max: Any) -> FilterResult | None:
+        """:meth:`filter` in one compiled call (the same logic as qp.solve_cbf_qp_lists).
+
+        Takes float64 arrays as they are (the kernel checks them); returns None for any other input or
+        any value the kernel rejects, and the caller runs the reference checks, which raise.
+        """
+        out = np.empty(14)
+        try:
+            if not (pos.dtype is _F64 and quat_xyzw.dtype is _F64 and u_nominal.dtype is _F64):
+                return None
+            # The kernels are compiled for writeable arrays; a read-only one (np.frombuffer of a message)
+            # would fail numba's dispatch slowly, so it takes the reference path's copy instead.
+            if not (pos.flags.writeable and quat_xyzw.flags.writeable and u_nominal.flags.writeable):
+                return None
+            if weights is None and u_min is None and u_max is None:
+                code = self._nb1.filter_one(pos, quat_xyzw, u_nominal, rate, self._nb_model, self._values, out)
+            else:
+                box = np.empty((3, 6))
+                box[0] = _box_row(weights, 1.0)
+                box[1] = _box_row(u_min, -math.inf)
+                box[2] = _box_row(u_max, math.inf)
+                code = self._nb1.filter_box(pos, quat_xyzw, u_nominal, box, rate, self._nb_model, self._values, out)
+        except (AttributeError, TypeError, ValueError):  # not float64 arrays or unusable bounds
+            return None
+        if code < 0:
+            return None
+        return FilterResult(out[7:13], out.item(0), code >= 8, _STATUS[code & 7], out[1:7], out.item(13))
 
     # ------------------------------------------------------------------------------------------------------
     # Batches
@@ -541,15 +596,25 @@ class SafeSet:
             raise ValueError(f"pos has {p.shape[0]} rows but quat_xyzw has {q.shape[0]}")
         return p, q
 
-    def _poses_nb(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Like :meth:`_poses` but checked in one compiled pass; quaternions are normalized in the kernel."""
+    def _poses_nb(self, pos: ArrayLike, quat_xyzw: ArrayLike, kernel: Any, table: NDArray[Any],
+                  width: int) -> NDArray[np.float64]:
+        """A numba pose kernel's output ([N] or [N, width]) at pos [N, 3], quat [N, 4], rows checked as it goes.
+
+        A row the kernel flags (non-finite, or a quaternion norm off 1) is judged by the reference
+        check :meth:`_poses`, which raises naming the argument and row.
+        """
         p = np.ascontiguousarray(pos, dtype=np.float64)
         q = np.ascontiguousarray(quat_xyzw, dtype=np.float64)
         if p.ndim != 2 or q.ndim != 2 or p.shape[1] != 3 or q.shape[1] != 4 or p.shape[0] != q.shape[0]:
-            return self._poses(pos, quat_xyzw)  # raises the shape error
-        if self._nb.first_bad_pose(p, q, QUAT_NORM_TOL) >= 0:
+            self._poses(pos, quat_xyzw)  # raises the shape error
+        out = np.empty(p.shape[0] if width == 1 else (p.shape[0], width))
+        with _PARALLEL_LOCK:
+            bad = kernel(p, q, QUAT_NORM_TOL, self._nb_model, table, out)
+        if bad >= 0:
             self._poses(p, q)  # raises, naming the argument and row
-        return p, q
+            with _PARALLEL_LOCK:  # the reference accepts the norms (rounding at the tolerance): no check
+                kernel(p, q, math.inf, self._nb_model, table, out)
+        return out
 
     def xi_batch(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> NDArray[np.float64]:
         """Grid coordinates [N, 6] of poses (pos [N, 3], quat_xyzw [N, 4])."""
@@ -595,12 +660,14 @@ class SafeSet:
         """h [N] at grid coordinates xi [N, 6] (no pose conversion)."""
         if self._nb is not None:
             x = np.ascontiguousarray(xi, dtype=np.float64)
-            if x.ndim != 2 or x.shape[1] != 6 or self._nb.first_bad_row(x) >= 0:
-                _finite_array(xi, (6,), "xi")  # raises, naming the row
-            res = np.empty((x.shape[0], 1))
+            if x.ndim != 2 or x.shape[1] != 6:
+                _finite_array(xi, (6,), "xi")  # raises the shape error
+            res = np.empty(x.shape[0])
             with _PARALLEL_LOCK:
-                self._nb.xis(x, False, *self._nb_model, res)
-            return res[:, 0]
+                bad = self._nb.h_xis(x, self._nb_model, self._h_values, res)
+            if bad >= 0:
+                _finite_array(x, (6,), "xi")  # raises, naming the row
+            return res
         x = _finite_array(xi, (6,), "xi")
         out = np.empty(x.shape[0])
         for s in range(0, x.shape[0], _BATCH_BLOCK):
@@ -610,10 +677,7 @@ class SafeSet:
     def h_and_grad_batch(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(h [N], grad [N, 6]) at poses (pos [N, 3], quat_xyzw [N, 4]); grad in twist coordinates."""
         if self._nb is not None:
-            p, q = self._poses_nb(pos, quat_xyzw)
-            res = np.empty((p.shape[0], 7))
-            with _PARALLEL_LOCK:
-                self._nb.poses(p, q, True, *self._nb_model, res)
+            res = self._poses_nb(pos, quat_xyzw, self._nb.h_grad_poses, self._values, 7)
             return res[:, 0].copy(), res[:, 1:].copy()
         xi = self.xi_batch(pos, quat_xyzw)
         h = np.empty(xi.shape[0])
@@ -628,11 +692,7 @@ class SafeSet:
     def h_batch(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> NDArray[np.float64]:
         """h [N] at poses (pos [N, 3], quat_xyzw [N, 4])."""
         if self._nb is not None:
-            p, q = self._poses_nb(pos, quat_xyzw)
-            res = np.empty((p.shape[0], 1))
-            with _PARALLEL_LOCK:
-                self._nb.poses(p, q, False, *self._nb_model, res)
-            return res[:, 0]
+            return self._poses_nb(pos, quat_xyzw, self._nb.h_poses, self._h_values, 1)
         xi = self.xi_batch(pos, quat_xyzw)
         out = np.empty(xi.shape[0])
         for s in range(0, xi.shape[0], _BATCH_BLOCK):
