@@ -27,8 +27,10 @@ so the filter drives the pose back into the grid.
 Backends: "numpy" is the reference (single poses on Python floats plus one numpy gather; batches
 vectorized). "numba" (``pip install 'safeset[fast]'``) runs the same arithmetic in compiled kernels
 (:mod:`safeset._numba`), checked against numpy by the tests. ``load(backend="auto")`` picks numba when
-it is installed; its kernels are compiled once and cached by numba, and warmed up in ``load`` so the
-first control step is not the one that pays.
+it is installed; its kernels are compiled once and cached by numba (the first load after an install
+compiles for about 20 s on 2 cores, later loads read the cache in under a second). ``load`` compiles the
+single-pose kernels, so the first control step is not the one that pays; the parallel batch kernels
+compile on their first call, or in :meth:`SafeSet.warm_up`.
 """
 
 from __future__ import annotations
@@ -306,10 +308,15 @@ class SafeSet:
                                            self._phi_strides, self._block_offsets)
         self._nb, self.backend = _numba, "numba"
         self._nb1 = _numba.single_kernels(self._values.dtype)
-        # Compile (or load from numba's cache) now rather than in the first control step.
-        self.h_and_grad_batch(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
-        self.h_batch(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
-        self.h_xi_batch(np.zeros((1, 6)))
+        # The single-pose kernels (the control loop's) are compiled, or loaded from numba's cache, here by
+        # their explicit signatures; the parallel batch kernels on their first call (or by warm_up()).
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the batch kernels now rather than on the first batch call."""
+        if self._nb is not None:
+            self.h_and_grad_batch(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
+            self.h_batch(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
+            self.h_xi_batch(np.zeros((1, 6)))
 
     def with_backend(self, backend: Backend) -> SafeSet:
         """A view of this safe set (sharing its arrays) that evaluates with ``backend``."""

@@ -196,3 +196,14 @@ def test_threads_share_one_instance(pair: tuple[SafeSet, SafeSet]) -> None:
 
     with ThreadPoolExecutor(4) as ex:
         assert all(ex.map(work, range(8)))
+
+
+def test_warm_up_compiles_batches_without_changing_them(pair: tuple[SafeSet, SafeSet]) -> None:
+    """warm_up() is a no-op on numpy and leaves the numba batch results as they were."""
+    a, b = pair
+    pos, quat = _poses(50, 7)
+    before = b.h_batch(pos, quat)
+    a.warm_up()
+    b.warm_up()
+    np.testing.assert_array_equal(b.h_batch(pos, quat), before)
+    np.testing.assert_allclose(before, a.h_batch(pos, quat), rtol=0, atol=VALUE_TOL)
