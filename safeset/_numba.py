@@ -75,11 +75,22 @@ def _xi_point(px, py, pz, qx, qy, qz, qw, nq, m):  # type: ignore[no-untyped-def
 
 
 @nb.njit(inline="always", **_OPTS)
-def _pose_ok(px, py, pz, qx, qy, qz, qw, nq, qtol):  # type: ignore[no-untyped-def]
-    """A batch row is usable: all finite, quaternion norm nq within qtol of 1."""
+def _row_xi(pos, quat, n, qtol, m):  # type: ignore[no-untyped-def]
+    """(usable, xi [6 floats]) of batch row n: usable = all finite and the quaternion norm within qtol of 1.
+
+    An unusable row gets the xi of the identity pose at the origin, so the kernel runs on; the caller
+    reports the first such row and the reference check raises for it.
+    """
+    px, py, pz = pos[n, 0], pos[n, 1], pos[n, 2]
+    qx, qy, qz, qw = quat[n, 0], quat[n, 1], quat[n, 2], quat[n, 3]
+    nq = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     ok = (math.isfinite(px) & math.isfinite(py) & math.isfinite(pz) & math.isfinite(qx) & math.isfinite(qy)
-          & math.isfinite(qz) & math.isfinite(qw))
-    return ok and abs(nq - 1.0) <= qtol
+          & math.isfinite(qz) & math.isfinite(qw)) and abs(nq - 1.0) <= qtol
+    if not ok:
+        px = py = pz = qx = qy = qz = 0.0
+        qw = nq = 1.0
+    x0, x1, x2, x3, x4, x5 = _xi_point(px, py, pz, qx, qy, qz, qw, nq, m)
+    return ok, x0, x1, x2, x3, x4, x5
 
 
 @nb.njit(inline="always", **_OPTS)
@@ -230,7 +241,7 @@ def _h_grad_xi(x0, x1, x2, x3, x4, x5, m, v):  # type: ignore[no-untyped-def]
 
 @nb.njit(parallel=True, **_OPTS)
 def h_poses(pos, quat, qtol, m, hv, out):  # type: ignore[no-untyped-def]
-    """h at poses pos [N, 3], quat [N, 4] into out [N]; returns the first bad row (see _pose_ok) or -1."""
+    """h at poses pos [N, 3], quat [N, 4] into out [N]; returns the first bad row (see _row_xi) or -1."""
     n_rows = pos.shape[0]
     first = n_rows
     for t in nb.prange((n_rows + _TILE - 1) // _TILE):
@@ -238,15 +249,11 @@ def h_poses(pos, quat, qtol, m, hv, out):  # type: ignore[no-untyped-def]
         e = min(s + _TILE, n_rows)
         xi = np.empty((_TILE, 6))
         for n in range(s, e):
-            px, py, pz = pos[n, 0], pos[n, 1], pos[n, 2]
-            qx, qy, qz, qw = quat[n, 0], quat[n, 1], quat[n, 2], quat[n, 3]
-            nq = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-            if not _pose_ok(px, py, pz, qx, qy, qz, qw, nq, qtol):
+            ok, x0, x1, x2, x3, x4, x5 = _row_xi(pos, quat, n, qtol, m)
+            if not ok:
                 first = min(first, n)
-                px = py = pz = qx = qy = qz = 0.0
-                qw = nq = 1.0
             j = n - s
-            xi[j, 0], xi[j, 1], xi[j, 2], xi[j, 3], xi[j, 4], xi[j, 5] = _xi_point(px, py, pz, qx, qy, qz, qw, nq, m)
+            xi[j, 0], xi[j, 1], xi[j, 2], xi[j, 3], xi[j, 4], xi[j, 5] = x0, x1, x2, x3, x4, x5
         for n in range(s, e):
             j = n - s
             ins, r0, r1, r2, r3, r4, r5, r6, r7, f0, f1, f2, f3, f4, f5 = _cell(
@@ -269,15 +276,10 @@ def h_grad_poses(pos, quat, qtol, m, v, out):  # type: ignore[no-untyped-def]
         rb = np.empty((_TILE, 8), dtype=np.int64)
         ins = np.empty(_TILE, dtype=np.bool_)
         for n in range(s, e):
-            px, py, pz = pos[n, 0], pos[n, 1], pos[n, 2]
-            qx, qy, qz, qw = quat[n, 0], quat[n, 1], quat[n, 2], quat[n, 3]
-            nq = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-            if not _pose_ok(px, py, pz, qx, qy, qz, qw, nq, qtol):
+            ok, x0, x1, x2, x3, x4, x5 = _row_xi(pos, quat, n, qtol, m)
+            if not ok:
                 first = min(first, n)
-                px = py = pz = qx = qy = qz = 0.0
-                qw = nq = 1.0
             j = n - s
-            x0, x1, x2, x3, x4, x5 = _xi_point(px, py, pz, qx, qy, qz, qw, nq, m)
             xi[j, 0], xi[j, 1], xi[j, 2], xi[j, 3], xi[j, 4], xi[j, 5] = x0, x1, x2, x3, x4, x5
             c = _cell(x0, x1, x2, x3, x4, x5, m)
             ins[j] = c[0]

@@ -209,11 +209,8 @@ def test_calibrate_tau() -> None:
         calibrate_tau(s, 0.0)
 
 
-def test_render_budget_is_respected(tiny_synthetic, tmp_path) -> None:
-    """With a small budget the nodes nearest the zero level set are rendered and the rest predicted."""
-    _, ds = tiny_synthetic
-    params = ScoreParams(n_verify=0, chunk_size=256, max_renders=150)
-    goal, scorer = _analytic_world(ds, params)
+def _score_small_grid(ds, goal):
+    """A run(scorer, params) that scores the support of a small grid around the tiny dataset's demos."""
     seeds = np.concatenate([ds.episode(n).world_from_eef[::2] for n in ds.train])
     xi = pose_to_xi(generate_candidates(seeds, goal.position, CandidateConfig(n_rpy=3)), goal.R_ref)
     axes = grid_axes(xi, LatticeConfig(pos_step=0.04, rot_step_deg=15.0))
@@ -224,10 +221,23 @@ def test_render_budget_is_respected(tiny_synthetic, tmp_path) -> None:
         T = xi_to_pose(x, goal.R_ref)
         return T, T @ ds.eef_from_cam
 
-    def run(**kw):
+    def run(scorer, params):
         return score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                             fit_low_dim(seeds, goal.position), heldout, ds.eef_from_cam, scorer,
-                             replace(params, **kw), ChunkCache(None, "id"))
+                             fit_low_dim(seeds, goal.position), heldout, ds.eef_from_cam, scorer, params,
+                             ChunkCache(None, "id"))
+
+    return run
+
+
+def test_render_budget_is_respected(tiny_synthetic, tmp_path) -> None:
+    """With a small budget the nodes nearest the zero level set are rendered and the rest predicted."""
+    _, ds = tiny_synthetic
+    params = ScoreParams(n_verify=0, chunk_size=256, max_renders=150)
+    goal, scorer = _analytic_world(ds, params)
+    score = _score_small_grid(ds, goal)
+
+    def run(**kw):
+        return score(scorer, replace(params, **kw))
 
     scores = run()
     assert scores.renders <= 150 and np.sum(scores.status == STATUS_PREDICTED) > 0
@@ -250,15 +260,7 @@ def test_verification_counts_unsafe_sign_changes(tiny_synthetic, tmp_path) -> No
     """The verification subset is drawn from predicted and gated nodes and tells unsafe changes apart."""
     _, ds = tiny_synthetic
     goal, scorer = _analytic_world(ds, None)
-    seeds = np.concatenate([ds.episode(n).world_from_eef[::2] for n in ds.train])
-    xi = pose_to_xi(generate_candidates(seeds, goal.position, CandidateConfig(n_rpy=3)), goal.R_ref)
-    axes = grid_axes(xi, LatticeConfig(pos_step=0.04, rot_step_deg=15.0))
-    idx = np.argwhere(support_mask(xi, axes, dilation=0))
-    heldout = ds.episode(ds.train[0]).world_from_eef
-
-    def xi_to_cam(x):
-        T = xi_to_pose(x, goal.R_ref)
-        return T, T @ ds.eef_from_cam
+    score = _score_small_grid(ds, goal)
 
     params = ScoreParams(n_verify=80, chunk_size=10**6, max_renders=10**6, refine_band=0.05)
     calls = []
@@ -272,9 +274,7 @@ def test_verification_counts_unsafe_sign_changes(tiny_synthetic, tmp_path) -> No
             return recog, depth
 
         calls.clear()
-        return score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                             fit_low_dim(seeds, goal.position), heldout, ds.eef_from_cam, wrapped, params,
-                             ChunkCache(None, "id"))
+        return score(wrapped, params)
 
     honest = run()
     assert honest.verify_checked == 80 and honest.verify_checked_predicted == 60
