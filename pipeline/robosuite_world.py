@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.world import WorldConfig, pose_error, step_pose
+from pipeline.world import WorldConfig, pose_error, push_pose, step_pose
 from safeset.conventions import make_pose, so3_exp, so3_log
 
 QUAT_KEYS = ("robot0_eef_quat", "robot0_eef_quat_site")
@@ -84,11 +84,6 @@ class RobosuiteConfig:
             raise ValueError(f"robosuite.ood_start_offset must be 0 <= low <= high, got {self.ood_start_offset}")
 
 
-def _rz(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 class RobosuiteWorld:
     """robosuite Lift with a kinematic eef: the :class:`pipeline.world.World` interface.
 
@@ -122,8 +117,8 @@ class RobosuiteWorld:
         self._grip_qpos = np.asarray(robot._ref_gripper_joint_pos_indexes[arm])
         self._site = int(robot.eef_site_id[arm])
         self._hand = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name[arm])
-        jnt = [int(np.flatnonzero(self.m.jnt_qposadr == a)[0]) for a in self._qpos]
-        self._lo, self._hi = self.m.jnt_range[jnt, 0], self.m.jnt_range[jnt, 1]
+        self._lo, self._hi = self._joint_range(self._qpos)
+        self._grip_lo, self._grip_hi = self._joint_range(self._grip_qpos)
         self._cam = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_CAMERA, cfg.camera)
         if self._cam < 0:
             raise ValueError(f"robosuite.camera {cfg.camera!r} is not a camera of {cfg.env_name}")
@@ -136,6 +131,11 @@ class RobosuiteWorld:
         self._new_grasp()
 
     # --- state ---------------------------------------------------------------------------------------------
+
+    def _joint_range(self, qpos_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) limits of the joints at qpos addresses ``qpos_idx``."""
+        jnt = [int(np.flatnonzero(self.m.jnt_qposadr == a)[0]) for a in qpos_idx]
+        return self.m.jnt_range[jnt, 0], self.m.jnt_range[jnt, 1]
 
     def _set_q(self, q: np.ndarray) -> None:
         self.d.qpos[self._qpos] = q
@@ -155,7 +155,7 @@ class RobosuiteWorld:
         home_x = self._home_R[:, 0]
         turn = np.arctan2(cube_x[1], cube_x[0]) - np.arctan2(home_x[1], home_x[0])
         turn = (turn + np.pi / 4) % (np.pi / 2) - np.pi / 4  # a cube looks the same every 90 degrees
-        self.grasp = make_pose(_rz(turn) @ self._home_R, p)
+        self.grasp = make_pose(so3_exp(np.array([0.0, 0.0, turn])) @ self._home_R, p)
 
     def _solve_ik(self, target: np.ndarray) -> None:
         """Set the arm joints so that the eef reaches ``target`` [4, 4] (damped least squares, joint limits)."""
@@ -179,7 +179,8 @@ class RobosuiteWorld:
             q = np.clip(q + dq, self._lo, self._hi)
             self._set_q(q)
         cur = self._eef()
-        self.ik_error = pose_error(cur, target)[0], float(np.deg2rad(pose_error(cur, target)[1]))
+        d, ang = pose_error(cur, target)
+        self.ik_error = d, float(np.deg2rad(ang))
         self.max_ik_error = tuple(max(a, b) for a, b in zip(self.max_ik_error, self.ik_error, strict=True))
         self.world_from_eef = cur
 
@@ -241,20 +242,16 @@ class RobosuiteWorld:
         self._solve_ik(step_pose(self.world_from_eef, u, self.dt))
         if gripper is not None and len(self._grip_qpos) == 2:
             half = float(np.asarray(gripper).ravel()[0]) / 2
-            jnt = [int(np.flatnonzero(self.m.jnt_qposadr == a)[0]) for a in self._grip_qpos]
-            rng = self.m.jnt_range[jnt]
-            self.d.qpos[self._grip_qpos] = np.clip([half, -half], rng[:, 0], rng[:, 1])
+            self.d.qpos[self._grip_qpos] = np.clip([half, -half], self._grip_lo, self._grip_hi)
         return u
 
     def push(self, dp: np.ndarray, drot: np.ndarray) -> None:
         """An external disturbance: translate by dp [3] and rotate by the world rotation vector drot [3]."""
-        T = self.world_from_eef
-        self._solve_ik(make_pose(so3_exp(np.asarray(drot, float)) @ T[:3, :3], T[:3, 3] + np.asarray(dp, float)))
+        self._solve_ik(push_pose(self.world_from_eef, dp, drot))
 
     def success(self) -> bool:
         """True when the eef is within the position and orientation tolerances of the grasp pose."""
-        d, ang = pose_error(self.world_from_eef, self.grasp)
-        return d <= self.cfg.success_pos_tol and ang <= self.cfg.success_rot_tol_deg
+        return self.cfg.reached(self.world_from_eef, self.grasp)
 
     def eef_from_cam(self) -> np.ndarray:
         """The camera mount [4, 4] in OpenCV axes (MuJoCo cameras look along -z with y up)."""

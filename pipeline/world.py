@@ -46,6 +46,11 @@ class WorldConfig:
         """The per-axis action limits [6] (v_max x3, w_max x3)."""
         return np.array([self.v_max] * 3 + [self.w_max] * 3)
 
+    def reached(self, world_from_eef: np.ndarray, grasp: np.ndarray) -> bool:
+        """True when the eef pose [4, 4] is within the success tolerances of ``grasp`` [4, 4]."""
+        d, ang = pose_error(world_from_eef, grasp)
+        return d <= self.success_pos_tol and ang <= self.success_rot_tol_deg
+
 
 class World(Protocol):
     """What the evaluate stage needs of a world: a kinematic eef that integrates world twists exactly.
@@ -85,6 +90,12 @@ def step_pose(world_from_eef: np.ndarray, u: np.ndarray, dt: float) -> np.ndarra
     """The pose [4, 4] after applying the world twist u [6] for dt: p + v dt, Exp(omega dt) R."""
     R = so3_exp(u[3:] * dt) @ world_from_eef[:3, :3]
     return make_pose(R, world_from_eef[:3, 3] + u[:3] * dt)
+
+
+def push_pose(world_from_eef: np.ndarray, dp: np.ndarray, drot: np.ndarray) -> np.ndarray:
+    """The pose [4, 4] after a disturbance: translated by dp [3], rotated by the world rotation vector drot [3]."""
+    R = so3_exp(np.asarray(drot, float)) @ world_from_eef[:3, :3]
+    return make_pose(R, world_from_eef[:3, 3] + np.asarray(dp, float))
 
 
 def pose_error(world_from_eef: np.ndarray, target: np.ndarray) -> tuple[float, float]:
@@ -127,9 +138,8 @@ class TabletopWorld:
 
     def push(self, dp: np.ndarray, drot: np.ndarray) -> None:
         """An external disturbance: translate by dp [3] and rotate by the world rotation vector drot [3]."""
-        self.world_from_eef = make_pose(so3_exp(drot) @ self.world_from_eef[:3, :3], self.world_from_eef[:3, 3] + dp)
+        self.world_from_eef = push_pose(self.world_from_eef, dp, drot)
 
     def success(self) -> bool:
         """True when the eef is within the position and orientation tolerances of the grasp pose."""
-        d, ang = pose_error(self.world_from_eef, self.grasp)
-        return d <= self.cfg.success_pos_tol and ang <= self.cfg.success_rot_tol_deg
+        return self.cfg.reached(self.world_from_eef, self.grasp)
