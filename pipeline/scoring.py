@@ -338,6 +338,7 @@ class SupportScores:
     verify_unsafe_sign_changes: int = 0  # of the changes, nodes stored inside (h >= 0) but truly outside
     verify_checked_predicted: int = 0  # verified nodes whose RECOG was predicted (the rest were gated)
     budget_reached: bool = False  # refinement stopped at max_renders with nodes still uncertain
+    upper: np.ndarray | None = None  # [M] render-free upper bound of h, min(FOV - tau, kappa * m_low)
 
     def h(self, kappa: float, tau: float | None = None) -> np.ndarray:
         return combine_h(self.fov, self.recog, self.m_low, self.tau if tau is None else tau, kappa)
@@ -464,7 +465,91 @@ def score_support(
              int(refine.sum()), int(np.sum(status == STATUS_PREDICTED)), int(np.sum(status == STATUS_UNRESOLVED)),
              len(check), changes, unsafe, "; render budget reached" if budget_hit else "")
     return SupportScores(support_idx, fov, recog, m_low, status, tau, s_h, m_h, int(len(check)), changes,
-                         int(np.sum(status == STATUS_RENDERED)), unsafe, n_pred, budget_hit)
+                         int(np.sum(status == STATUS_RENDERED)), unsafe, n_pred, budget_hit, upper)
+
+
+@dataclass
+class LatticeResolution:
+    """How well the lattice resolves the safe set S = {h >= 0} on the support (score metrics).
+
+    Refinement predicts a node only where its rendered axis neighbours agree on the sign of h, so every
+    node with an axis neighbour of the other sign must be rendered whatever the prediction: when the set
+    is only a node or two thick, almost every gated-in node is such a node and no refinement can save
+    renders. ``render_reduction_bound`` is the most such a refinement can reach on this lattice.
+    """
+
+    boundary_nodes: int  # support nodes with an axis neighbour (on the support) of the other sign of h
+    render_reduction_bound: float  # support / boundary nodes whose h upper bound is >= 0 (need a render)
+    inside_at_support_edge: float  # fraction of inside nodes with an axis neighbour off the support (h_out)
+    inside_thickness: tuple[float, ...]  # mean length, in nodes, of the runs of inside nodes along each axis
+
+    def to_dict(self) -> dict:
+        return {"boundary_nodes": self.boundary_nodes,
+                "render_reduction_bound": round(self.render_reduction_bound, 2),
+                "inside_at_support_edge": round(self.inside_at_support_edge, 4),
+                "inside_thickness_nodes": [round(t, 2) for t in self.inside_thickness]}
+
+
+def lattice_resolution(shape: tuple[int, ...], support_idx: np.ndarray, h: np.ndarray, upper: np.ndarray
+                       ) -> LatticeResolution:
+    """Boundary, thickness and support-edge statistics of S on the grid.
+
+    ``support_idx`` [M, D] node indices, ``h`` [M] the stored h, ``upper`` [M] its render-free upper
+    bound min(FOV - tau, kappa * m_low).
+    """
+    support_idx = np.asarray(support_idx, np.int64)
+    on = np.zeros(shape, bool)
+    on[tuple(support_idx.T)] = True
+    inside = np.zeros(shape, bool)
+    inside[tuple(support_idx[h >= 0].T)] = True
+    pos = inside[tuple(support_idx.T)]
+    boundary = np.zeros(len(support_idx), bool)
+    at_edge = np.zeros(len(support_idx), bool)
+    for a in range(len(shape)):
+        for s in (-1, 1):
+            n = support_idx.copy()
+            n[:, a] += s
+            ok = (n[:, a] >= 0) & (n[:, a] < shape[a])
+            nb_on = np.zeros(len(n), bool)
+            nb_on[ok] = on[tuple(n[ok].T)]
+            nb_pos = np.zeros(len(n), bool)
+            nb_pos[ok] = inside[tuple(n[ok].T)]
+            boundary |= nb_on & (nb_pos != pos)
+            at_edge |= ~nb_on
+    # A run of inside nodes along axis a starts where a node is inside and its predecessor is not.
+    thickness = []
+    for a in range(len(shape)):
+        prev = np.zeros_like(inside)
+        src = [slice(None)] * len(shape)
+        dst = [slice(None)] * len(shape)
+        src[a], dst[a] = slice(0, -1), slice(1, None)
+        prev[tuple(dst)] = inside[tuple(src)]
+        starts = int(np.sum(inside & ~prev))
+        thickness.append(float(inside.sum()) / starts if starts else 0.0)
+    must_render = int(np.sum(boundary & (upper >= 0)))
+    return LatticeResolution(int(boundary.sum()), len(support_idx) / max(must_render, 1),
+                             float(at_edge[pos].mean()) if pos.any() else 0.0, tuple(thickness))
+
+
+def recog_variation(scorer: ViewScorer, xi: np.ndarray, step: np.ndarray, fractions: np.ndarray,
+                    xi_to_cam: Callable[[np.ndarray], np.ndarray], chunk: int = 64,
+                    progress: Callable[[int], None] | None = None) -> np.ndarray:
+    """|RECOG change| [D, F, N] when each node xi [N, D] moves by ``fractions`` [F] of the step along each axis.
+
+    A probe of how smooth RECOG is at the scale of the lattice: where a fraction of a step already changes
+    RECOG by much of the sign margin, the lattice is too coarse for prediction to replace renders.
+    ``xi_to_cam`` maps coordinates [K, D] to camera poses [K, 4, 4].
+    """
+    D = xi.shape[1]
+    moved = [xi]
+    for a in range(D):
+        for f in fractions:
+            x = xi.copy()
+            x[:, a] += f * step[a]
+            moved.append(x)
+    recog, _ = score_views(scorer, xi_to_cam(np.concatenate(moved)), chunk, ChunkCache(None, ""), progress)
+    recog = recog.reshape(1 + D * len(fractions), len(xi))
+    return np.abs(recog[1:] - recog[0]).reshape(D, len(fractions), len(xi))
 
 
 @dataclass

@@ -40,6 +40,7 @@ from pipeline.scoring import (
     ScoreParams,
     ViewScorer,
     fit_low_dim,
+    lattice_resolution,
     score_support,
 )
 from safeset.conventions import matrix_to_quat
@@ -156,6 +157,15 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
                                constraints, heldout_poses, eef_from_cam, scorer, cfg.scoring, cache, bar.update)
         views = bar.n
     render_s = time.perf_counter() - t_render
+    res = lattice_resolution(axes.shape, scores.support_idx, scores.h(cfg.scoring.kappa), scores.upper)
+    log.info("the safe set is %s nodes thick along (x, y, z, phi_x, phi_y, phi_z); %d support nodes lie next "
+             "to its zero level set (refinement can reach at most %.1fx fewer renders); %.0f%% of its nodes "
+             "border the support's edge", ", ".join(f"{t:.1f}" for t in res.inside_thickness),
+             res.boundary_nodes, res.render_reduction_bound, 100 * res.inside_at_support_edge)
+    if 0 < min(res.inside_thickness) < 3:
+        log.warning("the lattice barely resolves the safe set (%.1f nodes thick along axis %d): smaller "
+                    "lattice.pos_step / rot_step_deg resolve it better, at more renders",
+                    min(res.inside_thickness), int(np.argmin(res.inside_thickness)))
 
     with atomic_output(cfg.out_dir) as tmp:
         tmp.mkdir()
@@ -184,6 +194,7 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
             "predicted": int(np.sum(scores.status == STATUS_PREDICTED)),
             "unresolved_outside": int(np.sum(scores.status == STATUS_UNRESOLVED)),
             "render_budget_reached": scores.budget_reached,
+            **res.to_dict(),
             "verify_checked": scores.verify_checked,
             "verify_checked_predicted": scores.verify_checked_predicted,
             "verify_sign_changes": scores.verify_sign_changes,

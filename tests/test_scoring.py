@@ -29,11 +29,13 @@ from pipeline.scoring import (
     fit_low_dim,
     fov_score,
     interpolate,
+    lattice_resolution,
     low_dim_margin,
+    recog_variation,
     score_support,
 )
 from pipeline.sources.synthetic import grasp_pose
-from safeset.conventions import look_at, make_pose, matrix_to_quat, so3_exp
+from safeset.conventions import look_at, make_pose, matrix_to_quat, so3_exp, so3_log
 
 GRAD_RTOL = 1e-9  # central differences of the stored grid: exact up to round-off
 
@@ -286,3 +288,49 @@ def test_verification_counts_unsafe_sign_changes(tiny_synthetic, tmp_path) -> No
     stored_inside = int(np.sum(lied.h(params.kappa)[lied.status == STATUS_PREDICTED] >= 0))
     assert stored_inside > 0
     assert lied.verify_unsafe_sign_changes == lied.verify_sign_changes > 0
+
+
+def test_lattice_resolution_of_a_box_set() -> None:
+    """A box-shaped safe set: thickness, boundary and support-edge counts against closed-form counts."""
+    shape = (9,) * 6
+    half = np.array([1, 2, 1, 0, 1, 2])  # box |i - 4| <= half along each axis
+    idx = np.argwhere(np.ones(shape, bool))
+    box = np.all(np.abs(idx - 4) <= half, axis=1)
+    h = np.where(box, 0.5, -0.5)
+    side = 2 * half + 1
+    surface = int(np.prod(side) - np.prod(np.maximum(side - 2, 0)))  # box nodes with a neighbour outside
+    faces = sum(2 * int(np.prod(np.delete(side, a))) for a in range(6))  # outside nodes next to the box
+
+    res = lattice_resolution(shape, idx, h, upper=np.ones(len(idx)))
+    np.testing.assert_allclose(res.inside_thickness, side)
+    assert res.boundary_nodes == surface + faces
+    assert res.render_reduction_bound == pytest.approx(len(idx) / (surface + faces))
+    assert res.inside_at_support_edge == 0.0
+    # Nodes whose h upper bound is negative need no render: only the box's own surface does.
+    res = lattice_resolution(shape, idx, h, upper=np.where(box, 1.0, -1.0))
+    assert res.render_reduction_bound == pytest.approx(len(idx) / surface)
+    # A support that is the box itself: its surface borders the support's edge (h_out beyond).
+    res = lattice_resolution(shape, idx[box], h[box], upper=np.ones(int(box.sum())))
+    assert res.boundary_nodes == 0
+    assert res.inside_at_support_edge == pytest.approx(surface / box.sum())
+
+
+def test_recog_variation_of_a_linear_field() -> None:
+    """RECOG linear in (p, phi): the probe's change is |slope| * fraction * step, exactly."""
+    slope = np.array([2.0, -1.0, 0.5, 0.3, -0.2, 0.1])
+    step = np.array([0.05, 0.05, 0.05, 0.3, 0.3, 0.3])
+
+    def xi_to_cam(xi):
+        return np.stack([make_pose(so3_exp(x[3:]), x[:3]) for x in xi])
+
+    def scorer(world_from_cam):
+        xi = np.array([np.r_[T[:3, 3], so3_log(T[:3, :3])] for T in world_from_cam])
+        return 0.5 + xi @ slope, np.full(len(xi), np.inf)
+
+    rng = np.random.default_rng(0)
+    xi = np.c_[rng.uniform(-0.1, 0.1, (20, 3)), rng.uniform(-0.5, 0.5, (20, 3))]
+    fr = np.array([0.25, 0.5, 1.0])
+    d = recog_variation(scorer, xi, step, fr, xi_to_cam, chunk=7)
+    assert d.shape == (6, 3, 20)
+    expect = np.abs(slope)[:, None, None] * fr[None, :, None] * step[:, None, None]
+    np.testing.assert_allclose(d, np.broadcast_to(expect, d.shape), atol=1e-9)

@@ -54,6 +54,9 @@ def test_artifact_and_metrics(built) -> None:
     assert (tmp / "grid" / "slices.png").exists()
     sm = json.loads((tmp / "score" / "metrics.json").read_text())
     assert sm["verify_sign_changes"] == 0 and sm["renders"] < sm["support_nodes"]
+    assert sm["render_reduction_bound"] >= 1.0 and 0 < sm["boundary_nodes"] < sm["support_nodes"]
+    assert len(sm["inside_thickness_nodes"]) == 6 and min(sm["inside_thickness_nodes"]) >= 1.0
+    assert 0.0 <= sm["inside_at_support_edge"] <= 1.0
     ss = safeset.load(tmp / "safeset.zarr")
     # The grasp pose itself (end of every demo) is inside; far above the table is outside.
     end = ds.episodes[0].world_from_eef[-1]
