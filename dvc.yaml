@@ -165,6 +165,7 @@ stages:
       - safeset
       - artifacts/score/scores.npz
       - artifacts/score/score.json
+      - artifacts/score/metrics.json
     params:
       - grid
     outs:

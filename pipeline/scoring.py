@@ -164,7 +164,8 @@ class ChunkCache:
     def __init__(self, directory: Path | None, identity: str):
         self.dir = Path(directory) if directory else None
         self.identity = identity
-        self.hits = 0
+        self.hits = 0  # chunks read from the cache
+        self.hit_views = 0  # views in them
         if self.dir:
             self.dir.mkdir(parents=True, exist_ok=True)
 
@@ -181,10 +182,12 @@ class ChunkCache:
             return None
         try:
             with np.load(f) as z:
-                self.hits += 1
-                return z["recog"], z["depth"]
+                got = z["recog"], z["depth"]
         except (OSError, ValueError, KeyError):  # a chunk cut short by a kill: recompute it
             return None
+        self.hits += 1
+        self.hit_views += len(poses)
+        return got
 
     def put(self, poses: np.ndarray, recog: np.ndarray, depth: np.ndarray) -> None:
         if not self.dir:

@@ -116,6 +116,8 @@ def run(cfg: GridStageConfig) -> Path:
     h_unseen = ss.h_xi_batch(unseen_xi)
     cell = float(np.prod(step))
     inside_nodes = int(np.sum(grid.h >= 0))
+    score_metrics = cfg.scores / "metrics.json"
+    score_m = json.loads(score_metrics.read_text()) if score_metrics.exists() else {}
     with atomic_output(cfg.report_dir) as tmp:
         tmp.mkdir()
         _plot_slices(tmp, grid.h, lower, step, heldout_xi, h_demo, cfg.slice_offsets_deg)
@@ -130,6 +132,9 @@ def run(cfg: GridStageConfig) -> Path:
             "tau": tau,
             "tau_node_level": scores.tau,
             "renders": scores.renders,
+            "render_reduction": score_m.get("render_reduction"),
+            "renders_per_s": score_m.get("renders_per_s"),
+            "score_wall_time_s": score_m.get("wall_time_s"),
             "artifact_bytes": sum(f.stat().st_size for f in cfg.out.rglob("*") if f.is_file())
             if cfg.out.is_dir() else cfg.out.stat().st_size,
             "wall_time_s": round(time.perf_counter() - t0, 2),

@@ -200,8 +200,10 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
             "verify_sign_changes": scores.verify_sign_changes,
             "verify_unsafe_sign_changes": scores.verify_unsafe_sign_changes,
             "views_scored": views,
-            "views_from_cache_chunks": cache.hits,
-            "renders_per_s": round(views / max(render_s, 1e-9), 2),
+            "views_from_cache": cache.hit_views,
+            # Only views rendered in this run count: a resumed run reads the rest from the cache.
+            "renders_per_s": round((views - cache.hit_views) / max(render_s, 1e-9), 2)
+            if views > cache.hit_views else None,
             "tau": round(scores.tau, 4),
             "wall_time_s": round(time.perf_counter() - t0, 2),
         })

@@ -57,6 +57,8 @@ def test_artifact_and_metrics(built) -> None:
     assert sm["render_reduction_bound"] >= 1.0 and 0 < sm["boundary_nodes"] < sm["support_nodes"]
     assert len(sm["inside_thickness_nodes"]) == 6 and min(sm["inside_thickness_nodes"]) >= 1.0
     assert 0.0 <= sm["inside_at_support_edge"] <= 1.0
+    assert sm["views_from_cache"] == 0 and sm["renders_per_s"] > 0
+    assert m["renders_per_s"] == sm["renders_per_s"] and m["render_reduction"] == sm["render_reduction"]
     ss = safeset.load(tmp / "safeset.zarr")
     # The grasp pose itself (end of every demo) is inside; far above the table is outside.
     end = ds.episodes[0].world_from_eef[-1]
@@ -86,6 +88,8 @@ def test_score_resumes_from_cache(built) -> None:
                              scoring=ScoreParams(chunk_size=512, n_verify=200, max_renders=10**6))
     score.run(scfg, scorer=counting, identity={"encoder_id": "analytic"})
     assert calls == []  # every chunk came from the first run's cache
+    m = json.loads((tmp / "score2" / "metrics.json").read_text())
+    assert m["views_from_cache"] == m["views_scored"] > 0 and m["renders_per_s"] is None
     a = np.load(tmp / "score" / "scores.npz")
     b = np.load(tmp / "score2" / "scores.npz")
     np.testing.assert_array_equal(a["recog"], b["recog"])
