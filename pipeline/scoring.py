@@ -503,9 +503,9 @@ def lattice_resolution(shape: tuple[int, ...], support_idx: np.ndarray, h: np.nd
     support_idx = np.asarray(support_idx, np.int64)
     on = np.zeros(shape, bool)
     on[tuple(support_idx.T)] = True
+    pos = np.asarray(h) >= 0
     inside = np.zeros(shape, bool)
-    inside[tuple(support_idx[h >= 0].T)] = True
-    pos = inside[tuple(support_idx.T)]
+    inside[tuple(support_idx[pos].T)] = True
     boundary = np.zeros(len(support_idx), bool)
     at_edge = np.zeros(len(support_idx), bool)
     for a in range(len(shape)):

@@ -12,7 +12,6 @@ The splat, encoder and alignment come from params.yaml's `score` section. About 
 from __future__ import annotations
 
 import json
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +25,6 @@ from pipeline.scoring import STATUS_RENDERED, combine_h, recog_variation
 from stages.common import load_params, setup_logging
 from stages.score import ScoreConfig, _set_threads, build_view_scorer, load_eef_from_cam
 
-log = logging.getLogger("safeset.recog_smoothness")
 AXES = ("x", "y", "z", "phi_x", "phi_y", "phi_z")
 
 
@@ -75,9 +73,8 @@ def run(cfg: ProbeConfig, score_cfg: ScoreConfig) -> dict:
     result = {"nodes": len(xi), "band": cfg.band, "step": s["step"].tolist(), "abs_recog_change": table}
     print(f"|RECOG change| (median / q90) at {len(xi)} nodes with |h| < {cfg.band}, by fraction of the step")
     print("axis   " + "".join(f"{f:>16g}" for f in fr))
-    for a, name in enumerate(AXES):
-        print(f"{name:<7}" + "".join(f"{np.median(d[a, i]):>9.3f} / {np.quantile(d[a, i], 0.9):.3f}"
-                                     for i in range(len(fr))))
+    for name, row in table.items():
+        print(f"{name:<7}" + "".join(f"{c['median']:>9.3f} / {c['q90']:.3f}" for c in row.values()))
     if cfg.out:
         cfg.out.write_text(json.dumps(result, indent=1))
     return result
