@@ -3,8 +3,11 @@
 demos:
   source: synthetic
   path: ''
-  heldout_fraction: 0.2
-  split_seed: 0
+  split:
+    method: auto
+    calib_fraction: 0.16666666666666666
+    test_fraction: 0.16666666666666666
+    seed: 0
   out: artifacts/demos.zarr
   report_dir: artifacts/demos
   camera:
@@ -13,7 +16,7 @@ demos:
     K: null
     eef_from_cam: null
   synthetic:
-    n_demos: 12
+    n_demos: 24
     frames: 40
     width: 128
     height: 128
@@ -76,8 +79,9 @@ demos:
     quat_key: robot0_eef_quat
     gripper_key: robot0_gripper_qpos
     action_key: actions
-    filter_key: ''
-    heldout_filter_key: valid
+    train_filter_key: ''
+    calib_filter_key: valid
+    test_filter_key: test
     flip_images: true
     control_freq: null
     fovy_deg: 75.0
@@ -96,7 +100,8 @@ demos:
     orientation_format: quat_xyzw
     gripper_indices: []
     action_key: action
-    heldout_split: val
+    calib_split: val
+    test_split: test
     tolerance_s: null
   mcap:
     image_topic: /camera/color/image_raw
@@ -283,6 +288,11 @@ score:
     n_verify: 200
     occlusion_tol: 0.05
     seed: 0
+    n_probes: 3000
+    probe_band: 0.15
+    false_inside_target: 0.02
+    boundary_band: 0.05
+    max_margin: 0.3
 
 grid:
   scores: artifacts/score
@@ -290,13 +300,18 @@ grid:
   report_dir: artifacts/grid
   h_out: -1.0
   alpha: 10.0
+  gamma: null
+  recovery_speed:
+  - 0.05
+  - 0.25
   layout: directory
   slice_offsets_deg:
   - -15.0
   - -5.0
   - 5.0
   - 15.0
-  unseen_tilt_deg: 60.0
+  unseen_border_px: 2.0
+  min_demo_inside: 0.8
   extra_layouts:
   - zip
 
@@ -356,6 +371,9 @@ evaluate:
   recovery_steps: 5
   h_tol: 1.0e-06
   novel_objects: 3
+  splat: artifacts/splat/splat.ply
+  recog: artifacts/embed/recog.npz
+  direct_states: 300
 
 
 splat:

@@ -2,8 +2,8 @@
 
 Layout (documented in README.md, "Demo store schema")::
 
-    demos.zarr/                      attrs: schema, schema_version, episodes, train, heldout, camera,
-                                            eef_from_cam, eef_from_cam_known, world_from_goal,
+    demos.zarr/                      attrs: schema, schema_version (2), episodes, train, calib, test,
+                                            camera, eef_from_cam, eef_from_cam_known, world_from_goal,
                                             source, conventions, extra
       episodes/<name>/images         [T, H, W, 3] uint8   eye-in-hand RGB, top row first
       episodes/<name>/world_from_eef [T, 4, 4]    float64 eef pose in the robot base frame
@@ -11,11 +11,19 @@ Layout (documented in README.md, "Demo store schema")::
       episodes/<name>/actions        [T, A]       float32 actions as recorded by the source
       episodes/<name>/timestamps     [T]          float64 seconds from the episode start
       episodes/<name>/depth          [T, H, W]    float32 optional, metres along camera +z
+
+Three disjoint episode splits (DESIGN.md correction 9), each non-empty, together every episode:
+
+- ``train``: the policy, the embedding statistics, the score stage's candidates and low-dim fits;
+- ``calib``: the RECOG anchor, tau, monitor thresholds;
+- ``test``: every reported coverage number.
+
+Schema version 1 had one ``heldout`` list; such a store is refused (rerun ``dvc repro demos``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +34,8 @@ from pipeline.io import atomic_output, to_jsonable
 from safeset.conventions import conventions_dict, is_rigid
 
 SCHEMA = "safeset.demos"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+SPLITS = ("train", "calib", "test")
 _EPISODE_ARRAYS = ("images", "world_from_eef", "gripper", "actions", "timestamps")
 
 
@@ -72,15 +81,25 @@ class DemoDataset:
     image_size: tuple[int, int]  # (W, H)
     camera_name: str
     eef_from_cam: np.ndarray | None  # [4, 4]; None means unknown (the sfm stage estimates it)
-    heldout: list[str]  # names of held-out episodes; the rest are training episodes
+    train: list[str]  # episodes for the policy, embedding statistics, candidates, low-dim fits
+    calib: list[str]  # episodes for the RECOG anchor, tau, monitor thresholds
+    test: list[str]  # episodes for every reported coverage number
     source: dict[str, Any]  # kind, path, content_hash
     world_from_goal: np.ndarray | None = None  # [4, 4] goal object pose when the source has it
     extra: dict[str, Any] = field(default_factory=dict)  # source-specific metadata (JSON-able)
 
-    @property
-    def train(self) -> list[str]:
-        held = set(self.heldout)
-        return [e.name for e in self.episodes if e.name not in held]
+    def split(self, name: str) -> list[str]:
+        """The episode names of split ``name`` (one of ``SPLITS``)."""
+        if name not in SPLITS:
+            raise KeyError(f"no split named '{name}' (splits: {list(SPLITS)})")
+        return list(getattr(self, name))
+
+    def split_of(self, episode: str) -> str:
+        """The split holding ``episode``."""
+        for name in SPLITS:
+            if episode in getattr(self, name):
+                return name
+        raise KeyError(f"episode '{episode}' is in no split")
 
     def episode(self, name: str) -> Episode:
         for e in self.episodes:
@@ -126,8 +145,14 @@ def validate_episode(ep: Episode, image_size: tuple[int, int] | None = None,
         fail("timestamps", "timestamps decrease")
 
 
-def validate_dataset(ds: DemoDataset, file: str | Path | None = None) -> None:
-    """Validate every episode and the dataset-level fields; raise :class:`DemoError` on the first problem."""
+def validate_dataset(ds: DemoDataset, file: str | Path | None = None, allow_unassigned: bool = False) -> None:
+    """Validate every episode, the dataset-level fields and the splits; raise :class:`DemoError` on the first
+    problem.
+
+    Args:
+        allow_unassigned: accept three empty splits (see :func:`validate_splits`); sources that define no
+            split pass True, the demo store writer never does.
+    """
     if not ds.episodes:
         raise DemoError("no episodes", file=file)
     names = [e.name for e in ds.episodes]
@@ -139,11 +164,60 @@ def validate_dataset(ds: DemoDataset, file: str | Path | None = None) -> None:
                         file=file, key="K")
     if ds.eef_from_cam is not None and not is_rigid(ds.eef_from_cam, atol=1e-5):
         raise DemoError("eef_from_cam is not a rigid 4x4 transform", file=file, key="eef_from_cam")
-    unknown = set(ds.heldout) - set(names)
-    if unknown:
-        raise DemoError(f"held-out episodes {sorted(unknown)} are not in the dataset", file=file, key="heldout")
+    validate_splits(ds, file=file, allow_unassigned=allow_unassigned)
     for ep in ds.episodes:
         validate_episode(ep, ds.image_size, file=file)
+
+
+_EMPTY_SPLIT_FIX = {
+    "train": "lower demos.split.calib_fraction / test_fraction, record more episodes, or (robomimic) name a "
+             "training mask in demos.robomimic.train_filter_key",
+    "calib": "record more episodes, raise demos.split.calib_fraction, or name the source's calibration split "
+             "(demos.robomimic.calib_filter_key, demos.lerobot.calib_split)",
+    "test": "record more episodes, raise demos.split.test_fraction, or name the source's test split "
+            "(demos.robomimic.test_filter_key, demos.lerobot.test_split)",
+}
+
+
+def validate_splits(ds: DemoDataset, file: str | Path | None = None, allow_unassigned: bool = False) -> None:
+    """The three splits name only existing episodes, are pairwise disjoint, none is empty, and every episode
+    is in one; raise :class:`DemoError` naming the split otherwise.
+
+    Args:
+        allow_unassigned: accept a dataset whose three splits are all empty (a source that defines none: the
+            demos stage assigns them). A partial assignment is still an error.
+    """
+    names = [e.name for e in ds.episodes]
+    present = set(names)
+    for split in SPLITS:
+        members = list(getattr(ds, split))
+        if len(set(members)) != len(members):
+            dup = sorted({n for n in members if members.count(n) > 1})
+            raise DemoError(f"split '{split}' lists episodes {dup} more than once", file=file, key=split)
+        unknown = [n for n in members if n not in present]
+        if unknown:
+            raise DemoError(f"split '{split}' lists episodes {unknown} that are not in the dataset", file=file,
+                            key=split)
+    for i, a in enumerate(SPLITS):
+        for b in SPLITS[i + 1:]:
+            both = sorted(set(getattr(ds, a)) & set(getattr(ds, b)))
+            if both:
+                raise DemoError(f"episodes {both} are in both split '{a}' and split '{b}'; the splits must be "
+                                "disjoint", file=file, key=a)
+    sizes = {split: len(getattr(ds, split)) for split in SPLITS}
+    if allow_unassigned and not any(sizes.values()):
+        return
+    for split in SPLITS:
+        if sizes[split] == 0:
+            raise DemoError(f"split '{split}' is empty ({len(names)} episodes: "
+                            + ", ".join(f"{k} {v}" for k, v in sizes.items())
+                            + f"); every split needs at least one episode: {_EMPTY_SPLIT_FIX[split]}",
+                            file=file, key=split)
+    assigned = set(ds.train) | set(ds.calib) | set(ds.test)
+    missing = [n for n in names if n not in assigned]
+    if missing:
+        raise DemoError(f"episodes {missing} are in no split (train, calib, test); every episode must be in "
+                        "exactly one", file=file, key="train")
 
 
 def write_demo_store(ds: DemoDataset, path: str | Path) -> Path:
@@ -167,8 +241,9 @@ def write_demo_store(ds: DemoDataset, path: str | Path) -> Path:
             "schema": SCHEMA,
             "schema_version": SCHEMA_VERSION,
             "episodes": [e.name for e in ds.episodes],
-            "train": ds.train,
-            "heldout": list(ds.heldout),
+            "train": list(ds.train),
+            "calib": list(ds.calib),
+            "test": list(ds.test),
             "camera": {"name": ds.camera_name, "K": np.asarray(ds.K, np.float64),
                        "width": int(ds.image_size[0]), "height": int(ds.image_size[1])},
             "eef_from_cam": None if ds.eef_from_cam is None else np.asarray(ds.eef_from_cam, np.float64),
@@ -198,8 +273,16 @@ def read_demo_store(path: str | Path, load_images: bool = True) -> DemoDataset:
     attrs = dict(root.attrs)
     if attrs.get("schema") != SCHEMA:
         raise DemoError(f"not a safeset demo store (schema={attrs.get('schema')!r})", file=path)
-    if attrs.get("schema_version") != SCHEMA_VERSION:
-        raise DemoError(f"schema_version {attrs.get('schema_version')} is not {SCHEMA_VERSION}", file=path)
+    version = attrs.get("schema_version")
+    if isinstance(version, int) and version < SCHEMA_VERSION:
+        raise DemoError(f"demo store schema_version {version} is older than {SCHEMA_VERSION} (version 1 had one "
+                        "'heldout' split; version 2 has train, calib and test): rerun `dvc repro demos`", file=path)
+    if version != SCHEMA_VERSION:
+        raise DemoError(f"demo store schema_version {version!r} is not {SCHEMA_VERSION} (written by a newer "
+                        "safeset?)", file=path)
+    for split in SPLITS:
+        if not isinstance(attrs.get(split), list):
+            raise DemoError("missing split list in the root attributes", file=path, key=split)
     episodes = []
     for name in attrs["episodes"]:
         g = root[f"episodes/{name}"]
@@ -214,28 +297,57 @@ def read_demo_store(path: str | Path, load_images: bool = True) -> DemoDataset:
             depth = g["depth"][...] if load_images else g["depth"]
         episodes.append(Episode(name=name, depth=depth, **arrays))
     cam = attrs["camera"]
-    return DemoDataset(
+    ds = DemoDataset(
         episodes=episodes,
         K=np.asarray(cam["K"], np.float64),
         image_size=(int(cam["width"]), int(cam["height"])),
         camera_name=cam["name"],
         eef_from_cam=None if attrs["eef_from_cam"] is None else np.asarray(attrs["eef_from_cam"], np.float64),
-        heldout=list(attrs["heldout"]),
+        train=list(attrs["train"]),
+        calib=list(attrs["calib"]),
+        test=list(attrs["test"]),
         source=dict(attrs["source"]),
         world_from_goal=None if attrs["world_from_goal"] is None else np.asarray(attrs["world_from_goal"]),
         extra=dict(attrs.get("extra", {})),
     )
+    validate_splits(ds, file=path)
+    return ds
 
 
-def choose_heldout(names: list[str], fraction: float, seed: int) -> list[str]:
-    """A seeded held-out subset: round(fraction * n) episodes, at least one when n > 1 and fraction > 0."""
-    if not 0.0 <= fraction < 1.0:
-        raise ValueError(f"heldout_fraction must be in [0, 1), got {fraction}")
+def seeded_splits(names: list[str], calib_fraction: float = 1 / 6, test_fraction: float = 1 / 6,
+                  seed: int = 0) -> tuple[list[str], list[str], list[str]]:
+    """A seeded assignment of episodes to (train, calib, test), each in the order of ``names``.
+
+    calib and test get ``round(fraction * n)`` episodes each, at least one; train keeps the rest
+    (24 episodes at 1/6 and 1/6: 16 / 4 / 4). The same names, fractions and seed give the same splits.
+
+    Raises:
+        ValueError: a fraction outside (0, 1) or fractions summing to 1 or more.
+        DemoError: too few episodes for three non-empty splits (naming the split left empty).
+    """
+    for label, f in (("calib_fraction", calib_fraction), ("test_fraction", test_fraction)):
+        if not 0.0 < f < 1.0:
+            raise ValueError(f"demos.split.{label} must be in (0, 1), got {f}")
+    if calib_fraction + test_fraction >= 1.0:
+        raise ValueError(f"demos.split.calib_fraction + test_fraction must be < 1 (train keeps the rest), got "
+                         f"{calib_fraction} + {test_fraction}")
     n = len(names)
-    k = int(round(fraction * n))
-    if fraction > 0 and n > 1:
-        k = max(k, 1)
-    k = min(k, n - 1)
-    rng = np.random.default_rng(seed)
-    idx = sorted(rng.choice(n, size=k, replace=False).tolist()) if k > 0 else []
-    return [names[i] for i in idx]
+    k_calib = max(1, int(round(calib_fraction * n)))
+    k_test = max(1, int(round(test_fraction * n)))
+    if n < 3:
+        raise DemoError(f"split 'test' would be empty: {n} episode(s) cannot fill three disjoint non-empty splits "
+                        "(train, calib, test); record at least 3 episodes", key="test")
+    if k_calib + k_test >= n:
+        raise DemoError(f"split 'train' would be empty: of {n} episodes calib takes {k_calib} and test {k_test}; "
+                        f"{_EMPTY_SPLIT_FIX['train']}", key="train")
+    order = np.random.default_rng(seed).permutation(n)
+    test_idx, calib_idx = set(order[:k_test].tolist()), set(order[k_test:k_test + k_calib].tolist())
+    train = [m for i, m in enumerate(names) if i not in test_idx and i not in calib_idx]
+    return train, [names[i] for i in sorted(calib_idx)], [names[i] for i in sorted(test_idx)]
+
+
+def assign_seeded_splits(ds: DemoDataset, calib_fraction: float = 1 / 6, test_fraction: float = 1 / 6,
+                         seed: int = 0) -> DemoDataset:
+    """A copy of ``ds`` (episodes shared) with :func:`seeded_splits` of its episodes, replacing any it had."""
+    train, calib, test = seeded_splits([e.name for e in ds.episodes], calib_fraction, test_fraction, seed)
+    return replace(ds, train=train, calib=calib, test=test)

@@ -4,6 +4,11 @@ Sources: `synthetic` (the embedded default), `robomimic` (HDF5), `lerobot` (data
 v3.0), `mcap` (ROS 2). Writes `artifacts/demos.zarr`, `artifacts/demos/metrics.json`, a preview
 plot, and `artifacts/demos/scene/` (calibration; for the synthetic source also the ground truth: scene
 meshes, object poses, K, eef_from_cam).
+
+Every episode goes to exactly one of three disjoint, non-empty splits (DESIGN.md correction 9): `train`,
+`calib`, `test`. Sources with their own split keys (robomimic masks, LeRobot `info.json` splits) keep them
+(see `demos.robomimic.*_filter_key`, `demos.lerobot.*_split`); the others (synthetic, MCAP) get a seeded
+assignment with the fractions of `demos.split`.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.demo_store import DemoDataset, DemoError, choose_heldout, write_demo_store
+from pipeline.demo_store import SPLITS, DemoDataset, DemoError, seeded_splits, write_demo_store
 from pipeline.io import atomic_output, write_json
 from pipeline.sources.common import CameraConfig
 from pipeline.sources.lerobot import LerobotConfig
@@ -30,6 +35,33 @@ from stages.common import main
 log = logging.getLogger("safeset.demos")
 
 SOURCES = ("synthetic", "robomimic", "lerobot", "mcap")
+SPLIT_METHODS = ("auto", "source", "seeded")
+
+
+@dataclass
+class SplitConfig:
+    """How episodes are assigned to the train, calib and test splits."""
+
+    method: Literal["auto", "source", "seeded"] = "auto"
+    """`source`: the source's own split keys (robomimic masks, LeRobot splits), an error when it has none;
+    `seeded`: a seeded draw with the fractions below, ignoring any source split; `auto`: the source's keys
+    when it has them, else the seeded draw (the synthetic and MCAP sources never have them)."""
+    calib_fraction: float = 1 / 6
+    """Seeded draw: fraction of the episodes for calib (RECOG anchor, tau, monitor thresholds); at least one."""
+    test_fraction: float = 1 / 6
+    """Seeded draw: fraction of the episodes for test (every reported coverage number); at least one."""
+    seed: int = 0
+    """Seed of the draw."""
+
+    def __post_init__(self) -> None:
+        if self.method not in SPLIT_METHODS:
+            raise ValueError(f"demos.split.method must be one of {list(SPLIT_METHODS)}, got {self.method!r}")
+        for name in ("calib_fraction", "test_fraction"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ValueError(f"demos.split.{name} must be in (0, 1), got {getattr(self, name)}")
+        if self.calib_fraction + self.test_fraction >= 1.0:
+            raise ValueError(f"demos.split.calib_fraction + test_fraction must be < 1 (train keeps the rest), got "
+                             f"{self.calib_fraction} + {self.test_fraction}")
 
 
 @dataclass
@@ -41,10 +73,8 @@ class DemosConfig:
     folder, or a ROS 2 MCAP file (or folder of them, one episode each)."""
     path: str = ""
     """The source file or folder (unused for `synthetic`)."""
-    heldout_fraction: float = 0.2
-    """Fraction of episodes held out for calibration and checks, when the source defines no split."""
-    split_seed: int = 0
-    """Seed of the held-out episode choice."""
+    split: SplitConfig = field(default_factory=SplitConfig)
+    """Assignment of the episodes to the train, calib and test splits."""
     out: Path = Path("artifacts/demos.zarr")
     """The demo store to write."""
     report_dir: Path = Path("artifacts/demos")
@@ -65,13 +95,12 @@ class DemosConfig:
             raise ValueError(f"demos.source must be one of {list(SOURCES)}, got {self.source!r}")
         if self.source != "synthetic" and not self.path:
             raise ValueError(f"demos.path must name the {self.source} file or folder")
-        if not 0.0 <= self.heldout_fraction < 1.0:
-            raise ValueError(f"demos.heldout_fraction must be in [0, 1), got {self.heldout_fraction}")
         self.out, self.report_dir = Path(self.out), Path(self.report_dir)
 
 
 def read_source(cfg: DemosConfig) -> DemoDataset:
-    """Read the configured source into a validated :class:`DemoDataset` (held-out split not yet applied)."""
+    """Read the configured source into a validated :class:`DemoDataset`, with the source's own splits when it
+    has them (else all three empty: see :func:`assign_splits`)."""
     if cfg.source == "synthetic":
         from pipeline.sources.synthetic import make_synthetic
 
@@ -95,12 +124,35 @@ def read_source(cfg: DemosConfig) -> DemoDataset:
     return read_mcap(path, cfg.mcap, cfg.camera)
 
 
+def assign_splits(ds: DemoDataset, cfg: SplitConfig, source: str) -> DemoDataset:
+    """Apply ``cfg.method``: keep the source's splits or draw seeded ones; records how in ``ds.extra["split"]``.
+
+    Raises:
+        DemoError: `source` asked for but the source defines no split; too few episodes for three splits.
+    """
+    has_source_split = bool(ds.train or ds.calib or ds.test)
+    if cfg.method == "source" and not has_source_split:
+        raise DemoError(f"demos.split.method is 'source' but the {source} source defines no calib or test split "
+                        "(robomimic: demos.robomimic.calib_filter_key / test_filter_key; LeRobot: "
+                        "demos.lerobot.calib_split / test_split); set demos.split.method to 'seeded' or 'auto'",
+                        file=ds.source.get("path") or None, key="split")
+    if has_source_split and cfg.method != "seeded":
+        info = {"method": "source", **ds.extra.get(source, {}).get("split_keys", {})}
+    else:
+        if has_source_split:
+            log.info("demos.split.method is 'seeded': ignoring the %s source's own splits", source)
+        ds.train, ds.calib, ds.test = seeded_splits([e.name for e in ds.episodes], cfg.calib_fraction,
+                                                    cfg.test_fraction, cfg.seed)
+        info = {"method": "seeded", "calib_fraction": cfg.calib_fraction, "test_fraction": cfg.test_fraction,
+                "seed": cfg.seed}
+    ds.extra = {**ds.extra, "split": info}
+    return ds
+
+
 def run(cfg: DemosConfig) -> Path:
-    """Read the source, choose the held-out split, write the demo store, metrics and preview."""
+    """Read the source, assign the train / calib / test splits, write the demo store, metrics and preview."""
     t0 = time.perf_counter()
-    ds = read_source(cfg)
-    if not ds.heldout:
-        ds.heldout = choose_heldout([e.name for e in ds.episodes], cfg.heldout_fraction, cfg.split_seed)
+    ds = assign_splits(read_source(cfg), cfg.split, cfg.source)
     write_demo_store(ds, cfg.out)
     cfg.report_dir.mkdir(parents=True, exist_ok=True)
     _write_scene(ds, cfg.report_dir / "scene")
@@ -109,8 +161,9 @@ def run(cfg: DemosConfig) -> Path:
     metrics = {
         "source": cfg.source,
         "episodes": len(ds.episodes),
-        "train_episodes": len(ds.train),
-        "heldout_episodes": len(ds.heldout),
+        "split_method": ds.extra["split"]["method"],
+        **{f"{split}_episodes": len(ds.split(split)) for split in SPLITS},
+        **{f"{split}_frames": int(sum(ds.episode(n).length for n in ds.split(split))) for split in SPLITS},
         "frames": int(sum(lengths)),
         "frames_per_episode_min": int(min(lengths)),
         "frames_per_episode_max": int(max(lengths)),
@@ -120,7 +173,9 @@ def run(cfg: DemosConfig) -> Path:
         "wall_time_s": round(time.perf_counter() - t0, 2),
     }
     write_json(cfg.report_dir / "metrics.json", metrics)
-    log.info("wrote %d episodes (%d frames) from %s", metrics["episodes"], metrics["frames"], cfg.source)
+    log.info("wrote %d episodes (%d frames) from %s; splits (%s) train %d, calib %d, test %d", metrics["episodes"],
+             metrics["frames"], cfg.source, metrics["split_method"], metrics["train_episodes"],
+             metrics["calib_episodes"], metrics["test_episodes"])
     return cfg.out
 
 

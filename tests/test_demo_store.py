@@ -1,4 +1,5 @@
-"""The canonical demo store: round trip, validation errors that name episode and key, atomic writes."""
+"""The canonical demo store: round trip, validation errors that name episode and key, the three splits,
+atomic writes."""
 
 import dataclasses
 
@@ -6,21 +7,34 @@ import numpy as np
 import pytest
 import zarr
 
-from pipeline.demo_store import DemoError, choose_heldout, read_demo_store, validate_dataset, write_demo_store
+from pipeline.demo_store import (
+    SPLITS,
+    DemoError,
+    assign_seeded_splits,
+    read_demo_store,
+    seeded_splits,
+    validate_dataset,
+    write_demo_store,
+)
 
 
 def _copy(ds):
-    return dataclasses.replace(ds, episodes=[dataclasses.replace(e) for e in ds.episodes])
+    """A copy with its own episode objects and one episode per split (the fixture has three)."""
+    names = [e.name for e in ds.episodes]
+    return dataclasses.replace(ds, episodes=[dataclasses.replace(e) for e in ds.episodes], train=[names[0]],
+                               calib=[names[1]], test=[names[2]])
 
 
 def test_round_trip(tiny_synthetic, tmp_path) -> None:
     _, ds = tiny_synthetic
     ds = _copy(ds)
-    ds.heldout = [ds.episodes[1].name]
     path = write_demo_store(ds, tmp_path / "demos.zarr")
     back = read_demo_store(path)
     assert [e.name for e in back.episodes] == [e.name for e in ds.episodes]
-    assert back.heldout == ds.heldout and back.train == ds.train
+    assert (back.train, back.calib, back.test) == (ds.train, ds.calib, ds.test)
+    assert [back.split_of(e.name) for e in back.episodes] == list(SPLITS)
+    attrs = zarr.open_group(str(path), mode="r").attrs
+    assert attrs["schema_version"] == 2 and [attrs[s] for s in SPLITS] == [ds.train, ds.calib, ds.test]
     for a, b in zip(ds.episodes, back.episodes, strict=True):
         np.testing.assert_array_equal(a.images, b.images)
         np.testing.assert_array_equal(a.world_from_eef, b.world_from_eef)
@@ -102,15 +116,91 @@ def test_dataset_level_validation(tiny_synthetic) -> None:
     _, ds = tiny_synthetic
     with pytest.raises(DemoError, match="key 'K'"):
         validate_dataset(dataclasses.replace(ds, K=np.zeros((3, 3))))
-    with pytest.raises(DemoError, match="held-out"):
-        validate_dataset(dataclasses.replace(ds, heldout=["missing"]))
 
 
-def test_choose_heldout() -> None:
-    names = [f"demo_{i}" for i in range(10)]
-    a = choose_heldout(names, 0.2, seed=0)
-    assert len(a) == 2 and a == choose_heldout(names, 0.2, seed=0)
-    assert choose_heldout(["only"], 0.5, seed=0) == []
-    assert len(choose_heldout(names[:3], 0.1, seed=0)) == 1
-    with pytest.raises(ValueError, match="heldout_fraction"):
-        choose_heldout(names, 1.0, seed=0)
+
+@pytest.mark.parametrize(
+    ("splits", "key", "message"),
+    [
+        ({"train": ["demo_000", "missing"]}, "train", "not in the dataset"),
+        ({"calib": ["demo_000"]}, "train", "both split 'train' and split 'calib'"),
+        ({"test": ["demo_001"]}, "calib", "both split 'calib' and split 'test'"),
+        ({"calib": []}, "calib", "split 'calib' is empty"),
+        ({"test": []}, "test", "split 'test' is empty"),
+        ({"train": []}, "train", "split 'train' is empty"),
+        ({"train": ["demo_000", "demo_000"]}, "train", "more than once"),
+    ],
+)
+def test_bad_splits_named(tiny_synthetic, tmp_path, splits, key, message) -> None:
+    _, ds = tiny_synthetic
+    ds = dataclasses.replace(_copy(ds), **splits)
+    with pytest.raises(DemoError, match=message) as err:
+        write_demo_store(ds, tmp_path / "demos.zarr")
+    assert f"key '{key}'" in str(err.value)
+    assert not (tmp_path / "demos.zarr").exists()
+
+
+def test_empty_split_says_what_to_change(tiny_synthetic) -> None:
+    _, ds = tiny_synthetic
+    with pytest.raises(DemoError, match=r"split 'test' is empty .*demos\.split\.test_fraction"):
+        validate_dataset(dataclasses.replace(_copy(ds), test=[]))
+    with pytest.raises(DemoError, match=r"split 'train' is empty .*calib_fraction"):
+        validate_dataset(dataclasses.replace(_copy(ds), train=[]))
+
+
+def test_unassigned_episode_and_unsplit_dataset(tiny_synthetic, tmp_path) -> None:
+    _, ds = tiny_synthetic
+    four = dataclasses.replace(_copy(ds), episodes=[*ds.episodes, dataclasses.replace(ds.episodes[0], name="extra")])
+    with pytest.raises(DemoError, match=r"\['extra'\] are in no split"):
+        validate_dataset(four)
+    unsplit = dataclasses.replace(ds, train=[], calib=[], test=[])
+    validate_dataset(unsplit, allow_unassigned=True)  # a source without split keys
+    with pytest.raises(DemoError, match="split 'train' is empty"):
+        write_demo_store(unsplit, tmp_path / "d.zarr")  # never written without splits
+    with pytest.raises(DemoError, match="split 'test' is empty"):  # a partial assignment is no "unsplit" dataset
+        validate_dataset(dataclasses.replace(unsplit, train=["demo_000"], calib=["demo_001", "demo_002"]),
+                         allow_unassigned=True)
+
+
+def test_v1_store_is_refused(tiny_synthetic, tmp_path) -> None:
+    _, ds = tiny_synthetic
+    path = write_demo_store(_copy(ds), tmp_path / "demos.zarr")
+    root = zarr.open_group(str(path), mode="r+")
+    attrs = dict(root.attrs)
+    for split in ("calib", "test"):
+        del attrs[split]
+    root.attrs.put({**attrs, "schema_version": 1, "heldout": [ds.episodes[2].name]})
+    with pytest.raises(DemoError, match=r"schema_version 1 is older than 2.*rerun `dvc repro demos`"):
+        read_demo_store(path)
+    root.attrs["schema_version"] = 3
+    with pytest.raises(DemoError, match="schema_version 3 is not 2"):
+        read_demo_store(path)
+
+
+def test_seeded_splits_deterministic_and_counted() -> None:
+    names = [f"demo_{i:03d}" for i in range(24)]
+    train, calib, test = seeded_splits(names, 1 / 6, 1 / 6, seed=0)
+    assert (len(train), len(calib), len(test)) == (16, 4, 4)
+    assert sorted(train + calib + test) == names and not set(train) & set(calib) | set(train) & set(test)
+    assert all(s == sorted(s) for s in (train, calib, test))  # each in the order of names
+    assert seeded_splits(names, 1 / 6, 1 / 6, seed=0) == (train, calib, test)
+    assert seeded_splits(names, 1 / 6, 1 / 6, seed=1) != (train, calib, test)
+    assert [len(s) for s in seeded_splits(names[:3], 0.1, 0.1, seed=0)] == [1, 1, 1]  # at least one each
+    assert [len(s) for s in seeded_splits(names[:10], 0.2, 0.3, seed=0)] == [5, 2, 3]
+    with pytest.raises(DemoError, match="at least 3 episodes"):
+        seeded_splits(names[:2], 0.2, 0.2)
+    with pytest.raises(DemoError, match="split 'train' would be empty"):
+        seeded_splits(names[:4], 0.45, 0.45)
+    with pytest.raises(ValueError, match="test_fraction"):
+        seeded_splits(names, 0.2, 0.0)
+    with pytest.raises(ValueError, match="must be < 1"):
+        seeded_splits(names, 0.5, 0.5)
+
+
+def test_assign_seeded_splits_round_trips(tiny_synthetic, tmp_path) -> None:
+    _, ds = tiny_synthetic
+    split = assign_seeded_splits(ds, seed=3)
+    assert sorted(split.train + split.calib + split.test) == sorted(e.name for e in ds.episodes)
+    assert ds.train == [] and split.episodes is ds.episodes  # a copy; the fixture is untouched
+    back = read_demo_store(write_demo_store(split, tmp_path / "d.zarr"))
+    assert (back.train, back.calib, back.test) == (split.train, split.calib, split.test)

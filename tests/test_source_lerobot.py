@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from pipeline.demo_store import DemoError, read_demo_store, write_demo_store
+from pipeline.demo_store import DemoError, assign_seeded_splits, read_demo_store, write_demo_store
 from pipeline.sources.common import CameraConfig, intrinsics_from_fovy
 from pipeline.sources.lerobot import LerobotConfig, read_lerobot
 from tests.source_writers import (
@@ -70,7 +70,7 @@ def test_round_trip(tmp_path, version, image_mode):
         np.testing.assert_allclose(ep.timestamps, tr.timestamps, atol=1e-6)
     assert ds.image_size == (32, 24)
     np.testing.assert_allclose(ds.K, intrinsics_from_fovy(60.0, 32, 24))
-    assert ds.heldout == [] and ds.eef_from_cam is None
+    assert (ds.train, ds.calib, ds.test) == ([], [], []) and ds.eef_from_cam is None  # only a "train" split
     assert ds.camera_name == LEROBOT_IMAGE_KEY
     meta = ds.extra["lerobot"]
     assert meta["codebase_version"] == version and meta["fps"] == 10 and meta["image_dtype"] == image_mode
@@ -102,10 +102,44 @@ def test_orientation_formats(tmp_path, fmt):
         np.testing.assert_allclose(ep.gripper, tr.gripper, rtol=1e-6)
 
 
-def test_heldout_split(tmp_path):
-    write_lerobot(tmp_path / "ds", version="v2.1", image_mode="image", splits={"train": "0:2", "val": "2:3"})
-    ds = read_lerobot(tmp_path / "ds", cfg(), CAMERA)
-    assert ds.heldout == ["episode_000002"] and ds.train == ["episode_000000", "episode_000001"]
+def test_splits_map_onto_train_calib_test(tmp_path):
+    root = tmp_path / "ds"
+    write_lerobot(root, version="v2.1", image_mode="image", lengths=(3, 3, 3, 3),
+                  splits={"train": "0:4", "val": "1:2", "test": "3:4"})
+    ds = read_lerobot(root, cfg(), CAMERA)
+    assert ds.train == ["episode_000000", "episode_000002"]  # LeRobot's "train" spans all: train is the rest
+    assert ds.calib == ["episode_000001"] and ds.test == ["episode_000003"]
+    assert ds.extra["lerobot"]["split_keys"] == {"calib": "splits.val", "test": "splits.test",
+                                                 "train": "every other episode"}
+    swapped = read_lerobot(root, cfg(calib_split="test", test_split="val"), CAMERA)
+    assert (swapped.calib, swapped.test) == (ds.test, ds.calib)
+
+
+def test_one_split_is_halved_alternately(tmp_path):
+    root = tmp_path / "ds"
+    write_lerobot(root, version="v3.0", image_mode="image", lengths=(3,) * 5, splits={"train": "0:2", "val": "2:5"})
+    ds = read_lerobot(root, cfg(), CAMERA)
+    assert ds.train == ["episode_000000", "episode_000001"]
+    assert ds.calib == ["episode_000002", "episode_000004"] and ds.test == ["episode_000003"]
+    assert ds.extra["lerobot"]["split_keys"]["test"] == "splits.val (2nd, 4th, ... episodes)"
+
+
+def test_splits_that_cannot_work(tmp_path):
+    root = tmp_path / "overlap"
+    write_lerobot(root, version="v2.1", image_mode="image", splits={"val": "0:2", "test": "1:3"})
+    with pytest.raises(DemoError, match="in both split 'val' and split 'test'") as e:
+        read_lerobot(root, cfg(), CAMERA)
+    check_demo_error(e.value, root / "meta" / "info.json", key="splits.val")
+    root = tmp_path / "one_val"
+    write_lerobot(root, version="v2.1", image_mode="image", splits={"val": "0:1"})
+    with pytest.raises(DemoError, match="split 'test' is empty") as e:  # one val episode: nothing left for test
+        read_lerobot(root, cfg(), CAMERA)
+    check_demo_error(e.value, root, key="test")
+    root = tmp_path / "beyond"
+    write_lerobot(root, version="v2.1", image_mode="image", splits={"val": "2:5"})
+    with pytest.raises(DemoError, match=r"indices \[3, 4\] that the dataset does not have") as e:
+        read_lerobot(root, cfg(), CAMERA)
+    check_demo_error(e.value, root / "meta" / "info.json", key="splits.val")
 
 
 def test_quaternion_near_unit_is_renormalized(tmp_path):
@@ -121,8 +155,9 @@ def test_quaternion_near_unit_is_renormalized(tmp_path):
 @pytest.mark.parametrize("version", VERSIONS)
 def test_demo_store_round_trip(tmp_path, version):
     write_lerobot(tmp_path / "ds", version=version)
-    ds = read_lerobot(tmp_path / "ds", cfg(), CAMERA)
+    ds = assign_seeded_splits(read_lerobot(tmp_path / "ds", cfg(), CAMERA))
     back = read_demo_store(write_demo_store(ds, tmp_path / "demos.zarr"))
+    assert (back.train, back.calib, back.test) == (ds.train, ds.calib, ds.test)
     assert [e.name for e in back.episodes] == [e.name for e in ds.episodes]
     for a, b in zip(ds.episodes, back.episodes, strict=True):
         np.testing.assert_array_equal(a.images, b.images)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.demo_store import DemoError, read_demo_store, write_demo_store
+from pipeline.demo_store import DemoError, assign_seeded_splits, read_demo_store, write_demo_store
 from pipeline.sources.common import CameraConfig, intrinsics_from_fovy
 from pipeline.sources.mcap import McapConfig, read_mcap
 from safeset.conventions import so3_log
@@ -41,7 +41,8 @@ def test_round_trip(tmp_path, pose_source):
     path = tmp_path / "ep_0.mcap"
     tr = write_mcap(path, pose_source=pose_source)
     ds = read(path, cfg(pose_source))
-    assert [e.name for e in ds.episodes] == ["ep_0"] and ds.heldout == []
+    assert [e.name for e in ds.episodes] == ["ep_0"]
+    assert (ds.train, ds.calib, ds.test) == ([], [], [])  # MCAP has no split keys: the demos stage draws them
     assert_episode(ds.episodes[0], tr)
     np.testing.assert_allclose(ds.K, tr.extra["K"])  # from camera_info
     assert ds.image_size == (16, 12)
@@ -144,16 +145,20 @@ def test_quaternion_near_unit_is_renormalized(tmp_path):
 
 @pytest.mark.parametrize("pose_source", ["pose_topic", "tf"])
 def test_demo_store_round_trip(tmp_path, pose_source):
-    write_mcap(tmp_path / "ep.mcap", pose_source=pose_source)
-    ds = read(tmp_path / "ep.mcap", cfg(pose_source))
+    folder = tmp_path / "bags"
+    folder.mkdir()
+    for i in range(3):  # one episode per file; three fill train, calib and test
+        write_mcap(folder / f"ep_{i}.mcap", pose_source=pose_source, seed=i)
+    ds = assign_seeded_splits(read(folder, cfg(pose_source)))
     back = read_demo_store(write_demo_store(ds, tmp_path / "demos.zarr"))
+    assert sorted(back.train + back.calib + back.test) == ["ep_0", "ep_1", "ep_2"]
     a, b = ds.episodes[0], back.episodes[0]
     np.testing.assert_array_equal(a.images, b.images)
     np.testing.assert_array_equal(a.world_from_eef, b.world_from_eef)
     np.testing.assert_array_equal(a.actions, b.actions)
     np.testing.assert_array_equal(back.K, ds.K)
     assert (back.eef_from_cam is None) == (ds.eef_from_cam is None)
-    assert back.extra["mcap"]["dropped_frames"] == {"ep": 0}
+    assert back.extra["mcap"]["dropped_frames"] == {"ep_0": 0, "ep_1": 0, "ep_2": 0}
 
 
 # ------------------------------------------------------------------------------------------ bad input

@@ -18,7 +18,7 @@ FLOAT32_RTOL = 1e-6  # gripper and actions are stored as float32
 @pytest.fixture
 def source(tmp_path):
     path = tmp_path / "lift.hdf5"
-    truths = write_robomimic(path, masks={"train": ["demo_0", "demo_10"], "valid": ["demo_2"]})
+    truths = write_robomimic(path, masks={"train": ["demo_0"], "valid": ["demo_2", "demo_10"]})
     return path, truths
 
 
@@ -30,7 +30,8 @@ def test_round_trip(source):
     path, truths = source
     ds = read(path)
     assert [e.name for e in ds.episodes] == ["demo_0", "demo_2", "demo_10"]  # natural order
-    assert ds.heldout == ["demo_2"] and ds.train == ["demo_0", "demo_10"]
+    # mask/valid, the only one of the calib (valid) and test (test) masks in the file, is halved
+    assert (ds.train, ds.calib, ds.test) == (["demo_0"], ["demo_2"], ["demo_10"])
     for ep in ds.episodes:
         tr = truths[ep.name]
         np.testing.assert_array_equal(ep.images, tr.images)  # flipped back to top row first
@@ -45,7 +46,9 @@ def test_round_trip(source):
     assert ds.camera_name == "robot0_eye_in_hand"
     assert ds.source["kind"] == "robomimic" and len(ds.source["content_hash"]) == 64
     meta = ds.extra["robomimic"]
-    assert meta["env_args"]["env_name"] == "Lift" and meta["heldout_filter_key"] == "valid"
+    assert meta["env_args"]["env_name"] == "Lift"
+    assert meta["split_keys"] == {"calib": "mask/valid (1st, 3rd, ... demos)", "test": "mask/valid (2nd, 4th, ... demos)",
+                                  "train": "every other demo"}
 
 
 def test_camera_params_take_precedence(source):
@@ -67,16 +70,68 @@ def test_no_flip_keeps_stored_rows(source):
     np.testing.assert_array_equal(ds.episodes[0].images, truths["demo_0"].images[:, ::-1])
 
 
-def test_filter_key_and_control_freq(tmp_path):
+def test_filter_keys_and_control_freq(tmp_path):
     path = tmp_path / "f.hdf5"
-    write_robomimic(path, names=("demo_1", "demo_3", "demo_5"), control_freq=10.0,
-                    masks={"train": ["demo_1"], "valid": ["demo_5"]})
-    ds = read(path, RobomimicConfig(filter_key="train"))
-    assert [e.name for e in ds.episodes] == ["demo_1", "demo_5"] and ds.heldout == ["demo_5"]
+    write_robomimic(path, names=("demo_1", "demo_3", "demo_5", "demo_7"), control_freq=10.0,
+                    masks={"train": ["demo_1"], "valid": ["demo_5"], "test": ["demo_7"]})
+    ds = read(path, RobomimicConfig(train_filter_key="train"))
+    assert [e.name for e in ds.episodes] == ["demo_1", "demo_5", "demo_7"]  # demo_3 is in no mask
+    assert (ds.train, ds.calib, ds.test) == (["demo_1"], ["demo_5"], ["demo_7"])
+    assert ds.extra["robomimic"]["split_keys"] == {"train": "mask/train", "calib": "mask/valid", "test": "mask/test"}
     np.testing.assert_allclose(ds.episodes[0].timestamps, np.arange(5) / 10.0)  # env_args control_freq
-    ds = read(path, RobomimicConfig(heldout_filter_key="", control_freq=5.0))
-    assert ds.heldout == [] and len(ds.episodes) == 3
+    ds = read(path)  # no training mask: train is every demo in neither calib nor test
+    assert (ds.train, ds.calib, ds.test) == (["demo_1", "demo_3"], ["demo_5"], ["demo_7"])
+    ds = read(path, RobomimicConfig(calib_filter_key="test", test_filter_key="valid"))  # params say which is which
+    assert (ds.calib, ds.test) == (["demo_7"], ["demo_5"])
+    ds = read(path, RobomimicConfig(calib_filter_key="", test_filter_key="", control_freq=5.0))
+    assert (ds.train, ds.calib, ds.test) == ([], [], []) and len(ds.episodes) == 4  # the demos stage splits
     np.testing.assert_allclose(ds.episodes[0].timestamps, np.arange(5) / 5.0)
+
+
+def test_one_mask_is_halved_alternately(tmp_path):
+    path = tmp_path / "h.hdf5"
+    names = tuple(f"demo_{i}" for i in range(7))
+    write_robomimic(path, names=names, T=2, masks={"valid": ["demo_6", "demo_1", "demo_2", "demo_4", "demo_5"]})
+    ds = read(path)
+    assert ds.calib == ["demo_1", "demo_4", "demo_6"] and ds.test == ["demo_2", "demo_5"]
+    assert ds.train == ["demo_0", "demo_3"]
+    same = read(path, RobomimicConfig(calib_filter_key="valid", test_filter_key="valid"))  # one key for both
+    assert (same.train, same.calib, same.test) == (ds.train, ds.calib, ds.test)
+    only_test = read(path, RobomimicConfig(calib_filter_key="nope", test_filter_key="valid"))
+    assert (only_test.calib, only_test.test) == (ds.calib, ds.test)
+
+
+def test_split_masks_that_cannot_work(tmp_path):
+    path = tmp_path / "bad.hdf5"
+    write_robomimic(path, masks={"train": ["demo_0", "demo_2"], "valid": ["demo_2"], "test": ["demo_2", "demo_10"]})
+    with pytest.raises(DemoError, match=r"\['demo_2'\] are in both the calib mask and the test mask") as e:
+        read(path)
+    check_demo_error(e.value, path, key="mask/valid")
+    with pytest.raises(DemoError, match="both in the training mask") as e:
+        read(path, RobomimicConfig(train_filter_key="train", test_filter_key=""))
+    check_demo_error(e.value, path, key="mask/train")
+    with pytest.raises(DemoError, match="split 'test' is empty") as e:  # one calib demo, nothing left for test
+        read(path, RobomimicConfig(test_filter_key=""))
+    check_demo_error(e.value, path, key="test")
+    with pytest.raises(DemoError, match="neither the calib mask") as e:
+        read(path, RobomimicConfig(train_filter_key="train", calib_filter_key="nope", test_filter_key="nope"))
+    check_demo_error(e.value, path, key="mask/train")
+
+
+def test_demos_stage_maps_or_draws_the_splits(source, tmp_path):
+    from stages.demos import DemosConfig, SplitConfig, assign_splits
+
+    path, _ = source
+    ds = assign_splits(read(path), SplitConfig(), "robomimic")  # auto: the file's masks
+    assert (ds.train, ds.calib, ds.test) == (["demo_0"], ["demo_2"], ["demo_10"])
+    assert ds.extra["split"]["method"] == "source" and ds.extra["split"]["calib"].startswith("mask/valid")
+    unsplit = read(path, RobomimicConfig(calib_filter_key="", test_filter_key=""))
+    with pytest.raises(DemoError, match="defines no calib or test split"):
+        assign_splits(unsplit, SplitConfig(method="source"), "robomimic")
+    drawn = assign_splits(unsplit, SplitConfig(), "robomimic")
+    assert sorted(map(len, (drawn.train, drawn.calib, drawn.test))) == [1, 1, 1]
+    assert drawn.extra["split"] == {"method": "seeded", "calib_fraction": 1 / 6, "test_fraction": 1 / 6, "seed": 0}
+    assert DemosConfig(source="robomimic", path=str(path)).split.method == "auto"
 
 
 def test_quaternion_near_unit_is_renormalized(source):
@@ -91,7 +146,8 @@ def test_demo_store_round_trip(source, tmp_path):
     path, _ = source
     ds = read(path)
     back = read_demo_store(write_demo_store(ds, tmp_path / "demos.zarr"))
-    assert [e.name for e in back.episodes] == [e.name for e in ds.episodes] and back.heldout == ds.heldout
+    assert [e.name for e in back.episodes] == [e.name for e in ds.episodes]
+    assert (back.train, back.calib, back.test) == (ds.train, ds.calib, ds.test)
     for a, b in zip(ds.episodes, back.episodes, strict=True):
         np.testing.assert_array_equal(a.images, b.images)
         np.testing.assert_array_equal(a.world_from_eef, b.world_from_eef)
@@ -163,7 +219,7 @@ def test_missing_camera(source):
 def test_missing_filter_key(source):
     path, _ = source
     with pytest.raises(DemoError) as e:
-        read(path, RobomimicConfig(filter_key="20_percent"))
+        read(path, RobomimicConfig(train_filter_key="20_percent"))
     check_demo_error(e.value, path, key="mask/20_percent")
 
 

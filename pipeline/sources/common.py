@@ -61,3 +61,32 @@ def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray
 def natural_key(name: str) -> list[int | str]:
     """Sort key that orders embedded numbers numerically: demo_2 before demo_10."""
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
+
+
+def source_splits(names: list[str], calib: list[str] | None, test: list[str] | None,
+                  train: list[str] | None = None) -> tuple[list[str], list[str], list[str]]:
+    """Map a source's own split lists onto (train, calib, test).
+
+    Args:
+        names: every episode read, in order.
+        calib: the episodes of the source's calibration split (e.g. robomimic ``mask/valid``); None: none.
+        test: the episodes of the source's test split; None: none.
+        train: the source's training episodes; None: every episode in neither calib nor test.
+
+    Returns:
+        Three lists in the order of ``names``. Neither split given: three empty lists (the demos stage then
+        assigns seeded splits, see ``demos.split.method``). Only one given, or both the same list: that one is
+        halved deterministically, alternating in ``names`` order (1st, 3rd, ... to calib; 2nd, 4th, ... to
+        test), so both halves span the source's split evenly. Overlaps are left for
+        :func:`pipeline.demo_store.validate_splits` to report.
+    """
+    if calib is None and test is None:
+        return [], [], []
+    if calib is None or test is None or set(calib) == set(test):
+        given = set(calib if calib is not None else test)  # type: ignore[arg-type]
+        ordered = [n for n in names if n in given]
+        calib, test = ordered[0::2], ordered[1::2]
+    held = set(calib) | set(test)
+    train_set = set(train) if train is not None else {n for n in names if n not in held}
+    return ([n for n in names if n in train_set], [n for n in names if n in set(calib)],
+            [n for n in names if n in set(test)])

@@ -29,6 +29,12 @@ v2.x), and it must lie within half a frame period, as lerobot's own decoder chec
 Image features (dtype "image") stored inside the parquet as {bytes, path} structs are decoded with Pillow.
 
 LeRobot stores no camera calibration: K and ``eef_from_cam`` come from ``demos.camera``.
+
+Splits: ``info.json`` ``splits`` ("start:stop" episode ranges) named by ``calib_split`` (default ``val``) and
+``test_split`` (default ``test``) become the ``calib`` and ``test`` splits, every other episode ``train``.
+When only one of them exists it is halved deterministically, alternating in episode order (1st, 3rd, ... to
+calib; 2nd, 4th, ... to test). With neither the reader assigns no split and the demos stage draws seeded
+ones (``demos.split``).
 """
 
 from __future__ import annotations
@@ -47,7 +53,7 @@ from PIL import Image
 
 from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_dataset
 from pipeline.io import hash_path
-from pipeline.sources.common import CameraConfig
+from pipeline.sources.common import CameraConfig, source_splits
 from safeset.conventions import make_pose, normalize_quat, quat_to_matrix, so3_exp, wxyz_to_xyzw
 
 ORIENTATION_FORMATS = ("quat_xyzw", "quat_wxyz", "axis_angle")
@@ -76,9 +82,13 @@ class LerobotConfig:
     """Indices into `state_key` of the gripper state; empty stores a [T, 0] gripper array."""
     action_key: str = "action"
     """Feature with the recorded actions; empty stores a [T, 0] action array."""
-    heldout_split: str = "val"
-    """Name in ``info.json`` ``splits`` (e.g. {"train": "0:40", "val": "40:50"}) whose episodes are held
-    out; when the dataset has no such split, none are held out."""
+    calib_split: str = "val"
+    """Name in ``info.json`` ``splits`` (e.g. {"train": "0:40", "val": "40:50"}) of the calib episodes. When
+    only one of `calib_split` and `test_split` is in the dataset it is halved (alternating episodes: calib,
+    test, calib, ...); with neither, the demos stage draws seeded splits. Empty: no calib split."""
+    test_split: str = "test"
+    """Name in ``info.json`` ``splits`` of the test episodes (see `calib_split`); empty: no test split. The
+    train split is every episode in neither (LeRobot's own "train" split usually spans them all)."""
     tolerance_s: float | None = None
     """How far a video frame may lie from a row's timestamp; None: half a frame period (0.5 / fps)."""
 
@@ -127,7 +137,8 @@ def read_lerobot(path: Path, cfg: LerobotConfig, camera: CameraConfig) -> DemoDa
         camera: calibration (LeRobot stores none).
 
     Returns:
-        A validated dataset; ``heldout`` holds the episodes of split ``cfg.heldout_split`` if present.
+        A validated dataset; ``calib`` and ``test`` from ``info.json`` ``splits`` (``cfg.calib_split``,
+        ``cfg.test_split``), ``train`` the other episodes; all three empty when the dataset has neither split.
 
     Raises:
         DemoError: naming file, episode and key, for missing, truncated or inconsistent files.
@@ -172,16 +183,16 @@ def read_lerobot(path: Path, cfg: LerobotConfig, camera: CameraConfig) -> DemoDa
     refs, episodes = [refs[i] for i in order], [episodes[i] for i in order]
 
     W, H = episodes[0].images.shape[2], episodes[0].images.shape[1]
-    names = {ref.index: ref.name for ref in refs}
-    heldout = [names[i] for i in _split_indices(info.get("splits") or {}, cfg.heldout_split, info_path)
-               if i in names]
+    train, calib, test, used = _splits(refs, info.get("splits") or {}, cfg, info_path)
     ds = DemoDataset(
         episodes=episodes,
         K=camera.intrinsics(W, H, source_K=None, file=str(root)),
         image_size=(W, H),
         camera_name=camera.name or image_key,
         eef_from_cam=camera.extrinsics(None),
-        heldout=heldout,
+        train=train,
+        calib=calib,
+        test=test,
         source={"kind": "lerobot", "path": str(root), "content_hash": hash_path(root)},
         extra={"lerobot": {
             "codebase_version": version,
@@ -194,12 +205,46 @@ def read_lerobot(path: Path, cfg: LerobotConfig, camera: CameraConfig) -> DemoDa
             "action_key": cfg.action_key or None,
             "orientation_format": cfg.orientation_format,
             "splits": info.get("splits"),
-            "heldout_split": cfg.heldout_split if heldout else None,
+            "split_keys": used,
             "tasks": {ref.name: ref.tasks for ref in refs if ref.tasks},
         }},
     )
-    validate_dataset(ds, file=root)
+    validate_dataset(ds, file=root, allow_unassigned=True)
     return ds
+
+
+def _splits(refs: list[_EpisodeRef], splits: dict[str, Any], cfg: LerobotConfig,
+            info_path: Path) -> tuple[list[str], list[str], list[str], dict[str, str | None]]:
+    """(train, calib, test) episode names from ``info.json`` ``splits``, and which split gave each."""
+    by_index = {ref.index: ref.name for ref in refs}
+    names = [ref.name for ref in refs]
+    found: dict[str, list[str] | None] = {}
+    for split, key in (("calib", cfg.calib_split), ("test", cfg.test_split)):
+        if not key or key not in splits:
+            found[split] = None
+            continue
+        indices = _split_indices(splits, key, info_path)
+        unknown = [i for i in indices if i not in by_index]
+        if unknown:
+            raise DemoError(f"split {key!r} lists episode indices {unknown} that the dataset does not have",
+                            file=info_path, key=f"splits.{key}")
+        found[split] = [by_index[i] for i in indices]
+    calib, test = found["calib"], found["test"]
+    if calib is None and test is None:
+        return [], [], [], {"train": None, "calib": None, "test": None}
+    distinct = calib is not None and test is not None and cfg.calib_split != cfg.test_split
+    if distinct:
+        both = sorted(set(calib) & set(test))  # type: ignore[arg-type]
+        if both:
+            raise DemoError(f"episodes {both} are in both split {cfg.calib_split!r} and split {cfg.test_split!r}",
+                            file=info_path, key=f"splits.{cfg.calib_split}")
+        used: dict[str, str | None] = {"calib": f"splits.{cfg.calib_split}", "test": f"splits.{cfg.test_split}"}
+    else:
+        key = cfg.calib_split if calib is not None else cfg.test_split
+        used = {"calib": f"splits.{key} (1st, 3rd, ... episodes)", "test": f"splits.{key} (2nd, 4th, ... episodes)"}
+    used["train"] = "every other episode"
+    train, calib_out, test_out = source_splits(names, calib, test)
+    return train, calib_out, test_out, used
 
 
 def _load_info(info_path: Path) -> dict[str, Any]:

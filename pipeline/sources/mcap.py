@@ -159,7 +159,9 @@ def read_mcap(path: Path, cfg: McapConfig, camera: CameraConfig) -> DemoDataset:
         image_size=(W, H),
         camera_name=camera.name or cfg.image_topic,
         eef_from_cam=eef_from_cam,
-        heldout=[],
+        train=[],
+        calib=[],
+        test=[],
         source={"kind": "mcap", "path": str(path), "content_hash": hash_path(path)},
         extra={"mcap": {
             "files": [f.name for f in files],
@@ -178,7 +180,7 @@ def read_mcap(path: Path, cfg: McapConfig, camera: CameraConfig) -> DemoDataset:
             **meta,
         }},
     )
-    validate_dataset(ds, file=path)
+    validate_dataset(ds, file=path, allow_unassigned=True)  # the demos stage assigns the splits
     return ds
 
 

@@ -11,6 +11,13 @@ Layout read (robomimic's documented dataset structure)::
         actions                   [T, A]
     mask/<filter_key>             [N] bytes demo names (e.g. "train", "valid")
 
+Splits: ``mask/<calib_filter_key>`` (default ``valid``) is the ``calib`` split and
+``mask/<test_filter_key>`` (default ``test``) the ``test`` split. When the file has only one of them (most
+robomimic files have ``train`` and ``valid`` masks only), that mask is halved deterministically, alternating
+in natural order: its 1st, 3rd, ... demos are ``calib``, its 2nd, 4th, ... ``test``. ``train`` is
+``mask/<train_filter_key>`` when set, else every other demo. With neither mask in the file the reader
+assigns no split and the demos stage draws seeded ones (``demos.split``).
+
 robomimic stores no camera calibration: K comes from ``demos.camera`` or, failing that, from the
 robosuite eye-in-hand field of view (:attr:`RobomimicConfig.fovy_deg`); ``eef_from_cam`` is unknown
 unless ``demos.camera.eef_from_cam`` gives it. Depth (``<camera>_depth``) is not read: robosuite stores
@@ -36,7 +43,7 @@ import numpy as np
 
 from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_dataset
 from pipeline.io import hash_path
-from pipeline.sources.common import CameraConfig, intrinsics_from_fovy, natural_key
+from pipeline.sources.common import CameraConfig, intrinsics_from_fovy, natural_key, source_splits
 from safeset.conventions import normalize_quat, pose_from_pos_quat
 
 # h5py raises these for truncated files, bad offsets and failed filters.
@@ -57,10 +64,15 @@ class RobomimicConfig:
     """Observation key of the gripper state [T, G]; empty stores a [T, 0] gripper array."""
     action_key: str = "actions"
     """Per-demo dataset with the recorded actions [T, A]; empty stores a [T, 0] action array."""
-    filter_key: str = ""
-    """``mask/<filter_key>`` lists the training demos; empty: every demo not held out."""
-    heldout_filter_key: str = "valid"
-    """``mask/<heldout_filter_key>`` lists the held-out demos when the file has it; empty: none held out."""
+    train_filter_key: str = ""
+    """``mask/<train_filter_key>`` lists the training demos (only these, calib and test are read); empty: every
+    demo in neither calib nor test."""
+    calib_filter_key: str = "valid"
+    """``mask/<calib_filter_key>`` is the calib split when the file has it; when only one of the calib and test
+    masks exists it is halved (alternating demos: calib, test, calib, ...); empty: no calib mask."""
+    test_filter_key: str = "test"
+    """``mask/<test_filter_key>`` is the test split when the file has it (else see `calib_filter_key`); empty: no
+    test mask."""
     flip_images: bool = True
     """Flip image rows on read: robosuite renders upside down (OpenGL convention) unless its macro
     IMAGE_CONVENTION was set to "opencv" when the data was collected."""
@@ -92,7 +104,8 @@ def read_robomimic(path: Path, cfg: RobomimicConfig, camera: CameraConfig) -> De
         camera: calibration overrides (robomimic stores none).
 
     Returns:
-        A validated dataset; ``heldout`` holds the demos of ``mask/<heldout_filter_key>``.
+        A validated dataset; ``train``, ``calib`` and ``test`` from the file's masks (see the module
+        docstring), or all three empty when the file has neither the calib nor the test mask.
 
     Raises:
         DemoError: naming file, episode and key, for a missing, truncated or inconsistent file.
@@ -117,10 +130,14 @@ def read_robomimic(path: Path, cfg: RobomimicConfig, camera: CameraConfig) -> De
         except _H5_ERRORS as exc:
             raise DemoError(f"cannot list demos ({exc})", file=path, key="data") from exc
         env_args = _parse_env_args(env_args_raw)
-        train, heldout, heldout_key = _split(fh, all_demos, cfg, path)
-        names = sorted(set(train) | set(heldout), key=natural_key)
+        train, calib, test, used = _split(fh, all_demos, cfg, path)
+        if not train and not calib and not test:
+            names = all_demos
+        else:
+            names = sorted(set(train) | set(calib) | set(test), key=natural_key)
         if not names:
-            raise DemoError("no demos", file=path, key=f"mask/{cfg.filter_key}" if cfg.filter_key else "data")
+            raise DemoError("no demos", file=path,
+                            key=f"mask/{cfg.train_filter_key}" if cfg.train_filter_key else "data")
 
         freq = cfg.control_freq
         if freq is None:
@@ -135,20 +152,21 @@ def read_robomimic(path: Path, cfg: RobomimicConfig, camera: CameraConfig) -> De
         image_size=(W, H),
         camera_name=camera.name or cfg.camera_key,
         eef_from_cam=camera.extrinsics(None),
-        heldout=heldout,
+        train=train,
+        calib=calib,
+        test=test,
         source={"kind": "robomimic", "path": str(path), "content_hash": hash_path(path)},
         extra={"robomimic": {
             "env_args": env_args if env_args is not None else env_args_raw,
             "env_name": (env_args or {}).get("env_name"),
             "camera_key": cfg.camera_key,
-            "filter_key": cfg.filter_key or None,
-            "heldout_filter_key": heldout_key,
+            "split_keys": used,
             "control_freq": freq,
             "images_flipped": cfg.flip_images,
             "demos_in_file": len(all_demos),
         }},
     )
-    validate_dataset(ds, file=path)
+    validate_dataset(ds, file=path, allow_unassigned=True)
     return ds
 
 
@@ -177,31 +195,49 @@ def _mask(fh: h5py.File, key: str, path: Path) -> list[str] | None:
 
 
 def _split(fh: h5py.File, all_demos: list[str], cfg: RobomimicConfig,
-           path: Path) -> tuple[list[str], list[str], str | None]:
-    """Training and held-out demo names, and the held-out mask actually used."""
-    heldout: list[str] = []
-    heldout_key = None
-    if cfg.heldout_filter_key:
-        names = _mask(fh, cfg.heldout_filter_key, path)
-        if names is not None:
-            heldout, heldout_key = names, cfg.heldout_filter_key
-    if cfg.filter_key:
-        train = _mask(fh, cfg.filter_key, path)
-        if train is None:
-            raise DemoError("filter key not found in the file's mask group", file=path, key=f"mask/{cfg.filter_key}")
-        overlap = sorted(set(train) & set(heldout), key=natural_key)
-        if overlap:
-            raise DemoError(f"demos {overlap} are both training and held out ('{cfg.heldout_filter_key}')",
-                            file=path, key=f"mask/{cfg.filter_key}")
-    else:
-        held = set(heldout)
-        train = [n for n in all_demos if n not in held]
+           path: Path) -> tuple[list[str], list[str], list[str], dict[str, str | None]]:
+    """(train, calib, test) demo names from the file's masks, and which mask gave each split."""
     present = set(all_demos)
-    for key, names in ((cfg.filter_key, train if cfg.filter_key else []), (heldout_key, heldout)):
-        missing = [n for n in names if n not in present]
-        if missing:
-            raise DemoError(f"lists demos {missing} that are not under data/", file=path, key=f"mask/{key}")
-    return train, heldout, heldout_key
+    found: dict[str, list[str] | None] = {}
+    for split, key in (("train", cfg.train_filter_key), ("calib", cfg.calib_filter_key),
+                       ("test", cfg.test_filter_key)):
+        names = _mask(fh, key, path) if key else None
+        if split == "train" and key and names is None:
+            raise DemoError("train filter key not found in the file's mask group", file=path, key=f"mask/{key}")
+        if names is not None:
+            missing = [n for n in names if n not in present]
+            if missing:
+                raise DemoError(f"lists demos {missing} that are not under data/", file=path, key=f"mask/{key}")
+        found[split] = names
+    calib, test = found["calib"], found["test"]
+    if calib is not None and test is not None and cfg.calib_filter_key != cfg.test_filter_key:
+        both = sorted(set(calib) & set(test), key=natural_key)
+        if both:
+            raise DemoError(f"demos {both} are in both the calib mask and the test mask "
+                            f"('{cfg.test_filter_key}')", file=path, key=f"mask/{cfg.calib_filter_key}")
+    if found["train"] is not None:
+        held = set(calib or []) | set(test or [])
+        both = sorted(set(found["train"]) & held, key=natural_key)
+        if both:
+            raise DemoError(f"demos {both} are both in the training mask and in the calib or test mask",
+                            file=path, key=f"mask/{cfg.train_filter_key}")
+    if calib is None and test is None:
+        if found["train"] is not None:
+            raise DemoError(f"the file has neither the calib mask 'mask/{cfg.calib_filter_key}' nor the test mask "
+                            f"'mask/{cfg.test_filter_key}', so the training mask leaves no demos for calib and test: "
+                            "name existing masks in demos.robomimic.calib_filter_key / test_filter_key, or clear "
+                            "demos.robomimic.train_filter_key to draw seeded splits from every demo",
+                            file=path, key=f"mask/{cfg.train_filter_key}")
+        return [], [], [], {"train": None, "calib": None, "test": None}
+    train, calib_out, test_out = source_splits(all_demos, calib, test, found["train"])
+    if calib is not None and test is not None and cfg.calib_filter_key != cfg.test_filter_key:
+        used: dict[str, str | None] = {"calib": f"mask/{cfg.calib_filter_key}",
+                                       "test": f"mask/{cfg.test_filter_key}"}
+    else:
+        key = cfg.calib_filter_key if calib is not None else cfg.test_filter_key
+        used = {"calib": f"mask/{key} (1st, 3rd, ... demos)", "test": f"mask/{key} (2nd, 4th, ... demos)"}
+    used["train"] = f"mask/{cfg.train_filter_key}" if found["train"] is not None else "every other demo"
+    return train, calib_out, test_out, used
 
 
 def _read_array(group: h5py.Group, key: str, path: Path, episode: str) -> np.ndarray:

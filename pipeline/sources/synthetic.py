@@ -25,8 +25,8 @@ GRIPPER_OPEN = 0.08  # finger opening (m)
 class SyntheticConfig:
     """Scripted demos in the procedural tabletop (the embedded default)."""
 
-    n_demos: int = 12
-    """Number of demonstrations."""
+    n_demos: int = 24
+    """Number of demonstrations (24: 16 train, 4 calib, 4 test at the default `demos.split`)."""
     frames: int = 40
     """Frames per demonstration."""
     width: int = 128
@@ -193,7 +193,9 @@ def make_synthetic(cfg: SyntheticConfig, progress: bool = True) -> DemoDataset:
         image_size=(cfg.width, cfg.height),
         camera_name="eye_in_hand",
         eef_from_cam=eef_from_cam,
-        heldout=[],
+        train=[],
+        calib=[],
+        test=[],
         source={"kind": "synthetic", "path": "", "content_hash": ""},
         world_from_goal=scene.world_from_goal,
         extra={"synthetic": {
