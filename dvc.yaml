@@ -132,13 +132,16 @@ stages:
       - stages/common.py
       - pipeline/candidates.py
       - pipeline/scoring.py
+      - pipeline/calibration.py
       - pipeline/goal.py
       - pipeline/views.py
       - pipeline/recog.py
       - pipeline/encoders
       - pipeline/splat
       - pipeline/demo_store.py
+      - pipeline/io.py
       - safeset/conventions.py
+      - safeset/geometry.py
       - safeset/schema.py
       - artifacts/demos.zarr
       - artifacts/sfm/alignment.json
@@ -162,6 +165,9 @@ stages:
       - stages/grid.py
       - stages/common.py
       - pipeline/scoring.py
+      - pipeline/calibration.py
+      - pipeline/candidates.py
+      - pipeline/io.py
       - safeset
       - artifacts/score/scores.npz
       - artifacts/score/score.json
@@ -186,10 +192,21 @@ stages:
       - pipeline/robosuite_world.py
       - pipeline/synthetic.py
       - pipeline/policy.py
+      - pipeline/scoring.py
+      - pipeline/views.py
+      - pipeline/recog.py
+      - pipeline/encoders
+      - pipeline/splat
+      - pipeline/demo_store.py
+      - pipeline/sources/synthetic.py
+      - pipeline/io.py
+      - stages/score.py
       - safeset
       - artifacts/demos.zarr
       - artifacts/safeset.zarr
       - artifacts/policy/model
+      - artifacts/splat/splat.ply
+      - artifacts/embed/recog.npz
     params:
       - evaluate
     outs:
@@ -218,11 +235,12 @@ artifacts:
     type: model
     desc: >-
       Safe set of the embedded default's visuomotor BC policy (approach-and-grasp on the synthetic
-      tabletop): 6-D h grid + gradient as one zarr zip store; load on the robot with safeset.load().
+      tabletop): 6-D grid of the recognizability factor rho plus the camera, goal and constraints the runtime
+      evaluates h from (schema v2), as one zarr zip store; load on the robot with safeset.load().
     labels:
       - safe-set
       - cbf
     meta:
       policy: artifacts/policy (BC policy of the policy stage)
       dataset: artifacts/demos.zarr (demos stage, source in params.yaml demos.source)
-      schema: safeset.safeset v1
+      schema: safeset.safeset v2

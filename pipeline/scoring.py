@@ -1,17 +1,21 @@
-"""Scores of candidate poses: FOV, low-dimensional margins, h, the threshold tau, render gating.
+"""Scores of candidate poses: FOV, low-dimensional margins, RECOG, render gating.
 
 h(xi) = min(FOV * RECOG - tau, kappa * m_low)   (DESIGN.md correction 1)
 
-FOV and m_low are geometric and cheap; RECOG needs a render and an encoder pass. Since RECOG is in
-[0, 1], ``min(FOV - tau, kappa * m_low)`` is an upper bound of h: where it is negative the sign of h
-is known without rendering (gating). Among the remaining nodes a coarse sub-lattice is rendered
-first, the rest get RECOG predicted from their nearest rendered neighbours, and only nodes whose
-predicted h lies near zero are rendered too (adaptive refinement near the zero level set).
+FOV and m_low are closed-form geometry (:mod:`safeset.geometry`, the same functions the runtime evaluates
+at the query pose); only rho = RECOG x (goal not occluded) needs a render and an encoder pass, and only
+rho is stored on the grid (DESIGN.md correction 8). Since rho is in [0, 1], ``min(FOV - tau, kappa * m_low)``
+is an upper bound of h: where it is negative the sign of h is known without rendering (gating). Among
+the remaining nodes a coarse sub-lattice is rendered first, the rest get rho predicted from their nearest
+rendered neighbours, and only nodes whose predicted h lies near zero are rendered too (adaptive
+refinement near the zero level set).
 
-If the render budget runs out before refinement settles, the nodes still uncertain are classified
-outside (RECOG 0, status "unresolved"): the budget may shrink the safe set but never grows it. A random
-verification subset of the nodes whose sign gating or prediction decided is rendered afterwards, and
-sign changes are counted, separately, for nodes stored inside but truly outside (unsafe).
+Nodes whose rho was never rendered never count as recognizable: gated and unresolved nodes get rho 0, and
+a predicted node that could be inside S at any tau >= ``tau_min`` is rendered at the end (or, past the
+render budget, set to 0), so whatever tau the calibration settles on, every node inside S was seen
+(issue 14: tau never rests on unseen views). A random verification subset of the nodes whose sign gating
+or prediction decided is rendered afterwards, and sign changes are counted, separately, for nodes stored
+inside but truly outside (unsafe).
 """
 
 from __future__ import annotations
@@ -149,12 +153,6 @@ def calibrate_tau(s_heldout: np.ndarray, inside_fraction: float, tau_min: float 
     return float(max(tau_min, np.quantile(s_heldout, 1.0 - inside_fraction, method="lower")))
 
 
-def grid_gradient(h: np.ndarray, step: np.ndarray) -> np.ndarray:
-    """Central differences (one-sided at the edges) of h [n0..n5]: grad [n0..n5, 6]."""
-    grads = np.gradient(h, *[float(s) for s in step], edge_order=1)
-    return np.stack(grads, axis=-1)
-
-
 class ChunkCache:
     """Content-addressed cache of view scores, so a killed run restarts without redoing chunks.
 
@@ -276,16 +274,17 @@ def neighbour_fill(known_idx: np.ndarray, known_val: np.ndarray, known_h: np.nda
 
 @dataclass
 class ScoreParams:
-    """How support nodes are scored."""
+    """How support nodes and poses are scored, and how tau and the off-node margin are calibrated."""
 
     fov_sigma: float = 0.35
     """Std of the FOV Gaussian around the image centre, as a fraction of the image size."""
     kappa: float = 0.5
     """Weight of the low-dimensional margin in h = min(FOV*RECOG - tau, kappa*m_low)."""
     inside_fraction: float = 0.95
-    """Fraction of held-out demo states that must lie inside the safe set (calibrates tau)."""
+    """Fraction of the calib split's demo states that must lie inside the *shipped* safe set (calibrates tau)."""
     tau_min: float = 0.05
-    """Lower bound of tau, so the safe set never becomes everything the camera can see."""
+    """Lower bound of tau, so the safe set never becomes everything the camera can see; a calibration that
+    would need a lower tau stops the stage (tau at its clamp)."""
     gate_band: float = 0.05
     """Render nodes whose h upper bound min(FOV - tau, kappa*m_low) is at least -gate_band."""
     coarse_radius: int = 1
@@ -297,11 +296,13 @@ class ScoreParams:
     max_refine_rounds: int = 20
     """Rounds of refinement near the zero level set."""
     max_renders: int = 8000
-    """Render budget of the grid (cover + refinement); when refinement would exceed it, the nodes nearest
-    the zero level set are rendered first and what is left follows ``unresolved`` (reported)."""
+    """Render budget of the grid (cover + refinement + the final renders of predicted nodes that could be
+    inside); past it the nodes nearest the zero level set are rendered first and what is left follows
+    ``unresolved`` (reported)."""
     unresolved: Literal["outside", "predict"] = "outside"
-    """Nodes still uncertain when the budget runs out: "outside" (conservative: RECOG 0, so h < 0) or
-    "predict" (keep the RECOG predicted from rendered neighbours, which may be wrong either way)."""
+    """Nodes still uncertain when the budget runs out: "outside" (conservative: rho 0, so h < 0) or
+    "predict" (keep the rho predicted from rendered neighbours for refinement's bookkeeping; a predicted
+    node that could be inside S is still never shipped as inside unrendered)."""
     chunk_size: int = 64
     """Views rendered and embedded per batch; also the unit of resumption."""
     n_verify: int = 200
@@ -311,6 +312,20 @@ class ScoreParams:
     """The goal counts as occluded where the rendered depth at its pixel is nearer by more than this (m)."""
     seed: int = 0
     """Seed of the verification subset."""
+    n_probes: int = 3000
+    """Off-node probes: poses drawn uniformly inside grid cells near S and scored directly (render + encoder);
+    half (the calib probes) set the off-node margin, the other half (test probes) measure fidelity."""
+    probe_band: float = 0.15
+    """Probes are drawn where the grid's h at the node-level tau is >= -probe_band: an exact superset of
+    the shipped S and its boundary band as long as the final tau + margin stays above node-level tau - band
+    (checked)."""
+    false_inside_target: float = 0.02
+    """The off-node margin is the smallest that keeps (k + 1) / (n + 1) <= this on the calib probes, n of
+    them inside the shipped grid and k of those truly outside (a conformal bound on false-inside)."""
+    boundary_band: float = 0.05
+    """boundary_sign_agreement is measured on probes with |h_grid| below this."""
+    max_margin: float = 0.3
+    """Largest off-node margin tried; needing more stops the stage."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.inside_fraction <= 1.0:
@@ -321,33 +336,66 @@ class ScoreParams:
             raise ValueError("scoring.chunk_size must be >= 1 and coarse_radius >= 0")
         if self.unresolved not in ("outside", "predict"):
             raise ValueError(f"scoring.unresolved must be 'outside' or 'predict', got {self.unresolved!r}")
+        if self.n_probes < 0 or not 0.0 < self.false_inside_target < 1.0 or self.max_margin < 0:
+            raise ValueError("scoring.n_probes must be >= 0, false_inside_target in (0, 1) and max_margin >= 0")
+
+
+@dataclass
+class PoseScores:
+    """Direct scores of poses (demo states, probes): every term computed or rendered at the pose itself."""
+
+    fov: np.ndarray  # [N] geometric FOV (closed form, no occlusion)
+    visible: np.ndarray  # [N] bool: the goal is not occluded in the render
+    recog: np.ndarray  # [N] RECOG of the render
+    m_low: np.ndarray  # [N] low-dimensional margin
+
+    @property
+    def s(self) -> np.ndarray:
+        """FOV * RECOG with occlusion: the first term of h before tau."""
+        return self.fov * self.visible * self.recog
+
+    def h(self, tau: float, kappa: float) -> np.ndarray:
+        return combine_h(self.s, 1.0, self.m_low, tau, kappa)
 
 
 @dataclass
 class SupportScores:
-    """Scores at the support nodes of the grid, and the calibration on held-out demo states."""
+    """Scores at the support nodes of the grid."""
 
     support_idx: np.ndarray  # [M, 6] int node indices
-    fov: np.ndarray  # [M] FOV (0 where the goal is occluded in a render)
-    recog: np.ndarray  # [M] RECOG: rendered, predicted from rendered neighbours, or 1 where gated out
+    fov: np.ndarray  # [M] geometric FOV (closed form, no occlusion: the runtime computes it at the pose)
+    rho: np.ndarray  # [M] RECOG x visible: rendered, predicted from rendered neighbours, or 0 (never rendered)
+    recog: np.ndarray  # [M] RECOG as rendered or predicted (0 where never rendered)
     m_low: np.ndarray  # [M] low-dimensional margin
     status: np.ndarray  # [M] uint8: 0 gated out (h < 0 whatever RECOG), 1 predicted, 2 rendered, 3 unresolved
-    tau: float  # threshold calibrated on held-out demo states
-    heldout_s: np.ndarray  # [K] FOV * RECOG at the held-out demo states (rendered)
-    heldout_m: np.ndarray  # [K] m_low at the held-out demo states
+    tau_gate: float  # the node-level tau that gating and refinement used
     verify_checked: int  # nodes rendered only to verify the gating
     verify_sign_changes: int  # of those, how many had h of another sign than stored
-    renders: int  # views rendered for the grid (excluding held-out calibration and verification)
+    renders: int  # views rendered for the grid (excluding calibration, verification and probes)
     verify_unsafe_sign_changes: int = 0  # of the changes, nodes stored inside (h >= 0) but truly outside
     verify_checked_predicted: int = 0  # verified nodes whose RECOG was predicted (the rest were gated)
     budget_reached: bool = False  # refinement stopped at max_renders with nodes still uncertain
-    upper: np.ndarray | None = None  # [M] render-free upper bound of h, min(FOV - tau, kappa * m_low)
+    upper: np.ndarray | None = None  # [M] render-free upper bound of h at tau_gate, min(FOV - tau, kappa * m_low)
+    final_renders: int = 0  # predicted nodes rendered at the end because they could be inside S
 
     def h(self, kappa: float, tau: float | None = None) -> np.ndarray:
-        return combine_h(self.fov, self.recog, self.m_low, self.tau if tau is None else tau, kappa)
+        """h at the nodes (rho in place of RECOG x visible)."""
+        return combine_h(self.fov, self.rho, self.m_low, self.tau_gate if tau is None else tau, kappa)
 
 
 STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED, STATUS_UNRESOLVED = 0, 1, 2, 3
+
+
+def score_poses(world_from_eef: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray,
+                image_size: tuple[int, int], constraints: LowDimConstraints, scorer: ViewScorer, params: ScoreParams,
+                cache: ChunkCache, progress: Callable[[int], None] | None = None) -> PoseScores:
+    """Score poses [N, 4, 4] directly: closed-form FOV and m_low, a render for RECOG and occlusion."""
+    W, H = image_size
+    world_from_cam = world_from_eef @ eef_from_cam
+    fov, _, z = fov_score(world_from_cam, goal, K, W, H, params.fov_sigma)
+    recog, depth = score_views(scorer, world_from_cam, params.chunk_size, cache, progress)
+    occluded = np.isfinite(depth) & (depth < z - params.occlusion_tol)
+    return PoseScores(fov, ~occluded, recog, low_dim_margin(world_from_eef, goal, constraints))
 
 
 def score_support(
@@ -358,8 +406,7 @@ def score_support(
     K: np.ndarray,  # [3, 3]
     image_size: tuple[int, int],
     constraints: LowDimConstraints,
-    heldout_world_from_eef: np.ndarray,  # [K, 4, 4]
-    eef_from_cam: np.ndarray,  # [4, 4]
+    tau_gate: float,
     scorer: ViewScorer,
     params: ScoreParams,
     cache: ChunkCache,
@@ -367,62 +414,55 @@ def score_support(
 ) -> SupportScores:
     """Score the support nodes with gating and adaptive refinement (see the module docstring).
 
+    ``tau_gate`` is the node-level threshold (from the calib split's demo states) that decides gating and
+    refinement; the final tau is calibrated afterwards on the interpolated grid (:mod:`pipeline.calibration`).
     ``node_xi`` maps node indices [N, 6] to coordinates; ``xi_to_cam`` maps coordinates [N, 6] to
     (world_from_eef [N, 4, 4], world_from_cam [N, 4, 4]).
     """
     W, H = image_size
     p = params
+    tau = tau_gate
 
-    def geometry(world_from_eef: np.ndarray, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        fov, _, z = fov_score(world_from_cam, goal, K, W, H, p.fov_sigma)
-        return fov, z, low_dim_margin(world_from_eef, goal, constraints)
-
-    def rendered(world_from_cam: np.ndarray, fov: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rendered(world_from_cam: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         recog, depth = score_views(scorer, world_from_cam, p.chunk_size, cache, progress)
         occluded = np.isfinite(depth) & (depth < z - p.occlusion_tol)
-        return np.where(occluded, 0.0, fov), recog
-
-    # Calibrate tau on renders at held-out demo states (DESIGN.md corrections 1 and 4).
-    h_cam = heldout_world_from_eef @ eef_from_cam
-    fov_h, z_h, m_h = geometry(heldout_world_from_eef, h_cam)
-    fov_h, recog_h = rendered(h_cam, fov_h, z_h)
-    s_h = fov_h * recog_h
-    tau = calibrate_tau(s_h, p.inside_fraction, p.tau_min)
+        return recog, (~occluded).astype(np.float64)
 
     world_from_eef, world_from_cam = xi_to_cam(node_xi(support_idx))
-    fov, z, m_low = geometry(world_from_eef, world_from_cam)
-    recog = np.ones(len(support_idx))
-    status = np.full(len(support_idx), STATUS_GATED, np.uint8)
+    fov, _, z = fov_score(world_from_cam, goal, K, W, H, p.fov_sigma)
+    m_low = low_dim_margin(world_from_eef, goal, constraints)
+    M = len(support_idx)
+    recog = np.zeros(M)
+    visible = np.zeros(M)
+    status = np.full(M, STATUS_GATED, np.uint8)
     upper = combine_h(fov, 1.0, m_low, tau, p.kappa)
     gated = upper >= -p.gate_band
 
-    coarse = np.zeros(len(support_idx), bool)
+    coarse = np.zeros(M, bool)
     coarse[np.flatnonzero(gated)[cover_nodes(support_idx[gated], p.coarse_radius)]] = True
-    fov[coarse], recog[coarse] = rendered(world_from_cam[coarse], fov[coarse], z[coarse])
-    status[coarse] = STATUS_RENDERED
+    recog[coarse], visible[coarse] = rendered(world_from_cam[coarse], z[coarse])
     # Refine near the zero level set until every unrendered node's prediction is settled: its rendered
     # neighbours agree on the sign of h and the predicted h is not within the band of zero.
     rendered_mask = coarse.copy()
-    fov_pred = fov.copy()
     budget_hit = False
-    uncertain_left = np.zeros(len(support_idx), bool)  # still uncertain, not rendered (budget)
+    uncertain_left = np.zeros(M, bool)  # still uncertain, not rendered (budget)
     for _ in range(p.max_refine_rounds):
         todo = gated & ~rendered_mask
         if not todo.any():
             break
         known = rendered_mask
-        h_known = combine_h(fov[known], recog[known], m_low[known], tau, p.kappa)
+        h_known = combine_h(fov[known] * visible[known], recog[known], m_low[known], tau, p.kappa)
         pred, found, mixed = neighbour_fill(support_idx[known], recog[known], h_known, support_idx[todo],
                                             p.coarse_radius)
-        occl, _, _ = neighbour_fill(support_idx[known], (fov[known] == 0).astype(float), h_known,
-                                    support_idx[todo], p.coarse_radius)
-        f_pred = np.where(occl > 0.5, 0.0, fov[todo])
-        h_pred = combine_h(f_pred, pred, m_low[todo], tau, p.kappa)
+        vis_pred, _, _ = neighbour_fill(support_idx[known], visible[known], h_known, support_idx[todo],
+                                        p.coarse_radius)
+        vis_pred = (vis_pred >= 0.5).astype(np.float64)
+        h_pred = combine_h(fov[todo] * vis_pred, pred, m_low[todo], tau, p.kappa)
         # Nodes whose h upper bound is negative are outside whatever RECOG is: they help predict their
         # neighbours (as part of the cover) but never need a render of their own.
         uncertain = ((np.abs(h_pred) < p.refine_band) | mixed | ~found) & (upper[todo] >= 0)
         t_idx = np.flatnonzero(todo)
-        recog[t_idx], fov_pred[t_idx] = pred, f_pred
+        recog[t_idx], visible[t_idx] = pred, vis_pred
         new = t_idx[uncertain]
         budget = p.max_renders - int(rendered_mask.sum())
         uncertain_left[:] = False
@@ -435,17 +475,31 @@ def score_support(
             budget_hit = True
         if len(new) == 0:
             break
-        fov[new], recog[new] = rendered(world_from_cam[new], fov[new], z[new])
+        recog[new], visible[new] = rendered(world_from_cam[new], z[new])
         rendered_mask[new] = True
-    status[rendered_mask] = STATUS_RENDERED
     keep = gated & ~rendered_mask
-    fov[keep] = fov_pred[keep]
     status[keep] = STATUS_PREDICTED
     unresolved = keep & uncertain_left
     if p.unresolved == "outside":
         recog[unresolved] = 0.0  # h = min(-tau, kappa m_low) < 0: the budget never grows the safe set
         status[unresolved] = STATUS_UNRESOLVED
     refine = rendered_mask & ~coarse
+
+    # A predicted node that could be inside S at any tau >= tau_min gets a render of its own (issue 14:
+    # tau never rests on unseen views); past the budget it is classified outside.
+    could_be_inside = (status == STATUS_PREDICTED) & (fov * visible * recog >= p.tau_min) & (m_low >= 0)
+    final = np.flatnonzero(could_be_inside)
+    budget = max(p.max_renders - int(rendered_mask.sum()), 0)
+    if len(final) > budget:
+        budget_hit = True
+        recog[final[budget:]] = 0.0
+        status[final[budget:]] = STATUS_UNRESOLVED
+        final = final[:budget]
+    if len(final):
+        recog[final], visible[final] = rendered(world_from_cam[final], z[final])
+        rendered_mask[final] = True
+    status[rendered_mask] = STATUS_RENDERED
+    rho = np.where(status == STATUS_GATED, 0.0, recog * visible)
 
     # Verify on a random subset of the nodes whose sign gating or prediction decided without a render.
     rng = np.random.default_rng(p.seed)
@@ -457,18 +511,17 @@ def score_support(
                             rng.choice(pool_gated, size=n_gated, replace=False)]).astype(np.int64)
     changes = unsafe = 0
     if len(check):
-        fov_c, z_c, _ = geometry(world_from_eef[check], world_from_cam[check])
-        fov_v, recog_v = rendered(world_from_cam[check], fov_c, z_c)
-        h_true = combine_h(fov_v, recog_v, m_low[check], tau, p.kappa)
-        h_stored = combine_h(fov[check], recog[check], m_low[check], tau, p.kappa)
+        recog_v, vis_v = rendered(world_from_cam[check], z[check])
+        h_true = combine_h(fov[check] * vis_v, recog_v, m_low[check], tau, p.kappa)
+        h_stored = combine_h(fov[check], rho[check], m_low[check], tau, p.kappa)
         changes = int(np.sum((h_true >= 0) != (h_stored >= 0)))
         unsafe = int(np.sum((h_stored >= 0) & (h_true < 0)))
-    log.info("support %d: gated in %d, coarse %d, refined %d, predicted %d, unresolved %d, verified %d "
-             "(sign changes %d, unsafe %d)%s", len(support_idx), int(gated.sum()), int(coarse.sum()),
-             int(refine.sum()), int(np.sum(status == STATUS_PREDICTED)), int(np.sum(status == STATUS_UNRESOLVED)),
+    log.info("support %d: gated in %d, coarse %d, refined %d, final %d, predicted %d, unresolved %d, verified %d "
+             "(sign changes %d, unsafe %d)%s", M, int(gated.sum()), int(coarse.sum()), int(refine.sum()),
+             len(final), int(np.sum(status == STATUS_PREDICTED)), int(np.sum(status == STATUS_UNRESOLVED)),
              len(check), changes, unsafe, "; render budget reached" if budget_hit else "")
-    return SupportScores(support_idx, fov, recog, m_low, status, tau, s_h, m_h, int(len(check)), changes,
-                         int(np.sum(status == STATUS_RENDERED)), unsafe, n_pred, budget_hit, upper)
+    return SupportScores(support_idx, fov, rho, recog, m_low, status, tau, int(len(check)), changes,
+                         int(np.sum(status == STATUS_RENDERED)), unsafe, n_pred, budget_hit, upper, len(final))
 
 
 @dataclass
@@ -555,77 +608,29 @@ def recog_variation(scorer: ViewScorer, xi: np.ndarray, step: np.ndarray, fracti
     return np.abs(recog[1:] - recog[0]).reshape(D, len(fractions), len(xi))
 
 
-@dataclass
-class DenseGrid:
-    """Dense grid arrays [n0..n5] (and grad [n0..n5, 6]) ready for ``safeset.schema.write_safeset``."""
-
-    h: np.ndarray
-    grad_h: np.ndarray
-    fov: np.ndarray
-    recog: np.ndarray
-    m_low: np.ndarray
-    support: np.ndarray
-
-
-def dense_h(shape: tuple[int, ...], scores: SupportScores, kappa: float, tau: float, h_out: float) -> np.ndarray:
-    """h [n0..n5] on the support, clipped below at h_out, and h_out elsewhere."""
-    h = np.full(shape, h_out, np.float64)
-    h[tuple(scores.support_idx.T)] = np.maximum(scores.h(kappa, tau), h_out)
-    return h
-
-
-def assemble_grid(shape: tuple[int, ...], step: np.ndarray, scores: SupportScores, kappa: float, tau: float,
-                  h_out: float) -> DenseGrid:
-    """Scatter support scores into dense arrays; h_out off the support; central-difference gradient.
-
-    h is clipped below at ``h_out`` so that h_out <= min(h) (the outside value is the lowest).
-    """
-    idx = tuple(scores.support_idx.T)
+def dense_rho(shape: tuple[int, ...], scores: SupportScores) -> tuple[np.ndarray, np.ndarray]:
+    """(rho [n0..n5], support [n0..n5] bool): rho on the support nodes, 0 elsewhere."""
+    rho = np.zeros(shape, np.float64)
     support = np.zeros(shape, bool)
+    idx = tuple(scores.support_idx.T)
+    rho[idx] = scores.rho
     support[idx] = True
-    h = dense_h(shape, scores, kappa, tau, h_out)
-    comps = []
-    for vals in (scores.fov, scores.recog, scores.m_low):
+    return rho, support
+
+
+def dense_components(shape: tuple[int, ...], scores: SupportScores) -> dict[str, np.ndarray]:
+    """The node components (fov, recog, m_low) as dense [n0..n5] arrays, 0 off the support (for inspection)."""
+    out = {}
+    for name in ("fov", "recog", "m_low"):
         a = np.zeros(shape, np.float32)
-        a[idx] = vals
-        comps.append(a)
-    grad = grid_gradient(h, step)
-    grad[~support] = 0.0
-    return DenseGrid(h, grad, *comps, support)
+        a[tuple(scores.support_idx.T)] = getattr(scores, name)
+        out[name] = a
+    return out
 
 
-def interpolate(h: np.ndarray, lower: np.ndarray, step: np.ndarray, xi: np.ndarray, h_out: float) -> np.ndarray:
-    """Multilinear interpolation of a dense grid [n0..n5] at coordinates xi [K, 6]; h_out off the grid."""
+def interpolate(grid: np.ndarray, lower: np.ndarray, step: np.ndarray, xi: np.ndarray, fill: float) -> np.ndarray:
+    """Multilinear interpolation of a dense grid [n0..n5] at coordinates xi [K, 6]; ``fill`` off the grid."""
     from scipy.interpolate import RegularGridInterpolator
 
-    axes = [lower[i] + step[i] * np.arange(h.shape[i]) for i in range(h.ndim)]
-    return RegularGridInterpolator(axes, h, bounds_error=False, fill_value=h_out)(xi)
-
-
-def calibrate_tau_on_grid(shape: tuple[int, ...], lower: np.ndarray, step: np.ndarray, scores: SupportScores,
-                          kappa: float, h_out: float, heldout_xi: np.ndarray, inside_fraction: float,
-                          tau_min: float, iters: int = 30) -> tuple[float, float]:
-    """The largest tau (>= tau_min, <= the node-level tau) whose *interpolated* h keeps
-    ``inside_fraction`` of held-out demo states inside; returns (tau, achieved fraction).
-
-    The node-level tau of :func:`calibrate_tau` is exact at the states themselves; interpolation between
-    nodes loses a little, so bisection lowers tau until the grid the robot uses meets the target.
-    """
-
-    def fraction(tau: float) -> float:
-        h = dense_h(shape, scores, kappa, tau, h_out)
-        return float(np.mean(interpolate(h, lower, step, heldout_xi, h_out) >= 0))
-
-    hi = scores.tau
-    if fraction(hi) >= inside_fraction:
-        return hi, fraction(hi)
-    lo = tau_min
-    if fraction(lo) < inside_fraction:
-        return lo, fraction(lo)
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        if fraction(mid) >= inside_fraction:
-            lo = mid
-        else:
-            hi = mid
-    return lo, fraction(lo)
+    axes = [lower[i] + step[i] * np.arange(grid.shape[i]) for i in range(grid.ndim)]
+    return RegularGridInterpolator(axes, grid, bounds_error=False, fill_value=fill)(xi)

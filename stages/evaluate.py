@@ -60,6 +60,7 @@ CONDITION_NAMES = {"clean": "Clean", "cluttered": "Cluttered", "ood1": "OOD-I (s
 BACKENDS = ("tabletop", "robosuite")
 METRIC_KEYS = ("success_rate", "success_std", "intervention_rate", "violation_rate", "h_negative_rate",
                "start_outside_rate", "entry_rate", "entry_time_s", "push_exit_rate", "push_return_rate",
+               "push_return_time_s_median", "push_return_time_s_max", "push_returned_fraction",
                "time_to_success_s", "rollouts")
 
 
@@ -111,6 +112,13 @@ class EvaluateConfig:
     """violation_rate counts h < -h_tol (rounding on S's boundary is not a violation); 0 = strict."""
     novel_objects: int = 3
     """OOD-II/III: novel boxes of random size and colour placed around the goal."""
+    splat: Path = Path("artifacts/splat/splat.ply")
+    """The splat the safe set was scored with (direct scoring of visited states, see ``direct_states``)."""
+    recog: Path = Path("artifacts/embed/recog.npz")
+    """The embed stage's RECOG statistics (the same scorer as the score stage)."""
+    direct_states: int = 300
+    """Invariance check: visited states of clean safe rollouts started inside S, drawn at random and scored
+    directly (render + encoder) to report how often the directly scored h is < 0; 0 skips it."""
 
     def __post_init__(self) -> None:
         unknown = set(self.conditions) - set(CONDITIONS)
@@ -126,7 +134,9 @@ class EvaluateConfig:
             raise ValueError(f"evaluate.recovery_steps must be >= 0, got {self.recovery_steps}")
         if not 0.0 <= self.push_at < 1.0:
             raise ValueError(f"evaluate.push_at must be in [0, 1), got {self.push_at}")
-        for name in ("demos", "safeset", "policy", "out_dir"):
+        if self.direct_states < 0:
+            raise ValueError(f"evaluate.direct_states must be >= 0, got {self.direct_states}")
+        for name in ("demos", "safeset", "policy", "out_dir", "splat", "recog"):
             setattr(self, name, Path(getattr(self, name)))
 
 
@@ -164,7 +174,7 @@ def rollout(world: World, policy: Any, ss: Any, start: np.ndarray, safe: bool, a
     """
     world.reset(start)
     gripper = np.array([0.08])
-    hs, path, status, changed = [], [], [], []
+    hs, path, status, changed, poses_seen = [], [], [], [], []
     success_step = None
     u_max = world.cfg.u_max
     for t in range(world.cfg.horizon + 1):
@@ -173,6 +183,7 @@ def rollout(world: World, policy: Any, ss: Any, start: np.ndarray, safe: bool, a
         T = world.world_from_eef
         pos, quat = T[:3, 3], matrix_to_quat(T[:3, :3])
         path.append(pos.copy())
+        poses_seen.append(T.copy())
         hs.append(ss.h(pos, quat))
         if world.success():
             success_step = t
@@ -182,7 +193,9 @@ def rollout(world: World, policy: Any, ss: Any, start: np.ndarray, safe: bool, a
         action = np.asarray(policy.act(world.observe(), T, gripper), float)
         u = action[:6]
         if safe:
-            res = ss.filter(pos, quat, u, alpha=alpha, u_min=-u_max, u_max=u_max)
+            # The world's limits are the filter's box, and the world integrates as the filter's successor
+            # check does, so the action it certifies is the one executed.
+            res = ss.filter(pos, quat, u, alpha=alpha, u_min=-u_max, u_max=u_max, dt=world.dt)
             status.append(res.status)
             # Clipping to the limits alone ("ok") is not an intervention: the world clips raw actions too.
             changed.append(bool(res.intervened) and res.status != "ok")
@@ -196,6 +209,7 @@ def rollout(world: World, policy: Any, ss: Any, start: np.ndarray, safe: bool, a
     h = np.asarray(hs)
     push_step = None if push is None or push[0] >= len(h) else push[0]
     return {"success": success_step is not None, "h": h, "path": np.asarray(path), "status": status,
+            "poses": np.asarray(poses_seen).reshape(-1, 4, 4),
             "intervened": np.asarray(changed, bool), "push_step": push_step,
             "counted": counted_mask(h, push_step, recovery, h_tol),
             "time_to_success": success_step}
@@ -214,6 +228,7 @@ def summarize(rollouts: list[list[dict]], dt: float, recovery: int, h_tol: float
     exits = [r for r in pushed if r["h"][r["push_step"]] < -h_tol]
     returned = [r for r in exits if len(r["h"]) > r["push_step"] + recovery
                 and r["h"][r["push_step"] + recovery] >= -h_tol]
+    back = [return_steps(r["h"], r["push_step"], h_tol) for r in exits]
     tts = [r["time_to_success"] * dt for r in flat if r["time_to_success"] is not None]
     per_seed = [np.mean([r["success"] for r in seed]) for seed in rollouts]
     return {
@@ -227,9 +242,20 @@ def summarize(rollouts: list[list[dict]], dt: float, recovery: int, h_tol: float
         "entry_time_s": float(np.mean(entries) * dt) if entries else None,
         "push_exit_rate": len(exits) / len(pushed) if pushed else None,
         "push_return_rate": len(returned) / len(exits) if exits else None,
+        "push_return_time_s_median": float(np.median([b for b in back if b is not None]) * dt)
+        if any(b is not None for b in back) else None,
+        "push_return_time_s_max": float(max(b for b in back if b is not None) * dt)
+        if any(b is not None for b in back) else None,
+        "push_returned_fraction": float(np.mean([b is not None for b in back])) if back else None,
         "time_to_success_s": float(np.mean(tts)) if tts else None,
         "rollouts": len(flat),
     }
+
+
+def return_steps(h: np.ndarray, push_step: int, h_tol: float = 0.0) -> int | None:
+    """Steps from a push (state ``push_step``) until h >= -h_tol again; None if it never returns."""
+    back = np.flatnonzero(np.asarray(h)[push_step:] >= -h_tol)
+    return int(back[0]) if len(back) else None
 
 
 def _push(rng: np.random.Generator, cfg: EvaluateConfig) -> tuple[int, np.ndarray, np.ndarray]:
@@ -293,11 +319,67 @@ def _robosuite_backend(cfg: EvaluateConfig) -> Backend:
     return (lambda cond, rng: world), start, world.dt
 
 
-def run(cfg: EvaluateConfig, policy: Any = None) -> Path:
+def invariance(runs: list[dict], ss: Any, direct_states: int, scorer: Any, seed: int) -> dict:
+    """Discrete-time invariance of the filter in the kinematic world (issue 14): over safe rollouts that
+    start inside S (and are not pushed), the steps whose stored h < 0 (0 for a certified filter with perfect
+    tracking) and, on up to ``direct_states`` random visited states, the fraction whose *directly scored*
+    h (render + encoder, the score stage's scorer; ``scorer`` None skips it) is < 0."""
+    inside = [r for r in runs if r["push_step"] is None and r["h"][0] >= 0]
+    h = np.concatenate([r["h"] for r in inside]) if inside else np.zeros(0)
+    out: dict[str, Any] = {"rollouts": len(inside), "states": int(len(h)),
+                           "stored_h_negative_states": int(np.sum(h < 0)),
+                           "stored_h_min": float(h.min()) if len(h) else None,
+                           "direct_states": 0, "direct_h_negative_rate": None}
+    if scorer is None or not inside or direct_states == 0:
+        return out
+    poses = np.concatenate([r["poses"] for r in inside])
+    pick = np.random.default_rng(seed).choice(len(poses), size=min(direct_states, len(poses)), replace=False)
+    h_direct = direct_h(ss, poses[np.sort(pick)], scorer)
+    out.update(direct_states=int(len(pick)), direct_h_negative_rate=float(np.mean(h_direct < 0)))
+    return out
+
+
+def direct_h(ss: Any, world_from_eef: np.ndarray, scorer: Any) -> np.ndarray:
+    """h scored directly at poses [N, 4, 4] with the artifact's own geometry and tau (no grid): min(FOV *
+    RECOG * visible - tau, kappa * m_low), tau the calibrated threshold of S (without the off-node margin)."""
+    from pipeline.scoring import ChunkCache, LowDimConstraints, ScoreParams, score_poses
+
+    a = ss.attrs
+    cam = a["camera"]
+    constraints = LowDimConstraints(**a["constraints"])
+    params = ScoreParams(fov_sigma=float(a["fov_sigma"]), kappa=float(a["kappa"]))
+    scores = score_poses(world_from_eef, np.asarray(cam["eef_from_cam"], float), np.asarray(a["goal_position"]),
+                         np.asarray(cam["K"], float), (int(cam["width"]), int(cam["height"])), constraints, scorer,
+                         params, ChunkCache(None, ""))
+    return scores.h(float(a["provenance"]["tau_direct"]), float(a["kappa"]))
+
+
+def _direct_scorer(cfg: EvaluateConfig, ss: Any) -> Any:
+    """The score stage's view scorer (splat + frozen encoder + RECOG), or None when its inputs are missing."""
+    if cfg.direct_states == 0:
+        return None
+    for f in (cfg.splat, cfg.recog):
+        if not f.exists():
+            raise FileNotFoundError(f"{f} is missing (evaluate.direct_states > 0 scores visited states directly)")
+    from pipeline.recog import load_recog
+    from pipeline.splat import SplatRenderer
+    from pipeline.views import make_view_scorer
+
+    a = ss.attrs
+    recog = load_recog(cfg.recog)
+    encoder = recog.load_encoder()
+    renderer = SplatRenderer.from_ply(str(cfg.splat))
+    cam = a["camera"]
+    return make_view_scorer(renderer, encoder.embed, recog.score, np.asarray(cam["K"], float), int(cam["width"]),
+                            int(cam["height"]), np.asarray(a["goal_position"], float))
+
+
+def run(cfg: EvaluateConfig, policy: Any = None, scorer: Any = None) -> Path:
     """Run every condition raw and safe; write metrics, the Markdown table, per-rollout records and plots.
 
     ``policy`` (anything with ``act(image, world_from_eef, gripper) -> action``) replaces the policy stage's
-    checkpoint (tests pass scripted ones).
+    checkpoint (tests pass scripted ones); ``scorer`` replaces the splat + encoder view scorer of the
+    invariance check.
     """
     import safeset
 
@@ -315,6 +397,7 @@ def run(cfg: EvaluateConfig, policy: Any = None) -> Path:
     records: dict[str, dict[str, list]] = {}
     paths: dict[str, dict[str, list]] = {}
     grasp = np.eye(4)
+    safe_runs: dict[str, list[dict]] = {}
     total = len(cfg.conditions) * 2 * cfg.seeds * cfg.rollouts
     with tqdm(total=total, desc="rollouts") as bar:
         for cond in cfg.conditions:
@@ -337,14 +420,25 @@ def run(cfg: EvaluateConfig, policy: Any = None) -> Path:
                     per_seed.append(runs)
                 metrics[cond][mode] = summarize(per_seed, dt, cfg.recovery_steps, cfg.h_tol)
                 flat = [r for runs in per_seed for r in runs]
+                if mode == "safe":
+                    safe_runs[cond] = flat
                 paths[cond][mode] = [(r["path"], r["success"]) for r in flat]
                 records[cond][mode] = [{"seed": s, "success": r["success"], "push_step": r["push_step"],
                                         "h": r["h"], "counted": r["counted"], "status": r["status"],
                                         "intervened": r["intervened"]}
                                        for s, runs in enumerate(per_seed) for r in runs]
+    inv = {}
+    if "clean" in safe_runs:
+        inv = invariance(safe_runs["clean"], ss, cfg.direct_states,
+                         scorer if scorer is not None else _direct_scorer(cfg, ss), cfg.seed)
+        log.info("invariance (clean, safe, started inside S): %d of %d states with stored h < 0; directly scored "
+                 "h < 0 on %s of %d sampled states", inv["stored_h_negative_states"], inv["states"],
+                 "n/a" if inv["direct_h_negative_rate"] is None else f"{100 * inv['direct_h_negative_rate']:.1f}%",
+                 inv["direct_states"])
     with atomic_output(cfg.out_dir) as tmp:
         tmp.mkdir()
-        write_json(tmp / "metrics.json", {**metrics, "wall_time_s": round(time.perf_counter() - t0, 2)})
+        write_json(tmp / "metrics.json", {**metrics, "invariance": inv,
+                                          "wall_time_s": round(time.perf_counter() - t0, 2)})
         write_json(tmp / "rollouts.json", {"dt": dt, "recovery_steps": cfg.recovery_steps, "h_tol": cfg.h_tol,
                                               "rollouts": records})
         (tmp / "table.md").write_text(markdown_table(metrics))

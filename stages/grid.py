@@ -1,10 +1,15 @@
-"""Stage `grid`: assemble the scored support into the safe-set artifact `artifacts/safeset.zarr`.
+"""Stage `grid`: write the scored support as the safe-set artifact `artifacts/safeset.zarr` and measure it.
 
-h = min(FOV*RECOG - tau, kappa*m_low) on the support, h_out elsewhere, its central-difference gradient,
-the components, and metadata (schema version, axes, conventions, R_ref, tau, kappa, h_out, a suggested
-alpha, encoder id and hash, input hashes, params, per-array checksums). tau is lowered, if needed, until
-the *interpolated* grid keeps the target fraction of held-out demo states inside. Plots: the zero level
-set of h in position slices at orientation offsets, with the held-out demo trajectories on top.
+The artifact (schema v2, :mod:`safeset.schema`) stores rho = RECOG x visible on the nodes, the camera, goal
+and low-dimensional constraints, and tau_grid = tau + the off-node margin (both calibrated by the score
+stage on the calib split); the runtime computes h = min(FOV * rho - tau_grid, kappa * m_low) with FOV and
+m_low in closed form at the pose. This stage then loads the artifact with the runtime and reports, on the
+*test* split only: how many test demo states are inside, and how faithful h is off the nodes (test probes
+scored directly by the score stage): ``offnode_false_inside_rate`` (probes the grid calls inside whose
+direct h < 0), ``boundary_sign_agreement`` (probes with |h_grid| < boundary_band), and the median errors.
+It stops when fewer than ``min_demo_inside`` of the test demo states are inside (a safe set that excludes
+the demos is not shipped). Plots: the zero level set of h in position slices at orientation offsets, with
+the test demo trajectories on top.
 """
 
 from __future__ import annotations
@@ -18,9 +23,11 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline.calibration import fidelity
+from pipeline.candidates import xi_to_pose
 from pipeline.io import atomic_output, hash_path, write_json
-from pipeline.scoring import SupportScores, assemble_grid, calibrate_tau_on_grid
-from safeset.conventions import so3_exp, so3_log
+from pipeline.scoring import STATUS_RENDERED, SupportScores, dense_components, dense_rho
+from safeset.conventions import invert_pose, matrix_to_quat, so3_exp
 from safeset.schema import write_safeset
 from stages.common import main
 
@@ -38,17 +45,23 @@ class GridStageConfig:
     report_dir: Path = Path("artifacts/grid")
     """Where metrics.json and the slice plots go."""
     h_out: float = -1.0
-    """h outside the support and the grid (must be < 0; h is clipped below at this value)."""
+    """h outside the grid (must be < -tau and <= -kappa, so that it is the lowest value of h)."""
     alpha: float = 10.0
-    """Suggested CBF rate alpha (1/s) stored with the artifact: 1/dt of the demos' 10 Hz control, the largest
-    rate for which the discrete-time reading h_next >= (1 - alpha dt) h of the constraint holds (alpha dt <= 1);
-    slower rates leave a pushed eef outside S for many steps (h returns like exp(-alpha t))."""
+    """Suggested CBF rate alpha (1/s) stored with the artifact; the filter also checks every successor on the
+    grid: h(x + u dt) >= (1 - gamma) h(x)."""
+    gamma: float | None = None
+    """Discrete-time decay of the filter's successor check, in (0, 1]; None: min(1, alpha * dt)."""
+    recovery_speed: tuple[float, float] = (0.05, 0.25)
+    """Largest linear (m/s) and angular (rad/s) speed of the recovery action outside S."""
     layout: Literal["directory", "zip"] = "directory"
     """Store layout: a zarr directory, or one zip file (fewer files for DVC remotes)."""
     slice_offsets_deg: tuple[float, ...] = (-15.0, -5.0, 5.0, 15.0)
     """Orientation offsets (about the reference x axis) of the zero-level-set plots."""
-    unseen_tilt_deg: float = 60.0
-    """Held-out demo poses tilted this much (goal out of view) must be outside: reported as a metric."""
+    unseen_border_px: float = 2.0
+    """Unseen-view check: test demo poses turned about the camera's y axis until the goal projects this many
+    pixels outside the image border must be outside (reported as unseen_outside_fraction)."""
+    min_demo_inside: float = 0.8
+    """Stop (no artifact) when fewer than this fraction of the test demo states are inside the shipped set."""
     extra_layouts: list[str] = field(default_factory=lambda: ["zip"])
     """Also write these layouts beside `out`: "zip" writes `<out>.zip`, one file to ship (the DVC artifact)."""
 
@@ -57,80 +70,135 @@ class GridStageConfig:
             raise ValueError(f"grid.h_out must be < 0, got {self.h_out}")
         if self.alpha <= 0:
             raise ValueError(f"grid.alpha must be > 0, got {self.alpha}")
+        if self.gamma is not None and not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"grid.gamma must be in (0, 1] or null, got {self.gamma}")
+        if not 0.0 <= self.min_demo_inside <= 1.0:
+            raise ValueError(f"grid.min_demo_inside must be in [0, 1], got {self.min_demo_inside}")
         self.scores, self.out, self.report_dir = Path(self.scores), Path(self.out), Path(self.report_dir)
 
 
 def load_scores(directory: Path) -> tuple[dict, SupportScores, dict]:
-    """The score stage's arrays, as :class:`SupportScores`, and its score.json."""
-    npz, meta = directory / "scores.npz", directory / "score.json"
-    for f in (npz, meta):
+    """The score stage's arrays, the node scores as :class:`SupportScores`, and its score.json."""
+    npz, meta_file = directory / "scores.npz", directory / "score.json"
+    for f in (npz, meta_file):
         if not f.exists():
             raise FileNotFoundError(f"{f} is missing: run `dvc repro score`")
     with np.load(npz) as z:
         arrays = {k: z[k] for k in z.files}
-    scores = SupportScores(arrays["support_idx"].astype(int), arrays["fov"], arrays["recog"], arrays["m_low"],
-                           arrays["status"], float(arrays["tau"]), arrays["heldout_s"], arrays["heldout_m"],
-                           0, 0, int(np.sum(arrays["status"] == 2)))
-    return arrays, scores, json.loads(meta.read_text())
+    meta = json.loads(meta_file.read_text())
+    status = arrays["status"]
+    scores = SupportScores(arrays["support_idx"].astype(int), arrays["fov"], arrays["rho"], arrays["recog"],
+                           arrays["m_low"], status, float(meta["tau_gate"]), verify_checked=0, verify_sign_changes=0,
+                           renders=int(np.sum(status == STATUS_RENDERED)))
+    return arrays, scores, meta
+
+
+def unseen_poses(world_from_eef: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray,
+                 width: int, border_px: float) -> np.ndarray:
+    """The poses [N, 4, 4] turned about the camera's y axis until the goal projects ``border_px`` beyond
+    the nearer left/right image border (the smallest turn that takes the goal out of view sideways)."""
+    cam = world_from_eef @ eef_from_cam
+    p = np.einsum("nij,nj->ni", invert_pose(cam)[:, :3, :3], goal) + invert_pose(cam)[:, :3, 3]
+    az = np.arctan2(p[:, 0], p[:, 2])  # the goal's azimuth in the camera (x right, z forward)
+    right = np.arctan((width + border_px - K[0, 2]) / K[0, 0])
+    left = np.arctan((-border_px - K[0, 2]) / K[0, 0])
+    target = np.where(right - az < az - left, right, left)
+    beta = az - target  # turning the camera by +beta about its y axis moves the azimuth to az - beta
+    turn = so3_exp(np.stack([np.zeros_like(beta), beta, np.zeros_like(beta)], axis=1))
+    cam_turned = cam.copy()
+    cam_turned[:, :3, :3] = cam[:, :3, :3] @ turn
+    return cam_turned @ invert_pose(eef_from_cam)[None]
 
 
 def run(cfg: GridStageConfig) -> Path:
-    """Assemble, calibrate tau on the interpolated grid, write the artifact, metrics and plots."""
+    """Write the artifact, then measure coverage and off-node fidelity on the test split with the runtime."""
     import safeset
 
     t0 = time.perf_counter()
     arrays, scores, meta = load_scores(cfg.scores)
     shape = tuple(int(n) for n in arrays["shape"])
     lower, step = arrays["lower"], arrays["step"]
-    kappa = float(meta["kappa"])
-    tau, frac = calibrate_tau_on_grid(shape, lower, step, scores, kappa, cfg.h_out, arrays["heldout_xi"],
-                                      float(meta["inside_fraction"]), float(meta["tau_min"]))
-    log.info("tau %.4f (node-level %.4f): %.1f%% of held-out demo states inside the interpolated grid",
-             tau, scores.tau, 100 * frac)
-    grid = assemble_grid(shape, step, scores, kappa, tau, cfg.h_out)
+    kappa, tau, margin, tau_grid = (float(meta[k]) for k in ("kappa", "tau", "margin", "tau_grid"))
+    rho, support = dense_rho(shape, scores)
+    camera = {**meta["camera"], "eef_from_cam": meta["eef_from_cam"]}
     ident = meta["identity"]
     common = dict(
-        h=grid.h, grad_h=grid.grad_h, support=grid.support, lower=lower, step=step,
-        reference_quat_xyzw=meta["reference_quat_xyzw"], tau=tau, kappa=kappa, h_out=cfg.h_out, alpha=cfg.alpha,
-        fov=grid.fov, recog=grid.recog, m_low=grid.m_low, encoder_id=ident.get("encoder_id", ""),
+        rho=rho, support=support, lower=lower, step=step, reference_quat_xyzw=meta["reference_quat_xyzw"],
+        camera=camera, goal_position=meta["goal_position"], fov_sigma=float(meta["fov_sigma"]),
+        constraints=meta["constraints"], tau=tau_grid, kappa=kappa, h_out=cfg.h_out, alpha=cfg.alpha,
+        dt=float(meta["dt"]), gamma=cfg.gamma, recovery_speed=tuple(cfg.recovery_speed),
+        components=dense_components(shape, scores), encoder_id=ident.get("encoder_id", ""),
         encoder_hash=ident.get("encoder_hash", ""),
         input_hashes={k: v for k, v in ident.items() if k.endswith("_hash") and not k.startswith("encoder")}
         | {"scores": hash_path(cfg.scores / "scores.npz")},
         params={"score": meta["params"], "grid": asdict(cfg)},
-        provenance={"stage": "grid", "goal_position": meta["goal_position"], "goal_source": meta["goal_source"],
-                    "eef_from_cam": meta["eef_from_cam"], "constraints": meta["constraints"],
-                    "tau_node_level": scores.tau, "heldout_episodes": meta["heldout_episodes"]},
+        provenance={"stage": "grid", "goal_source": meta["goal_source"], "tau_direct": tau, "offnode_margin": margin,
+                    "tau_gate": float(meta["tau_gate"]), "train_episodes": meta["train_episodes"],
+                    "calib_episodes": meta["calib_episodes"], "test_episodes": meta["test_episodes"]},
     )
+
+    # Measure before shipping: a temporary artifact beside the output, loaded with the runtime.
+    R_ref = np.asarray(meta["world_from_ref"])[:3, :3]
+    probe_test = arrays["probe_split"] == 1
+
+    def h_at(ss: safeset.SafeSet, xi: np.ndarray) -> np.ndarray:
+        T = xi_to_pose(xi, R_ref)
+        return ss.h_batch(T[:, :3, 3], matrix_to_quat(T[:, :3, :3]))
+
+    def direct_h(s: np.ndarray, m: np.ndarray) -> np.ndarray:
+        return np.minimum(s - tau, kappa * m)
+
     write_safeset(cfg.out, layout=cfg.layout, **common)
+    ss = safeset.load(cfg.out)
+    h_test_demo = h_at(ss, arrays["test_xi"])
+    h_calib_demo = h_at(ss, arrays["calib_xi"])
+    h_probe = h_at(ss, arrays["probe_xi"])
+    h_probe_direct = direct_h(arrays["probe_s"], arrays["probe_m"])
+    test_fid = fidelity(h_probe[probe_test], h_probe_direct[probe_test], float(meta["boundary_band"]))
+    calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], float(meta["boundary_band"]))
+    demo_inside = float(np.mean(h_test_demo >= 0))
+    if demo_inside < cfg.min_demo_inside:
+        import shutil
+
+        shutil.rmtree(cfg.out, ignore_errors=True)
+        raise ValueError(f"only {100 * demo_inside:.1f}% of the test demo states are inside the shipped safe set "
+                         f"(grid.min_demo_inside {100 * cfg.min_demo_inside:.0f}%; calib split "
+                         f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test demos "
+                         "are not like the calib demos, or the lattice is too coarse (score.lattice)")
     for layout in cfg.extra_layouts:
         write_safeset(cfg.out.with_name(cfg.out.name + ".zip") if layout == "zip" else cfg.out, layout=layout, **common)
 
-    ss = safeset.load(cfg.out)
-    R_ref = np.asarray(meta["world_from_ref"])[:3, :3]
-    heldout_xi = arrays["heldout_xi"]
-    h_demo = ss.h_xi_batch(heldout_xi)
-    # Views the policy cannot see: held-out demo poses tilted until the goal leaves the image.
-    tilt = so3_exp([np.deg2rad(cfg.unseen_tilt_deg), 0.0, 0.0])
-    R = R_ref[None] @ so3_exp(heldout_xi[:, 3:])
-    unseen_xi = np.concatenate([heldout_xi[:, :3], so3_log(R_ref.T[None] @ (R @ tilt))], axis=1)
-    h_unseen = ss.h_xi_batch(unseen_xi)
+    eef_from_cam = np.asarray(meta["eef_from_cam"], float)
+    K = np.asarray(meta["camera"]["K"], float)
+    test_T = xi_to_pose(arrays["test_xi"], R_ref)
+    unseen = unseen_poses(test_T, eef_from_cam, np.asarray(meta["goal_position"]), K, int(meta["camera"]["width"]),
+                          cfg.unseen_border_px)
+    h_unseen = ss.h_batch(unseen[:, :3, 3], matrix_to_quat(unseen[:, :3, :3]))
+    h_nodes = _node_h(cfg.out)
     cell = float(np.prod(step))
-    inside_nodes = int(np.sum(grid.h >= 0))
+    inside_nodes = int(np.sum(h_nodes >= 0))
     score_metrics = cfg.scores / "metrics.json"
     score_m = json.loads(score_metrics.read_text()) if score_metrics.exists() else {}
     with atomic_output(cfg.report_dir) as tmp:
         tmp.mkdir()
-        _plot_slices(tmp, grid.h, lower, step, heldout_xi, h_demo, cfg.slice_offsets_deg)
+        _plot_slices(tmp, h_nodes, lower, step, arrays["test_xi"], h_test_demo, cfg.slice_offsets_deg)
         write_json(tmp / "metrics.json", {
             "safe_set_volume": inside_nodes * cell,
             "safe_set_volume_units": "m^3 rad^3 (nodes inside x cell volume)",
             "inside_nodes": inside_nodes,
-            "support_nodes": int(grid.support.sum()),
+            "support_nodes": int(support.sum()),
             "grid_shape": list(shape),
-            "demo_inside_fraction": float(np.mean(h_demo >= 0)),
+            "demo_inside_fraction": demo_inside,
+            "demo_inside_fraction_calib": float(np.mean(h_calib_demo >= 0)),
+            "demo_inside_direct_fraction": float(np.mean(direct_h(arrays["test_s"], arrays["test_m"]) >= 0)),
             "unseen_outside_fraction": float(np.mean(h_unseen < 0)),
+            **test_fid,
+            "calib_probes": {k: v for k, v in calib_fid.items()},
+            "probe_renders": int(len(arrays["probe_xi"])),
             "tau": tau,
-            "tau_node_level": scores.tau,
+            "offnode_margin": margin,
+            "tau_grid": tau_grid,
+            "tau_gate": float(meta["tau_gate"]),
             "renders": scores.renders,
             "render_reduction": score_m.get("render_reduction"),
             "renders_per_s": score_m.get("renders_per_s"),
@@ -139,7 +207,22 @@ def run(cfg: GridStageConfig) -> Path:
             if cfg.out.is_dir() else cfg.out.stat().st_size,
             "wall_time_s": round(time.perf_counter() - t0, 2),
         })
+    log.info("tau %.4f + margin %.4f; test split: %.1f%% of demo states inside; off-node false inside %s of %d "
+             "probes inside, boundary sign agreement %s (%d probes)", tau, margin, 100 * demo_inside,
+             _pct(test_fid["offnode_false_inside_rate"]), test_fid["offnode_inside_probes"],
+             _pct(test_fid["boundary_sign_agreement"]), test_fid["boundary_probes"])
     return cfg.out
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def _node_h(path: Path) -> np.ndarray:
+    """The artifact's node h [n0..n5] (written by write_safeset from the same terms the runtime evaluates)."""
+    import zarr
+
+    return np.asarray(zarr.open_group(str(path), mode="r")["h"][...])
 
 
 def _plot_slices(directory: Path, h: np.ndarray, lower: np.ndarray, step: np.ndarray, demo_xi: np.ndarray,

@@ -1,8 +1,10 @@
 """Stage `score`: sample candidate poses around the demos and score the grid nodes they support.
 
 FOV (goal projection, occlusion from the splat's depth), RECOG (splat render -> frozen policy encoder ->
-calibrated recognizability) and the low-dimensional margins, with tau calibrated on held-out demo
-states. Renders only where the sign of h is not already known (gating), refines near the zero
+calibrated recognizability) and the low-dimensional margins. Candidates come from the train split; the
+node-level tau (gating) from direct renders at the calib split's demo states; then probes off the nodes
+calibrate tau and the off-node margin against the h the runtime evaluates (:mod:`pipeline.calibration`),
+and the test split's states and probes are scored for the grid stage's report. Renders only where the sign of h is not already known (gating), refines near the zero
 level set, and verifies on a random subset that this changed no sign. Resumable: finished chunks
 of views are cached under `cache_dir` and reused by a restarted run.
 """
@@ -14,10 +16,12 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from pipeline.calibration import GridTerms, calibrate, grid_terms, sample_probes
 from pipeline.candidates import (
     CandidateConfig,
     LatticeConfig,
@@ -37,10 +41,14 @@ from pipeline.scoring import (
     STATUS_UNRESOLVED,
     ChunkCache,
     LowDimConfig,
+    PoseScores,
     ScoreParams,
     ViewScorer,
+    calibrate_tau,
+    dense_rho,
     fit_low_dim,
     lattice_resolution,
+    score_poses,
     score_support,
 )
 from safeset.conventions import matrix_to_quat
@@ -116,32 +124,43 @@ def build_view_scorer(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], go
     return make_view_scorer(renderer, encoder.embed, recog.score, K, size[0], size[1], goal), ident
 
 
+def _direct(poses: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, ds: Any, constraints: Any,
+            scorer: ViewScorer, cfg: ScoreConfig, cache: ChunkCache, bar: Any) -> PoseScores:
+    return score_poses(poses, eef_from_cam, goal, ds.K, ds.image_size, constraints, scorer, cfg.scoring, cache,
+                       bar.update)
+
+
 def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | None = None) -> Path:
-    """Score the support of the grid spanned by candidates around the training demos.
+    """Score the support of the grid spanned by candidates around the training demos, then calibrate tau and
+    the off-node margin on the calib split (and probes) against the h the runtime evaluates.
 
     ``scorer`` replaces the splat + encoder view scorer (tests pass an analytic or ground-truth one).
     """
     t0 = time.perf_counter()
+    p = cfg.scoring
     ds = read_demo_store(cfg.demos)
     eef_from_cam = load_eef_from_cam(cfg.alignment, ds.eef_from_cam)
-    goal = estimate_goal(ds)
+    goal = estimate_goal(ds, list(ds.train))
     if scorer is None:
         _set_threads(cfg.threads)
         scorer, identity = build_view_scorer(cfg, ds.K, ds.image_size, goal.position)
     identity = dict(identity or {})
     identity["demos_hash"] = ds.source.get("content_hash", "")
 
-    train_poses = np.concatenate([ds.episode(n).world_from_eef for n in ds.train])
-    heldout_names = ds.heldout or ds.train
-    heldout_poses = np.concatenate([ds.episode(n).world_from_eef for n in heldout_names])
+    def poses_of(names: list[str]) -> np.ndarray:
+        return np.concatenate([ds.episode(n).world_from_eef for n in names])
+
+    train_poses, calib_poses, test_poses = poses_of(ds.train), poses_of(ds.calib), poses_of(ds.test)
     constraints = fit_low_dim(train_poses, goal.position, cfg.low_dim)
-    # Seeds are every demo's poses (held-out ones too: the grid must cover them to be checked on them).
-    seeds = np.concatenate([e.world_from_eef[:: cfg.candidates.demo_stride] for e in ds.episodes])
+    # Candidates around the training demos only: the calib and test states are checked against what the
+    # training demos alone support (DESIGN.md correction 9).
+    seeds = np.concatenate([ds.episode(n).world_from_eef[:: cfg.candidates.demo_stride] for n in ds.train])
     cands = generate_candidates(seeds, goal.position, cfg.candidates)
     xi = pose_to_xi(cands, goal.R_ref)
     axes = grid_axes(xi, cfg.lattice)
     support = support_mask(xi, axes, cfg.lattice.support_dilation)
     idx = np.argwhere(support)
+    lower, step = np.array(axes.lower), np.array(axes.step)
     log.info("%d candidates span a %s grid (%d nodes); %d support nodes", len(cands), axes.shape, axes.n_nodes,
              len(idx))
 
@@ -153,11 +172,34 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
                                                    "eef_from_cam": eef_from_cam.tolist()}, sort_keys=True))
     t_render = time.perf_counter()
     with tqdm(desc="views", unit="view") as bar:
+        # The node-level tau (gating and refinement) from direct renders at the calib split's demo states.
+        calib = _direct(calib_poses, eef_from_cam, goal.position, ds, constraints, scorer, cfg, cache, bar)
+        tau_gate = calibrate_tau(calib.s, p.inside_fraction, p.tau_min)
         scores = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                               constraints, heldout_poses, eef_from_cam, scorer, cfg.scoring, cache, bar.update)
+                               constraints, tau_gate, scorer, p, cache, bar.update)
+        rho, _ = dense_rho(axes.shape, scores)
+
+        def terms(x: np.ndarray) -> GridTerms:
+            return grid_terms(rho, lower, step, x, xi_to_pose(x, goal.R_ref), eef_from_cam, goal.position, ds.K,
+                              ds.image_size, p.fov_sigma, constraints)
+
+        # Off-node probes, uniform in the cells near S; half calibrate the margin, half are kept for the report.
+        rng = np.random.default_rng(p.seed)
+        probe_xi = sample_probes(rng, rho, lower, step, p.n_probes, lambda x: terms(x).h(tau_gate, p.kappa),
+                                 -p.probe_band)
+        probe = _direct(xi_to_pose(probe_xi, goal.R_ref), eef_from_cam, goal.position, ds, constraints, scorer,
+                        cfg, cache, bar)
+        test = _direct(test_poses, eef_from_cam, goal.position, ds, constraints, scorer, cfg, cache, bar)
         views = bar.n
     render_s = time.perf_counter() - t_render
-    res = lattice_resolution(axes.shape, scores.support_idx, scores.h(cfg.scoring.kappa), scores.upper)
+    probe_split = (rng.permutation(len(probe_xi)) % 2).astype(np.uint8)  # 0 calib, 1 test
+    is_cal = probe_split == 0
+    calib_xi = pose_to_xi(calib_poses, goal.R_ref)
+    cal = calibrate(terms(calib_xi), _subset(terms(probe_xi), is_cal), _subset(probe, is_cal), p, tau_gate)
+    log.info("tau %.4f (node-level %.4f) + off-node margin %.4f = %.4f on the grid: %.1f%% of the calib demo "
+             "states inside; %d of %d calib probes inside the grid are truly outside", cal.tau, tau_gate,
+             cal.margin, cal.tau_grid, 100 * cal.calib_demo_inside, cal.calib_false_inside, cal.calib_probes_inside)
+    res = lattice_resolution(axes.shape, scores.support_idx, scores.h(p.kappa, cal.tau_grid), scores.upper)
     log.info("the safe set is %s nodes thick along (x, y, z, phi_x, phi_y, phi_z); %d support nodes lie next "
              "to its zero level set (refinement can reach at most %.1fx fewer renders); %.0f%% of its nodes "
              "border the support's edge", ", ".join(f"{t:.1f}" for t in res.inside_thickness),
@@ -166,22 +208,27 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
         log.warning("the lattice barely resolves the safe set (%.1f nodes thick along axis %d): smaller "
                     "lattice.pos_step / rot_step_deg resolve it better, at more renders",
                     min(res.inside_thickness), int(np.argmin(res.inside_thickness)))
+    dts = np.concatenate([np.diff(ds.episode(n).timestamps) for n in ds.train])
 
     with atomic_output(cfg.out_dir) as tmp:
         tmp.mkdir()
         np.savez_compressed(
-            tmp / "scores.npz", lower=np.array(axes.lower), step=np.array(axes.step), shape=np.array(axes.shape),
-            support_idx=scores.support_idx.astype(np.int32), fov=scores.fov, recog=scores.recog,
-            m_low=scores.m_low, status=scores.status, tau=scores.tau, heldout_s=scores.heldout_s,
-            heldout_m=scores.heldout_m, heldout_xi=pose_to_xi(heldout_poses, goal.R_ref),
+            tmp / "scores.npz", lower=lower, step=step, shape=np.array(axes.shape),
+            support_idx=scores.support_idx.astype(np.int32), fov=scores.fov, rho=scores.rho, recog=scores.recog,
+            m_low=scores.m_low, status=scores.status,
+            calib_xi=calib_xi, calib_s=calib.s, calib_m=calib.m_low,
+            test_xi=pose_to_xi(test_poses, goal.R_ref), test_s=test.s, test_m=test.m_low,
+            probe_xi=probe_xi, probe_s=probe.s, probe_m=probe.m_low, probe_split=probe_split,
             train_xi=pose_to_xi(train_poses, goal.R_ref),
-            episode_lengths=np.array([ds.episode(n).length for n in heldout_names]))
+            test_episode_lengths=np.array([ds.episode(n).length for n in ds.test]))
         write_json(tmp / "score.json", {
             "goal_position": goal.position, "goal_source": goal.source, "world_from_ref": goal.world_from_ref,
             "reference_quat_xyzw": matrix_to_quat(goal.R_ref), "eef_from_cam": eef_from_cam,
-            "constraints": constraints.to_dict(), "kappa": cfg.scoring.kappa, "tau": scores.tau,
-            "inside_fraction": cfg.scoring.inside_fraction, "tau_min": cfg.scoring.tau_min,
-            "identity": identity, "heldout_episodes": heldout_names,
+            "camera": {"K": ds.K, "width": ds.image_size[0], "height": ds.image_size[1]},
+            "fov_sigma": p.fov_sigma, "dt": float(np.median(dts)),
+            "constraints": constraints.to_dict(), "kappa": p.kappa, "tau_gate": tau_gate, "tau": cal.tau,
+            "margin": cal.margin, "tau_grid": cal.tau_grid, "boundary_band": p.boundary_band,
+            "identity": identity, "train_episodes": ds.train, "calib_episodes": ds.calib, "test_episodes": ds.test,
             "params": asdict(cfg),
         })
         write_json(tmp / "metrics.json", {
@@ -193,24 +240,37 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
             "gated_out": int(np.sum(scores.status == STATUS_GATED)),
             "predicted": int(np.sum(scores.status == STATUS_PREDICTED)),
             "unresolved_outside": int(np.sum(scores.status == STATUS_UNRESOLVED)),
+            "final_renders": scores.final_renders,
             "render_budget_reached": scores.budget_reached,
             **res.to_dict(),
             "verify_checked": scores.verify_checked,
             "verify_checked_predicted": scores.verify_checked_predicted,
             "verify_sign_changes": scores.verify_sign_changes,
             "verify_unsafe_sign_changes": scores.verify_unsafe_sign_changes,
+            "tau_gate": round(tau_gate, 4),
+            "tau": round(cal.tau, 4),
+            "offnode_margin": round(cal.margin, 4),
+            "tau_grid": round(cal.tau_grid, 4),
+            "calib_demo_inside_fraction": round(cal.calib_demo_inside, 4),
+            "calib_probes_inside": cal.calib_probes_inside,
+            "calib_probes_false_inside": cal.calib_false_inside,
+            "probe_renders": int(len(probe_xi)),
             "views_scored": views,
             "views_from_cache": cache.hit_views,
             # Only views rendered in this run count: a resumed run reads the rest from the cache.
             "renders_per_s": round((views - cache.hit_views) / max(render_s, 1e-9), 2)
             if views > cache.hit_views else None,
-            "tau": round(scores.tau, 4),
             "wall_time_s": round(time.perf_counter() - t0, 2),
         })
     log.info("scored %d support nodes with %d renders (%.1fx fewer); %d/%d verification sign changes (%d unsafe)",
              len(idx), scores.renders, len(idx) / max(scores.renders, 1), scores.verify_sign_changes,
              scores.verify_checked, scores.verify_unsafe_sign_changes)
     return cfg.out_dir
+
+
+def _subset(x: Any, mask: np.ndarray) -> Any:
+    """A GridTerms or PoseScores restricted to ``mask``."""
+    return type(x)(**{k: v[mask] for k, v in vars(x).items()})
 
 
 if __name__ == "__main__":

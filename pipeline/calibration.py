@@ -1,0 +1,180 @@
+"""tau and the off-node margin, calibrated on the h the robot evaluates; the fidelity of that h off the nodes.
+
+The shipped safe-set function (schema v2, :mod:`safeset.runtime`) is
+
+    h_grid(x) = min(FOV(x) * rho(xi) - tau_grid, kappa * m_low(x))
+
+with FOV and m_low computed in closed form at the pose and only rho = RECOG x visible interpolated from the
+nodes. The safe set it stands for is S = {h_direct >= 0}, h_direct = min(FOV * RECOG * visible - tau, kappa
+* m_low) scored directly at the pose (render + encoder). Interpolating rho errs off the nodes, so the grid
+ships ``tau_grid = tau + margin``: the margin is the smallest that keeps the share of poses the grid calls
+inside but S does not (false inside) under ``false_inside_target`` on the *calib* probes, and tau is the
+largest whose shipped grid keeps ``inside_fraction`` of the *calib* demo states inside. The *test* probes
+and test demo states are never looked at here: the grid stage reports fidelity and coverage on them
+(DESIGN.md corrections 8 and 9).
+
+Probes are poses drawn uniformly inside grid cells where h_grid at the node-level tau is >= -probe_band,
+an exact superset of the shipped S and its boundary band whenever tau_grid >= tau_gate - probe_band
+(checked), so probes conditioned on h_grid >= 0 are uniform over the shipped S.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.scoring import (
+    LowDimConstraints,
+    PoseScores,
+    ScoreParams,
+    combine_h,
+    fov_score,
+    interpolate,
+    low_dim_margin,
+)
+
+log = logging.getLogger("safeset.calibration")
+
+
+class CalibrationError(ValueError):
+    """tau or the margin cannot be calibrated: the message gives the measured numbers and what to change."""
+
+
+@dataclass
+class GridTerms:
+    """The shipped h's terms at poses: closed-form FOV and m_low at the pose, rho interpolated from the nodes."""
+
+    fov: np.ndarray  # [N]
+    rho: np.ndarray  # [N]
+    m_low: np.ndarray  # [N]
+
+    def h(self, tau_grid: float, kappa: float) -> np.ndarray:
+        return combine_h(self.fov, self.rho, self.m_low, tau_grid, kappa)
+
+
+def grid_terms(rho: np.ndarray, lower: np.ndarray, step: np.ndarray, xi: np.ndarray, world_from_eef: np.ndarray,
+               eef_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
+               fov_sigma: float, constraints: LowDimConstraints) -> GridTerms:
+    """:class:`GridTerms` at poses (xi [N, 6] and the same poses as world_from_eef [N, 4, 4])."""
+    W, H = image_size
+    fov, _, _ = fov_score(world_from_eef @ eef_from_cam, goal, K, W, H, fov_sigma)
+    return GridTerms(fov, interpolate(rho, lower, step, xi, 0.0), low_dim_margin(world_from_eef, goal, constraints))
+
+
+def candidate_cells(rho: np.ndarray, threshold: float) -> np.ndarray:
+    """Origins [C, 6] of the cells with a corner whose rho is >= threshold (where FOV * rho can reach it)."""
+    shape = np.array(rho.shape)
+    nodes = np.argwhere(rho >= threshold)
+    corners = np.array(np.meshgrid(*[[0, 1]] * 6, indexing="ij")).reshape(6, -1).T  # [64, 6]
+    origins = (nodes[:, None, :] - corners[None]).reshape(-1, 6)
+    origins = origins[np.all((origins >= 0) & (origins <= shape - 2), axis=1)]
+    return np.unique(origins, axis=0)
+
+
+def sample_probes(rng: np.random.Generator, rho: np.ndarray, lower: np.ndarray, step: np.ndarray, n: int,
+                  h_of: Callable[[np.ndarray], np.ndarray], floor: float, max_draws: int = 200) -> np.ndarray:
+    """n coordinates xi [n, 6] uniform over {xi in a grid cell : h_of(xi) >= floor}.
+
+    ``h_of`` maps xi [K, 6] to the grid's h at the node-level tau (cheap: no renders). Cells are those
+    where rho can reach ``floor``'s threshold; points are drawn uniformly in them and kept where h_of >= floor.
+    """
+    cells = candidate_cells(rho, 0.0 if floor < 0 else floor)
+    if len(cells) == 0 or n == 0:
+        return np.zeros((0, 6))
+    out: list[np.ndarray] = []
+    kept = 0
+    for _ in range(max_draws):
+        pick = cells[rng.integers(0, len(cells), size=4 * n)]
+        xi = lower + (pick + rng.random(pick.shape)) * step
+        xi = xi[h_of(xi) >= floor]
+        out.append(xi)
+        kept += len(xi)
+        if kept >= n:
+            break
+    return np.concatenate(out)[:n]
+
+
+@dataclass
+class Calibration:
+    """The calibrated thresholds and what they achieve on the calib split."""
+
+    tau: float  # threshold of the directly scored h (S = {h_direct >= 0})
+    margin: float  # off-node margin: the grid ships tau_grid = tau + margin
+    calib_demo_inside: float  # fraction of calib demo states inside the shipped grid
+    calib_probes_inside: int  # calib probes inside the shipped grid
+    calib_false_inside: int  # of those, truly outside
+
+    @property
+    def tau_grid(self) -> float:
+        return self.tau + self.margin
+
+
+def smallest_margin(grid: GridTerms, direct: PoseScores, tau: float, kappa: float, target: float,
+                    margins: np.ndarray) -> tuple[float, int, int] | None:
+    """The smallest margin in ``margins`` (ascending) with (k + 1) / (n + 1) <= target on these probes,
+    n inside the grid at tau + margin, k of them with h_direct < 0; with (n, k); None if none does."""
+    truly_out = direct.h(tau, kappa) < 0
+    # min(F rho - tau - margin, kappa m_low) >= 0 <=> both terms are
+    inside = (grid.fov * grid.rho - tau)[None, :] - margins[:, None] >= 0
+    inside &= (kappa * grid.m_low >= 0)[None, :]
+    n = inside.sum(axis=1)
+    k = (inside & truly_out[None, :]).sum(axis=1)
+    ok = np.flatnonzero((k + 1) / (n + 1) <= target)
+    if len(ok) == 0:
+        return None
+    i = int(ok[0])
+    return float(margins[i]), int(n[i]), int(k[i])
+
+
+def calibrate(demo_grid: GridTerms, probe_grid: GridTerms, probe_direct: PoseScores, params: ScoreParams,
+              tau_gate: float, n_tau: int = 200) -> Calibration:
+    """The largest tau (with its smallest margin) whose shipped grid keeps ``inside_fraction`` of the calib
+    demo states inside; raises :class:`CalibrationError` with the numbers when none does."""
+    p = params
+    margins = np.arange(0.0, p.max_margin + 1e-12, 0.0025)
+    taus = np.linspace(p.tau_min, 1.0, n_tau)[::-1]
+    best: tuple[float, float] | None = None  # (coverage, tau) of the best failing tau, for the message
+    for tau in taus:
+        got = smallest_margin(probe_grid, probe_direct, float(tau), p.kappa, p.false_inside_target, margins)
+        if got is None:
+            continue
+        margin, n, k = got
+        cover = float(np.mean(demo_grid.h(tau + margin, p.kappa) >= 0))
+        if cover >= p.inside_fraction:
+            if tau <= p.tau_min + 1e-9:
+                raise CalibrationError(
+                    f"tau sits at its clamp tau_min={p.tau_min}: even there the shipped grid keeps "
+                    f"{100 * cover:.1f}% of the calib demo states inside. Lower score.scoring.tau_min only if "
+                    f"the encoder separates views well (embed AUROC), or refine the lattice")
+            if tau + margin < tau_gate - p.probe_band:
+                raise CalibrationError(
+                    f"tau_grid={tau + margin:.3f} is below the node-level tau {tau_gate:.3f} minus probe_band "
+                    f"{p.probe_band}: the probes no longer cover the shipped set; raise score.scoring.probe_band")
+            return Calibration(float(tau), margin, cover, n, k)
+        if best is None or cover > best[0]:
+            best = (cover, float(tau))
+    msg = (f"no tau in [{p.tau_min}, 1] keeps {100 * p.inside_fraction:.0f}% of the calib demo states inside the "
+           f"shipped grid with at most {100 * p.false_inside_target:.1f}% false-inside calib probes")
+    if best is not None:
+        msg += f" (best: {100 * best[0]:.1f}% at tau={best[1]:.3f})"
+    raise CalibrationError(msg + ": the lattice cannot resolve S; use smaller score.lattice steps, more probes "
+                           "(score.scoring.n_probes), or a larger score.scoring.false_inside_target")
+
+
+def fidelity(h_grid: np.ndarray, h_direct: np.ndarray, band: float) -> dict:
+    """How well the grid's h stands for the directly scored h at the same poses (metrics.json keys)."""
+    inside = h_grid >= 0
+    near = np.abs(h_grid) < band
+    err = np.abs(h_grid - h_direct)
+    return {
+        "offnode_probes": int(len(h_grid)),
+        "offnode_inside_probes": int(inside.sum()),
+        "offnode_false_inside_rate": float(np.mean(h_direct[inside] < 0)) if inside.any() else None,
+        "boundary_probes": int(near.sum()),
+        "boundary_sign_agreement": float(np.mean((h_direct[near] >= 0) == inside[near])) if near.any() else None,
+        "offnode_median_abs_error": float(np.median(err)) if len(err) else None,
+        "boundary_median_abs_error": float(np.median(err[near])) if near.any() else None,
+    }
