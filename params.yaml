@@ -390,7 +390,7 @@ splat:
   random_far: 1.0
   sh_degree: 0
   heldout_every: 8
-  train_on_heldout_episodes: false
+  train_splits: train
   mask_from_sfm: true
   mask:
     source: auto

@@ -1,7 +1,7 @@
 """Stage `policy`: train the embedded default's visuomotor BC policy, or point at a given checkpoint.
 
 With `checkpoint` empty (the embedded default) it trains a small behaviour-cloning policy on the
-training episodes (ResNet-18 + GroupNorm + spatial softmax, MLP head on image feature + eef state,
+`train` split (validation loss and action RMSE on the `calib` split; `test` stays unseen) (ResNet-18 + GroupNorm + spatial softmax, MLP head on image feature + eef state,
 predicting the demos' eef velocity actions) and writes it to `artifacts/policy/model/`
 (`config.json`, `model.safetensors`). With a checkpoint it checks that its encoder loads and records
 it instead. Either way `artifacts/policy/model/encoder.json` names the encoder the `embed` stage
@@ -101,12 +101,13 @@ def _train(cfg: PolicyConfig, model_dir: Path) -> tuple[dict, list[dict]]:
         log.warning("actions have %d dims, not the synthetic demos' 7 (v, omega, gripper): the policy predicts "
                     "them as recorded", ds.episodes[0].actions.shape[1])
     train = frames_of(ds, ds.train, cfg.model.state)
-    val = frames_of(ds, ds.heldout, cfg.model.state)
-    log.info("training the BC policy on %d frames (%d episodes), %d held-out frames; torch threads %s",
-             len(train), len(ds.train), len(val), cfg.train.threads or "default")
+    val = frames_of(ds, ds.calib, cfg.model.state)
+    log.info("training the BC policy on %d frames (%d train episodes), validating on %d frames (%d calib "
+             "episodes); torch threads %s", len(train), len(ds.train), len(val), len(ds.calib),
+             cfg.train.threads or "default")
     t0 = time.perf_counter()
     info = {"demos_hash": hash_path(cfg.demos / "zarr.json") if (cfg.demos / "zarr.json").exists() else "",
-            "source": ds.source, "train_episodes": ds.train, "heldout_episodes": ds.heldout,
+            "source": ds.source, "train_episodes": ds.train, "calib_episodes": ds.calib,
             "action_space": ds.extra.get("synthetic", {}).get("action_space", "as recorded")}
     policy, history = train_bc(train, val, cfg.model, cfg.train, dataset_info=info)
     train_time = time.perf_counter() - t0
@@ -118,21 +119,20 @@ def _train(cfg: PolicyConfig, model_dir: Path) -> tuple[dict, list[dict]]:
                                           "cameras": [""], "trained_here": True})
     last = history[-1] if history else {}
     e2e = [r for r in history if r["phase"] == "end_to_end"]
-    # Per-dimension error on the held-out frames, in the actions' own units.
-    heldout_rmse = None
-    if len(val):
-        pred = policy.act_batch(val.images, _poses(ds, ds.heldout), _grippers(ds, ds.heldout))
-        heldout_rmse = np.sqrt(np.mean((pred - val.actions) ** 2, axis=0)).round(5).tolist()
+    # Per-dimension error on the calib frames, in the actions' own units.
+    pred = policy.act_batch(val.images, _poses(ds, ds.calib), _grippers(ds, ds.calib))
+    calib_rmse = np.sqrt(np.mean((pred - val.actions) ** 2, axis=0)).round(5).tolist()
     metrics = {
-        "trained": True, "train_frames": len(train), "heldout_frames": len(val),
+        "trained": True, "train_episodes": len(ds.train), "calib_episodes": len(ds.calib),
+        "train_frames": len(train), "calib_frames": len(val),
         "steps": cfg.train.steps, "head_steps": cfg.train.head_steps,
         "final_train_loss": last.get("train_loss"), "final_val_loss": last.get("val_loss"),
         "end_to_end_val_loss": e2e[-1]["val_loss"] if e2e else None,
-        "heldout_action_rmse": heldout_rmse,
+        "calib_action_rmse": calib_rmse,
         "train_time_s": round(train_time, 2),
         "feature_dim": cfg.model.feature_dim,
     }
-    log.info("trained in %.1f s: train loss %s, held-out loss %s", train_time, metrics["final_train_loss"],
+    log.info("trained in %.1f s: train loss %s, calib loss %s", train_time, metrics["final_train_loss"],
              metrics["final_val_loss"])
     return metrics, history
 

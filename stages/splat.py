@@ -1,7 +1,9 @@
 """Stage `splat`: fit a Gaussian splat of the demo scene in the robot frame, with held-out and novel-pose checks.
 
 Reads the demo store and the sfm stage's outputs (aligned points, camera mount, gripper mask), trains on
-every training-episode frame except every k-th (held out), and writes `artifacts/splat/splat.ply` (a
+every frame of the `train` split's episodes (or `train` + `calib`, by `train_splits`) except every k-th
+(held out), scores the held-out frames and the unseen `test` episodes (and `calib` ones when unseen), and
+writes `artifacts/splat/splat.ply` (a
 standard 3DGS PLY in the robot frame, training cameras in its header), `metrics.json`, the training
 curve and side-by-side real-vs-render images. For the embedded synthetic default it also renders
 *novel* poses (±10 cm, ±15° off the demo paths) with the ground-truth ray caster and reports their PSNR.
@@ -67,8 +69,9 @@ class SplatConfig:
     """Spherical-harmonic degree of the colours (0 = view-independent; 1 for scenes with specularities)."""
     heldout_every: int = 8
     """Every k-th frame of each training episode is held out from training and scored (0 = none)."""
-    train_on_heldout_episodes: bool = False
-    """Also train on the demo store's held-out episodes (by default they stay unseen for later calibration)."""
+    train_splits: Literal["train", "train+calib"] = "train"
+    """Episodes to train on: the `train` split, or `train+calib` (then the RECOG calibration renders at calib
+    poses are in-sample views of the splat). The `test` split is never trained on."""
     mask_from_sfm: bool = True
     """Use the sfm stage's mask.png when it exists; otherwise (or when False) `mask` decides."""
     mask: MaskConfig = field(default_factory=MaskConfig)
@@ -104,6 +107,8 @@ class SplatConfig:
             raise ValueError(f"splat.backend must be 'auto', 'cpu' or 'cuda', got {self.backend!r}")
         if self.sh_degree not in (0, 1):
             raise ValueError(f"splat.sh_degree must be 0 or 1, got {self.sh_degree}")
+        if self.train_splits not in ("train", "train+calib"):
+            raise ValueError(f"splat.train_splits must be 'train' or 'train+calib', got {self.train_splits!r}")
         if self.heldout_every == 1 or self.heldout_every < 0:
             raise ValueError(f"splat.heldout_every must be 0 (none) or >= 2, got {self.heldout_every}")
         for name in ("init_max_points", "init_frame_stride", "init_pixel_stride"):
@@ -264,7 +269,7 @@ def _run(cfg: SplatConfig) -> Path:
     K = np.asarray(ds.K, np.float64)
     eef_from_cam, mount_source = _eef_from_cam(cfg, ds)
 
-    episodes = ds.train + (list(ds.heldout) if cfg.train_on_heldout_episodes else [])
+    episodes = list(ds.train) + (list(ds.calib) if cfg.train_splits == "train+calib" else [])
     if not episodes:
         raise DemoError("no training episodes", file=cfg.demos, key="train")
     k = cfg.heldout_every
@@ -298,8 +303,9 @@ def _run(cfg: SplatConfig) -> Path:
 
     # Held-out frames of the training episodes (masked like the loss).
     keep = torch.from_numpy(~exclude)
-    metrics: dict[str, Any] = {"heldout_psnr": None, "heldout_ssim": None, "heldout_episode_psnr": None,
-                               "novel_psnr": None, "novel_ssim": None}
+    metrics: dict[str, Any] = {"heldout_psnr": None, "heldout_ssim": None, "test_episode_psnr": None,
+                               "test_episode_ssim": None, "calib_episode_psnr": None, "novel_psnr": None,
+                               "novel_ssim": None}
     compares: dict[str, np.ndarray] = {}
     if held_frames.names:
         gt = torch.from_numpy(held_frames.images).float() / 255.0
@@ -310,11 +316,15 @@ def _run(cfg: SplatConfig) -> Path:
         for j, i in enumerate(pick):
             compares[f"heldout_{j:02d}.png"] = side_by_side(held_frames.images[i], to_uint8(out[i]),
                                                              _diff(out[i], gt[i], exclude))
-    if ds.heldout and not cfg.train_on_heldout_episodes:
-        ep_frames = _frames(ds, list(ds.heldout), eef_from_cam, lambda t: t % 4 == 0)
+    # Whole episodes the splat never saw (every 4th frame): test always, calib unless trained on.
+    unseen = {"test": ds.test} if cfg.train_splits == "train+calib" else {"test": ds.test, "calib": ds.calib}
+    for split, names in unseen.items():
+        ep_frames = _frames(ds, list(names), eef_from_cam, lambda t: t % 4 == 0)
         gt = torch.from_numpy(ep_frames.images).float() / 255.0
-        out = _render_all(splat, ep_frames.world_from_cam, K, W, H, backend, "held-out episode renders")
-        metrics["heldout_episode_psnr"] = round(psnr(out, gt, keep), 3)
+        out = _render_all(splat, ep_frames.world_from_cam, K, W, H, backend, f"{split} episode renders")
+        metrics[f"{split}_episode_psnr"] = round(psnr(out, gt, keep), 3)
+        if split == "test":
+            metrics["test_episode_ssim"] = round(ssim(out, gt, keep), 4)
 
     # Novel poses off the demo paths, against the ground-truth ray caster (synthetic default only).
     if ds.source.get("kind") == "synthetic" and cfg.novel_views > 0:
@@ -351,6 +361,8 @@ def _run(cfg: SplatConfig) -> Path:
         "init": init_path,
         "init_gaussians": init.num_gaussians,
         **{f"init_{k}": v for k, v in init_info.items()},
+        "train_splits": cfg.train_splits,
+        "train_episodes": len(episodes),
         "train_frames": len(train_frames.names),
         "heldout_frames": len(held_frames.names),
         "mask_source": mask_source,
@@ -361,8 +373,9 @@ def _run(cfg: SplatConfig) -> Path:
         "final_loss": round(history[-1]["loss"], 5) if history else None,
     })
     write_json(out_dir / "metrics.json", metrics)
-    log.info("splat: %d Gaussians, held-out PSNR %s dB, novel PSNR %s dB, %.0f s training", splat.num_gaussians,
-             metrics["heldout_psnr"], metrics["novel_psnr"], train_time)
+    log.info("splat: %d Gaussians, held-out frame PSNR %s dB, test episode PSNR %s dB, novel PSNR %s dB, %.0f s "
+             "training", splat.num_gaussians, metrics["heldout_psnr"], metrics["test_episode_psnr"],
+             metrics["novel_psnr"], train_time)
     return out_dir / "splat.ply"
 
 

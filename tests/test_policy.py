@@ -89,15 +89,19 @@ def test_policy_stage(tiny_synthetic, tmp_path: Path) -> None:
 
     _, ds = tiny_synthetic
     store = tmp_path / "demos.zarr"
-    write_demo_store(dataclasses.replace(ds, heldout=[ds.episodes[-1].name]), store)
+    names = [e.name for e in ds.episodes]
+    write_demo_store(dataclasses.replace(ds, train=names[:1], calib=names[1:2], test=names[2:]), store)
     cfg = PolicyConfig(demos=store, out_dir=tmp_path / "policy", model=SMALL,
                        train=BCTrainConfig(steps=2, batch_size=4, head_steps=4, log_every=1))
     model_dir = run(cfg)
     for f in ("config.json", "model.safetensors", "encoder.json"):
         assert (model_dir / f).is_file()
     metrics = json.loads((tmp_path / "policy" / "metrics.json").read_text())
-    assert metrics["trained"] and metrics["train_frames"] == 24 and metrics["heldout_frames"] == 12
-    assert len(metrics["heldout_action_rmse"]) == 7
+    assert metrics["trained"] and metrics["train_frames"] == 12 and metrics["calib_frames"] == 12  # test unseen
+    assert (metrics["train_episodes"], metrics["calib_episodes"]) == (1, 1)
+    assert len(metrics["calib_action_rmse"]) == 7
+    info = json.loads((model_dir / "config.json").read_text())["dataset"]
+    assert (info["train_episodes"], info["calib_episodes"]) == (names[:1], names[1:2])
     assert (tmp_path / "policy" / "loss_train.csv").read_text().startswith("step,train_loss")
     pointer = json.loads((model_dir / "encoder.json").read_text())
     assert pointer["spec"]["kind"] == "policy" and pointer["trained_here"]

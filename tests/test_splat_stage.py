@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.demo_store import DemoError, choose_heldout, read_demo_store, write_demo_store
+from pipeline.demo_store import DemoError, assign_seeded_splits, read_demo_store, write_demo_store
 from pipeline.splat import SplatRenderer, load_ply
 from pipeline.splat.metrics import psnr
 from pipeline.splat.train import TrainConfig
@@ -23,23 +23,22 @@ RELOAD_PSNR_TOL = 0.2  # dB, the PLY round trip must not change what the stage m
 def _store(path: Path, **synthetic) -> Path:
     from pipeline.sources.synthetic import SyntheticConfig, make_synthetic
 
-    ds = make_synthetic(SyntheticConfig(**synthetic), progress=False)
-    ds.heldout = choose_heldout([e.name for e in ds.episodes], 0.2, 0)
+    ds = assign_seeded_splits(make_synthetic(SyntheticConfig(**synthetic), progress=False))
     return write_demo_store(ds, path)
 
 
 @pytest.fixture(scope="module")
 def small_store(tmp_path_factory) -> Path:
-    """6 demos x 20 frames at 64x64, anti-aliased like the default (a scaled-down embedded default)."""
-    return _store(tmp_path_factory.mktemp("splat_small") / "demos.zarr", n_demos=6, frames=20, width=64, height=64,
+    """7 demos (5 train, 1 calib, 1 test) x 20 frames at 64x64, anti-aliased like the default (a scaled-down
+    embedded default)."""
+    return _store(tmp_path_factory.mktemp("splat_small") / "demos.zarr", n_demos=7, frames=20, width=64, height=64,
                   supersample=2)
 
 
 @pytest.fixture(scope="module")
 def tiny_store(tmp_path_factory, tiny_synthetic) -> Path:
     _, ds = tiny_synthetic
-    ds.heldout = choose_heldout([e.name for e in ds.episodes], 0.2, 0)
-    return write_demo_store(ds, tmp_path_factory.mktemp("splat_tiny") / "demos.zarr")
+    return write_demo_store(assign_seeded_splits(ds), tmp_path_factory.mktemp("splat_tiny") / "demos.zarr")
 
 
 @pytest.mark.slow
@@ -90,8 +89,14 @@ def test_init_auto_without_sfm_uses_depth_then_random(tiny_store: Path, tmp_path
     m = _metrics(tmp_path)
     assert m["init"] == "depth" and m["eef_from_cam_source"] == "dataset"
     assert m["heldout_psnr"] is not None and m["novel_psnr"] is not None
-    run(_tiny_cfg(tiny_store, tmp_path, init="random"))
-    assert _metrics(tmp_path)["init"] == "random"
+    # Trained on the train split only: the unseen test and calib episodes are both scored.
+    assert m["train_splits"] == "train" and m["train_episodes"] == 1
+    assert m["test_episode_psnr"] is not None and m["test_episode_ssim"] is not None
+    assert m["calib_episode_psnr"] is not None
+    run(_tiny_cfg(tiny_store, tmp_path, init="random", train_splits="train+calib"))
+    m = _metrics(tmp_path)
+    assert m["init"] == "random" and m["train_episodes"] == 2
+    assert m["calib_episode_psnr"] is None and m["test_episode_psnr"] is not None  # calib is seen, test never
 
 
 def test_init_from_sfm_outputs(tiny_store: Path, tmp_path: Path) -> None:
@@ -135,7 +140,8 @@ def test_explicit_init_errors_name_the_missing_input(tiny_store: Path, tmp_path:
 
 
 @pytest.mark.parametrize("bad", [{"init": "colmap"}, {"sh_degree": 3}, {"heldout_every": 1},
-                                 {"init_opacity": 1.0}, {"background": (0.0, 2.0, 0.0)}, {"backend": "metal"}])
+                                 {"init_opacity": 1.0}, {"background": (0.0, 2.0, 0.0)}, {"backend": "metal"},
+                                 {"train_splits": "all"}])
 def test_config_validation_names_the_value(bad: dict) -> None:
     with pytest.raises(ValueError, match=str(next(iter(bad.values())))[:4].replace("(", r"\(")):
         SplatConfig(**bad)
