@@ -15,6 +15,7 @@ from pipeline.candidates import (
     support_mask,
     xi_to_pose,
 )
+from pipeline.demo_store import assign_seeded_splits
 from pipeline.goal import average_quaternion, estimate_goal, grasp_index
 from pipeline.scoring import (
     STATUS_GATED,
@@ -23,21 +24,26 @@ from pipeline.scoring import (
     STATUS_UNRESOLVED,
     ChunkCache,
     ScoreParams,
-    assemble_grid,
     calibrate_tau,
     combine_h,
+    dense_rho,
     fit_low_dim,
     fov_score,
-    interpolate,
     lattice_resolution,
     low_dim_margin,
     recog_variation,
+    score_poses,
     score_support,
 )
 from pipeline.sources.synthetic import grasp_pose
 from safeset.conventions import look_at, make_pose, matrix_to_quat, so3_exp, so3_log
 
-GRAD_RTOL = 1e-9  # central differences of the stored grid: exact up to round-off
+
+@pytest.fixture(scope="module")
+def split_synthetic(tiny_synthetic):
+    """The tiny dataset with seeded train / calib / test splits (one episode each)."""
+    cfg, ds = tiny_synthetic
+    return cfg, assign_seeded_splits(ds)
 
 
 def test_grasp_index_and_goal(tiny_synthetic) -> None:
@@ -120,9 +126,16 @@ def _analytic_world(ds, params):
     return goal, scorer
 
 
-def test_score_support_gating_and_grid(tiny_synthetic, tmp_path) -> None:
-    """Gating renders far fewer views than the support, changes no sign, and the grid matches h."""
-    _, ds = tiny_synthetic
+def _tau_gate(ds, goal, constraints, scorer, params) -> float:
+    calib = np.concatenate([ds.episode(n).world_from_eef for n in ds.calib])
+    direct = score_poses(calib, ds.eef_from_cam, goal.position, ds.K, ds.image_size, constraints, scorer, params,
+                         ChunkCache(None, ""))
+    return calibrate_tau(direct.s, params.inside_fraction, params.tau_min)
+
+
+def test_score_support_gating_and_grid(split_synthetic, tmp_path) -> None:
+    """Gating renders far fewer views than the support, changes no sign, and rho is what was rendered."""
+    _, ds = split_synthetic
     params = ScoreParams(n_verify=300, chunk_size=256, max_renders=10**6)
     goal, scorer = _analytic_world(ds, params)
     seeds = np.concatenate([ds.episode(n).world_from_eef[::2] for n in ds.train])
@@ -132,7 +145,7 @@ def test_score_support_gating_and_grid(tiny_synthetic, tmp_path) -> None:
     support = support_mask(xi, axes, dilation=0)
     idx = np.argwhere(support)
     constraints = fit_low_dim(seeds, goal.position)
-    heldout = np.concatenate([ds.episode(n).world_from_eef for n in ds.heldout or ds.train[:1]])
+    tau_gate = _tau_gate(ds, goal, constraints, scorer, params)
 
     def xi_to_cam(x):
         T = xi_to_pose(x, goal.R_ref)
@@ -145,7 +158,7 @@ def test_score_support_gating_and_grid(tiny_synthetic, tmp_path) -> None:
         return scorer(poses)
 
     scores = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                           constraints, heldout, ds.eef_from_cam, counting, params, ChunkCache(tmp_path / "c", "id"))
+                           constraints, tau_gate, counting, params, ChunkCache(tmp_path / "c", "id"))
     assert scores.verify_sign_changes == 0 and scores.verify_checked > 0
     # Gating skips every node whose h-upper-bound is negative; refinement renders only part of the rest.
     # (The 5x target is checked on the embedded default, whose support is larger than this tiny one.)
@@ -154,52 +167,39 @@ def test_score_support_gating_and_grid(tiny_synthetic, tmp_path) -> None:
     assert set(np.unique(scores.status)) <= {STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED}
     rendered = scores.status == STATUS_RENDERED
     T, Tc = xi_to_cam(node_xi(idx[rendered], axes))
-    np.testing.assert_allclose(scores.recog[rendered], scorer(Tc)[0], atol=1e-12)
+    np.testing.assert_allclose(scores.rho[rendered], scorer(Tc)[0], atol=1e-12)  # no occlusion here
+    # Never-rendered nodes carry no recognizability, and no unrendered node is inside at any tau >= tau_min.
+    np.testing.assert_array_equal(scores.rho[scores.status == STATUS_GATED], 0.0)
+    unseen = scores.status != STATUS_RENDERED
+    assert np.all(scores.h(params.kappa, params.tau_min)[unseen] < 0)
     h_nodes = scores.h(params.kappa)
     assert np.any(h_nodes >= 0) and np.any(h_nodes < 0)
+    rho, sup = dense_rho(axes.shape, scores)
+    np.testing.assert_array_equal(rho[tuple(idx.T)], scores.rho)
+    assert np.all(rho[~sup] == 0) and sup.sum() == len(idx)
 
     # A rerun with the same cache renders nothing new (resumable).
     n_calls = len(calls)
     cache = ChunkCache(tmp_path / "c", "id")
     again = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                          constraints, heldout, ds.eef_from_cam, counting, params, cache)
+                          constraints, tau_gate, counting, params, cache)
     assert len(calls) == n_calls and cache.hits > 0
-    np.testing.assert_array_equal(again.recog, scores.recog)
-
-    g = assemble_grid(axes.shape, np.array(axes.step), scores, params.kappa, scores.tau, h_out=-1.0)
-    np.testing.assert_allclose(g.h[tuple(idx.T)], np.maximum(h_nodes, -1.0))
-    assert np.all(g.h[~g.support] == -1.0)
-    # Stored gradient = central differences of the stored h at an interior support node.
-    interior = [i for i in idx if np.all(i > 0) and np.all(i < np.array(axes.shape) - 1)]
-    i0 = tuple(interior[len(interior) // 2])
-    for a in range(6):
-        e = np.zeros(6, int)
-        e[a] = 1
-        fd = (g.h[tuple(np.array(i0) + e)] - g.h[tuple(np.array(i0) - e)]) / (2 * axes.step[a])
-        assert g.grad_h[i0 + (a,)] == pytest.approx(fd, rel=GRAD_RTOL, abs=1e-12)
+    np.testing.assert_array_equal(again.rho, scores.rho)
 
 
-def test_zero_level_set_of_analytic_h() -> None:
-    """With FOV*RECOG replaced by a known function the interpolated grid reproduces its zero level set."""
-    from pipeline.scoring import SupportScores
-
-    shape = (9, 9, 9, 3, 3, 3)
-    step = np.array([0.05] * 3 + [0.1] * 3)
-    lower = np.array([-0.2] * 3 + [-0.1] * 3)
-    idx = np.argwhere(np.ones(shape, bool))
-    xi = lower + idx * step
-    r = np.linalg.norm(xi[:, :3], axis=1)
-    s = np.clip(1.0 - r / 0.3, 0, 1)  # S = FOV*RECOG, zero level of S - tau at r = 0.3 (1 - tau)
-    scores = SupportScores(idx, s, np.ones(len(idx)), np.ones(len(idx)), np.full(len(idx), 2, np.uint8), 0.5,
-                           np.array([]), np.array([]), 0, 0, len(idx))
-    g = assemble_grid(shape, step, scores, kappa=1.0, tau=0.5, h_out=-1.0)
-    rng = np.random.default_rng(0)
-    q = rng.uniform(-0.18, 0.18, size=(2000, 6)) * np.r_[1, 1, 1, 0.5, 0.5, 0.5]
-    h = interpolate(g.h, lower, step, q, -1.0)
-    r_q = np.linalg.norm(q[:, :3], axis=1)
-    inside_true = r_q <= 0.15
-    clear = np.abs(r_q - 0.15) > 0.04  # a grid cell from the boundary the sign must be right
-    assert np.all((h >= 0)[clear] == inside_true[clear])
+def test_gated_nodes_never_enter_s_at_a_lower_tau(split_synthetic) -> None:
+    """Issue 14: a gated node (never rendered) whose FOV would put it inside at a lower tau stays outside."""
+    _, ds = split_synthetic
+    params = ScoreParams(n_verify=0, chunk_size=256, max_renders=10**6, gate_band=0.0)
+    goal, scorer = _analytic_world(ds, params)
+    score = _score_small_grid(ds, goal)
+    hi = score(scorer, params, tau_gate=0.9)
+    gated = hi.status == STATUS_GATED
+    # Gated at tau 0.9, but FOV and m_low would put them inside at tau 0.35 with the old placeholder RECOG 1.
+    flips = gated & (combine_h(hi.fov, 1.0, hi.m_low, 0.35, params.kappa) >= 0)
+    assert flips.any()
+    assert np.all(hi.h(params.kappa, 0.35)[flips] < 0)  # rho 0: outside at any tau > 0
+    assert np.all(hi.h(params.kappa, params.tau_min)[gated] < 0)
 
 
 def test_calibrate_tau() -> None:
@@ -217,23 +217,24 @@ def _score_small_grid(ds, goal):
     xi = pose_to_xi(generate_candidates(seeds, goal.position, CandidateConfig(n_rpy=3)), goal.R_ref)
     axes = grid_axes(xi, LatticeConfig(pos_step=0.04, rot_step_deg=15.0))
     idx = np.argwhere(support_mask(xi, axes, dilation=0))
-    heldout = ds.episode(ds.train[0]).world_from_eef
+    constraints = fit_low_dim(seeds, goal.position)
 
     def xi_to_cam(x):
         T = xi_to_pose(x, goal.R_ref)
         return T, T @ ds.eef_from_cam
 
-    def run(scorer, params):
+    def run(scorer, params, tau_gate=None):
+        if tau_gate is None:
+            tau_gate = _tau_gate(ds, goal, constraints, scorer, params)
         return score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                             fit_low_dim(seeds, goal.position), heldout, ds.eef_from_cam, scorer, params,
-                             ChunkCache(None, "id"))
+                             constraints, tau_gate, scorer, params, ChunkCache(None, "id"))
 
     return run
 
 
-def test_render_budget_is_respected(tiny_synthetic, tmp_path) -> None:
+def test_render_budget_is_respected(split_synthetic, tmp_path) -> None:
     """With a small budget the nodes nearest the zero level set are rendered and the rest predicted."""
-    _, ds = tiny_synthetic
+    _, ds = split_synthetic
     params = ScoreParams(n_verify=0, chunk_size=256, max_renders=150)
     goal, scorer = _analytic_world(ds, params)
     score = _score_small_grid(ds, goal)
@@ -247,32 +248,34 @@ def test_render_budget_is_respected(tiny_synthetic, tmp_path) -> None:
     # Nodes refinement could not settle within the budget are classified outside (conservative).
     left = scores.status == STATUS_UNRESOLVED
     assert left.any() and np.all(scores.h(params.kappa)[left] < 0)
-    # Kept as predictions instead, the same nodes carry the neighbours' RECOG, and some of them are inside.
+    # Kept as predictions instead, a node that could be inside S would need a render the budget has not
+    # got: it is still classified outside, so no unrendered node is ever inside at any tau >= tau_min.
     predicted = run(unresolved="predict")
-    np.testing.assert_array_equal(predicted.status[left], STATUS_PREDICTED)
-    assert np.any(predicted.h(params.kappa)[left] >= 0)
-    np.testing.assert_array_equal(predicted.recog[~left], scores.recog[~left])
+    assert predicted.renders <= 150
+    unseen = predicted.status != STATUS_RENDERED
+    assert np.all(predicted.h(params.kappa, params.tau_min)[unseen] < 0)
     # Against the ground truth (every gated-in node rendered), the budgeted grid loses inside nodes
-    # but does not add any that the prediction did not: its inside set is within the "predict" one.
-    inside, inside_pred = scores.h(params.kappa) >= 0, predicted.h(params.kappa) >= 0
-    assert np.all(inside <= inside_pred) and inside.sum() < inside_pred.sum()
+    # and adds none.
+    full = run(max_renders=10**6)
+    inside, inside_full = scores.h(params.kappa) >= 0, full.h(params.kappa) >= 0
+    assert np.all(inside <= inside_full) and inside.sum() < inside_full.sum()
 
 
-def test_verification_counts_unsafe_sign_changes(tiny_synthetic, tmp_path) -> None:
+def test_verification_counts_unsafe_sign_changes(split_synthetic, tmp_path) -> None:
     """The verification subset is drawn from predicted and gated nodes and tells unsafe changes apart."""
-    _, ds = tiny_synthetic
+    _, ds = split_synthetic
     goal, scorer = _analytic_world(ds, None)
     score = _score_small_grid(ds, goal)
 
     params = ScoreParams(n_verify=80, chunk_size=10**6, max_renders=10**6, refine_band=0.05)
     calls = []
 
-    def run(last_call_recog_zero: int | None = None):
+    def run(last_call_recog_one: int | None = None):
         def wrapped(poses):
             calls.append(len(poses))
             recog, depth = scorer(poses)
-            if last_call_recog_zero is not None and len(calls) == last_call_recog_zero:
-                recog = np.zeros_like(recog)  # the verification renders see an unrecognizable goal
+            if last_call_recog_one is not None and len(calls) == last_call_recog_one:
+                recog = np.ones_like(recog)  # the verification renders see a perfectly recognizable goal
             return recog, depth
 
         calls.clear()
@@ -282,12 +285,11 @@ def test_verification_counts_unsafe_sign_changes(tiny_synthetic, tmp_path) -> No
     assert honest.verify_checked == 80 and honest.verify_checked_predicted == 60
     assert honest.verify_sign_changes == 0 and honest.verify_unsafe_sign_changes == 0
     assert calls[-1] == 80  # the verification subset is the last batch of views
-    # Same nodes, but the truth (the verification renders) says RECOG = 0 everywhere: every verified node
-    # stored inside becomes an unsafe sign change, and no other kind of change happens.
-    lied = run(last_call_recog_zero=len(calls))
-    stored_inside = int(np.sum(lied.h(params.kappa)[lied.status == STATUS_PREDICTED] >= 0))
-    assert stored_inside > 0
-    assert lied.verify_unsafe_sign_changes == lied.verify_sign_changes > 0
+    # No unrendered node is ever stored inside S, so verification can find no unsafe change, whatever the
+    # truth: here the verification renders say RECOG = 1 everywhere.
+    lied = run(last_call_recog_one=len(calls))
+    assert np.sum(lied.h(params.kappa)[lied.status != STATUS_RENDERED] >= 0) == 0
+    assert lied.verify_unsafe_sign_changes == 0
 
 
 def test_lattice_resolution_of_a_box_set() -> None:
