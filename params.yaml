@@ -182,6 +182,9 @@ embed:
   perturb_translation_m:
   - 0.15
   - 0.25
+  n_step_views: 200
+  lattice_pos_step: 0.05
+  lattice_rot_step_deg: 20.0
   gt_supersample: 1
   batch_size: 64
   seed: 0

@@ -6,15 +6,16 @@ the sample covariance is singular). RECOG maps D^2 to (0, 1], monotone decreasin
 
 - ``loglogistic`` (default): log D^2 of the calibration views is modelled as logistic; RECOG is its
   survival function anchored so that the ``anchor_quantile`` of the calibration D^2 scores 0.5
-  (anchor 0.95: the median held-out view scores ~0.95). Smooth, strictly decreasing, computed in log
+  (anchor 0.95: the median calibration view scores ~0.95). Smooth, strictly decreasing, computed in log
   space (no underflow), floored at the smallest normal float32.
 - ``chi2``: the survival function of a scaled chi-square fitted to the calibration D^2 by moments
-  (a p-value: the median held-out view scores 0.5).
+  (a p-value: the median calibration view scores 0.5).
 - ``paper``: exp(-D^2 / 2), the paper's formula; for a 64- or 512-d embedding in-distribution D^2 is
   about the dimension and this underflows (kept for comparison, floored like the others).
 
-The calibration views are renders at held-out demo poses (DESIGN.md correction 4): candidate views
-are renders, so calibrating on renders removes the rendering gap from the score.
+The calibration views are renders at the poses of the demo store's ``calib`` split (DESIGN.md corrections
+4 and 9): candidate views are renders, so calibrating on renders removes the rendering gap from the score;
+the statistics come from the ``train`` split and every reported number from the ``test`` split.
 """
 
 from __future__ import annotations
@@ -108,7 +109,7 @@ class Calibration:
 
 
 def calibrate(d2_cal: np.ndarray, method: str = "loglogistic", anchor_quantile: float = 0.95) -> Calibration:
-    """Fit the D^2 -> RECOG map to calibration D^2 values [M] (held-out views; M >= 2 except for ``paper``)."""
+    """Fit the D^2 -> RECOG map to calibration D^2 values [M] (calib views; M >= 2 except for ``paper``)."""
     d2_cal = np.asarray(d2_cal, np.float64).ravel()
     if method == "paper":
         return Calibration("paper", {})
@@ -312,7 +313,7 @@ def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
 
 
 def perturbed_poses(rng: np.random.Generator,
-                    seeds: np.ndarray,  # [N, 4, 4] world_from_eef to perturb (held-out demo poses)
+                    seeds: np.ndarray,  # [N, 4, 4] world_from_eef to perturb (test demo poses)
                     demo_poses: np.ndarray,  # [M, 4, 4] every demo world_from_eef
                     n: int, rotation_deg: tuple[float, float] = (30.0, 60.0),
                     translation_m: tuple[float, float] = (0.15, 0.25),
@@ -353,6 +354,50 @@ def perturbed_poses(rng: np.random.Generator,
                 out.append(T)
                 kinds.append(kind)
                 break
+    if not out:
+        return np.zeros((0, 4, 4)), np.zeros(0, int)
+    return np.stack(out), np.asarray(kinds, int)
+
+
+def lattice_step_poses(rng: np.random.Generator,
+                       seeds: np.ndarray,  # [N, 4, 4] world_from_eef to step from (test demo poses)
+                       R_ref: np.ndarray,  # [3, 3] the grid's reference orientation
+                       n: int, steps: int, pos_step: float, rot_step_deg: float,
+                       min_z: float | None = None, eef_from_cam: np.ndarray | None = None, max_tries: int = 50
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Eef poses ``steps`` lattice steps from a seed along one grid axis: the hard negatives of the AUROC.
+
+    In the grid coordinates xi = (p, Log(R_ref^T R)) of the score stage, a seed's xi moves by
+    ``steps * pos_step`` along one of the three position axes (half the samples, kind 1) or by
+    ``steps * rot_step_deg`` along one of the three rotation axes (the other half, kind 0), with a random
+    sign: the views the grid's neighbouring nodes would see. Unlike :func:`perturbed_poses` they are not
+    kept away from the other demo poses: how well D^2 separates them is exactly the question. Samples
+    whose camera (``eef_from_cam`` [4, 4] given) or eef is below ``min_z`` are redrawn.
+
+    Returns:
+        poses [n', 4, 4] (n' <= n when samples ran out of tries) and kind [n'] (0 rotation, 1 translation).
+    """
+    from pipeline.candidates import pose_to_xi, xi_to_pose
+
+    if steps < 1 or not pos_step > 0 or not rot_step_deg > 0:
+        raise ValueError(f"need steps >= 1 and positive lattice steps, got {steps}, {pos_step}, {rot_step_deg}")
+    seeds_xi = pose_to_xi(seeds, R_ref)
+    out, kinds = [], []
+    for i in range(n):
+        kind = (i + 1) % 2  # 1 (moved) first, like perturbed_poses' alternation
+        for _ in range(max_tries):
+            xi = seeds_xi[rng.integers(len(seeds_xi))].copy()
+            axis = int(rng.integers(3)) + (0 if kind == 1 else 3)
+            delta = steps * (pos_step if kind == 1 else np.deg2rad(rot_step_deg))
+            xi[axis] += delta if rng.random() < 0.5 else -delta
+            T = xi_to_pose(xi, R_ref)[0]
+            if min_z is not None:
+                z = (T @ eef_from_cam)[2, 3] if eef_from_cam is not None else T[2, 3]
+                if z < min_z:
+                    continue
+            out.append(T)
+            kinds.append(kind)
+            break
     if not out:
         return np.zeros((0, 4, 4)), np.zeros(0, int)
     return np.stack(out), np.asarray(kinds, int)

@@ -1,10 +1,13 @@
 """Stage `embed`: embedding statistics of the demo views under the policy's frozen encoder, and calibrated RECOG.
 
 Embeds every demo frame and a render at every demo pose with the encoder the `policy` stage names
-(`artifacts/policy/model/encoder.json`); fits the mean and Ledoit-Wolf shrunk precision on the training
-episodes' real frames; calibrates RECOG on renders at the held-out episodes' poses (so the rendering gap
-does not make every candidate view "unrecognizable"); measures the gap and the AUROC of D^2 between
-held-out demo views and views at strongly perturbed poses. Renders come from the splat
+(`artifacts/policy/model/encoder.json`). The three splits of the demo store have one job each (DESIGN.md
+correction 9): the mean and Ledoit-Wolf shrunk precision come from the `train` episodes' real frames;
+RECOG is calibrated on renders at the `calib` episodes' poses (so the rendering gap does not make every
+candidate view "unrecognizable"); every reported number is measured on the `test` episodes: the gap,
+and the AUROC of D^2 between renders at test poses and renders one and two lattice steps away (the
+score stage's `lattice_pos_step` / `lattice_rot_step_deg`) and at far poses (>= 30 deg / 15 cm from
+every demo pose). Renders come from the splat
 (`artifacts/splat/splat.ply`) when it exists, else (synthetic demos only) from the ground-truth scene.
 Writes `artifacts/embed/recog.npz` (see `pipeline.recog.load_recog`), `embeddings.npz`, `metrics.json`
 and `d2_hist.png`.
@@ -50,7 +53,7 @@ class EmbedConfig:
     """D^2 -> RECOG map: log-logistic survival anchored at `anchor_quantile`, a scaled chi-square p-value,
     or the paper's exp(-D^2/2) (underflows for 64-d and larger embeddings; kept for comparison)."""
     anchor_quantile: float = 0.95
-    """loglogistic: the quantile of the held-out renders' D^2 that scores 0.5."""
+    """loglogistic: the quantile of the calib renders' D^2 that scores 0.5."""
     composite_static: bool = True
     """Paste the pixels that are static in every demo frame (the wrist camera's gripper) into renders, which
     lack them; the score stage gets the same via `Recog.load_encoder()`."""
@@ -59,12 +62,19 @@ class EmbedConfig:
     render_stride: int = 1
     """Render every k-th demo frame (k = 1: all of them)."""
     n_perturbed: int = 200
-    """Views at strongly perturbed poses for the AUROC check (half rotated, half moved)."""
+    """Views at far poses for the `auroc_far` check (half rotated, half moved, seeded at test poses)."""
     perturb_rotation_deg: tuple[float, float] = (30.0, 60.0)
     """Range of the rotation perturbation; a view must also be this far (lower bound) in rotation, or
     `perturb_translation_m` in position, from every demo pose."""
     perturb_translation_m: tuple[float, float] = (0.15, 0.25)
     """Range of the translation perturbation."""
+    n_step_views: int = 200
+    """Views one lattice step from a test pose, and as many two steps away, for `auroc_1step` / `auroc_2step`
+    (half moved along a position axis, half turned about a rotation axis of the grid)."""
+    lattice_pos_step: float = 0.05
+    """One lattice step in position (m); the score stage's `score.lattice.pos_step`."""
+    lattice_rot_step_deg: float = 20.0
+    """One lattice step in rotation (degrees); the score stage's `score.lattice.rot_step_deg`."""
     gt_supersample: int = 1
     """Rays per pixel side of the ground-truth renderer."""
     batch_size: int = 64
@@ -86,6 +96,11 @@ class EmbedConfig:
                 raise ValueError(f"embed.{name} must be >= 1, got {getattr(self, name)}")
         if self.n_perturbed < 2:
             raise ValueError(f"embed.n_perturbed must be >= 2, got {self.n_perturbed}")
+        if self.n_step_views < 2:
+            raise ValueError(f"embed.n_step_views must be >= 2, got {self.n_step_views}")
+        for name in ("lattice_pos_step", "lattice_rot_step_deg"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"embed.{name} must be positive, got {getattr(self, name)}")
         for name in ("perturb_rotation_deg", "perturb_translation_m"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
@@ -140,30 +155,38 @@ def eef_from_cam_for(cfg: EmbedConfig, ds) -> np.ndarray:
     return np.asarray(ds.eef_from_cam, float)
 
 
+SPLIT_CODES = {"train": 0, "calib": 1, "test": 2}
+
+
 def run(cfg: EmbedConfig) -> Path:
-    """Embed, fit, calibrate, check; returns the statistics file `out_dir/recog.npz`."""
+    """Embed, fit (train), calibrate (calib), check (test); returns the statistics file `out_dir/recog.npz`."""
     from tqdm import tqdm
 
     from pipeline.demo_store import read_demo_store
-    from pipeline.recog import Recog, auroc, calibrate, fit_gaussian, perturbed_poses, static_pixels
+    from pipeline.goal import estimate_goal
+    from pipeline.recog import (
+        Recog,
+        auroc,
+        calibrate,
+        fit_gaussian,
+        lattice_step_poses,
+        perturbed_poses,
+        static_pixels,
+    )
 
     t0 = time.perf_counter()
     if cfg.threads:
         import torch
 
         torch.set_num_threads(cfg.threads)
-    ds = read_demo_store(cfg.demos)
-    if not ds.heldout:
-        raise ValueError(f"file '{cfg.demos}': no held-out episodes to calibrate RECOG on "
-                         "(set demos.heldout_fraction > 0)")
+    ds = read_demo_store(cfg.demos)  # three non-empty disjoint splits, or a DemoError
     encoder = load_encoder_for(cfg)
     renderer, renderer_name = make_renderer(cfg, ds)
     eef_from_cam = eef_from_cam_for(cfg, ds)
     W, H = ds.image_size
     K = np.asarray(ds.K, float)
-    held = set(ds.heldout)
-    log.info("encoder %s (%s tap), renderer %s, %d train + %d held-out episodes", encoder.encoder_id, cfg.tap,
-             renderer_name, len(ds.train), len(ds.heldout))
+    log.info("encoder %s (%s tap), renderer %s; episodes: %d train (statistics), %d calib (calibration), %d test "
+             "(reported)", encoder.encoder_id, cfg.tap, renderer_name, len(ds.train), len(ds.calib), len(ds.test))
 
     # Real demo frames.
     real_imgs, real_ep, real_t, poses = [], [], [], []
@@ -174,51 +197,87 @@ def run(cfg: EmbedConfig) -> Path:
         poses.append(np.asarray(ep.world_from_eef, float))
     real_imgs_a = np.concatenate(real_imgs)
     real_ep_a, real_t_a, poses_a = np.concatenate(real_ep), np.concatenate(real_t), np.concatenate(poses)
-    is_held = np.array([ds.episodes[e].name in held for e in real_ep_a])
+    ep_split = np.array([SPLIT_CODES[ds.split_of(e.name)] for e in ds.episodes], np.int8)
+    real_split = ep_split[real_ep_a]
+    is_train, is_calib, is_test = (real_split == SPLIT_CODES[k] for k in ("train", "calib", "test"))
     real_emb = encoder.embed(real_imgs_a, batch_size=cfg.batch_size, progress=True)
-    stats = fit_gaussian(real_emb[~is_held])
-    log.info("fitted %d-d Gaussian on %d frames (Ledoit-Wolf shrinkage %.3f)", stats.mean.size, stats.n,
+    stats = fit_gaussian(real_emb[is_train])
+    log.info("fitted %d-d Gaussian on %d train frames (Ledoit-Wolf shrinkage %.3f)", stats.mean.size, stats.n,
              stats.shrinkage)
 
-    static = static_pixels(real_imgs_a[~is_held], cfg.static_std_max) if cfg.composite_static else None
+    static = static_pixels(real_imgs_a[is_train], cfg.static_std_max) if cfg.composite_static else None
     mask, fill = static if static is not None else (None, None)
     recog = Recog(stats=stats, calibration=calibrate(np.ones(2), "paper"), encoder=encoder.info(),
                   static_mask=mask, static_fill=fill)
 
-    # Renders at demo poses (every render_stride-th frame) and at strongly perturbed poses.
+    # Renders at demo poses (every render_stride-th frame; every calib and test frame), at poses one and two
+    # lattice steps from the test poses, and at far poses.
     sel = np.flatnonzero(real_t_a % cfg.render_stride == 0)
-    sel = np.union1d(sel, np.flatnonzero(is_held))  # every held-out pose: they calibrate RECOG
+    sel = np.union1d(sel, np.flatnonzero(~is_train))
     cams = poses_a[sel] @ eef_from_cam
     rng = np.random.default_rng(cfg.seed)
-    cam_z = (poses_a @ eef_from_cam)[:, 2, 3]
     # Stay above the lowest demo camera: no views from inside the table.
-    pert_eef, pert_kind = perturbed_poses(rng, poses_a[is_held], poses_a, cfg.n_perturbed, cfg.perturb_rotation_deg,
-                                          cfg.perturb_translation_m, min_z=cam_z.min(), eef_from_cam=eef_from_cam)
-    pert_cam = pert_eef @ eef_from_cam
-    if len(pert_eef) < 2:
-        raise ValueError("could not sample perturbed poses far from every demo pose; widen embed.perturb_*")
-    all_cams = np.concatenate([cams, pert_cam])
+    min_z = float((poses_a @ eef_from_cam)[:, 2, 3].min())
+    test_poses = poses_a[is_test]
+    far_eef, far_kind = perturbed_poses(rng, test_poses, poses_a, cfg.n_perturbed, cfg.perturb_rotation_deg,
+                                        cfg.perturb_translation_m, min_z=min_z, eef_from_cam=eef_from_cam)
+    if len(far_eef) < 2:
+        raise ValueError("could not sample far poses away from every demo pose; widen embed.perturb_*")
+    R_ref = estimate_goal(ds, ds.train).R_ref  # the score stage's grid axes
+    step_eef, step_kind, step_count = [], [], []
+    for k in (1, 2):
+        T, kind = lattice_step_poses(rng, test_poses, R_ref, cfg.n_step_views, k, cfg.lattice_pos_step,
+                                     cfg.lattice_rot_step_deg, min_z=min_z, eef_from_cam=eef_from_cam)
+        if len(T) < 2:
+            raise ValueError(f"could not sample poses {k} lattice step(s) from the test poses above the lowest demo "
+                             "camera; check embed.lattice_pos_step / lattice_rot_step_deg")
+        step_eef.append(T)
+        step_kind.append(kind)
+        step_count.append(np.full(len(T), k))
+    step_eef_a, step_kind_a, step_count_a = (np.concatenate(a) for a in (step_eef, step_kind, step_count))
+    all_cams = np.concatenate([cams, far_eef @ eef_from_cam, step_eef_a @ eef_from_cam])
     renders = []
     chunk = 32
     for s in tqdm(range(0, len(all_cams), chunk), desc=f"embed: {renderer_name} renders"):
         renders.append(np.asarray(renderer.render_uint8(all_cams[s:s + chunk], K, W, H)))
     renders_a = recog.composite(np.concatenate(renders))
     render_emb_all = encoder.embed(renders_a, batch_size=cfg.batch_size, progress=True)
-    render_emb, pert_emb = render_emb_all[:len(sel)], render_emb_all[len(sel):]
-    render_held = is_held[sel]
+    n_sel, n_far = len(sel), len(far_eef)
+    render_emb, far_emb, step_emb = (render_emb_all[:n_sel], render_emb_all[n_sel:n_sel + n_far],
+                                     render_emb_all[n_sel + n_far:])
+    render_split = real_split[sel]
 
     d2_real = recog.d2(real_emb)
     d2_render = recog.d2(render_emb)
-    d2_pert = recog.d2(pert_emb)
-    d2_cal = d2_render[render_held]
+    d2_far = recog.d2(far_emb)
+    d2_step = recog.d2(step_emb)
+    d2_cal = d2_render[render_split == SPLIT_CODES["calib"]]
+    d2_test = d2_render[render_split == SPLIT_CODES["test"]]
     recog.calibration = calibrate(d2_cal, cfg.method, cfg.anchor_quantile)
-    cal_on_real = calibrate(d2_real[is_held], cfg.method, cfg.anchor_quantile)
+    cal_on_real = calibrate(d2_real[is_calib], cfg.method, cfg.anchor_quantile)
     paper = calibrate(d2_cal, "paper")
 
-    med = {k: float(np.median(v)) for k, v in {
-        "train_real": d2_real[~is_held], "heldout_real": d2_real[is_held], "train_render": d2_render[~render_held],
-        "heldout_render": d2_cal, "perturbed": d2_pert}.items()}
+    groups = {
+        "train_real": d2_real[is_train], "calib_real": d2_real[is_calib], "test_real": d2_real[is_test],
+        "train_render": d2_render[render_split == SPLIT_CODES["train"]], "calib_render": d2_cal,
+        "test_render": d2_test, "1step": d2_step[step_count_a == 1], "2step": d2_step[step_count_a == 2],
+        "far": d2_far}
+    med = {k: float(np.median(v)) for k, v in groups.items()}
     score = recog.calibration.score
+
+    def auc(neg: np.ndarray) -> float | None:
+        """AUROC of D^2: test renders (in distribution) vs ``neg``; None when ``neg`` is empty."""
+        return round(auroc(d2_test, neg), 4) if neg.size else None
+
+    steps_metrics: dict[str, float | int | None] = {}
+    for k in (1, 2):
+        d2k, kind_k = d2_step[step_count_a == k], step_kind_a[step_count_a == k]
+        steps_metrics.update({
+            f"auroc_{k}step": auc(d2k),
+            f"auroc_{k}step_moved": auc(d2k[kind_k == 1]),
+            f"auroc_{k}step_rotated": auc(d2k[kind_k == 0]),
+            f"recog_{k}step_median": round(float(np.median(score(d2k))), 4),
+            f"step_views_{k}": int(d2k.size)})
     metrics = {
         "dimension": int(stats.mean.size),
         "tap": cfg.tap,
@@ -226,51 +285,67 @@ def run(cfg: EmbedConfig) -> Path:
         "renderer": renderer_name,
         "frames": int(len(real_emb)),
         "frames_fit": int(stats.n),
-        "frames_heldout": int(is_held.sum()),
+        "frames_calib": int(is_calib.sum()),
+        "frames_test": int(is_test.sum()),
+        "episodes": {"train": len(ds.train), "calib": len(ds.calib), "test": len(ds.test)},
         "renders": int(len(sel)),
-        "renders_heldout": int(render_held.sum()),
-        "perturbed_views": int(len(pert_emb)),
-        "perturbed_rotated": int((pert_kind == 0).sum()),
-        "perturbed_moved": int((pert_kind == 1).sum()),
+        "renders_calib": int(d2_cal.size),
+        "renders_test": int(d2_test.size),
+        "far_views": int(len(far_emb)),
+        "far_rotated": int((far_kind == 0).sum()),
+        "far_moved": int((far_kind == 1).sum()),
+        "lattice_pos_step": cfg.lattice_pos_step,
+        "lattice_rot_step_deg": cfg.lattice_rot_step_deg,
         "shrinkage": round(stats.shrinkage, 6),
         "method": cfg.method,
         "static_mask_fraction": round(float(mask.mean()), 4) if mask is not None else 0.0,
         "d2_median": {k: round(v, 3) for k, v in med.items()},
-        # The rendering gap: how much less familiar a render at a held-out demo pose looks than the real frame.
-        "rendering_gap": round(med["heldout_render"] / max(med["heldout_real"], 1e-12), 4),
-        "rendering_gap_d2": round(med["heldout_render"] - med["heldout_real"], 3),
-        "recog_heldout_render_median": round(float(np.median(score(d2_cal))), 4),
-        "recog_heldout_real_median": round(float(np.median(score(d2_real[is_held]))), 4),
-        "recog_perturbed_median": round(float(np.median(score(d2_pert))), 6),
+        # The rendering gap on the test split: how much less familiar a render at a demo pose looks than the frame.
+        "rendering_gap": round(med["test_render"] / max(med["test_real"], 1e-12), 4),
+        "rendering_gap_d2": round(med["test_render"] - med["test_real"], 3),
+        # In-sample (the anchor sits on these) next to out-of-sample: the calibration generalises if they agree.
+        "recog_calib_render_median": round(float(np.median(score(d2_cal))), 4),
+        "recog_test_render_median": round(float(np.median(score(d2_test))), 4),
+        "recog_test_real_median": round(float(np.median(score(d2_real[is_test]))), 4),
+        "test_render_below_anchor_fraction": round(float(np.mean(
+            d2_test <= np.quantile(d2_cal, cfg.anchor_quantile))), 4),
+        "recog_far_median": round(float(np.median(score(d2_far))), 6),
         # What calibrating on real frames would have given the renders: the gap the render calibration removes.
-        "recog_heldout_render_median_if_calibrated_on_real": round(float(np.median(cal_on_real.score(d2_cal))), 4),
-        "paper_recog_heldout_render_median": float(np.median(paper.score(d2_cal))),
-        "paper_underflow_fraction": round(float(np.mean(np.exp(-0.5 * d2_cal).astype(np.float32) == 0)), 4),
-        "auroc": round(auroc(d2_cal, d2_pert), 4),
-        "auroc_rotated": round(auroc(d2_cal, d2_pert[pert_kind == 0]), 4) if (pert_kind == 0).any() else None,
-        "auroc_moved": round(auroc(d2_cal, d2_pert[pert_kind == 1]), 4) if (pert_kind == 1).any() else None,
-        "auroc_real_vs_perturbed": round(auroc(d2_real[is_held], d2_pert), 4),
+        "recog_test_render_median_if_calibrated_on_real": round(float(np.median(cal_on_real.score(d2_test))), 4),
+        "paper_recog_test_render_median": float(np.median(paper.score(d2_test))),
+        "paper_underflow_fraction": round(float(np.mean(np.exp(-0.5 * d2_test).astype(np.float32) == 0)), 4),
+        **steps_metrics,
+        "auroc_far": auc(d2_far),
+        "auroc_far_rotated": auc(d2_far[far_kind == 0]),
+        "auroc_far_moved": auc(d2_far[far_kind == 1]),
+        "auroc_far_real": round(auroc(d2_real[is_test], d2_far), 4),
         "calibration": recog.calibration.params,
     }
     recog.extra = {"renderer": renderer_name, "tap": cfg.tap, "image_size": [W, H], "method": cfg.method,
-                   "metrics": {k: metrics[k] for k in ("rendering_gap", "auroc", "shrinkage")}}
+                   "metrics": {k: metrics[k] for k in ("rendering_gap", "auroc_1step", "auroc_2step", "auroc_far",
+                                                       "shrinkage")}}
 
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     recog.save(cfg.out_dir / "recog.npz")
     with atomic_output(cfg.out_dir / "embeddings.npz") as tmp, open(tmp, "wb") as fh:
         np.savez_compressed(
-            fh, real=real_emb, real_episode=real_ep_a, real_frame=real_t_a, real_heldout=is_held, real_d2=d2_real,
-            render=render_emb, render_index=sel, render_d2=d2_render, perturbed=pert_emb,
-            perturbed_world_from_eef=pert_eef, perturbed_kind=pert_kind, perturbed_d2=d2_pert,
-            episode_names=np.array([e.name for e in ds.episodes]))
+            fh, real=real_emb, real_episode=real_ep_a, real_frame=real_t_a, real_split=real_split, real_d2=d2_real,
+            split_names=np.array(list(SPLIT_CODES)), render=render_emb, render_index=sel, render_d2=d2_render,
+            far=far_emb, far_world_from_eef=far_eef, far_kind=far_kind, far_d2=d2_far,
+            step=step_emb, step_world_from_eef=step_eef_a, step_count=step_count_a, step_kind=step_kind_a,
+            step_d2=d2_step, episode_names=np.array([e.name for e in ds.episodes]))
     _plot_hist(cfg.out_dir / "d2_hist.png", {
-        "train frames (fit)": d2_real[~is_held], "held-out frames": d2_real[is_held],
-        f"held-out {renderer_name} renders (calibration)": d2_cal, "perturbed renders": d2_pert},
-        recog, metrics)
+        "train frames (fit)": groups["train_real"],
+        f"calib {renderer_name} renders (calibration)": d2_cal,
+        f"test {renderer_name} renders": d2_test,
+        "1 lattice step from test": groups["1step"], "2 lattice steps from test": groups["2step"],
+        "far renders": d2_far}, recog, metrics)
     metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
     write_json(cfg.out_dir / "metrics.json", metrics)
-    log.info("RECOG: D^2 median held-out real %.1f, render %.1f (gap x%.2f), perturbed %.1f; AUROC %.3f",
-             med["heldout_real"], med["heldout_render"], metrics["rendering_gap"], med["perturbed"], metrics["auroc"])
+    log.info("RECOG: D^2 median test real %.1f, test render %.1f (gap x%.2f), 1 step %.1f, 2 steps %.1f, far %.1f; "
+             "AUROC 1 step %.3f, 2 steps %.3f, far %.3f", med["test_real"], med["test_render"],
+             metrics["rendering_gap"], med["1step"], med["2step"], med["far"], metrics["auroc_1step"],
+             metrics["auroc_2step"], metrics["auroc_far"])
     return cfg.out_dir / "recog.npz"
 
 
@@ -294,8 +369,8 @@ def _plot_hist(path: Path, groups: dict[str, np.ndarray], recog, metrics: dict) 
     ax2.set_ylabel("RECOG")
     ax.set_xlabel("log10 D^2")
     ax.set_ylabel("density")
-    ax.set_title(f"D^2 ({metrics['dimension']}-d, {metrics['tap']}); AUROC {metrics['auroc']:.3f}, "
-                 f"gap x{metrics['rendering_gap']:.2f}")
+    ax.set_title(f"D^2 ({metrics['dimension']}-d, {metrics['tap']}); AUROC 1 step {metrics['auroc_1step']:.3f}, "
+                 f"far {metrics['auroc_far']:.3f}; gap x{metrics['rendering_gap']:.2f}")
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     with atomic_output(path) as tmp:

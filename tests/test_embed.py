@@ -1,4 +1,4 @@
-"""The embed stage on a small synthetic config: statistics file, metrics, and the AUROC check."""
+"""The embed stage on a small synthetic config: statistics on train, calibration on calib, AUROC on test."""
 
 from __future__ import annotations
 
@@ -10,15 +10,17 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-# Held-out demo views vs views rotated >= 30 deg or moved >= 15 cm from every demo pose (the issue's bar).
+# Test demo views vs views rotated >= 30 deg or moved >= 15 cm from every demo pose (the issue's bar).
 AUROC_MIN = 0.9
+# Views one lattice step (5 cm / 20 deg) away: harder, but still well above chance on the tiny config.
+AUROC_1STEP_MIN = 0.6
 
 
 
 @pytest.fixture(scope="module")
 def small_pipeline(tmp_path_factory):
     """demos -> policy (briefly trained) -> embed, on a small synthetic config."""
-    from pipeline.demo_store import choose_heldout, write_demo_store
+    from pipeline.demo_store import assign_seeded_splits, write_demo_store
     from pipeline.policy import BCModelConfig, BCTrainConfig
     from pipeline.sources.synthetic import SyntheticConfig, make_synthetic
     from stages.embed import EmbedConfig
@@ -28,15 +30,14 @@ def small_pipeline(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("embed")
     ds = make_synthetic(SyntheticConfig(n_demos=8, frames=20, width=64, height=64, supersample=1), progress=False)
-    ds.heldout = choose_heldout([e.name for e in ds.episodes], 0.34, 0)
-    write_demo_store(ds, root / "demos.zarr")
+    write_demo_store(assign_seeded_splits(ds, 0.25, 0.25), root / "demos.zarr")  # 4 train, 2 calib, 2 test
     # The default encoder (resize 96, crop 84: a 3x3 last map, 32 keypoints, 64-d feature) on less data and
     # far fewer steps. (A 2x2 last map, from 56 px crops, gives a weaker and seed-dependent feature.)
     model = BCModelConfig(hidden=(64,))
     run_policy(PolicyConfig(demos=root / "demos.zarr", out_dir=root / "policy", model=model,
                             train=BCTrainConfig(steps=20, batch_size=16, head_steps=20, log_every=10)))
     cfg = EmbedConfig(demos=root / "demos.zarr", policy=root / "policy" / "model", splat=root / "no_splat.ply",
-                      alignment=root / "none.json", out_dir=root / "embed", n_perturbed=60)
+                      alignment=root / "none.json", out_dir=root / "embed", n_perturbed=60, n_step_views=40)
     return cfg, run_embed(cfg)
 
 
@@ -46,18 +47,36 @@ def test_embed_outputs_and_auroc(small_pipeline) -> None:
 
     cfg, path = small_pipeline
     metrics = json.loads((cfg.out_dir / "metrics.json").read_text())
-    for key in ("dimension", "frames", "shrinkage", "rendering_gap", "auroc", "renderer"):
+    for key in ("dimension", "frames", "shrinkage", "rendering_gap", "renderer", "recog_calib_render_median",
+                "recog_test_render_median", "auroc_1step_moved", "auroc_2step_rotated", "auroc_far_real"):
         assert key in metrics
     assert metrics["dimension"] == 64 and metrics["frames"] == 160 and metrics["renderer"] == "ground_truth"
-    assert metrics["auroc"] >= AUROC_MIN, metrics
+    # One job per split: statistics on train frames, calibration on calib renders, numbers on test renders.
+    assert metrics["episodes"] == {"train": 4, "calib": 2, "test": 2}
+    assert (metrics["frames_fit"], metrics["frames_calib"], metrics["frames_test"]) == (80, 40, 40)
+    assert (metrics["renders_calib"], metrics["renders_test"]) == (40, 40)
+    assert metrics["step_views_1"] == metrics["step_views_2"] == 40
+    assert metrics["auroc_far"] >= AUROC_MIN, metrics
+    assert metrics["auroc_1step"] >= AUROC_1STEP_MIN, metrics
+    assert 0.0 <= metrics["auroc_2step"] <= 1.0 and metrics["recog_test_render_median"] > 0.5, metrics
     assert (cfg.out_dir / "d2_hist.png").stat().st_size > 0
     recog = load_recog(path)
     assert recog.dim == 64 and recog.encoder["tap"] == "feature" and len(recog.encoder["weights_hash"]) == 64
     emb = np.load(cfg.out_dir / "embeddings.npz")
-    held = emb["render"][emb["real_heldout"][emb["render_index"]]]
-    s_held, s_pert = recog.score(held), recog.score(emb["perturbed"])
-    assert np.all((s_held > 0) & (s_held <= 1)) and np.median(s_held) > 0.8 > np.median(s_pert)
-    np.testing.assert_allclose(recog.d2(emb["perturbed"]), emb["perturbed_d2"])
+    split = emb["real_split"][emb["render_index"]]
+    assert list(emb["split_names"]) == ["train", "calib", "test"]
+    s_calib, s_test, s_far = (recog.score(emb["render"][split == 1]), recog.score(emb["render"][split == 2]),
+                              recog.score(emb["far"]))
+    # The anchor (score 0.5) is the calib renders' 0.95 quantile, so their median scores above it; far views below.
+    assert np.all((s_test > 0) & (s_test <= 1)) and np.median(s_calib) > 0.5 > np.median(s_far)
+    np.testing.assert_allclose(recog.d2(emb["far"]), emb["far_d2"])
+    np.testing.assert_allclose(recog.d2(emb["step"]), emb["step_d2"])
+    # The anchor (RECOG 0.5) is the 0.95 quantile of the calib renders' log D^2.
+    d2_calib = recog.d2(emb["render"][split == 1])
+    np.testing.assert_allclose(recog.calibration.params["log_loc"], np.quantile(np.log(d2_calib), 0.95), rtol=1e-9)
+    # The statistics are the train frames' own.
+    real_train = emb["real"][emb["real_split"] == 0]
+    np.testing.assert_allclose(recog.stats.mean, real_train.mean(axis=0), atol=1e-5)
 
 
 @pytest.mark.slow
@@ -77,16 +96,23 @@ def test_recog_encoder_reproduces_the_calibration(small_pipeline) -> None:
     np.testing.assert_allclose(enc.embed(views), emb["render"][:4], atol=1e-5)
 
 
-def test_embed_refuses_without_heldout(tmp_path: Path, tiny_synthetic) -> None:
-    from pipeline.demo_store import write_demo_store
+def test_embed_refuses_a_store_without_three_splits(tmp_path: Path, tiny_synthetic) -> None:
+    import zarr
+
+    from pipeline.demo_store import DemoError, assign_seeded_splits, write_demo_store
     from stages.embed import EmbedConfig, run
 
     _, ds = tiny_synthetic
-    write_demo_store(ds, tmp_path / "demos.zarr")  # the fixture has no held-out episodes
-    with pytest.raises(ValueError, match="held-out"):
-        run(EmbedConfig(demos=tmp_path / "demos.zarr", policy=tmp_path / "p", out_dir=tmp_path / "e"))
-    with pytest.raises(ValueError, match="anchor_quantile"):
-        EmbedConfig(anchor_quantile=1.5)
+    store = write_demo_store(assign_seeded_splits(ds), tmp_path / "demos.zarr")
+    root = zarr.open_group(str(store), mode="r+")
+    root.attrs["schema_version"] = 1  # a store from before the split into train / calib / test
+    with pytest.raises(DemoError, match="rerun `dvc repro demos`"):
+        run(EmbedConfig(demos=store, policy=tmp_path / "p", out_dir=tmp_path / "e"))
+    assert not (tmp_path / "e").exists()
+    for bad in ({"anchor_quantile": 1.5}, {"lattice_pos_step": 0.0}, {"lattice_rot_step_deg": -20.0},
+                {"n_step_views": 1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            EmbedConfig(**bad)
 
 
 @pytest.mark.slow
@@ -108,6 +134,6 @@ def test_embed_uses_the_splat_when_it_exists(small_pipeline, tmp_path: Path) -> 
                                     sh=sh, meta={"K": np.asarray(ds.K).tolist(), "width": 64, "height": 64})
     splat_mod.save_ply(splat, tmp_path / "splat.ply")
     out = run(dataclasses.replace(cfg, splat=tmp_path / "splat.ply", out_dir=tmp_path / "embed", render_stride=5,
-                                  n_perturbed=10))
+                                  n_perturbed=10, n_step_views=10))
     metrics = json.loads((tmp_path / "embed" / "metrics.json").read_text())
     assert metrics["renderer"] == "splat" and out.is_file()

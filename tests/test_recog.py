@@ -15,6 +15,7 @@ from pipeline.recog import (
     auroc,
     calibrate,
     fit_gaussian,
+    lattice_step_poses,
     load_recog,
     mahalanobis_sq,
     perturbed_poses,
@@ -161,6 +162,34 @@ def test_perturbed_poses_are_far_from_every_demo_pose() -> None:
         far_pos = np.linalg.norm(demo[:, :3, 3] - T[:3, 3], axis=1) >= 0.15
         far_rot = np.rad2deg(rotation_angle(demo[:, :3, :3], T[:3, :3])) >= 30.0 - 1e-9
         assert np.all(far_pos | far_rot) and T[2, 3] >= 0.1
+
+
+@pytest.mark.parametrize("steps", [1, 2])
+def test_lattice_step_poses_are_k_steps_along_one_grid_axis(steps: int) -> None:
+    """Each hard negative is its seed moved by k * pos_step along one position axis, or k * rot_step along one
+    rotation axis, of the grid coordinates xi = (p, Log(R_ref^T R))."""
+    from pipeline.candidates import pose_to_xi
+
+    rng = np.random.default_rng(7)
+    R_ref = so3_exp(np.array([0.1, -0.2, 0.3]))
+    seeds = np.stack([make_pose(R_ref @ so3_exp(rng.normal(0, 0.15, 3)), [0.3 + 0.02 * i, 0.0, 0.3])
+                      for i in range(6)])
+    pos_step, rot_step = 0.05, np.deg2rad(20.0)
+    poses, kinds = lattice_step_poses(rng, seeds, R_ref, 40, steps, 0.05, 20.0, min_z=0.25)
+    assert len(poses) == 40 and (kinds == 1).sum() == 20 and (kinds == 0).sum() == 20
+    xi_seeds, xi = pose_to_xi(seeds, R_ref), pose_to_xi(poses, R_ref)
+    step = np.array([pos_step] * 3 + [rot_step] * 3)
+    for x, kind, T in zip(xi, kinds, poses, strict=True):
+        # The seed it came from: the one whose xi differs on a single axis by exactly k steps.
+        diff = (x[None] - xi_seeds) / step
+        one_axis = [d for d in diff if np.sum(np.abs(d) > 1e-6) == 1]
+        assert one_axis, x
+        d = one_axis[0]
+        axis = int(np.argmax(np.abs(d)))
+        np.testing.assert_allclose(abs(d[axis]), steps, atol=1e-6)
+        assert (axis < 3) == (kind == 1) and T[2, 3] >= 0.25
+    with pytest.raises(ValueError, match="steps >= 1"):
+        lattice_step_poses(rng, seeds, R_ref, 4, 0, 0.05, 20.0)
 
 
 def test_auroc() -> None:
