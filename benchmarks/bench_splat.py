@@ -166,7 +166,7 @@ def forward_speed(threads: list[int], trained: Path | None) -> None:
 
 
 def training_time(demos: Path | None, sfm_dir: Path) -> None:
-    from pipeline.demo_store import choose_heldout, write_demo_store
+    from pipeline.demo_store import assign_seeded_splits, write_demo_store
     from stages.common import load_params
     from stages.splat import SplatConfig, run
 
@@ -177,7 +177,7 @@ def training_time(demos: Path | None, sfm_dir: Path) -> None:
 
             print("no demo store given: rendering the default synthetic demos (not timed)")
             ds = make_synthetic(SyntheticConfig(), progress=False)
-            ds.heldout = choose_heldout([e.name for e in ds.episodes], 0.2, 0)
+            ds = assign_seeded_splits(ds)
             demos = write_demo_store(ds, Path(tmp) / "demos.zarr")
         cfg = dataclasses.replace(load_params(SplatConfig, "splat"), demos=demos, sfm_dir=sfm_dir,
                                   out_dir=Path(tmp) / "splat")

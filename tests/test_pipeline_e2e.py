@@ -29,8 +29,12 @@ TINY = {
     # A coarse lattice and few candidates: a few hundred support nodes, tens of renders.
     "score": {"candidates": {"demo_stride": 4, "sphere_deltas_deg": [-20.0, 20.0], "n_rpy": 1},
               "lattice": {"pos_step": 0.08, "rot_step_deg": 30.0, "support_dilation": 0},
-              "scoring": {"n_verify": 10, "chunk_size": 32, "max_refine_rounds": 2}},
-    "evaluate": {"rollouts": 1, "seeds": 1, "world": {"horizon": 4}, "novel_objects": 1},
+              "scoring": {"n_verify": 10, "chunk_size": 32, "max_refine_rounds": 2, "n_probes": 40,
+                          "inside_fraction": 0.5, "false_inside_target": 0.9, "tau_min": 0.001}},
+    # Plumbing, not quality: a 2-step policy's encoder and a 30-iteration splat cannot meet the trust gates of
+    # the default (tau off its clamp, 95 % of calib states inside with 2 % false inside, 80 % of test states).
+    "grid": {"min_demo_inside": 0.0},
+    "evaluate": {"rollouts": 1, "seeds": 1, "world": {"horizon": 4}, "novel_objects": 1, "direct_states": 4},
 }
 
 
@@ -82,7 +86,7 @@ def test_dvc_repro_tiny(repo_copy: Path) -> None:
     assert json.loads((repo_copy / "artifacts" / "policy" / "metrics.json").read_text())["trained"]
     assert (repo_copy / "artifacts" / "embed" / "recog.npz").exists()
     embed = json.loads((repo_copy / "artifacts" / "embed" / "metrics.json").read_text())
-    assert embed["dimension"] == 16 and embed["frames"] == 24 and 0.0 <= embed["auroc"] <= 1.0
+    assert embed["dimension"] == 16 and embed["frames"] == 24 and 0.0 <= embed["auroc_far"] <= 1.0
     for f in ("model/images.bin", "points.ply", "alignment.json", "mask.png"):
         assert (repo_copy / "artifacts" / "sfm" / f).exists()
     sfm = json.loads((repo_copy / "artifacts" / "sfm" / "metrics.json").read_text())
@@ -98,7 +102,7 @@ def test_dvc_repro_tiny(repo_copy: Path) -> None:
     import safeset
 
     ss = safeset.load(repo_copy / "artifacts" / "safeset.zarr.zip")
-    assert ss.tau == grid["tau"]
+    assert ss.tau == pytest.approx(grid["tau_grid"])
     ev = json.loads((repo_copy / "artifacts" / "eval" / "metrics.json").read_text())
     assert set(ev) >= {"clean", "cluttered", "ood1", "ood2", "ood3"}
     assert (repo_copy / "artifacts" / "eval" / "table.md").exists()

@@ -44,9 +44,9 @@ SCENE = SyntheticConfig(n_demos=4, frames=16, width=128, height=128, supersample
 
 @pytest.fixture(scope="module")
 def sfm_demos() -> DemoDataset:
-    ds = make_synthetic(SCENE, progress=False)
-    ds.heldout = [ds.episodes[-1].name]
-    return ds
+    from pipeline.demo_store import assign_seeded_splits
+
+    return assign_seeded_splits(make_synthetic(SCENE, progress=False))
 
 
 def _store(ds: DemoDataset, tmp_path: Path, **changes) -> Path:

@@ -69,12 +69,12 @@ def test_gradients_match_cpu() -> None:
 
 
 def test_training_runs_on_cuda(tiny_synthetic, tmp_path) -> None:
-    from pipeline.demo_store import choose_heldout, write_demo_store
+    from pipeline.demo_store import assign_seeded_splits, write_demo_store
     from pipeline.splat.train import TrainConfig
     from stages.splat import SplatConfig, run
 
     _, ds = tiny_synthetic
-    ds.heldout = choose_heldout([e.name for e in ds.episodes], 0.2, 0)
+    ds = assign_seeded_splits(ds)
     store = write_demo_store(ds, tmp_path / "demos.zarr")
     run(SplatConfig(demos=store, sfm_dir=tmp_path / "sfm", out_dir=tmp_path / "splat", backend="cuda", threads=0,
                     heldout_every=4, novel_views=4, train=TrainConfig(iterations=200)))

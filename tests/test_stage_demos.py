@@ -34,7 +34,7 @@ def tiny_config(tmp_path: Path, **kw) -> DemosConfig:
 def test_run_synthetic(tmp_path) -> None:
     out = run(tiny_config(tmp_path))
     ds = read_demo_store(out)
-    assert len(ds.episodes) == 3 and len(ds.heldout) == 1
+    assert len(ds.episodes) == 3 and (len(ds.train), len(ds.calib), len(ds.test)) == (1, 1, 1)
     assert ds.source["kind"] == "synthetic" and len(ds.source["content_hash"]) == 64
     metrics = json.loads((tmp_path / "demos" / "metrics.json").read_text())
     assert metrics["episodes"] == 3 and metrics["frames"] == 24

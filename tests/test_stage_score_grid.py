@@ -12,6 +12,7 @@ from pipeline.sources.synthetic import SyntheticConfig
 from stages import demos, grid, score
 
 RECOG_SIGMA_DEG = 30.0
+SCORING = ScoreParams(chunk_size=512, n_verify=200, max_renders=10**6, n_probes=1500, false_inside_target=0.05)
 # Dense candidates and a dilated support: 5 tiny demos must still cover the held-out episode's cells.
 CANDIDATES = CandidateConfig(demo_stride=2, sphere_deltas_deg=(-24.0, -12.0, 12.0, 24.0), n_rpy=6)
 LATTICE = LatticeConfig(pos_step=0.04, rot_step_deg=15.0, support_dilation=1)  # the analytic RECOG: a Gaussian of the angle between view axis and goal direction
@@ -30,14 +31,14 @@ def analytic_scorer(goal):
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("pipe")
-    syn = SyntheticConfig(n_demos=5, frames=12, width=32, height=32, supersample=1)
+    syn = SyntheticConfig(n_demos=8, frames=12, width=32, height=32, supersample=1)
     demos.run(demos.DemosConfig(synthetic=syn, out=tmp / "demos.zarr", report_dir=tmp / "demos"))
     from pipeline.demo_store import read_demo_store
 
     ds = read_demo_store(tmp / "demos.zarr")
     scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score",
                              cache_dir=tmp / "cache", candidates=CANDIDATES, lattice=LATTICE,
-                             scoring=ScoreParams(chunk_size=512, n_verify=200, max_renders=10**6))
+                             scoring=SCORING)
     score.run(scfg, scorer=analytic_scorer(ds.world_from_goal[:3, 3]), identity={"encoder_id": "analytic"})
     gcfg = grid.GridStageConfig(scores=tmp / "score", out=tmp / "safeset.zarr", report_dir=tmp / "grid",
                                 extra_layouts=["zip"])
@@ -48,11 +49,17 @@ def built(tmp_path_factory):
 def test_artifact_and_metrics(built) -> None:
     tmp, ds = built
     m = json.loads((tmp / "grid" / "metrics.json").read_text())
-    assert m["demo_inside_fraction"] >= 0.95
+    sm = json.loads((tmp / "score" / "metrics.json").read_text())
+    # Calibrated on the calib split, reported on the test split.
+    assert sm["calib_demo_inside_fraction"] >= 0.95 and m["demo_inside_fraction_calib"] >= 0.95
+    assert m["demo_inside_fraction"] >= 0.8
     assert m["unseen_outside_fraction"] == 1.0
+    # Off-node fidelity on test probes the calibration never saw (an analytic, smooth RECOG).
+    assert m["offnode_inside_probes"] > 50 and m["offnode_false_inside_rate"] <= 0.1
+    assert m["tau_grid"] == pytest.approx(m["tau"] + m["offnode_margin"]) and m["offnode_margin"] >= 0
+    assert sm["probe_renders"] == SCORING.n_probes
     assert m["inside_nodes"] > 0 and m["safe_set_volume"] > 0
     assert (tmp / "grid" / "slices.png").exists()
-    sm = json.loads((tmp / "score" / "metrics.json").read_text())
     assert sm["verify_sign_changes"] == 0 and sm["renders"] < sm["support_nodes"]
     assert sm["render_reduction_bound"] >= 1.0 and 0 < sm["boundary_nodes"] < sm["support_nodes"]
     assert len(sm["inside_thickness_nodes"]) == 6 and min(sm["inside_thickness_nodes"]) >= 1.0
@@ -85,14 +92,14 @@ def test_score_resumes_from_cache(built) -> None:
 
     scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score2",
                              cache_dir=tmp / "cache", candidates=CANDIDATES, lattice=LATTICE,
-                             scoring=ScoreParams(chunk_size=512, n_verify=200, max_renders=10**6))
+                             scoring=SCORING)
     score.run(scfg, scorer=counting, identity={"encoder_id": "analytic"})
     assert calls == []  # every chunk came from the first run's cache
     m = json.loads((tmp / "score2" / "metrics.json").read_text())
     assert m["views_from_cache"] == m["views_scored"] > 0 and m["renders_per_s"] is None
     a = np.load(tmp / "score" / "scores.npz")
     b = np.load(tmp / "score2" / "scores.npz")
-    np.testing.assert_array_equal(a["recog"], b["recog"])
+    np.testing.assert_array_equal(a["rho"], b["rho"])
 
 
 def test_grid_rejects_missing_scores(tmp_path) -> None:
@@ -122,8 +129,9 @@ def test_evaluate_every_condition(built) -> None:
 
     tmp, ds = built
     cfg = evaluate.EvaluateConfig(demos=tmp / "demos.zarr", safeset=tmp / "safeset.zarr", out_dir=tmp / "eval",
-                                  rollouts=2, seeds=1, world=WorldConfig(horizon=20), novel_objects=2)
-    evaluate.run(cfg, policy=GoToGrasp(grasp_pose(ds.world_from_goal)))
+                                  rollouts=3, seeds=1, world=WorldConfig(horizon=20), novel_objects=2,
+                                  direct_states=40)
+    evaluate.run(cfg, policy=GoToGrasp(grasp_pose(ds.world_from_goal)), scorer=analytic_scorer(ds.world_from_goal[:3, 3]))
     m = json.loads((tmp / "eval" / "metrics.json").read_text())
     for cond in evaluate.CONDITIONS:
         for mode in ("raw", "safe"):
@@ -136,3 +144,7 @@ def test_evaluate_every_condition(built) -> None:
     assert m["clean"]["raw"]["success_rate"] == 1.0
     assert m["clean"]["safe"]["violation_rate"] <= 0.05
     assert "| Clean |" in (tmp / "eval" / "table.md").read_text()
+    # Discrete-time invariance with perfect tracking: safe rollouts started inside S never leave it.
+    inv = m["invariance"]
+    assert inv["rollouts"] > 0 and inv["stored_h_negative_states"] == 0
+    assert inv["direct_states"] > 0 and 0.0 <= inv["direct_h_negative_rate"] <= 1.0
