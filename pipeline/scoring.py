@@ -29,6 +29,7 @@ from typing import Literal
 
 import numpy as np
 
+from safeset import geometry
 from safeset.conventions import invert_pose
 
 log = logging.getLogger("safeset.scoring")
@@ -47,19 +48,10 @@ def project_goal(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray) ->
     return uv, z
 
 
-def fov_score(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray, width: int, height: int,
-              sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """FOV [N] in [0, 1]: a Gaussian of the goal's pixel distance from the image centre.
-
-    Zero behind the camera or outside the image. ``sigma`` is a fraction of the image size.
-    Returns (fov [N], uv [N, 2], z [N]).
-    """
-    uv, z = project_goal(world_from_cam, goal, K)
-    du = (uv[:, 0] - width / 2) / (sigma * width)
-    dv = (uv[:, 1] - height / 2) / (sigma * height)
-    inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-    fov = np.where(inside, np.exp(-0.5 * (du * du + dv * dv)), 0.0)
-    return np.nan_to_num(fov), uv, z
+# FOV and the low-dimensional margins are the runtime's own closed-form functions (one implementation: the
+# runtime evaluates them at the query pose, the pipeline at nodes, demo states and probes).
+fov_score = geometry.fov
+approach_angle_deg = geometry.approach_angle_deg
 
 
 @dataclass
@@ -75,14 +67,6 @@ class LowDimConstraints:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def approach_angle_deg(world_from_eef: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Angle [N] between the eef approach axis (+z) and the direction to the goal, and the distance [N]."""
-    v = goal - world_from_eef[:, :3, 3]
-    d = np.linalg.norm(v, axis=1)
-    cos = np.einsum("ni,ni->n", world_from_eef[:, :3, 2], v) / np.maximum(d, 1e-12)
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), d
 
 
 @dataclass
@@ -125,18 +109,9 @@ def fit_low_dim(world_from_eef: np.ndarray, goal: np.ndarray, cfg: LowDimConfig 
 
 
 def low_dim_margin(world_from_eef: np.ndarray, goal: np.ndarray, c: LowDimConstraints) -> np.ndarray:
-    """m_low [N] in [-1, 1]: the smallest normalized signed margin (>= 0 inside every constraint)."""
-    angle, d = approach_angle_deg(world_from_eef, goal)
-    half = max((c.d_max - c.d_min) / 2, 1e-6)
-    m_dist = np.minimum(d - c.d_min, c.d_max - d) / half
-    m_table = (world_from_eef[:, 2, 3] - c.z_min) / c.table_scale
-    # The angle to the goal is undefined at the goal and changes fast beside it: fade the constraint out
-    # linearly over `near_goal` so that m_low stays Lipschitz there.
-    # Each margin is clipped to [-1, 1]: beyond that "how far outside" carries no information, and the
-    # clip keeps h's slope bounded where constraints change fast.
-    m_angle = np.clip((c.theta_max_deg - angle) / max(c.theta_max_deg, 1e-6), -1.0, 1.0)
-    m_angle = 1.0 - (1.0 - m_angle) * np.minimum(d / c.near_goal, 1.0)
-    return np.minimum(np.minimum(np.clip(m_dist, -1, 1), np.clip(m_table, -1, 1)), m_angle)
+    """m_low [N] in [-1, 1]: the smallest normalized signed margin (>= 0 inside every constraint); see
+    :func:`safeset.geometry.low_dim_margin`."""
+    return geometry.low_dim_margin(world_from_eef, goal, c.to_dict())
 
 
 def combine_h(fov: np.ndarray, recog: np.ndarray, m_low: np.ndarray, tau: float, kappa: float) -> np.ndarray:
