@@ -15,22 +15,25 @@ linear solve on the bracketing segment. If even ``lam -> inf`` cannot reach ``b`
 infeasible, and the answer is the bounded action that increases ``g^T u`` most (its maximizer over the
 box, with zero-gradient coordinates kept at the clipped nominal).
 
-Everything runs on Python floats: for 6 coordinates that is faster than numpy's per-call overhead.
+Everything runs on Python floats (for 6 coordinates that is faster than numpy's per-call overhead), in the
+scalar-loop source of :func:`safeset._kernels.qp_box` that the numba filter compiles.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from operator import mul, truediv
 from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from safeset import _kernels as _k
+
 QPStatus = Literal["inactive", "active", "infeasible", "no_gradient"]
 
 _INF = math.inf
+_STATUS: tuple[QPStatus, ...] = ("inactive", "active", "infeasible", "no_gradient")
 
 
 class QPResult(NamedTuple):
@@ -57,86 +60,16 @@ def solve_cbf_qp_lists(
     lo: Sequence[float] | None = None,
     hi: Sequence[float] | None = None,
 ) -> QPResult:
-    """Core of :func:`solve_cbf_qp` on validated Python sequences (no checks: finite, w > 0, lo <= hi)."""
+    """Core of :func:`solve_cbf_qp` on validated Python sequences (no checks: finite, w > 0, lo <= hi).
+
+    Runs :func:`safeset._kernels.qp_box`, the source the compiled filter runs too.
+    """
     n = len(u_nom)
-    s = list(g) if w is None else list(map(truediv, g, w))  # direction of u as lam grows: W^-1 g
-    gs = sum(map(mul, g, s))  # g^T W^-1 g
-    if lo is None and hi is None:
-        c0 = sum(map(mul, g, u_nom))
-        if c0 >= b:
-            return QPResult(list(u_nom), 0.0, "inactive")
-        if gs == 0.0:
-            return QPResult(list(u_nom), 0.0, "no_gradient")
-        lam = (b - c0) / gs
-        u = [ui + lam * si for ui, si in zip(u_nom, s, strict=True)]
-        if not math.isfinite(sum(u)):  # g is so small (subnormal) that the step overflows: no usable gradient
-            return QPResult(list(u_nom), 0.0, "no_gradient")
-        return QPResult(u, lam, "active")
-
-    lo = [-_INF] * n if lo is None else lo
-    hi = [_INF] * n if hi is None else hi
-    u0 = [li if ui < li else hj if ui > hj else ui for ui, li, hj in zip(u_nom, lo, hi, strict=True)]
-    c0 = sum(map(mul, g, u0))
-    if c0 >= b:
-        return QPResult(u0, 0.0, "inactive")
-    if gs == 0.0:
-        return QPResult(u0, 0.0, "no_gradient")
-
-    # The common case: the unbounded step from an in-box nominal stays in the box.
-    if u0 == list(u_nom):
-        lam = (b - c0) / gs
-        u = [ui + lam * si for ui, si in zip(u_nom, s, strict=True)]
-        if all(li <= ui <= hj for ui, li, hj in zip(u, lo, hi, strict=True)):
-            return QPResult(u, lam, "active")
-
-    # The best the box allows: lam -> inf.
-    u_best = [hj if gi > 0 else li if gi < 0 else ui for gi, ui, li, hj in zip(g, u0, lo, hi, strict=True)]
-    c_max = sum(gi * ui for gi, ui in zip(g, u_best, strict=True) if gi != 0.0)
-    if not c_max >= b:
-        return QPResult(u_best, _INF, "infeasible")
-
-    # Breakpoints where a coordinate enters or leaves its bounds; phi is linear between them.
-    bps = {0.0}
-    for ui, si, li, hj in zip(u_nom, s, lo, hi, strict=True):
-        if si != 0.0:
-            for bound in (li, hj):
-                if math.isfinite(bound):
-                    t = (bound - ui) / si
-                    if 0.0 < t < _INF:  # a breakpoint at inf (tiny si) is no breakpoint
-                        bps.add(t)
-    grid = sorted(bps)
-
-    def u_at(lam: float) -> list[float]:
-        return [li if x < li else hj if x > hj else x
-                for x, li, hj in zip([ui + lam * si for ui, si in zip(u_nom, s, strict=True)], lo, hi, strict=True)]
-
-    # Binary search for the first breakpoint with phi >= b (phi(grid[0] = 0) = c0 < b).
-    k_lo, k_hi = 0, len(grid)  # invariant: phi(grid[k_lo]) < b <= phi(grid[k_hi]), grid[len] meaning inf
-    phi_lo, phi_hi = c0, _INF
-    while k_hi - k_lo > 1:
-        mid = (k_lo + k_hi) // 2
-        v = sum(map(mul, g, u_at(grid[mid])))
-        if v >= b:
-            k_hi, phi_hi = mid, v
-        else:
-            k_lo, phi_lo = mid, v
-    lam0 = grid[k_lo]
-    if k_hi < len(grid):
-        lam1 = grid[k_hi]
-        lam = lam0 + (b - phi_lo) * (lam1 - lam0) / (phi_hi - phi_lo)
-        lam = min(max(lam, lam0), lam1)
-    else:
-        # Last segment, up to inf: past the last breakpoint a coordinate either moves for good or is
-        # saturated, so test the coordinates at any lam beyond it.
-        lam_t = 2.0 * lam0 + 1.0
-        slope = sum(gi * si for gi, ui, si, li, hj in zip(g, u_nom, s, lo, hi, strict=True) if li < ui + lam_t * si < hj)
-        if slope <= 0.0:  # only reachable through rounding when c_max == b
-            return QPResult(u_best, _INF, "active")
-        lam = lam0 + (b - phi_lo) / slope
-    u = u_at(lam)
-    if not math.isfinite(sum(u)):  # the moving coordinates' gradient is too small to reach b in floats
-        return QPResult(u0, 0.0, "no_gradient")
-    return QPResult(u, lam, "active")
+    u = [0.0] * n
+    lam, code = _k.qp_box(list(u_nom), list(g), float(b), [1.0] * n if w is None else list(w),
+                          [-_INF] * n if lo is None else list(lo), [_INF] * n if hi is None else list(hi), u,
+                          [0.0] * n, [0.0] * (2 * n + 1), [0.0] * (2 * n + 1))
+    return QPResult(u, lam, _STATUS[code])
 
 
 def _floats(name: str, x: ArrayLike | float, n: int, allow_inf: bool = False) -> list[float]:

@@ -7,30 +7,52 @@ Convention:
 
     Gradients are returned in *twist coordinates*: for a world-frame twist u = (v, omega) (linear
     velocity, then angular velocity in the world frame), dh/dt = grad^T u. With
-    phi_dot = J_l(phi)^-1 R_ref^T omega (J_l the SO(3) left Jacobian) this is
-    ``grad = [dh/dp, R_ref J_l(phi)^-T dh/dphi]`` (DESIGN.md correction 6).
+    phi_dot = J_l(phi)^-1 R_ref^T omega (J_l the SO(3) left Jacobian) a gradient in xi maps to
+    ``[dh/dp, R_ref J_l(phi)^-T dh/dphi]`` (DESIGN.md correction 6).
 
-Interpolation: h and dh/dxi are stored side by side as one [..., 7] array and interpolated
-multilinearly (64 cell corners, one weight vector), so h and its gradient come from one gather. The
-gradient is the interpolated stored gradient, not the derivative of the interpolated h: it is
-continuous across cells, and agrees with finite differences of h up to the grid resolution.
+The model (schema v2)::
 
-Memory: the runtime keeps, for every grid *position* node whose orientation block holds any node
-that is not the outside value, that whole block (all phi nodes, 7 values each), plus one shared
-outside block and a table of block offsets over the position nodes. With the writer's default
-chunking (chunks span the phi extent) this is at most the stored chunks' decoded size.
+    h(pose) = min(FOV(pose) * rho(xi) - tau, kappa * m_low(pose))   on the grid and the support
+            = h_out                                                 off the grid or off the support
 
-Outside the grid: h is the artifact's ``h_out`` and the gradient (in xi) is the unit vector toward
-the nearest grid point (metres and radians weighted alike), mapped to twist coordinates as above,
-so the filter drives the pose back into the grid.
+FOV (the goal's place in the image) and m_low (the low-dimensional margins) are computed in closed form
+at the query pose from the camera, goal and constraints stored with the artifact (:mod:`safeset.geometry`,
+the scorer's own formulas); only rho (RECOG x goal-not-occluded) is interpolated, multilinearly from the 64
+corners of the grid cell. A pose is *off the support* when its nearest node (the corner of largest
+interpolation weight) has no candidate support. ``grad`` is the exact gradient of this h (the active term of
+the min; the multilinear rho differentiated within its cell), so the filter constrains the function it
+evaluates. Off the support ``grad`` is the direction back into S, -grad(sdist) (the interpolated signed
+distance field stored with the artifact); off the grid the unit vector in xi toward the nearest grid point.
 
-Backends: "numpy" is the reference (single poses on Python floats plus one numpy gather; batches
-vectorized). "numba" (``pip install 'safeset[fast]'``) runs the same arithmetic in compiled kernels
-(:mod:`safeset._numba`), checked against numpy by the tests. ``load(backend="auto")`` picks numba when
-it is installed; its kernels are compiled once and cached by numba (the first load after an install
-compiles for about 20 s on 2 cores, later loads read the cache in under a second). ``load`` compiles the
-single-pose kernels, so the first control step is not the one that pays; the parallel batch kernels
-compile on their first call, or in :meth:`SafeSet.warm_up`.
+The filter (:meth:`SafeSet.filter`) is certified in discrete time on this h (DESIGN.md correction 7):
+
+- h >= 0: the exact QP ``min ||u - u_nom||^2_W s.t. grad^T u >= -alpha h`` (in the box), then the successor
+  x+ = x (+) u dt (p + v dt, R <- Exp(omega dt) R, as the worlds integrate; for ``action="delta_pose"`` u is
+  the per-period step itself) is checked on the shipped h: ``h(x+) >= (1 - gamma) h(x)``. If it fails the
+  action backs off by bisection toward the stop action u = 0 (clipped to the box), which always passes
+  under velocity control. ``gamma`` in (0, 1] (artifact default min(1, alpha dt)) is the largest fraction
+  of the margin h one step may spend; ``dt`` is the control period (artifact default).
+- h < 0 on the support: the QP's action if it is feasible and raises h; otherwise recovery along
+  -grad(sdist) at the artifact's recovery speed (||v|| <= recovery_speed[0], ||omega|| <= recovery_speed[1]),
+  scaled uniformly into the box.
+- off the grid or the support: the same recovery (toward the grid, or along -grad(sdist)).
+
+Statuses: "ok" (the clipped nominal, certified), "intervened" (the QP's action, certified), "backoff" (a
+fraction of the QP's action, certified), "recovering" (h < 0 on the support, moving back), "outside" (off
+the grid or the support, moving back), "no_gradient" (no direction back, or a box that allows none: the
+stop action clipped to the box), "infeasible" (h >= 0 but the box excludes 0 and nothing in it is
+certified: the stop action clipped to the box). The nominal action is never returned silently when h < 0.
+
+Backends: "numpy" is the reference: single poses run the shared arithmetic of :mod:`safeset._kernels` on
+Python floats, batches run it vectorized on numpy columns. "numba" (``pip install 'safeset[fast]'``)
+compiles the same source (:mod:`safeset._numba`); the tests check one against the other.
+``load(backend="auto")`` picks numba when it is installed; its kernels are compiled once and cached by numba
+(the first load after an install compiles for tens of seconds on 2 cores, later loads read the cache).
+``load`` compiles the single-pose kernels, so the first control step is not the one that pays; the parallel
+batch kernels compile on their first call, or in :meth:`SafeSet.warm_up`.
+
+Memory: one dense node table [n_nodes, 3] (rho, sdist, support) in the artifact's dtype (12 bytes a node in
+float32), plus the model scalars.
 """
 
 from __future__ import annotations
@@ -47,26 +69,27 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from safeset import _kernels as _k
 from safeset import qp as _qp
 from safeset.conventions import QUAT_NORM_TOL, normalize_quat, quat_to_matrix
 from safeset.schema import GridAxes, open_artifact
 
-Status = Literal["ok", "intervened", "infeasible", "no_gradient", "outside"]
+Status = Literal["ok", "intervened", "backoff", "recovering", "outside", "no_gradient", "infeasible"]
+STATUSES: tuple[Status, ...] = ("ok", "intervened", "backoff", "recovering", "outside", "no_gradient", "infeasible")
 ActionModel = Literal["twist", "delta_pose"]
 Backend = Literal["auto", "numpy", "numba"]
 BACKEND_ENV = "SAFESET_BACKEND"  # overrides backend="auto": "numpy" or "numba"
 
 # Grid coordinates within this many cells of the boundary still count as inside (rounding).
 _BOUNDARY_TOL = 1e-9
-# Batched queries are processed in blocks of this many poses to bound temporaries.
-_BATCH_BLOCK = 8192
+# Batched numpy queries are processed in blocks of this many poses to bound temporaries.
+_BATCH_BLOCK = 4096
 # numba's default (workqueue) threading layer must not run two parallel kernels at once.
 _PARALLEL_LOCK = threading.Lock()
-# Corner order: bit 5 (most significant) is axis 0 ... bit 0 is axis 5, matching the contraction.
-_BITS3 = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]
 _F64 = np.dtype(np.float64)
-# FilterResult.status by the numba filter's status code (the low 3 bits; bit 3 means u != u_nominal)
-_STATUS: tuple[Status, ...] = ("ok", "intervened", "infeasible", "no_gradient", "outside")
+_INF6 = [math.inf] * 6
+_NEG_INF6 = [-math.inf] * 6
+_ONES6 = [1.0] * 6
 
 
 @dataclass(slots=True)
@@ -75,15 +98,15 @@ class FilterResult:
 
     Attributes:
         u: [6] the filtered action, in the action model's units.
-        h: h at the pose (``h_out`` outside the grid).
-        intervened: True if ``u`` differs from the nominal action in any way (constraint or bounds).
-        status: "ok" (constraint inactive), "intervened" (on the constraint), "infeasible" (no bounded
-            action satisfies it: ``u`` is the bounded action that increases h fastest), "no_gradient"
-            (h < 0 with a zero gradient: ``u`` is the zero action, clipped to the bounds), "outside" (the
-            pose is outside the grid; ``u`` is filtered with the inward gradient).
-        grad: [6] the constraint row used, in twist coordinates (per unit action for "delta_pose": the
-            same row; the right-hand side is scaled by dt).
-        multiplier: the QP multiplier (0 when inactive, inf when infeasible).
+        h: h at the pose (``h_out`` off the grid or the support).
+        intervened: True if ``u`` differs from the nominal action in any way (constraint, bounds, recovery).
+        status: see :mod:`safeset.runtime`: "ok", "intervened", "backoff" (certified: h(x+) >= (1 - gamma) h),
+            "recovering" (h < 0 on the support), "outside" (off the grid or the support), "no_gradient",
+            "infeasible".
+        grad: [6] the gradient at the pose in twist coordinates (as :meth:`SafeSet.grad`): of h on the
+            support, the direction back into S off it.
+        multiplier: the QP multiplier (0 when inactive or when recovering, inf when the QP was infeasible).
+        h_next: h at the successor of the pose under ``u`` (the value the certificate checks).
     """
 
     u: NDArray[np.float64]
@@ -92,6 +115,7 @@ class FilterResult:
     status: Status
     grad: NDArray[np.float64] = field(repr=False)
     multiplier: float = 0.0
+    h_next: float = math.nan
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -110,7 +134,7 @@ def _floats(x: Any, n: int, name: str) -> list[float]:
         if any(not math.isfinite(e) for e in v):
             raise ValueError(f"{name} contains NaN or inf: {v}")
         raise ValueError(f"{name} is too large: {v}")
-    return v
+    return [float(e) for e in v]
 
 
 def _quat(x: Any) -> list[float]:
@@ -124,36 +148,14 @@ def _quat(x: Any) -> list[float]:
     return [q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm]
 
 
-_NEG_INF6 = [-math.inf] * 6
-_POS_INF6 = [math.inf] * 6
-
-
-def _zero_action(lo: list[float] | None, hi: list[float] | None) -> list[float]:
-    """The fail-closed action (stop), clipped to the bounds."""
-    lo, hi = lo or _NEG_INF6, hi or _POS_INF6
-    return [min(max(0.0, a), b) for a, b in zip(lo, hi, strict=True)]
-
-
-def _rate_or_none(default: float, alpha: Any, action: Any, dt: Any) -> float | None:
-    """alpha (twist) or alpha * dt (delta pose) when all are valid, else None (the reference path raises)."""
-    if alpha is None:
-        rate = default
-    else:
-        try:
-            rate = float(alpha)
-        except (TypeError, ValueError):
-            return None
-        if not (math.isfinite(rate) and rate >= 0.0):
-            return None
-    if action == "twist":
-        return rate
-    if action != "delta_pose" or dt is None:
-        return None
+def _scalar(x: Any, default: float) -> float | None:
+    """x (or the default) as a float, None if it is not a number (the reference path then raises)."""
+    if x is None:
+        return default
     try:
-        d = float(dt)
+        return float(x)
     except (TypeError, ValueError):
         return None
-    return rate * d if math.isfinite(d) and d > 0.0 else None
 
 
 def _box_row(x: Any, default: float) -> Any:
@@ -189,42 +191,8 @@ def _quats(x: ArrayLike) -> NDArray[np.float64]:
         raise ValueError(f"quat_xyzw: {exc}") from None
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Rotation helpers on Python floats / column arrays. The reference versions are in safeset.conventions
-# (so3_log, left_jacobian_inv); tests check these against them.
-
-
-def _jl_inv_t_coeff(t2: Any) -> Any:
-    """d(theta) in J_l^-1 = I - K/2 + d K^2, as 1/t^2 - 1/(2 t tan(t/2)): finite up to t = pi."""
-    if isinstance(t2, float):
-        if t2 < 1e-8:
-            return 1.0 / 12.0 + t2 / 720.0
-        t = math.sqrt(t2)
-        return 1.0 / t2 - 1.0 / (2.0 * t * math.tan(0.5 * t))
-    small = t2 < 1e-8
-    t2s = np.where(small, 1.0, t2)
-    t = np.sqrt(t2s)
-    return np.where(small, 1.0 / 12.0 + t2 / 720.0, 1.0 / t2s - 1.0 / (2.0 * t * np.tan(0.5 * t)))
-
-
-def _rel_rotvec_many(ref: tuple[float, float, float, float], q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """phi = Log(R_ref^T R) [N, 3] from unit quaternions q [N, 4] (xyzw), via conj(q_ref) * q."""
-    rx, ry, rz, rw = ref
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    qw = rw * w + rx * x + ry * y + rz * z
-    qx = rw * x - w * rx - ry * z + rz * y
-    qy = rw * y - w * ry - rz * x + rx * z
-    qz = rw * z - w * rz - rx * y + ry * x
-    sign = np.where(qw < 0, -1.0, 1.0)
-    qw = qw * sign
-    s = np.sqrt(qx * qx + qy * qy + qz * qz)
-    tiny = s < 1e-12
-    scale = np.where(tiny, 2.0 / np.maximum(qw, 1e-12), 2.0 * np.arctan2(s, qw) / np.where(tiny, 1.0, s)) * sign
-    return np.stack([qx * scale, qy * scale, qz * scale], axis=1)
-
-
 class SafeSet:
-    """A loaded safe set: h(pose), its gradient in twist coordinates, and the CBF action filter.
+    """A loaded safe set: h(pose), its gradient in twist coordinates, and the discrete-time CBF action filter.
 
     Build one with :func:`load`. All methods are read-only, so one instance can serve several threads.
     """
@@ -233,53 +201,41 @@ class SafeSet:
         self,
         *,
         axes: GridAxes,
-        reference_quat_xyzw: ArrayLike,  # [4]
-        tau: float,
-        kappa: float,
-        h_out: float,
-        alpha: float,
-        block_offsets: NDArray[np.int64],  # [n0 * n1 * n2] row of each position node's block in `values`
-        values: NDArray[np.floating],  # [n_rows, 7] (h, dh/dxi) rows; rows [0, n_phi) are the outside block
-        attrs: dict[str, Any] | None = None,
+        attrs: dict[str, Any],
+        table: NDArray[np.floating],  # [n_nodes, 3] (rho, sdist, support as 0/1), C order of the grid
         path: Path | None = None,
         layout: str | None = None,
         backend: Backend = "auto",
     ) -> None:
         self.axes = axes
-        q = np.asarray(reference_quat_xyzw, dtype=np.float64)
+        self.attrs = dict(attrs)
+        a = self.attrs
+        q = np.asarray(a["reference_quat_xyzw"], dtype=np.float64)
         self.reference_quat_xyzw = q / np.linalg.norm(q)
         self.world_from_ref = quat_to_matrix(self.reference_quat_xyzw)  # R_ref [3, 3]
-        self.tau, self.kappa, self.h_out, self.alpha = float(tau), float(kappa), float(h_out), float(alpha)
-        self.attrs = dict(attrs or {})
+        self.tau, self.kappa, self.h_out = float(a["tau"]), float(a["kappa"]), float(a["h_out"])
+        self.alpha, self.dt, self.gamma = float(a["alpha"]), float(a["dt"]), float(a["gamma"])
+        self.rot_scale = float(a["rot_scale"])
+        self.recovery_speed = (float(a["recovery_speed"][0]), float(a["recovery_speed"][1]))
+        self.goal_position = np.asarray(a["goal_position"], dtype=np.float64)
+        self.camera = dict(a["camera"])
+        self.fov_sigma = float(a["fov_sigma"])
+        self.constraints = dict(a["constraints"])
         self.path, self.layout = path, layout
         self.load_seconds = 0.0  # wall time of load(), set by it
-        self._values = np.ascontiguousarray(values)
-        self._h_values = np.ascontiguousarray(self._values[:, 0])  # h alone: 7x less memory traffic for h queries
-        self._block_offsets = np.ascontiguousarray(block_offsets, dtype=np.int64)
-        n = axes.shape
-        self._n_phi = n[3] * n[4] * n[5]
-        # Scalars for the single-pose path, as Python numbers.
-        self._lo = list(axes.lower)
-        self._inv = [1.0 / s for s in axes.step]
-        self._nmax = [k - 2 for k in n]  # largest cell index
-        self._gmax = [k - 1 + _BOUNDARY_TOL for k in n]
-        self._upper = list(axes.upper)
-        self._ref = tuple(float(c) for c in self.reference_quat_xyzw)
-        self._R = [float(c) for c in self.world_from_ref.ravel()]
-        self._p_strides = (n[1] * n[2], n[2], 1)
-        self._phi_strides = (n[4] * n[5], n[5], 1)
-        self._p_off = [a * self._p_strides[0] + b * self._p_strides[1] + c for a, b, c in _BITS3]
-        self._phi_off = np.array([a * self._phi_strides[0] + b * self._phi_strides[1] + c for a, b, c in _BITS3],
-                                 dtype=np.int64)
-        self._p_off_np = np.array(self._p_off, dtype=np.int64)
-        self._block_list = self._block_offsets.tolist()
-        self._lo_np = np.array(self._lo)
-        self._inv_np = np.array(self._inv)
-        self._nmax_np = np.array(self._nmax, dtype=np.float64)
-        self._gmax_np = np.array(self._gmax)
-        self._upper_np = np.array(self._upper)
+        if table.shape != (axes.n_nodes, 3):
+            raise ValueError(f"table must have shape ({axes.n_nodes}, 3), got {table.shape}")
+        self._t = np.ascontiguousarray(table)
+        self._m = _k.pack_model(
+            lower=axes.lower, step=axes.step, shape=axes.shape, reference_quat_xyzw=self.reference_quat_xyzw,
+            world_from_ref=self.world_from_ref, h_out=self.h_out, tau=self.tau, kappa=self.kappa,
+            goal=self.goal_position, K=self.camera["K"], width=self.camera["width"], height=self.camera["height"],
+            sigma=self.fov_sigma, eef_from_cam=self.camera["eef_from_cam"], constraints=self.constraints,
+            recovery_speed=self.recovery_speed, boundary_tol=_BOUNDARY_TOL, quat_tol=QUAT_NORM_TOL)
+        self._ml = self._m.tolist()  # the model as Python floats, for the reference path
+        self._box_default = np.array([_ONES6, _NEG_INF6, _INF6])
         self._nb: Any = None
-        self._nb1: Any = None  # single-pose kernels for this value dtype
+        self._nb1: Any = None  # single-pose kernels for this table dtype
         self.backend = "numpy"
         self._set_backend(backend)
 
@@ -299,24 +255,24 @@ class SafeSet:
             if backend == "numba":
                 raise ImportError("backend='numba' needs numba: pip install 'safeset[fast]'") from None
             return
-        if self._values.dtype not in (np.float32, np.float64):
+        if self._t.dtype not in (np.float32, np.float64):
             if backend == "numba":
-                raise ValueError(f"backend='numba' needs float32 or float64 values, got {self._values.dtype}")
+                raise ValueError(f"backend='numba' needs a float32 or float64 table, got {self._t.dtype}")
             return
-        self._nb_model = _numba.pack_model(self._lo, self._inv, self._gmax, self._upper, self._ref, self.h_out,
-                                           self._R, _BOUNDARY_TOL, QUAT_NORM_TOL, self._nmax, self._p_strides,
-                                           self._phi_strides, self._block_offsets)
         self._nb, self.backend = _numba, "numba"
-        self._nb1 = _numba.single_kernels(self._values.dtype)
         # The single-pose kernels (the control loop's) are compiled, or loaded from numba's cache, here by
         # their explicit signatures; the parallel batch kernels on their first call (or by warm_up()).
+        self._nb1 = _numba.single_kernels(self._t.dtype)
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the batch kernels now rather than on the first batch call."""
-        if self._nb is not None:
-            self.h_and_grad_batch(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
-            self.h_batch(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
-            self.h_xi_batch(np.zeros((1, 6)))
+        if self._nb is None:
+            return
+        q = self.reference_quat_xyzw[None]
+        p = np.asarray(self.axes.lower, dtype=np.float64)[None, :3]
+        self.h_batch(p, q)
+        self.h_and_grad_batch(p, q)
+        self.h_xi_batch(np.asarray(self.axes.lower, dtype=np.float64)[None])
 
     def with_backend(self, backend: Backend) -> SafeSet:
         """A view of this safe set (sharing its arrays) that evaluates with ``backend``."""
@@ -328,148 +284,96 @@ class SafeSet:
     # Properties
 
     @property
-    def n_blocks(self) -> int:
-        """Number of orientation blocks held in memory (the outside block included)."""
-        return self._values.shape[0] // self._n_phi
-
-    @property
     def nbytes(self) -> int:
         """Bytes of grid data held in memory."""
-        return int(self._values.nbytes + self._block_offsets.nbytes)
+        return int(self._t.nbytes + self._m.nbytes)
 
     def __repr__(self) -> str:
-        return (f"SafeSet(path={str(self.path)!r}, shape={self.axes.shape}, blocks={self.n_blocks - 1}/"
-                f"{len(self._block_offsets)}, tau={self.tau:.4g}, h_out={self.h_out:.4g}, alpha={self.alpha:.4g})")
+        return (f"SafeSet(path={str(self.path)!r}, shape={self.axes.shape}, tau={self.tau:.4g}, "
+                f"h_out={self.h_out:.4g}, alpha={self.alpha:.4g}, dt={self.dt:.4g}, gamma={self.gamma:.4g}, "
+                f"backend={self.backend!r})")
 
     # ------------------------------------------------------------------------------------------------------
     # Single pose
 
-    def _xi_one(self, p: list[float], q: list[float]) -> list[float]:
-        rx, ry, rz, rw = self._ref
-        x, y, z, w = q
-        qw = rw * w + rx * x + ry * y + rz * z
-        qx = rw * x - w * rx - ry * z + rz * y
-        qy = rw * y - w * ry - rz * x + rx * z
-        qz = rw * z - w * rz - rx * y + ry * x
-        if qw < 0.0:
-            qw, qx, qy, qz = -qw, -qx, -qy, -qz
-        s = math.sqrt(qx * qx + qy * qy + qz * qz)
-        scale = 2.0 / max(qw, 1e-12) if s < 1e-12 else 2.0 * math.atan2(s, qw) / s
-        return [p[0], p[1], p[2], qx * scale, qy * scale, qz * scale]
-
-    def _eval_xi_one(self, xi: list[float], with_grad: bool) -> tuple[list[float], bool]:
-        """(h, dh/dxi...) as 1 or 7 floats at grid coordinates xi, and whether xi is outside the grid."""
-        lo, inv, nmax, gmax = self._lo, self._inv, self._nmax, self._gmax
-        idx = [0] * 6
-        frac = [0.0] * 6
-        for k in range(6):
-            g = (xi[k] - lo[k]) * inv[k]
-            if not (-_BOUNDARY_TOL <= g <= gmax[k]):
-                return self._outside_one(xi, with_grad), True
-            i = int(g) if g > 0.0 else 0
-            if i > nmax[k]:
-                i = nmax[k]
-            f = g - i
-            idx[k] = i
-            frac[k] = 0.0 if f < 0.0 else 1.0 if f > 1.0 else f
-        ps, fs = self._p_strides, self._phi_strides
-        pb = idx[0] * ps[0] + idx[1] * ps[1] + idx[2]
-        fb = idx[3] * fs[0] + idx[4] * fs[1] + idx[5]
-        blocks = self._block_list
-        bases = np.array([blocks[pb + o] + fb for o in self._p_off])
-        rows = bases[:, None] + self._phi_off  # [8 p corners, 8 phi corners]
-        f0, f1, f2, f3, f4, f5 = frac
-        g0, g1, g2, g3, g4, g5 = 1.0 - f0, 1.0 - f1, 1.0 - f2, 1.0 - f3, 1.0 - f4, 1.0 - f5
-        a, b, c, d = g0 * g1, g0 * f1, f0 * g1, f0 * f1
-        w_p = np.array([a * g2, a * f2, b * g2, b * f2, c * g2, c * f2, d * g2, d * f2])
-        a, b, c, d = g3 * g4, g3 * f4, f3 * g4, f3 * f4
-        w_phi = np.array([a * g5, a * f5, b * g5, b * f5, c * g5, c * f5, d * g5, d * f5])
-        if with_grad:
-            vals = self._values.take(rows, axis=0)  # [8, 8, 7]
-            return (w_p @ (w_phi @ vals)).tolist(), False
-        vals = self._h_values.take(rows)  # [8, 8]
-        return [float(w_p @ (vals @ w_phi))], False
-
-    def _outside_one(self, xi: list[float], with_grad: bool) -> list[float]:
-        if not with_grad:
-            return [self.h_out]
-        d = [min(max(x, lo), hi) - x for x, lo, hi in zip(xi, self._lo, self._upper, strict=True)]
-        norm = math.sqrt(sum(e * e for e in d))
-        return [self.h_out] + [e / norm for e in d]
-
-    def _twist_row(self, xi: list[float], g: list[float]) -> list[float]:
-        """[dh/dp, R_ref J_l(phi)^-T dh/dphi] from grid coordinates xi [6] and dh/dxi g [6]."""
-        px, py, pz = xi[3], xi[4], xi[5]
-        gx, gy, gz = g[3], g[4], g[5]
-        d = _jl_inv_t_coeff(px * px + py * py + pz * pz)
-        c1x, c1y, c1z = py * gz - pz * gy, pz * gx - px * gz, px * gy - py * gx  # phi x g
-        c2x, c2y, c2z = py * c1z - pz * c1y, pz * c1x - px * c1z, px * c1y - py * c1x  # phi x (phi x g)
-        ax, ay, az = gx + 0.5 * c1x + d * c2x, gy + 0.5 * c1y + d * c2y, gz + 0.5 * c1z + d * c2z
-        R = self._R
-        return [g[0], g[1], g[2], R[0] * ax + R[1] * ay + R[2] * az, R[3] * ax + R[4] * ay + R[5] * az,
-                R[6] * ax + R[7] * ay + R[8] * az]
-
-    def _h_grad_nb(self, pos: Any, quat_xyzw: Any) -> NDArray[np.float64]:
-        """[7] = (h, twist gradient) at a pose with the numba kernel; bad input raises as the reference does."""
-        out = np.empty(7)
+    def _use_nb(self, *arrays: Any) -> bool:
+        """True when the compiled kernels can take these inputs as they are (writeable float64 arrays)."""
         try:
-            if (pos.dtype is _F64 and quat_xyzw.dtype is _F64 and pos.flags.writeable and quat_xyzw.flags.writeable
-                    and self._nb1.h_grad_one(pos, quat_xyzw, self._nb_model, self._values, out) >= 0):
-                return out
-        except (AttributeError, TypeError):  # not float64 arrays: checked and converted below
-            pass
-        p, q = np.array(_floats(pos, 3, "pos")), np.array(_quat(quat_xyzw))
-        self._nb1.h_grad_one(p, q, self._nb_model, self._values, out)
-        return out
+            return all(a.dtype is _F64 and a.flags.writeable for a in arrays)
+        except AttributeError:
+            return False
 
-    def _h_grad_one(self, pos: Any, quat_xyzw: Any) -> tuple[float, list[float], bool]:
+    def _h_grad(self, pos: Any, quat_xyzw: Any) -> list[float]:
+        """[h, grad (6)] at a pose, raising ValueError on bad input."""
+        if self._nb is not None:
+            out = np.empty(7)
+            if self._use_nb(pos, quat_xyzw) and self._nb1.h_grad_one(pos, quat_xyzw, self._m, self._t, out) >= 0:
+                return out  # type: ignore[return-value]
+            p, q = np.array(_floats(pos, 3, "pos")), np.array(_quat(quat_xyzw))
+            self._nb1.h_grad_one(p, q, self._m, self._t, out)
+            return out  # type: ignore[return-value]
         p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
-        xi = self._xi_one(p, q)
-        v, outside = self._eval_xi_one(xi, True)
-        return v[0], self._twist_row(xi, v[1:]), outside
+        x3, x4, x5 = _k.rel_rotvec(q[0], q[1], q[2], q[3], self._ml)
+        r = _k.pose_eval(p[0], p[1], p[2], q[0], q[1], q[2], q[3], x3, x4, x5, self._ml, self._t, [0.0] * _k.NWORK,
+                         True)
+        return [r[2], r[3], r[4], r[5], r[6], r[7], r[8]]
 
     def xi(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> NDArray[np.float64]:
         """Grid coordinates xi = (p, phi) [6] of a pose (pos [3], quat_xyzw [4])."""
-        return np.array(self._xi_one(_floats(pos, 3, "pos"), _quat(quat_xyzw)))
+        p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
+        return np.array([*p, *_k.rel_rotvec(q[0], q[1], q[2], q[3], self._ml)])
 
     def h(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> float:
-        """h at a pose (pos [3] in m, quat_xyzw [4]); ``h_out`` outside the grid.
+        """h at a pose (pos [3] in m, quat_xyzw [4]); ``h_out`` off the grid or the support.
 
         Raises:
             ValueError: if an input is NaN or inf, has the wrong shape, or the quaternion is far from unit.
         """
-        nb_ = self._nb
-        if nb_ is not None:
-            try:
-                if (pos.dtype is _F64 and quat_xyzw.dtype is _F64  # type: ignore[union-attr]
-                        and pos.flags.writeable and quat_xyzw.flags.writeable):  # type: ignore[union-attr]
-                    v = self._nb1.h_one(pos, quat_xyzw, self._nb_model, self._h_values)
-                    if v == v:  # NaN: the kernel's checks failed; the reference checks below raise
-                        return v  # type: ignore[no-any-return]
-            except (AttributeError, TypeError):  # not float64 arrays: checked and converted below
-                pass
+        if self._nb is not None:
+            if self._use_nb(pos, quat_xyzw):
+                v = self._nb1.h_one(pos, quat_xyzw, self._m, self._t)
+                if v == v:  # NaN: the kernel's checks failed; the reference checks below raise
+                    return v  # type: ignore[no-any-return]
+            p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
+            return self._nb1.h_one(np.array(p), np.array(q), self._m, self._t)  # type: ignore[no-any-return]
         p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
-        if nb_ is not None:
-            return self._nb1.h_one(np.array(p), np.array(q), self._nb_model, self._h_values)  # type: ignore[no-any-return]
-        return self._eval_xi_one(self._xi_one(p, q), False)[0][0]
+        return _k.h_pose(p[0], p[1], p[2], q[0], q[1], q[2], q[3], self._ml, self._t, [0.0] * 64)  # type: ignore[no-any-return]
 
     def grad(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> NDArray[np.float64]:
-        """Gradient of h [6] at a pose in twist coordinates: (d/dv, d/domega), omega in the world frame."""
-        if self._nb is not None:
-            return self._h_grad_nb(pos, quat_xyzw)[1:]
-        return np.array(self._h_grad_one(pos, quat_xyzw)[1])
+        """Gradient [6] at a pose in twist coordinates, (d/dv, d/domega), omega in the world frame.
+
+        On the grid and the support the exact gradient of h; off the support -grad(sdist) (the way back into
+        S); off the grid the unit vector in xi toward the grid, mapped as a gradient.
+        """
+        return np.array(self._h_grad(pos, quat_xyzw)[1:7])
 
     def h_and_grad(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> tuple[float, NDArray[np.float64]]:
-        """(h, grad [6]) at a pose, from one interpolation."""
-        if self._nb is not None:
-            out = self._h_grad_nb(pos, quat_xyzw)
-            return out.item(0), out[1:]
-        h, g, _ = self._h_grad_one(pos, quat_xyzw)
-        return h, np.array(g)
+        """(h, grad [6]) at a pose, from one evaluation."""
+        v = self._h_grad(pos, quat_xyzw)
+        return float(v[0]), np.array(v[1:7])
 
     def contains(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> bool:
         """True if h(pose) >= 0."""
         return self.h(pos, quat_xyzw) >= 0.0
+
+    def successor(self, pos: ArrayLike, quat_xyzw: ArrayLike, u: ArrayLike, *, action: ActionModel = "twist",
+                  dt: float | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The pose (pos [3], quat_xyzw [4]) after applying u [6], exactly as the filter's certificate does.
+
+        "twist": p + v dt, R <- Exp(omega dt) R (dt default the artifact's); "delta_pose": p + dp,
+        R <- Exp(drotvec) R.
+        """
+        p, q, uu = _floats(pos, 3, "pos"), _quat(quat_xyzw), _floats(u, 6, "u")
+        if action == "twist":
+            ts = self.dt if dt is None else float(dt)
+            if not (math.isfinite(ts) and ts > 0):
+                raise ValueError(f"dt must be a finite period > 0, got {dt!r}")
+        elif action == "delta_pose":
+            ts = 1.0
+        else:
+            raise ValueError(f"action must be 'twist' or 'delta_pose', got {action!r}")
+        r = _k.successor(p[0], p[1], p[2], q[0], q[1], q[2], q[3], uu[0], uu[1], uu[2], uu[3], uu[4], uu[5], ts)
+        return np.array(r[:3]), np.array(r[3:])
 
     # ------------------------------------------------------------------------------------------------------
     # Filter
@@ -486,111 +390,105 @@ class SafeSet:
         weights: ArrayLike | None = None,  # [6]
         action: ActionModel = "twist",
         dt: float | None = None,
+        gamma: float | None = None,
     ) -> FilterResult:
-        """The action closest to ``u_nominal`` that keeps h from decreasing faster than ``-alpha h``.
+        """The action closest to ``u_nominal`` that keeps the pose in S, certified one step ahead.
 
-        Solves exactly ``min ||u - u_nominal||^2_W  s.t.  grad^T u >= -alpha h`` (and
-        ``u_min <= u <= u_max`` when given) with W = diag(weights); see :mod:`safeset.qp`.
+        With h >= 0: the exact QP ``min ||u - u_nominal||^2_W s.t. grad^T u >= -alpha h`` (and
+        ``u_min <= u <= u_max``; W = diag(weights); see :mod:`safeset.qp`), accepted if its successor x+
+        satisfies ``h(x+) >= (1 - gamma) h(x)`` on the shipped h, else backed off by bisection toward the
+        stop action (which always satisfies it under velocity control). With h < 0, off the support or off
+        the grid: the way back at bounded speed (see :mod:`safeset.runtime` for the statuses).
 
         Action models:
-            - "twist": u = (v, omega) [6], world-frame linear (m/s) and angular (rad/s) velocity.
-            - "delta_pose": u = (dp, drotvec) [6] per control period ``dt`` (s): the position step in
-              the world frame and the world-frame rotation vector with R_next = Exp(drotvec) R. The
-              constraint applies to the twist u / dt, i.e. ``grad^T u >= -alpha h dt``; bounds and
-              weights are in the units of u.
+            - "twist": u = (v, omega) [6], world-frame linear (m/s) and angular (rad/s) velocity, applied for
+              ``dt``: p + v dt, R <- Exp(omega dt) R.
+            - "delta_pose": u = (dp, drotvec) [6] per control period ``dt`` (s): the position step in the world
+              frame and the world-frame rotation vector with R_next = Exp(drotvec) R. The QP constrains the
+              twist u / dt, i.e. ``grad^T u >= -alpha h dt``; bounds and weights are in the units of u.
 
-        Fails closed: NaN/inf or malformed input raises ValueError; outside the grid the pose is
-        filtered with h = h_out and the inward gradient (status "outside"); an infeasible problem
-        returns the bounded action that increases h fastest (status "infeasible"); h < 0 with a zero
-        gradient returns the zero action clipped to the bounds (status "no_gradient").
+        Fails closed: NaN/inf or malformed input raises ValueError naming the argument.
 
         Args:
             pos: [3] end-effector position in the world frame (m).
             quat_xyzw: [4] end-effector orientation, unit quaternion (x, y, z, w).
             u_nominal: [6] the policy's action.
-            alpha: CBF rate (1/s), >= 0; default the artifact's suggested alpha.
+            alpha: CBF rate (1/s), >= 0; default the artifact's.
             u_min: lower action bounds, [6] or a scalar (-inf allowed).
             u_max: upper action bounds, [6] or a scalar (+inf allowed).
             weights: [6] positive diagonal of W (default ones).
             action: "twist" (default) or "delta_pose".
-            dt: control period (s), required for "delta_pose".
+            dt: control period (s), > 0; default the artifact's.
+            gamma: the certificate's decay in (0, 1]; default the artifact's.
 
         Returns:
             :class:`FilterResult`.
         """
         if self._nb is not None:
-            rate_nb = _rate_or_none(self.alpha, alpha, action, dt)
-            if rate_nb is not None:
-                res = self._filter_nb(pos, quat_xyzw, u_nominal, rate_nb, weights, u_min, u_max)
-                if res is not None:
-                    return res
-        # The reference path: check everything in order (raising on the first bad value), then solve.
-        un = _floats(u_nominal, 6, "u_nominal")
-        if alpha is None:
-            rate = self.alpha
-        else:
-            rate = float(alpha)
-            if not (math.isfinite(rate) and rate >= 0.0):
-                raise ValueError(f"alpha must be finite and >= 0, got {alpha!r}")
-        if action == "delta_pose":
-            if dt is None or not (math.isfinite(float(dt)) and float(dt) > 0.0):
-                raise ValueError(f"dt must be a finite period > 0 for action='delta_pose', got {dt!r}")
-            rate *= float(dt)  # grad^T (u / dt) >= -alpha h  <=>  grad^T u >= -alpha dt h
-        elif action != "twist":
-            raise ValueError(f"action must be 'twist' or 'delta_pose', got {action!r}")
-        w = lo = hi = None
-        if weights is not None or u_min is not None or u_max is not None:
-            w, lo, hi = _qp.check_bounds(6, weights, u_min, u_max)
-        if self._nb is not None:  # all checked: the compiled filter on clean arrays
-            p, q = np.array(_floats(pos, 3, "pos")), np.array(_quat(quat_xyzw))
-            res = self._filter_nb(p, q, np.array(un), rate, w, lo, hi)
+            res = self._filter_nb(pos, quat_xyzw, u_nominal, alpha, u_min, u_max, weights, action, dt, gamma)
             if res is not None:
                 return res
-        h, g, outside = self._h_grad_one(pos, quat_xyzw)
-        res_qp = _qp.solve_cbf_qp_lists(un, g, -rate * h, w, lo, hi)
-        u = res_qp.u
-        status: Status
-        if res_qp.status == "no_gradient":
-            u = _zero_action(lo, hi)
-            status = "no_gradient"
-        elif res_qp.status == "infeasible":
-            status = "infeasible"
-        elif outside:
-            status = "outside"
-        elif res_qp.status == "active":
-            status = "intervened"
+        # The reference path: check everything in order (raising on the first bad value), then solve.
+        un = _floats(u_nominal, 6, "u_nominal")
+        rate = self.alpha if alpha is None else _scalar(alpha, self.alpha)
+        if rate is None or not (math.isfinite(rate) and rate >= 0.0):
+            raise ValueError(f"alpha must be finite and >= 0, got {alpha!r}")
+        if action not in ("twist", "delta_pose"):
+            raise ValueError(f"action must be 'twist' or 'delta_pose', got {action!r}")
+        period = _scalar(dt, self.dt)
+        if period is None or not (math.isfinite(period) and period > 0.0):
+            raise ValueError(f"dt must be a finite period > 0, got {dt!r}")
+        g_ = _scalar(gamma, self.gamma)
+        if g_ is None or not (0.0 < g_ <= 1.0):
+            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+        delta = action == "delta_pose"
+        if delta:
+            rate *= period  # grad^T (u / dt) >= -alpha h  <=>  grad^T u >= -alpha dt h
+        w, lo, hi = _qp.check_bounds(6, weights, u_min, u_max)
+        w, lo, hi = w or _ONES6, lo or _NEG_INF6, hi or _INF6
+        p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
+        if self._nb is not None:  # all checked: the compiled filter on clean arrays
+            out = np.empty(17)
+            code = self._nb1.filter_one(np.array(p), np.array(q), np.array(un), np.array([w, lo, hi]), rate, period,
+                                        g_, delta, self._m, self._t, out)
+            return FilterResult(out[7:13], out.item(0), code >= 16, STATUSES[code & 15], out[1:7], out.item(13),
+                                out.item(14))
+        o = [0.0] * 17
+        z6 = [[0.0] * 6 for _ in range(4)]
+        code = _k.filter_core(p[0], p[1], p[2], q[0], q[1], q[2], q[3], un, w, lo, hi, rate, period, g_, delta,
+                              self._ml, self._t, [0.0] * _k.NWORK, o, z6[0], z6[1], z6[2], z6[3], [0.0] * _k.NQP,
+                              [0.0] * _k.NQP)
+        return FilterResult(np.array(o[7:13]), o[0], code >= 16, STATUSES[code & 15], np.array(o[1:7]), o[13], o[14])
+
+    def _filter_nb(self, pos: Any, quat_xyzw: Any, u_nominal: Any, alpha: Any, u_min: Any, u_max: Any, weights: Any,
+                   action: Any, dt: Any, gamma: Any) -> FilterResult | None:
+        """:meth:`filter` in one compiled call on writeable float64 arrays as they are (the kernel checks
+        them); None for any other input or any value the kernel rejects: the caller runs the reference
+        checks, which raise (or convert)."""
+        if not self._use_nb(pos, quat_xyzw, u_nominal):
+            return None
+        rate, period, g_ = _scalar(alpha, self.alpha), _scalar(dt, self.dt), _scalar(gamma, self.gamma)
+        if rate is None or period is None or g_ is None or action not in ("twist", "delta_pose"):
+            return None
+        delta = action == "delta_pose"
+        if delta:
+            rate *= period
+        if weights is None and u_min is None and u_max is None:
+            box = self._box_default
         else:
-            status = "ok"
-        return FilterResult(np.array(u), h, u != un, status, np.array(g), res_qp.multiplier)
-
-    def _filter_nb(self, pos: Any, quat_xyzw: Any, u_nominal: Any, rate: float, weights: Any, u_min: Any,
-                   u_max: Any) -> FilterResult | None:
-        """:meth:`filter` in one compiled call (the same logic as qp.solve_cbf_qp_lists).
-
-        Takes float64 arrays as they are (the kernel checks them); returns None for any other input or
-        any value the kernel rejects, and the caller runs the reference checks, which raise.
-        """
-        out = np.empty(14)
-        try:
-            if not (pos.dtype is _F64 and quat_xyzw.dtype is _F64 and u_nominal.dtype is _F64):
-                return None
-            # The kernels are compiled for writeable arrays; a read-only one (np.frombuffer of a message)
-            # would fail numba's dispatch slowly, so it takes the reference path's copy instead.
-            if not (pos.flags.writeable and quat_xyzw.flags.writeable and u_nominal.flags.writeable):
-                return None
-            if weights is None and u_min is None and u_max is None:
-                code = self._nb1.filter_one(pos, quat_xyzw, u_nominal, rate, self._nb_model, self._values, out)
-            else:
-                box = np.empty((3, 6))
+            box = np.empty((3, 6))
+            try:
                 box[0] = _box_row(weights, 1.0)
                 box[1] = _box_row(u_min, -math.inf)
                 box[2] = _box_row(u_max, math.inf)
-                code = self._nb1.filter_box(pos, quat_xyzw, u_nominal, box, rate, self._nb_model, self._values, out)
-        except (AttributeError, TypeError, ValueError):  # not float64 arrays or unusable bounds
-            return None
+            except (TypeError, ValueError):  # not a shape the kernel takes: the reference checks judge it
+                return None
+        out = np.empty(17)
+        code = self._nb1.filter_one(pos, quat_xyzw, u_nominal, box, rate, period, g_, delta, self._m, self._t, out)
         if code < 0:
             return None
-        return FilterResult(out[7:13], out.item(0), code >= 8, _STATUS[code & 7], out[1:7], out.item(13))
+        return FilterResult(out[7:13], out.item(0), code >= 16, STATUSES[code & 15], out[1:7], out.item(13),
+                            out.item(14))
 
     # ------------------------------------------------------------------------------------------------------
     # Batches
@@ -603,8 +501,7 @@ class SafeSet:
             raise ValueError(f"pos has {p.shape[0]} rows but quat_xyzw has {q.shape[0]}")
         return p, q
 
-    def _poses_nb(self, pos: ArrayLike, quat_xyzw: ArrayLike, kernel: Any, table: NDArray[Any],
-                  width: int) -> NDArray[np.float64]:
+    def _poses_nb(self, pos: ArrayLike, quat_xyzw: ArrayLike, kernel: Any, width: int) -> NDArray[np.float64]:
         """A numba pose kernel's output ([N] or [N, width]) at pos [N, 3], quat [N, 4], rows checked as it goes.
 
         A row the kernel flags (non-finite, or a quaternion norm off 1) is judged by the reference
@@ -616,94 +513,72 @@ class SafeSet:
             self._poses(pos, quat_xyzw)  # raises the shape error
         out = np.empty(p.shape[0] if width == 1 else (p.shape[0], width))
         with _PARALLEL_LOCK:
-            bad = kernel(p, q, QUAT_NORM_TOL, self._nb_model, table, out)
+            bad = kernel(p, q, QUAT_NORM_TOL, self._m, self._t, out)
         if bad >= 0:
             self._poses(p, q)  # raises, naming the argument and row
             with _PARALLEL_LOCK:  # the reference accepts the norms (rounding at the tolerance): no check
-                kernel(p, q, math.inf, self._nb_model, table, out)
+                kernel(p, q, math.inf, self._m, self._t, out)
         return out
+
+    def _eval_cols(self, p: NDArray[np.float64], q: NDArray[np.float64], phi: NDArray[np.float64] | None,
+                   grad: bool) -> tuple[Any, ...]:
+        """The shared arithmetic on numpy columns: pose_eval's 15 outputs for p [M, 3], unit q [M, 4]."""
+        with np.errstate(all="ignore"):
+            if phi is None:
+                x3, x4, x5 = _k.rel_rotvec(q[:, 0], q[:, 1], q[:, 2], q[:, 3], self._ml)
+            else:
+                x3, x4, x5 = phi[:, 0], phi[:, 1], phi[:, 2]
+            return _k.pose_eval(p[:, 0], p[:, 1], p[:, 2], q[:, 0], q[:, 1], q[:, 2], q[:, 3], x3, x4, x5, self._ml,
+                                self._t, [None] * _k.NWORK, grad)
 
     def xi_batch(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> NDArray[np.float64]:
         """Grid coordinates [N, 6] of poses (pos [N, 3], quat_xyzw [N, 4])."""
         p, q = self._poses(pos, quat_xyzw)
-        return np.concatenate([p, _rel_rotvec_many(self._ref, q)], axis=1)
-
-    def _eval_xi_many(self, xi: NDArray[np.float64], with_grad: bool) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        """Values [M, 7] (or [M, 1]) at grid coordinates xi [M, 6], and the outside mask [M]."""
-        m = xi.shape[0]
-        g = (xi - self._lo_np) * self._inv_np
-        outside = ~np.all((g >= -_BOUNDARY_TOL) & (g <= self._gmax_np), axis=1)
-        i = np.clip(np.floor(g), 0.0, self._nmax_np)
-        f = np.clip(g - i, 0.0, 1.0)
-        i = i.astype(np.int64)
-        ps, fs = self._p_strides, self._phi_strides
-        pb = i[:, 0] * ps[0] + i[:, 1] * ps[1] + i[:, 2]
-        fb = i[:, 3] * fs[0] + i[:, 4] * fs[1] + i[:, 5]
-        base = self._block_offsets[pb[:, None] + self._p_off_np] + fb[:, None]  # [M, 8]
-        rows = (base[:, :, None] + self._phi_off).reshape(m, 64)
-        v = (self._values[rows] if with_grad else self._h_values[rows]).astype(np.float64)  # [M, 64(, 7)]
-        for k in range(6):  # contract one axis at a time: corner bit 5 - k is axis k
-            half = v.shape[1] // 2
-            v0 = v[:, :half]
-            fk = f[:, k, None, None] if with_grad else f[:, k, None]
-            v = v0 + (v[:, half:] - v0) * fk
-        out = v[:, 0] if with_grad else v
-        if np.any(outside):
-            out[outside, 0] = self.h_out
-            if with_grad:
-                xo = xi[outside]
-                d = np.clip(xo, self._lo_np, self._upper_np) - xo
-                out[outside, 1:] = d / np.linalg.norm(d, axis=1, keepdims=True)
-        return out, outside
-
-    def _twist_rows(self, xi: NDArray[np.float64], g: NDArray[np.float64]) -> NDArray[np.float64]:
-        phi, gphi = xi[:, 3:], g[:, 3:]
-        d = _jl_inv_t_coeff(np.einsum("ij,ij->i", phi, phi))[:, None]
-        c1 = np.cross(phi, gphi)
-        a = gphi + 0.5 * c1 + d * np.cross(phi, c1)  # J_l^-T dh/dphi
-        return np.concatenate([g[:, :3], a @ self.world_from_ref.T], axis=1)
+        phi = _k.rel_rotvec(q[:, 0], q[:, 1], q[:, 2], q[:, 3], self._ml)
+        return np.concatenate([p, np.stack(phi, axis=1)], axis=1)
 
     def h_xi_batch(self, xi: ArrayLike) -> NDArray[np.float64]:
-        """h [N] at grid coordinates xi [N, 6] (no pose conversion)."""
+        """h [N] at grid coordinates xi [N, 6], i.e. at the poses (p, R_ref Exp(phi))."""
         if self._nb is not None:
             x = np.ascontiguousarray(xi, dtype=np.float64)
             if x.ndim != 2 or x.shape[1] != 6:
                 _finite_array(xi, (6,), "xi")  # raises the shape error
             res = np.empty(x.shape[0])
             with _PARALLEL_LOCK:
-                bad = self._nb.h_xis(x, self._nb_model, self._h_values, res)
+                bad = self._nb.h_xis(x, self._m, self._t, res)
             if bad >= 0:
                 _finite_array(x, (6,), "xi")  # raises, naming the row
             return res
         x = _finite_array(xi, (6,), "xi")
         out = np.empty(x.shape[0])
         for s in range(0, x.shape[0], _BATCH_BLOCK):
-            out[s:s + _BATCH_BLOCK] = self._eval_xi_many(x[s:s + _BATCH_BLOCK], False)[0][:, 0]
+            b = x[s:s + _BATCH_BLOCK]
+            q = np.stack(_k.quat_of_xi(b[:, 3], b[:, 4], b[:, 5], self._ml), axis=1)
+            out[s:s + _BATCH_BLOCK] = self._eval_cols(b[:, :3], q, b[:, 3:], False)[2]
         return out
 
     def h_and_grad_batch(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(h [N], grad [N, 6]) at poses (pos [N, 3], quat_xyzw [N, 4]); grad in twist coordinates."""
+        """(h [N], grad [N, 6]) at poses (pos [N, 3], quat_xyzw [N, 4]); grad as :meth:`grad`."""
         if self._nb is not None:
-            res = self._poses_nb(pos, quat_xyzw, self._nb.h_grad_poses, self._values, 7)
+            res = self._poses_nb(pos, quat_xyzw, self._nb.h_grad_poses, 7)
             return res[:, 0].copy(), res[:, 1:].copy()
-        xi = self.xi_batch(pos, quat_xyzw)
-        h = np.empty(xi.shape[0])
-        grad = np.empty((xi.shape[0], 6))
-        for s in range(0, xi.shape[0], _BATCH_BLOCK):
-            x = xi[s:s + _BATCH_BLOCK]
-            v, _ = self._eval_xi_many(x, True)
-            h[s:s + _BATCH_BLOCK] = v[:, 0]
-            grad[s:s + _BATCH_BLOCK] = self._twist_rows(x, v[:, 1:])
+        p, q = self._poses(pos, quat_xyzw)
+        h = np.empty(p.shape[0])
+        grad = np.empty((p.shape[0], 6))
+        for s in range(0, p.shape[0], _BATCH_BLOCK):
+            r = self._eval_cols(p[s:s + _BATCH_BLOCK], q[s:s + _BATCH_BLOCK], None, True)
+            h[s:s + _BATCH_BLOCK] = r[2]
+            grad[s:s + _BATCH_BLOCK] = np.stack(r[3:9], axis=1)
         return h, grad
 
     def h_batch(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> NDArray[np.float64]:
         """h [N] at poses (pos [N, 3], quat_xyzw [N, 4])."""
         if self._nb is not None:
-            return self._poses_nb(pos, quat_xyzw, self._nb.h_poses, self._h_values, 1)
-        xi = self.xi_batch(pos, quat_xyzw)
-        out = np.empty(xi.shape[0])
-        for s in range(0, xi.shape[0], _BATCH_BLOCK):
-            out[s:s + _BATCH_BLOCK] = self._eval_xi_many(xi[s:s + _BATCH_BLOCK], False)[0][:, 0]
+            return self._poses_nb(pos, quat_xyzw, self._nb.h_poses, 1)
+        p, q = self._poses(pos, quat_xyzw)
+        out = np.empty(p.shape[0])
+        for s in range(0, p.shape[0], _BATCH_BLOCK):
+            out[s:s + _BATCH_BLOCK] = self._eval_cols(p[s:s + _BATCH_BLOCK], q[s:s + _BATCH_BLOCK], None, False)[2]
         return out
 
     def grad_batch(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> NDArray[np.float64]:
@@ -718,83 +593,33 @@ class SafeSet:
 def load(path: str | os.PathLike[str], *, verify: bool = True, backend: Backend = "auto") -> SafeSet:
     """Load a safe-set artifact (zarr directory store or ``.zip``) written by :func:`safeset.schema.write_safeset`.
 
-    Reads only the stored chunks of ``h`` and ``grad_h`` into memory (see :mod:`safeset.runtime` for
-    the layout); empty chunks are the outside value.
+    Reads rho, sdist and support into one dense node table (see :mod:`safeset.runtime`).
 
     Args:
         path: the artifact, e.g. ``artifacts/safeset.zarr`` or a ``.zip`` of it.
-        verify: check the checksum of every array (h and grad_h as they are read; the others streamed
-            chunk by chunk without being kept). Turn off only for trusted artifacts.
+        verify: check the checksum of every array (rho, sdist and support as they are read; h and the
+            components streamed chunk by chunk without being kept). Turn off only for trusted artifacts.
         backend: "numpy" (the reference), "numba" (compiled kernels, ``safeset[fast]``), or "auto":
             numba when it is installed, unless the environment variable ``SAFESET_BACKEND`` says otherwise.
 
     Raises:
         ArtifactNotFoundError: if ``path`` does not exist.
-        ArtifactError: if it is foreign, of an unsupported schema version, inconsistent, truncated,
-            or fails a checksum.
+        ArtifactError: if it is foreign, of an unsupported schema version (v1 must be rebuilt with
+            ``dvc repro grid``), inconsistent, truncated, or fails a checksum.
     """
     t0 = time.perf_counter()
     path = Path(path)
     with open_artifact(path) as art:
-        a = art.attrs
-        axes = art.axes
-        n = axes.shape
-        n_p, n_phi = n[0] * n[1] * n[2], n[3] * n[4] * n[5]
-        h_arr, g_arr = art.array("h"), art.array("grad_h")
-        dtype = np.result_type(h_arr.dtype, g_arr.dtype)
-        h_out = np.asarray(a["h_out"], dtype=dtype)
-        chunks = tuple(h_arr.chunks)
-        coords_all = sorted(set(art.stored_chunks("h")) | {c[:6] for c in art.stored_chunks("grad_h")})
-        h_hash, g_hash = art.checksum_hasher("h"), art.checksum_hasher("grad_h")
-        full_phi = all(chunks[k] >= n[k] for k in (3, 4, 5))
-        kept_vals: list[np.ndarray] = []
-        kept_ids: list[np.ndarray] = []
-        partial: dict[int, np.ndarray] = {}
-        fill_block = np.zeros((n_phi, 7), dtype=dtype)
-        fill_block[:, 0] = h_out
-        p_index = np.arange(n_p).reshape(n[:3])
-        h_iter = art.iter_chunks("h", coords_all)
-        g_iter = art.iter_chunks("grad_h", [c + (0,) for c in coords_all])
-        for (coords, hc), (_, gc) in zip(h_iter, g_iter, strict=True):
-            region = tuple(slice(c * s, min((c + 1) * s, k)) for c, s, k in zip(coords, chunks, n, strict=True))
-            if verify:
-                h_hash.update(coords, hc)
-                g_hash.update(coords + (0,), gc)
-            vals = np.concatenate([hc[..., None].astype(dtype), gc.astype(dtype)], axis=-1)
-            ids = p_index[region[:3]].ravel()
-            if full_phi:
-                blocks = vals.reshape(len(ids), n_phi, 7)
-                empty = np.all(blocks[:, :, 0] == h_out, axis=1) & np.all(blocks[:, :, 1:] == 0, axis=(1, 2))
-                kept_vals.append(blocks[~empty])
-                kept_ids.append(ids[~empty])
-            else:  # chunks split the phi extent: assemble whole blocks, drop the empty ones below
-                sub = vals.reshape((len(ids),) + vals.shape[3:])
-                for j, pid in enumerate(ids.tolist()):
-                    blk = partial.get(pid)
-                    if blk is None:
-                        blk = partial[pid] = fill_block.reshape(n[3], n[4], n[5], 7).copy()
-                    blk[region[3], region[4], region[5]] = sub[j]
+        rho = art.read("rho", verify)
+        sdist = art.read("sdist", verify)
+        support = art.read("support", verify)
         if verify:
-            art.check_checksum("h", h_hash.hexdigest())
-            art.check_checksum("grad_h", g_hash.hexdigest())
-            art.verify(tuple(name for name in art.array_names() if name not in ("h", "grad_h")))
-        for pid, blk in partial.items():
-            flat = blk.reshape(n_phi, 7)
-            if not (np.all(flat[:, 0] == h_out) and np.all(flat[:, 1:] == 0)):
-                kept_vals.append(flat[None])
-                kept_ids.append(np.array([pid]))
-        n_kept = sum(len(i) for i in kept_ids)
-        values = np.empty(((1 + n_kept) * n_phi, 7), dtype=dtype)
-        values[:n_phi] = fill_block
-        block_offsets = np.zeros(n_p, dtype=np.int64)
-        row = n_phi
-        for vals_k, ids_k in zip(kept_vals, kept_ids, strict=True):
-            k = len(ids_k)
-            values[row:row + k * n_phi] = vals_k.reshape(k * n_phi, 7)
-            block_offsets[ids_k] = row + n_phi * np.arange(k)
-            row += k * n_phi
-        ss = SafeSet(axes=axes, reference_quat_xyzw=a["reference_quat_xyzw"], tau=a["tau"], kappa=a["kappa"],
-                     h_out=a["h_out"], alpha=a["alpha"], block_offsets=block_offsets, values=values, attrs=a,
-                     path=path, layout=art.layout, backend=backend)
+            art.verify(tuple(n for n in art.array_names() if n not in ("rho", "sdist", "support")))
+        dtype = np.result_type(rho.dtype, sdist.dtype)
+        table = np.empty((art.axes.n_nodes, 3), dtype=dtype)
+        table[:, _k.RHO] = rho.reshape(-1)
+        table[:, _k.SDIST] = sdist.reshape(-1)
+        table[:, _k.SUPPORT] = support.reshape(-1)
+        ss = SafeSet(axes=art.axes, attrs=art.attrs, table=table, path=path, layout=art.layout, backend=backend)
     ss.load_seconds = time.perf_counter() - t0
     return ss

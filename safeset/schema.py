@@ -3,15 +3,20 @@
 The ``grid`` stage writes it with :func:`write_safeset`; the runtime (:func:`safeset.load`) reads it.
 Both sides use this module, so the schema is written down once.
 
-Layout (zarr v3 group; a directory store or a single ``.zip`` file)::
+Schema v2. The runtime evaluates ``h(pose) = min(FOV(pose) * rho(xi) - tau, kappa * m_low(pose))``: FOV and
+m_low in closed form at the pose (from the camera, goal and constraints in the attributes, see
+:mod:`safeset.geometry`), rho interpolated from the grid. Layout (zarr v3 group; a directory store or a
+single ``.zip`` file)::
 
-    safeset.zarr/            attrs: see :func:`write_safeset` (schema, schema_version, axes, ...)
-      h         [n0..n5]     float32  h(xi) at the grid nodes; h_out where support is False
-      grad_h    [n0..n5, 6]  float32  dh/dxi = (dh/dp, dh/dphi); 0 where support is False
-      support   [n0..n5]     bool     node has candidate support
-      fov       [n0..n5]     float32  optional component: FOV score in [0, 1]
-      recog     [n0..n5]     float32  optional component: RECOG score in (0, 1]
-      m_low     [n0..n5]     float32  optional component: smallest normalized low-dim margin
+    safeset.zarr/            attrs: see :func:`write_safeset` (schema, schema_version, axes, camera, ...)
+      rho       [n0..n5]     float32  RECOG x goal-not-occluded at the nodes, in [0, 1]; 0 off the support
+      support   [n0..n5]     bool     node has candidate support (S lies inside the support)
+      sdist     [n0..n5]     float32  signed distance to the inside nodes {h >= 0} (m, rotations scaled by
+                                      rot_scale): > 0 outside, < 0 inside; the recovery follows -grad
+      h         [n0..n5]     float32  h at the nodes (inspection and plots; the runtime recomputes it)
+      <component> [n0..n5]   float32  optional, named in attrs["components"] (e.g. fov, recog, m_low)
+
+Schema v1 (stored h and grad_h, both interpolated) is refused: rebuild it with ``dvc repro grid``.
 
 Convention:
     The grid is over xi = (p, phi): p the end-effector position in the world (robot base) frame in
@@ -20,15 +25,13 @@ Convention:
     ``lower[a] + k * step[a]``. Quaternions are (x, y, z, w) (see :mod:`safeset.conventions`).
 
 Storage: arrays are chunked and compressed, and chunks equal to the fill value are not written (the
-fill value of ``h`` is ``h_out``, of ``grad_h`` and the components 0, of ``support`` False), so an
-artifact's size follows its support. By default a chunk spans the whole phi extent and a small
-cube of positions, which is also the unit the runtime keeps in memory.
+fill value of ``h`` is ``h_out``, of ``support`` False, of the others 0), so an artifact's size follows
+its support.
 
 Integrity: every array has a checksum in ``attrs["checksums"]``: SHA-256 over a header (shape, dtype,
 chunk shape, fill value) and, in C order of chunk coordinates, the coordinates and little-endian
 C-order bytes of every chunk that is not entirely the fill value. It depends on the data and the
-chunk grid only, so it survives recompression and directory <-> zip conversion, and the reader can
-check it from the stored chunks alone, without materializing the dense grid.
+chunk grid only, so it survives recompression and directory <-> zip conversion.
 """
 
 from __future__ import annotations
@@ -52,23 +55,23 @@ import numpy as np
 import zarr
 from numpy.typing import ArrayLike, NDArray
 
+from safeset import geometry
 from safeset._atomic import atomic_output
-from safeset.conventions import QUAT_NORM_TOL, conventions_dict
+from safeset.conventions import QUAT_NORM_TOL, conventions_dict, is_rigid, make_pose, quat_to_matrix, so3_exp
 
 SCHEMA = "safeset.safeset"
-SCHEMA_VERSION = 1
-SUPPORTED_SCHEMA_VERSIONS = (1,)
+SCHEMA_VERSION = 2
+SUPPORTED_SCHEMA_VERSIONS = (2,)
+MODEL = "h(pose) = min(FOV(pose) * rho(xi) - tau, kappa * m_low(pose)) on the support, h_out elsewhere"
 CHECKSUM_ALGORITHM = "sha256-nonempty-chunks-v1"
 
 AXIS_NAMES = ("p_x", "p_y", "p_z", "phi_x", "phi_y", "phi_z")
 AXIS_UNITS = ("m", "m", "m", "rad", "rad", "rad")
 NDIM = 6
 
-REQUIRED_ARRAYS = ("h", "grad_h", "support")
-COMPONENT_ARRAYS = ("fov", "recog", "m_low")
-ALL_ARRAYS = REQUIRED_ARRAYS + COMPONENT_ARRAYS
+REQUIRED_ARRAYS = ("rho", "support", "sdist", "h")
 
-# Aim for chunks of about this many grid nodes (h: 256 KiB in float32, grad_h: 1.5 MiB).
+# Aim for chunks of about this many grid nodes (256 KiB in float32).
 _TARGET_CHUNK_NODES = 1 << 16
 
 Layout = Literal["directory", "zip"]
@@ -232,28 +235,110 @@ def _jsonable(x: Any) -> Any:
 
 
 def _finite_scalar(name: str, value: Any) -> float:
-    v = float(value)
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number, got {value!r}") from exc
     if not math.isfinite(v):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return v
 
 
+def _camera(camera: Mapping[str, Any]) -> dict[str, Any]:
+    """The camera attribute, validated: K [3, 3], width, height (pixels), eef_from_cam [4, 4]."""
+    if not isinstance(camera, Mapping):
+        raise ValueError(f"camera must be a mapping with K, width, height, eef_from_cam, got {type(camera).__name__}")
+    for key in ("K", "width", "height", "eef_from_cam"):
+        if key not in camera:
+            raise ValueError(f"camera lacks {key!r} (need K, width, height, eef_from_cam)")
+    K = np.asarray(camera["K"], dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"camera K must be a finite 3x3 matrix, got {camera['K']!r}")
+    width, height = camera["width"], camera["height"]
+    if not all(isinstance(x, (int, np.integer)) and x > 0 for x in (width, height)):
+        raise ValueError(f"camera width and height must be positive integers, got {width!r}, {height!r}")
+    ec = np.asarray(camera["eef_from_cam"], dtype=np.float64)
+    if ec.shape != (4, 4) or not is_rigid(ec):
+        raise ValueError(f"camera eef_from_cam must be a rigid 4x4 pose, got {camera['eef_from_cam']!r}")
+    return {"K": K.tolist(), "width": int(width), "height": int(height), "eef_from_cam": ec.tolist()}
+
+
+def node_poses(axes: GridAxes, reference_quat_xyzw: ArrayLike, flat_index: NDArray[np.int64]
+               ) -> NDArray[np.float64]:
+    """world_from_eef [M, 4, 4] of grid nodes given by flat (C-order) indices: p, R = R_ref Exp(phi)."""
+    idx = np.unravel_index(flat_index, axes.shape)
+    xi = np.stack([axes.lower[k] + axes.step[k] * idx[k] for k in range(NDIM)], axis=1)
+    R = quat_to_matrix(reference_quat_xyzw) @ so3_exp(xi[:, 3:])
+    return make_pose(R, xi[:, :3])
+
+
+def node_h(axes: GridAxes, rho: NDArray[np.floating], support: NDArray[np.bool_], *, reference_quat_xyzw: ArrayLike,
+           camera: Mapping[str, Any], goal_position: ArrayLike, fov_sigma: float, constraints: Mapping[str, Any],
+           tau: float, kappa: float, h_out: float, block: int = 1 << 16,
+           components: bool = False) -> tuple[NDArray[np.float64], dict[str, NDArray[np.float64]]]:
+    """h at every node, min(FOV * rho - tau, kappa * m_low) with FOV and m_low in closed form at the node's
+    pose, h_out off the support: h [n0..n5], and with ``components`` the FOV and m_low grids (0 off support)."""
+    K, W, H, ec = (np.asarray(camera["K"], float), camera["width"], camera["height"],
+                   np.asarray(camera["eef_from_cam"], float))
+    h = np.full(axes.shape, h_out, dtype=np.float64)
+    comps = {"fov": np.zeros(axes.shape), "m_low": np.zeros(axes.shape)} if components else {}
+    flat = np.flatnonzero(support)
+    h_flat, rho_flat = h.reshape(-1), rho.reshape(-1)
+    for s in range(0, len(flat), block):
+        ids = flat[s:s + block]
+        T = node_poses(axes, reference_quat_xyzw, ids)
+        fov = geometry.fov(T @ ec, goal_position, K, W, H, fov_sigma)[0]
+        m_low = geometry.low_dim_margin(T, goal_position, constraints)
+        h_flat[ids] = np.minimum(fov * rho_flat[ids] - tau, kappa * m_low)
+        if components:
+            comps["fov"].reshape(-1)[ids] = fov
+            comps["m_low"].reshape(-1)[ids] = m_low
+    return h, comps
+
+
+def signed_distance(inside: NDArray[np.bool_], sampling: ArrayLike) -> NDArray[np.float64]:
+    """Signed distance [n0..n5] to the boundary of the node set ``inside``, in the metric of ``sampling``.
+
+    Outside nodes: the distance to the nearest inside node (> 0); inside nodes: minus the distance to the
+    nearest outside node, the layer beyond the grid counting as outside (< 0). So -grad points into the set.
+    Runs offline (scipy.ndimage), never in the runtime.
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    sampling = np.asarray(sampling, dtype=np.float64)
+    if not inside.any():
+        raise ValueError("no node is inside the safe set")
+    d_out = distance_transform_edt(~inside, sampling=sampling)
+    border = np.full(inside.shape, np.inf)
+    for k, n in enumerate(inside.shape):
+        i = np.arange(n)
+        d = np.minimum(i + 1, n - i) * sampling[k]
+        border = np.minimum(border, d.reshape([-1 if a == k else 1 for a in range(inside.ndim)]))
+    d_in = border if inside.all() else np.minimum(distance_transform_edt(inside, sampling=sampling), border)
+    return np.where(inside, -d_in, d_out)
+
+
 def write_safeset(
     path: str | Path,
     *,
-    h: ArrayLike,  # [n0..n5]
-    grad_h: ArrayLike,  # [n0..n5, 6]
+    rho: ArrayLike,  # [n0..n5] in [0, 1]
     support: ArrayLike,  # [n0..n5] bool
     lower: ArrayLike,  # [6]
     step: ArrayLike,  # [6]
     reference_quat_xyzw: ArrayLike,  # [4]
+    camera: Mapping[str, Any],
+    goal_position: ArrayLike,  # [3]
+    fov_sigma: float,
+    constraints: Mapping[str, Any],
     tau: float,
     kappa: float,
     h_out: float,
     alpha: float,
-    fov: ArrayLike | None = None,  # [n0..n5]
-    recog: ArrayLike | None = None,  # [n0..n5]
-    m_low: ArrayLike | None = None,  # [n0..n5]
+    dt: float,
+    gamma: float | None = None,
+    rot_scale: float | None = None,
+    recovery_speed: tuple[float, float] = (0.05, 0.25),
+    components: Mapping[str, ArrayLike] | None = None,
     encoder_id: str = "",
     encoder_hash: str = "",
     input_hashes: Mapping[str, str] | None = None,
@@ -264,38 +349,54 @@ def write_safeset(
     layout: Layout = "directory",
     clevel: int = 5,
 ) -> Path:
-    """Validate and write a safe-set artifact atomically (temp path, then rename).
+    """Validate, complete and write a safe-set artifact atomically (temp path, then rename).
 
-    ``h`` and ``grad_h`` are set to ``h_out`` and 0 wherever ``support`` is False, so that nodes without
-    candidate support are outside the safe set and need no storage.
+    The artifact holds what the runtime needs to evaluate ``h(pose) = min(FOV(pose) * rho(xi) - tau,
+    kappa * m_low(pose))``: the grid of rho (0 off the support), the support mask, and the camera, goal and
+    constraints for the closed-form FOV and m_low. The writer also computes h at every node (array ``h``,
+    for inspection) and from its inside set {h_node >= 0} the signed distance field ``sdist`` the runtime
+    follows back into S (:func:`signed_distance`, with rotations scaled by ``rot_scale``).
 
     Args:
         path: destination, e.g. ``artifacts/safeset.zarr`` (directory) or ``safeset.zarr.zip`` (zip).
-        h: [n0..n5] safe-set function at the nodes, finite.
-        grad_h: [n0..n5, 6] dh/dxi at the nodes, (dh/dp, dh/dphi), finite.
-        support: [n0..n5] bool, nodes with candidate support.
+        rho: [n0..n5] recognizability factor at the nodes (RECOG x goal-not-occluded), in [0, 1]; set to 0
+            where ``support`` is False.
+        support: [n0..n5] bool, nodes with candidate support (the rest is outside S).
         lower: [6] coordinate of node 0 per axis (p in m, phi in rad).
         step: [6] node spacing per axis.
         reference_quat_xyzw: [4] R_ref as a unit (x, y, z, w) quaternion; phi = Log(R_ref^T R).
-        tau: the FOV*RECOG threshold of h (DESIGN.md correction 1).
-        kappa: weight of the low-dimensional margin in h.
-        h_out: value of h outside the support and outside the grid, < 0 and <= min(h).
-        alpha: suggested CBF rate alpha (1/s), > 0.
-        fov: [n0..n5] optional FOV component.
-        recog: [n0..n5] optional RECOG component.
-        m_low: [n0..n5] optional low-dimensional margin component.
+        camera: {"K": [3, 3] intrinsics, "width": W, "height": H (pixels), "eef_from_cam": [4, 4]}.
+        goal_position: [3] goal position in the world frame (m).
+        fov_sigma: FOV Gaussian width as a fraction of the image size, > 0.
+        constraints: d_min, d_max, z_min, theta_max_deg, table_scale, near_goal (see
+            :func:`safeset.geometry.low_dim_margin`).
+        tau: the FOV*rho threshold of h (DESIGN.md correction 1).
+        kappa: weight of the low-dimensional margin in h, > 0.
+        h_out: h off the support and off the grid: < 0, < -tau and <= -kappa (the lowest value of h).
+        alpha: CBF rate alpha (1/s), > 0: the filter's default.
+        dt: control period (s), > 0: the filter's default integration step.
+        gamma: discrete-time decay in (0, 1]: the filter guarantees h(x+) >= (1 - gamma) h(x); default
+            min(1, alpha dt).
+        rot_scale: metres per radian in the distance field's metric, > 0; default mean position step /
+            mean rotation step (a rotation step counts as a position step).
+        recovery_speed: (linear m/s, angular rad/s) > 0, the speed at which the filter returns to S.
+        components: optional named [n0..n5] arrays stored for inspection (e.g. fov, recog, m_low).
         encoder_id: which visual encoder scored the views (e.g. checkpoint name).
         encoder_hash: content hash of that encoder.
         input_hashes: content hashes of the stage inputs, by name.
         params: the parameters that produced the grid (JSON-able).
         provenance: anything else worth keeping (JSON-able), e.g. git revision, stage name.
         chunks: grid chunk shape [6]; default :func:`default_chunks`.
-        dtype: float dtype of h, grad_h and the components ("float32" or "float64").
+        dtype: float dtype of rho, sdist, h and the components ("float32" or "float64").
         layout: "directory" (a zarr directory store) or "zip" (one zip file holding the same store).
         clevel: Blosc/zstd compression level.
 
     Returns:
         ``path``.
+
+    Raises:
+        ValueError: naming the bad argument; also when no node is inside S (an empty safe set is not an
+            artifact).
     """
     path = Path(path)
     if layout not in ("directory", "zip"):
@@ -303,56 +404,85 @@ def write_safeset(
     dtype = np.dtype(dtype)
     if dtype not in (np.float32, np.float64):
         raise ValueError(f"dtype must be float32 or float64, got {dtype}")
-    h_arr = np.array(h, dtype=dtype)  # a copy in the stored dtype: masked below
-    if h_arr.ndim != NDIM:
-        raise ValueError(f"h must be a {NDIM}-D grid, got shape {h_arr.shape}")
-    shape = tuple(int(n) for n in h_arr.shape)
-    axes = GridAxes.create(lower, step, shape)
-    grad_arr = np.array(grad_h, dtype=dtype)
-    if grad_arr.shape != shape + (6,):
-        raise ValueError(f"grad_h must have shape {shape + (6,)}, got {grad_arr.shape}")
     support_arr = np.asarray(support)
-    if support_arr.shape != shape or support_arr.dtype != np.bool_:
-        raise ValueError(f"support must be a bool array of shape {shape}, got {support_arr.dtype} {support_arr.shape}")
+    if support_arr.ndim != NDIM or support_arr.dtype != np.bool_:
+        raise ValueError(f"support must be a {NDIM}-D bool array, got {support_arr.dtype} {support_arr.shape}")
+    shape = tuple(int(n) for n in support_arr.shape)
+    axes = GridAxes.create(lower, step, shape)
+    rho_arr = np.array(rho, dtype=np.float64)  # a copy: masked below
+    if rho_arr.shape != shape:
+        raise ValueError(f"rho must have shape {shape} (the support's), got {rho_arr.shape}")
+    rho_arr[~support_arr] = 0.0
+    if not np.all(np.isfinite(rho_arr)):
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(rho_arr))[0])
+        raise ValueError(f"rho is not finite at node {bad}")
+    if rho_arr.min() < 0.0 or rho_arr.max() > 1.0:
+        raise ValueError(f"rho must be in [0, 1], got [{rho_arr.min()}, {rho_arr.max()}]")
+    rho_arr = rho_arr.astype(dtype).astype(np.float64)  # h at the nodes from the values the runtime reads
     q = np.asarray(reference_quat_xyzw, dtype=np.float64).ravel()
     if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1) > QUAT_NORM_TOL:
         raise ValueError(f"reference_quat_xyzw must be a finite unit quaternion (x, y, z, w), got {q.tolist()}")
     q = q / np.linalg.norm(q)
+    cam = _camera(camera)
+    goal = np.asarray(goal_position, dtype=np.float64).ravel()
+    if goal.shape != (3,) or not np.all(np.isfinite(goal)):
+        raise ValueError(f"goal_position must be 3 finite numbers, got {goal_position!r}")
+    fov_sigma = _finite_scalar("fov_sigma", fov_sigma)
+    if fov_sigma <= 0:
+        raise ValueError(f"fov_sigma must be > 0, got {fov_sigma}")
+    cons = geometry.constraints_dict(constraints)
     tau, kappa = _finite_scalar("tau", tau), _finite_scalar("kappa", kappa)
-    h_out, alpha = _finite_scalar("h_out", h_out), _finite_scalar("alpha", alpha)
+    h_out, alpha, dt = _finite_scalar("h_out", h_out), _finite_scalar("alpha", alpha), _finite_scalar("dt", dt)
+    if kappa <= 0:
+        raise ValueError(f"kappa must be > 0, got {kappa}")
     if h_out >= 0:
         raise ValueError(f"h_out must be < 0 (outside the safe set), got {h_out}")
+    if not (h_out < -tau and h_out <= -kappa):
+        raise ValueError(f"h_out={h_out} must be < -tau={-tau} and <= -kappa={-kappa}: outside is the lowest value")
     if alpha <= 0:
         raise ValueError(f"alpha must be > 0, got {alpha}")
-    outside = ~support_arr
-    h_arr[outside] = h_out
-    grad_arr[outside] = 0.0
-    for name, arr in (("h", h_arr), ("grad_h", grad_arr)):
-        if not np.all(np.isfinite(arr)):
-            bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
-            raise ValueError(f"{name} is not finite at node {bad}")
-    if np.any(h_arr < np.asarray(h_out, dtype)):
-        raise ValueError(f"h_out={h_out} must not exceed min(h)={float(h_arr.min())}: outside is the worst value")
-    components: dict[str, np.ndarray] = {}
-    for name, comp in (("fov", fov), ("recog", recog), ("m_low", m_low)):
-        if comp is None:
-            continue
+    if dt <= 0:
+        raise ValueError(f"dt must be > 0, got {dt}")
+    gamma = min(1.0, alpha * dt) if gamma is None else _finite_scalar("gamma", gamma)
+    if not 0 < gamma <= 1:
+        raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+    st = np.asarray(axes.step)
+    rot_scale = float(np.mean(st[:3]) / np.mean(st[3:])) if rot_scale is None else _finite_scalar("rot_scale",
+                                                                                                   rot_scale)
+    if rot_scale <= 0:
+        raise ValueError(f"rot_scale must be > 0, got {rot_scale}")
+    rs = tuple(_finite_scalar("recovery_speed", v) for v in np.ravel(recovery_speed))
+    if len(rs) != 2 or min(rs) <= 0:
+        raise ValueError(f"recovery_speed must be two numbers > 0 (m/s, rad/s), got {recovery_speed!r}")
+    comps: dict[str, np.ndarray] = {}
+    for name, comp in (components or {}).items():
+        if not (isinstance(name, str) and name.isidentifier()) or name in REQUIRED_ARRAYS:
+            raise ValueError(f"component name {name!r} must be an identifier other than {REQUIRED_ARRAYS}")
         c = np.asarray(comp, dtype=np.float64)
         if c.shape != shape:
-            raise ValueError(f"{name} must have shape {shape}, got {c.shape}")
+            raise ValueError(f"component {name} must have shape {shape}, got {c.shape}")
         if not np.all(np.isfinite(c)):
-            raise ValueError(f"{name} contains NaN or inf")
-        components[name] = c
+            raise ValueError(f"component {name} contains NaN or inf")
+        comps[name] = c
     chunks = default_chunks(shape) if chunks is None else tuple(int(c) for c in chunks)
     if len(chunks) != NDIM or any(c < 1 for c in chunks):
         raise ValueError(f"chunks must be {NDIM} positive integers, got {chunks}")
 
+    h_node, _ = node_h(axes, rho_arr, support_arr, reference_quat_xyzw=q, camera=cam, goal_position=goal,
+                       fov_sigma=fov_sigma, constraints=cons, tau=tau, kappa=kappa, h_out=h_out)
+    inside = h_node >= 0
+    if not inside.any():
+        raise ValueError(f"no node is inside the safe set (max h = {float(h_node.max()):.4g} at tau={tau}): "
+                         "an empty safe set is not an artifact")
+    sdist = signed_distance(inside, np.concatenate([st[:3], st[3:] * rot_scale]))
+
     arrays: dict[str, tuple[np.ndarray, tuple[int, ...], Any]] = {
-        "h": (h_arr, chunks, dtype.type(h_out)),
-        "grad_h": (grad_arr, chunks + (6,), dtype.type(0)),
+        "rho": (rho_arr.astype(dtype), chunks, dtype.type(0)),
+        "sdist": (sdist.astype(dtype), chunks, dtype.type(0)),
         "support": (support_arr, chunks, False),
+        "h": (h_node.astype(dtype), chunks, dtype.type(h_out)),
     }
-    for name, c in components.items():
+    for name, c in comps.items():
         arrays[name] = (c.astype(dtype), chunks, dtype.type(0))
     checksums = {name: array_checksum(a, ch, fill) for name, (a, ch, fill) in arrays.items()}
     attrs = _jsonable({
@@ -360,12 +490,24 @@ def write_safeset(
         "schema_version": SCHEMA_VERSION,
         "axes": axes.to_dict(),
         "state": "xi = (p, phi): p eef position in the world frame (m), phi = Log(R_ref^T R) (rad)",
+        "model": MODEL,
         "conventions": conventions_dict(),
         "reference_quat_xyzw": q.tolist(),
+        "camera": cam,
+        "goal_position": goal.tolist(),
+        "fov_sigma": fov_sigma,
+        "constraints": cons,
         "tau": tau,
         "kappa": kappa,
         "h_out": h_out,
         "alpha": alpha,
+        "dt": dt,
+        "gamma": gamma,
+        "rot_scale": rot_scale,
+        "recovery_speed": list(rs),
+        "components": sorted(comps),
+        "support_nodes": int(support_arr.sum()),
+        "inside_nodes": int(inside.sum()),
         "encoder": {"id": str(encoder_id), "hash": str(encoder_hash)},
         "input_hashes": dict(input_hashes or {}),
         "params": dict(params or {}),
@@ -496,8 +638,27 @@ class Artifact:
                 hasher.update(coords, data)
             self.check_checksum(name, hasher.hexdigest())
 
+    def read(self, name: str, verify: bool = True) -> np.ndarray:
+        """The dense array ``name`` (all chunks decoded at once), its checksum checked with ``verify``.
+
+        Raises:
+            ArtifactError: if a chunk cannot be read or decoded (truncated or corrupt file), or the
+                checksum does not match.
+        """
+        arr = self.array(name)
+        try:
+            data = np.asarray(arr[...])
+        except Exception as exc:  # codecs raise assorted types on truncated input
+            raise ArtifactError(f"array '{name}' cannot be decoded, the artifact is truncated or corrupt "
+                                f"({type(exc).__name__}: {exc})", path=self.path, key=name) from exc
+        if verify:
+            self.check_checksum(name, array_checksum(data, tuple(arr.chunks), arr.fill_value))
+        return data
+
     def array_names(self) -> tuple[str, ...]:
-        return tuple(n for n in ALL_ARRAYS if f"{n}/zarr.json" in self.stored_keys)
+        """The arrays present: the required ones, then the components named in the attributes."""
+        names = REQUIRED_ARRAYS + tuple(str(c) for c in self.attrs.get("components", []))
+        return tuple(n for n in names if f"{n}/zarr.json" in self.stored_keys)
 
 
 def _list_keys(path: Path, layout: Layout) -> frozenset[str]:
@@ -562,6 +723,13 @@ def open_artifact(path: str | Path) -> Iterator[Artifact]:
             store.close()
 
 
+def _number(attrs: dict[str, Any], key: str, path: Path) -> float:
+    v = attrs[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ArtifactError(f"must be a finite number, got {v!r}", path=path, key=key)
+    return float(v)
+
+
 def _validate_attrs(attrs: dict[str, Any], path: Path) -> GridAxes:
     schema = attrs.get("schema")
     if schema != SCHEMA:
@@ -569,22 +737,43 @@ def _validate_attrs(attrs: dict[str, Any], path: Path) -> GridAxes:
                             key="schema")
     version = attrs.get("schema_version")
     if version not in SUPPORTED_SCHEMA_VERSIONS:
+        if version == 1:
+            raise ArtifactError("schema v1 (stored h and grad_h) is not supported: this runtime reads schema "
+                                f"v{SCHEMA_VERSION} (rho on the grid, FOV and margins in closed form); rebuild the "
+                                "artifact with `dvc repro grid`", path=path, key="schema_version")
         newer = isinstance(version, int) and version > max(SUPPORTED_SCHEMA_VERSIONS)
         hint = "; upgrade safeset" if newer else ""
         raise ArtifactError(f"schema_version {version!r} is not supported (this runtime reads "
                             f"{list(SUPPORTED_SCHEMA_VERSIONS)}){hint}", path=path, key="schema_version")
-    for key in ("axes", "reference_quat_xyzw", "tau", "kappa", "h_out", "alpha", "checksums", "conventions"):
+    for key in ("axes", "reference_quat_xyzw", "camera", "goal_position", "fov_sigma", "constraints", "tau", "kappa",
+                "h_out", "alpha", "dt", "gamma", "rot_scale", "recovery_speed", "checksums", "conventions"):
         if key not in attrs:
             raise ArtifactError("attribute is missing", path=path, key=key)
     try:
         axes = GridAxes.from_dict(attrs["axes"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ArtifactError(f"bad grid axes: {exc}", path=path, key="axes") from exc
-    for key in ("tau", "kappa", "h_out", "alpha"):
-        if not isinstance(attrs[key], (int, float)) or not math.isfinite(attrs[key]):
-            raise ArtifactError(f"must be a finite number, got {attrs[key]!r}", path=path, key=key)
-    if attrs["h_out"] >= 0:
-        raise ArtifactError(f"h_out must be < 0, got {attrs['h_out']}", path=path, key="h_out")
+    v = {key: _number(attrs, key, path) for key in ("tau", "kappa", "h_out", "alpha", "dt", "gamma", "rot_scale",
+                                                       "fov_sigma")}
+    if v["h_out"] >= 0 or not (v["h_out"] < -v["tau"] and v["h_out"] <= -v["kappa"]):
+        raise ArtifactError(f"h_out must be < 0, < -tau and <= -kappa, got {attrs['h_out']}", path=path, key="h_out")
+    for key in ("kappa", "alpha", "dt", "rot_scale", "fov_sigma"):
+        if v[key] <= 0:
+            raise ArtifactError(f"must be > 0, got {attrs[key]!r}", path=path, key=key)
+    if not 0 < v["gamma"] <= 1:
+        raise ArtifactError(f"must be in (0, 1], got {attrs['gamma']!r}", path=path, key="gamma")
+    rs = attrs["recovery_speed"]
+    if not (isinstance(rs, list) and len(rs) == 2 and all(isinstance(x, (int, float)) and x > 0 for x in rs)):
+        raise ArtifactError(f"must be two numbers > 0, got {rs!r}", path=path, key="recovery_speed")
+    try:
+        _camera(attrs["camera"])
+        geometry.constraints_dict(attrs["constraints"])
+    except ValueError as exc:
+        raise ArtifactError(str(exc), path=path, key="camera" if "camera" in str(exc) else "constraints") from exc
+    goal = np.asarray(attrs["goal_position"], dtype=np.float64)
+    if goal.shape != (3,) or not np.all(np.isfinite(goal)):
+        raise ArtifactError(f"must be 3 finite numbers, got {attrs['goal_position']!r}", path=path,
+                            key="goal_position")
     q = np.asarray(attrs["reference_quat_xyzw"], dtype=np.float64)
     if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1) > QUAT_NORM_TOL:
         raise ArtifactError(f"not a unit quaternion: {attrs['reference_quat_xyzw']}", path=path,
@@ -606,17 +795,12 @@ def _validate_arrays(art: Artifact) -> None:
         except Exception as exc:
             raise ArtifactError(f"array '{name}' has unreadable metadata ({type(exc).__name__}: {exc})",
                                 path=art.path, key=name) from exc
-        expect = shape + (6,) if name == "grad_h" else shape
-        if tuple(arr.shape) != expect:
-            raise ArtifactError(f"array '{name}' has shape {tuple(arr.shape)}, expected {expect} from the axes",
+        if tuple(arr.shape) != shape:
+            raise ArtifactError(f"array '{name}' has shape {tuple(arr.shape)}, expected {shape} from the axes",
                                 path=art.path, key=name)
         kind = np.dtype(arr.dtype).kind
         if (name == "support") != (kind == "b") or kind not in "fb":
             raise ArtifactError(f"array '{name}' has unexpected dtype {arr.dtype}", path=art.path, key=name)
-    h_chunks, g_chunks = tuple(art.group["h"].chunks), tuple(art.group["grad_h"].chunks)
-    if g_chunks != h_chunks + (6,):
-        raise ArtifactError(f"grad_h chunks {g_chunks} must be h chunks {h_chunks} + (6,)", path=art.path,
-                            key="grad_h")
     h_arr = art.group["h"]
     if h_arr.fill_value != np.asarray(art.attrs["h_out"], dtype=h_arr.dtype):
         raise ArtifactError(f"h fill value {art.group['h'].fill_value} differs from h_out {art.attrs['h_out']}",

@@ -1,94 +1,150 @@
-"""Tiny analytic safe-set artifacts, written with the same schema code the grid stage uses.
+"""Small safe-set artifacts written with the same schema code the grid stage uses.
 
-Two analytic functions of xi = (p, phi):
-    - "quadratic": h = r0^2 - |p - c|^2 - w_phi |phi - phi_c|^2 (smooth; multilinear interpolation of its
-      gradient is exact, since the gradient is linear in xi).
-    - "cone": h = r0 - |p - c| - w_phi |phi| (the issue's example; kinked at its apex).
-    - "linear": h = r0 + slope . (xi - (c, phi_c)) (interpolation reproduces h and its gradient exactly).
+A tabletop scene: a goal on the table, an eef above it whose +z (approach) axis points down at the reference
+orientation, a camera on the eef looking along that axis. The artifact stores a rho field on the grid
+(smooth random, or constant) with holes in the support; FOV and m_low come from the scene's geometry, as on
+the robot. ``h_direct`` scores a pose with the same formulas independently of the runtime (through
+:mod:`safeset.geometry` and an explicit multilinear interpolation of rho), for ground-truth checks.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from safeset.conventions import matrix_to_quat, so3_exp
+from safeset import geometry
+from safeset.conventions import make_pose, matrix_to_quat, so3_exp
 from safeset.schema import write_safeset
 
 
 @dataclass
-class Analytic:
-    """An analytic h(xi) with its gradient, and the grid it is sampled on."""
+class Scene:
+    """A test scene and the grid it is sampled on."""
 
-    kind: str = "quadratic"
-    center: tuple[float, float, float] = (0.5, 0.0, 0.3)
-    phi_center: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    r0: float = 0.1
-    w_phi: float = 0.02
+    goal: tuple[float, float, float] = (0.5, 0.0, 0.05)
     lower: tuple[float, ...] = (0.35, -0.15, 0.15, -0.6, -0.6, -0.6)
-    step: tuple[float, ...] = (0.03, 0.03, 0.03, 0.15, 0.15, 0.15)
-    shape: tuple[int, ...] = (11, 11, 11, 9, 9, 9)
-    reference_rotvec: tuple[float, float, float] = (0.3, -0.2, 2.5)
+    step: tuple[float, ...] = (0.05, 0.05, 0.05, 0.3, 0.3, 0.3)
+    shape: tuple[int, ...] = (7, 7, 7, 5, 5, 5)
+    reference_rotvec: tuple[float, float, float] = (np.pi, 0.0, 0.0)  # eef +z points down
+    focal: float = 70.0
+    width: int = 84
+    height: int = 84
+    cam_offset: tuple[float, float, float] = (0.0, 0.02, 0.0)
+    fov_sigma: float = 0.35
+    constraints: dict = field(default_factory=lambda: {"d_min": 0.05, "d_max": 0.5, "z_min": 0.14,
+                                                       "theta_max_deg": 50.0, "table_scale": 0.05,
+                                                       "near_goal": 0.08})
+    tau: float = 0.3
+    kappa: float = 0.5
     h_out: float = -1.0
-    alpha: float = 2.0
-    support_radius: float | None = None  # nodes with |p - c| above it have no support
-    slope: tuple[float, ...] = (0.5, -0.3, 0.2, 0.05, -0.08, 0.03)  # "linear" only
-    extra: dict = field(default_factory=dict)
-
-    def _offset(self, xi: np.ndarray) -> np.ndarray:
-        return xi - np.concatenate([np.asarray(self.center), np.asarray(self.phi_center)])
+    alpha: float = 10.0
+    dt: float = 0.05
+    rho: str = "smooth"  # "smooth" (random cosines in [0.45, 1]) or "constant" (rho_value)
+    rho_value: float = 0.9
+    seed: int = 0
+    holes: int = 6  # support holes (balls of radius 2.2 nodes in index space)
+    support_radius: float | None = None  # nodes with |p - goal_xy at the grid centre| above it have no support
 
     @property
     def reference_quat_xyzw(self) -> np.ndarray:
-        return matrix_to_quat(so3_exp(np.asarray(self.reference_rotvec)))
+        return matrix_to_quat(so3_exp(np.asarray(self.reference_rotvec, dtype=float)))
 
-    def h(self, xi: np.ndarray) -> np.ndarray:
-        """h [...] at xi [..., 6]."""
-        p, phi = xi[..., :3] - np.asarray(self.center), xi[..., 3:]
-        if self.kind == "linear":
-            return self.r0 + self._offset(xi) @ np.asarray(self.slope)
-        if self.kind == "quadratic":
-            dphi = phi - np.asarray(self.phi_center)
-            return self.r0**2 - np.sum(p * p, axis=-1) - self.w_phi * np.sum(dphi * dphi, axis=-1)
-        return self.r0 - np.linalg.norm(p, axis=-1) - self.w_phi * np.linalg.norm(phi, axis=-1)
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.focal, 0.0, self.width / 2], [0.0, self.focal, self.height / 2], [0.0, 0.0, 1.0]])
 
-    def grad(self, xi: np.ndarray) -> np.ndarray:
-        """dh/dxi [..., 6] at xi [..., 6]."""
-        p, phi = xi[..., :3] - np.asarray(self.center), xi[..., 3:]
-        if self.kind == "linear":
-            return np.broadcast_to(np.asarray(self.slope, dtype=np.float64), xi.shape).copy()
-        if self.kind == "quadratic":
-            return np.concatenate([-2 * p, -2 * self.w_phi * (phi - np.asarray(self.phi_center))], axis=-1)
-        np_ = np.maximum(np.linalg.norm(p, axis=-1, keepdims=True), 1e-12)
-        nf = np.maximum(np.linalg.norm(phi, axis=-1, keepdims=True), 1e-12)
-        return np.concatenate([-p / np_, -self.w_phi * phi / nf], axis=-1)
+    @property
+    def eef_from_cam(self) -> np.ndarray:
+        return make_pose(so3_exp([0.02, -0.01, 0.0]), self.cam_offset)
+
+    @property
+    def camera(self) -> dict:
+        return {"K": self.K, "width": self.width, "height": self.height, "eef_from_cam": self.eef_from_cam}
+
+    def axis(self, k: int) -> np.ndarray:
+        return self.lower[k] + self.step[k] * np.arange(self.shape[k])
 
     def nodes(self) -> np.ndarray:
         """Grid node coordinates [n0..n5, 6]."""
-        axes = [lo + s * np.arange(n) for lo, s, n in zip(self.lower, self.step, self.shape, strict=True)]
-        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        return np.stack(np.meshgrid(*[self.axis(k) for k in range(6)], indexing="ij"), axis=-1)
 
-    def support(self, xi: np.ndarray) -> np.ndarray:
-        if self.support_radius is None:
-            return np.ones(xi.shape[:-1], dtype=bool)
-        return np.linalg.norm(xi[..., :3] - np.asarray(self.center), axis=-1) <= self.support_radius
+    def rho_field(self) -> np.ndarray:
+        """rho [n0..n5] in [0, 1] (before the support mask)."""
+        if self.rho == "constant":
+            return np.full(self.shape, self.rho_value)
+        rng = np.random.default_rng(self.seed)
+        xi = self.nodes()
+        scale = np.array([1 / 0.15] * 3 + [1 / 0.8] * 3)
+        s = np.zeros(self.shape)
+        for _ in range(4):
+            w = rng.normal(size=6) * scale
+            s += rng.uniform(0.3, 1.0) * np.cos(xi @ w + rng.uniform(0, 2 * np.pi))
+        return np.clip(0.72 + 0.14 * s, 0.0, 1.0)
+
+    def support(self) -> np.ndarray:
+        sup = np.ones(self.shape, dtype=bool)
+        rng = np.random.default_rng(self.seed + 1)
+        idx = np.stack(np.meshgrid(*[np.arange(n) for n in self.shape], indexing="ij"), axis=-1)
+        for _ in range(self.holes):
+            c = rng.uniform(0, np.array(self.shape) - 1)
+            sup &= np.linalg.norm(idx - c, axis=-1) > 2.2
+        if self.support_radius is not None:
+            centre = np.array([self.goal[0], self.goal[1], np.mean(self.axis(2))])
+            sup &= np.linalg.norm(self.nodes()[..., :3] - centre, axis=-1) <= self.support_radius
+        return sup
+
+    def pose(self, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pos [..., 3], quat_xyzw [..., 4]) of grid coordinates xi [..., 6]."""
+        xi = np.asarray(xi, dtype=float)
+        R = so3_exp(np.asarray(self.reference_rotvec)) @ so3_exp(xi[..., 3:])
+        return xi[..., :3].copy(), matrix_to_quat(R)
+
+    def h_direct(self, xi: np.ndarray) -> np.ndarray:
+        """h [N] at grid coordinates xi [N, 6] inside the grid and on the support, scored from the scene
+        (geometry at the pose, rho by an explicit loop over the 64 cell corners); nan off the support."""
+        xi = np.atleast_2d(np.asarray(xi, dtype=float))
+        rho = np.where(self.support(), self.rho_field(), 0.0).astype(np.float32).astype(float)
+        sup = self.support()
+        g = (xi - np.asarray(self.lower)) / np.asarray(self.step)
+        i = np.clip(np.floor(g), 0, np.asarray(self.shape) - 2).astype(int)
+        f = np.clip(g - i, 0, 1)
+        r = np.zeros(len(xi))
+        for bits in itertools.product((0, 1), repeat=6):
+            b = np.array(bits)
+            w = np.prod(np.where(b, f, 1 - f), axis=1)
+            r += w * rho[tuple((i + b).T)]
+        near = sup[tuple((i + (f >= 0.5)).T)]
+        pos, quat = self.pose(xi)
+        from safeset.conventions import pose_from_pos_quat
+
+        T = pose_from_pos_quat(pos, quat)
+        fov = geometry.fov(T @ self.eef_from_cam, self.goal, self.K, self.width, self.height, self.fov_sigma)[0]
+        m_low = geometry.low_dim_margin(T, self.goal, self.constraints)
+        return np.where(near, np.minimum(fov * r - self.tau, self.kappa * m_low), np.nan)
 
 
-def write_analytic(path: Path, spec: Analytic | None = None, **write_kwargs) -> Path:
-    """Sample ``spec`` on its grid and write it with :func:`safeset.schema.write_safeset`."""
-    spec = spec or Analytic()
-    xi = spec.nodes()
-    h = spec.h(xi)
-    support = spec.support(xi)
-    h = np.maximum(h, spec.h_out)  # the schema wants h_out to be the smallest value
+# The name the shipping tests use.
+Analytic = Scene
+
+
+def write_scene(path: Path, scene: Scene | None = None, **write_kwargs) -> Path:
+    """Write ``scene`` with :func:`safeset.schema.write_safeset` (keyword arguments override)."""
+    scene = scene or Scene()
+    support = scene.support()
+    rho = scene.rho_field()
     kwargs = dict(
-        h=h, grad_h=spec.grad(xi), support=support, lower=spec.lower, step=spec.step,
-        reference_quat_xyzw=spec.reference_quat_xyzw, tau=0.25, kappa=1.0, h_out=spec.h_out, alpha=spec.alpha,
-        fov=np.where(support, 0.9, 0.0), recog=np.where(support, 0.8, 0.0), m_low=np.where(support, 0.5, 0.0),
+        rho=rho, support=support, lower=scene.lower, step=scene.step, reference_quat_xyzw=scene.reference_quat_xyzw,
+        camera=scene.camera, goal_position=scene.goal, fov_sigma=scene.fov_sigma, constraints=scene.constraints,
+        tau=scene.tau, kappa=scene.kappa, h_out=scene.h_out, alpha=scene.alpha, dt=scene.dt,
+        components={"recog": np.where(support, rho, 0.0)},
         encoder_id="test-encoder", encoder_hash="sha256:0", input_hashes={"score": "sha256:1"},
-        params={"kind": spec.kind, "r0": spec.r0}, provenance={"writer": "tests/safeset_factory.py"},
+        params={"rho": scene.rho, "seed": scene.seed}, provenance={"writer": "tests/safeset_factory.py"},
     )
     kwargs.update(write_kwargs)
     return write_safeset(path, **kwargs)
+
+
+write_analytic = write_scene

@@ -182,12 +182,12 @@ def test_bad_input(kwargs: dict, message: str) -> None:
 @given(u_nom=vec, g=grad, b=st.floats(-20, 20), w=weights, box=boxes())
 def test_compiled_qp_equals_the_reference(u_nom: np.ndarray, g: np.ndarray, b: float, w: np.ndarray,
                                           box: tuple[np.ndarray, np.ndarray]) -> None:
-    """The numba kernel's box QP (safeset._numba._qp_box) against the Python reference."""
+    """The compiled box QP (safeset._kernels.qp_box under numba) against the same source run in Python."""
     nb_kernels = pytest.importorskip("safeset._numba")
     lo, hi = box
     u_ref, lam_ref, status_ref = solve_cbf_qp(u_nom, g, b, weights=w, u_min=lo, u_max=hi)
     u = np.empty(N)
-    lam, code = nb_kernels._qp_box(u_nom, g, b, w, lo, hi, u)
+    lam, code = nb_kernels.qp_box(u_nom, g, b, w, lo, hi, u, np.empty(N), np.empty(2 * N + 1), np.empty(2 * N + 1))
     assert ("inactive", "active", "infeasible", "no_gradient")[code] == status_ref
     np.testing.assert_allclose(u, u_ref, rtol=1e-12, atol=1e-12)
     assert lam == pytest.approx(lam_ref, rel=1e-12, abs=1e-12) or (math.isinf(lam) and math.isinf(lam_ref))
