@@ -59,10 +59,20 @@ def summarize(path: str | Path, verify: bool = True) -> dict[str, Any]:
                      for name, lo, hi, st, k in zip(AXIS_NAMES, axes.lower, axes.upper, axes.step, axes.shape,
                                                     strict=True)],
             "n_nodes": n,
+            "model": a.get("model"),
             "tau": a["tau"],
             "kappa": a["kappa"],
             "h_out": a["h_out"],
             "alpha": a["alpha"],
+            "dt": a["dt"],
+            "gamma": a["gamma"],
+            "rot_scale": a["rot_scale"],
+            "recovery_speed": a["recovery_speed"],
+            "fov_sigma": a["fov_sigma"],
+            "camera": {"width": a["camera"]["width"], "height": a["camera"]["height"], "K": a["camera"]["K"],
+                       "eef_from_cam": a["camera"]["eef_from_cam"]},
+            "goal_position": a["goal_position"],
+            "constraints": a["constraints"],
             "reference_quat_xyzw": a["reference_quat_xyzw"],
             "fraction_support": n_support / n,
             "fraction_inside": n_inside / n,
@@ -86,10 +96,20 @@ def _print_summary(s: dict[str, Any]) -> None:
         unit = "m" if ax["name"].startswith("p_") else "rad"
         print(f"    {ax['name']:6s} [{ax['lower']:+.4f}, {ax['upper']:+.4f}] {unit:3s} step {ax['step']:.4f}  n={ax['n']}")
     print(f"  nodes         {s['n_nodes']}")
+    print(f"  model         {s['model']}")
     print(f"  tau           {s['tau']:.6g}")
     print(f"  kappa         {s['kappa']:.6g}")
     print(f"  h_out         {s['h_out']:.6g}")
-    print(f"  alpha         {s['alpha']:.6g} (suggested, 1/s)")
+    print(f"  alpha         {s['alpha']:.6g} (default CBF rate, 1/s)")
+    print(f"  dt            {s['dt']:.6g} (default control period, s)")
+    print(f"  gamma         {s['gamma']:.6g} (certificate: h(x+) >= (1 - gamma) h(x))")
+    print(f"  recovery      {s['recovery_speed'][0]:.4g} m/s, {s['recovery_speed'][1]:.4g} rad/s along -grad(sdist); "
+          f"rot_scale {s['rot_scale']:.4g} m/rad")
+    cam = s["camera"]
+    print(f"  camera        {cam['width']}x{cam['height']} px, fx {cam['K'][0][0]:.4g} fy {cam['K'][1][1]:.4g}, "
+          f"fov_sigma {s['fov_sigma']:.4g}")
+    print(f"  goal          {[round(c, 4) for c in s['goal_position']]}")
+    print(f"  constraints   {json.dumps(s['constraints'], sort_keys=True)}")
     print(f"  R_ref (xyzw)  {[round(c, 6) for c in s['reference_quat_xyzw']]}")
     print(f"  fraction      support {s['fraction_support']:.4f}, inside (h >= 0) {s['fraction_inside']:.4f} "
           f"of all nodes, {s['fraction_inside_of_support']:.4f} of the support")
@@ -108,7 +128,8 @@ def _print_summary(s: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m safeset", description="safeset runtime tools")
     sub = parser.add_subparsers(dest="command", required=True)
-    ins = sub.add_parser("inspect", help="summarize an artifact: bounds, resolution, tau, fraction inside, provenance")
+    ins = sub.add_parser("inspect", help="summarize an artifact: bounds, resolution, tau, margins, dt, gamma, "
+                                          "fraction inside, provenance")
     ins.add_argument("artifact", type=Path, help="safeset.zarr directory or .zip")
     ins.add_argument("--json", action="store_true", help="print the summary as JSON")
     ins.add_argument("--no-verify", action="store_true", help="skip the checksum check")

@@ -677,6 +677,15 @@ def _recover(d0, d1, d2, d3, d4, d5, lo, hi, zero_in_box, ts_rec, m, out):  # ty
     return True
 
 
+def _not_faster(u, un, ts_rec, m):  # type: ignore[no-untyped-def]
+    """True if ||v|| and ||omega|| of u are at most those of un or the recovery speed (times ts_rec)."""
+    nv = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    nw = math.sqrt(u[3] * u[3] + u[4] * u[4] + u[5] * u[5])
+    nv0 = math.sqrt(un[0] * un[0] + un[1] * un[1] + un[2] * un[2])
+    nw0 = math.sqrt(un[3] * un[3] + un[4] * un[4] + un[5] * un[5])
+    return nv <= max(nv0, m[RSV] * ts_rec) * (1.0 + 1e-12) and nw <= max(nw0, m[RSW] * ts_rec) * (1.0 + 1e-12)
+
+
 def filter_core(px, py, pz, qx, qy, qz, qw, un, w, lo, hi, rate, dt, gamma, delta, m, t, wk, out,  # type: ignore[no-untyped-def]
                 uq, uc, ut, qs, qb, qg):
     """The CBF filter at one checked pose (unit quaternion), certified in discrete time.
@@ -740,7 +749,8 @@ def filter_core(px, py, pz, qx, qy, qz, qw, un, w, lo, hi, rate, dt, gamma, delt
                     status = BACKOFF
                     h_next = h_lo
             done = True
-        elif code <= 1:  # h < 0: the QP asks h to rise; take it if it does
+        elif code <= 1 and _not_faster(uq, un, 1.0 if not delta else dt, m):
+            # h < 0: the QP asks h to rise; take it if it does, at no more than the nominal or recovery speed
             hq = h_after(px, py, pz, qx, qy, qz, qw, uq, ts, m, t, wk)
             if hq > h:
                 for i in range(6):

@@ -32,9 +32,10 @@ The filter (:meth:`SafeSet.filter`) is certified in discrete time on this h (DES
   action backs off by bisection toward the stop action u = 0 (clipped to the box), which always passes
   under velocity control. ``gamma`` in (0, 1] (artifact default min(1, alpha dt)) is the largest fraction
   of the margin h one step may spend; ``dt`` is the control period (artifact default).
-- h < 0 on the support: the QP's action if it is feasible and raises h; otherwise recovery along
-  -grad(sdist) at the artifact's recovery speed (||v|| <= recovery_speed[0], ||omega|| <= recovery_speed[1]),
-  scaled uniformly into the box.
+- h < 0 on the support: the QP's action if it is feasible, raises h, and is no faster than the nominal
+  action or the recovery speed (linear and angular norms); otherwise recovery along -grad(sdist) at the
+  artifact's recovery speed (||v|| <= recovery_speed[0], ||omega|| <= recovery_speed[1]), scaled uniformly
+  (one factor for all axes) into the box.
 - off the grid or the support: the same recovery (toward the grid, or along -grad(sdist)).
 
 Statuses: "ok" (the clipped nominal, certified), "intervened" (the QP's action, certified), "backoff" (a

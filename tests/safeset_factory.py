@@ -102,11 +102,12 @@ class Scene:
         R = so3_exp(np.asarray(self.reference_rotvec)) @ so3_exp(xi[..., 3:])
         return xi[..., :3].copy(), matrix_to_quat(R)
 
-    def h_direct(self, xi: np.ndarray) -> np.ndarray:
+    def h_direct(self, xi: np.ndarray, dtype: str = "float32") -> np.ndarray:
         """h [N] at grid coordinates xi [N, 6] inside the grid and on the support, scored from the scene
-        (geometry at the pose, rho by an explicit loop over the 64 cell corners); nan off the support."""
+        (geometry at the pose, rho as stored in ``dtype`` by an explicit loop over the 64 cell corners); nan
+        off the support."""
         xi = np.atleast_2d(np.asarray(xi, dtype=float))
-        rho = np.where(self.support(), self.rho_field(), 0.0).astype(np.float32).astype(float)
+        rho = np.where(self.support(), self.rho_field(), 0.0).astype(dtype).astype(float)
         sup = self.support()
         g = (xi - np.asarray(self.lower)) / np.asarray(self.step)
         i = np.clip(np.floor(g), 0, np.asarray(self.shape) - 2).astype(int)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.safeset_factory import Analytic, write_analytic
+from tests.safeset_factory import Scene, write_analytic
 
 REPO = Path(__file__).resolve().parents[1]
 HEAVY = ("torch", "pycolmap", "open3d", "h5py")
@@ -17,7 +17,7 @@ HEAVY = ("torch", "pycolmap", "open3d", "h5py")
 
 @pytest.fixture(scope="module")
 def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    spec = Analytic(support_radius=0.08, shape=(6, 6, 6, 4, 4, 4), step=(0.05, 0.05, 0.05, 0.4, 0.4, 0.4))
+    spec = Scene(support_radius=0.12, shape=(6, 6, 6, 4, 4, 4), step=(0.05, 0.05, 0.05, 0.4, 0.4, 0.4))
     return write_analytic(tmp_path_factory.mktemp("pkg") / "safeset.zarr", spec)
 
 
@@ -32,7 +32,8 @@ import safeset
 import safeset.schema, safeset.qp, safeset.runtime, safeset.__main__
 assert "numba" not in sys.modules, "numba must only load with the numba backend"
 ss = safeset.load({str(artifact)!r}, backend="numpy")
-ss.filter([0.5, 0.0, 0.3], [0, 0, 0, 1], [0.1, 0, 0, 0, 0, 0])
+ss.filter([0.5, 0.0, 0.3], [1, 0, 0, 0], [0.1, 0, 0, 0, 0, 0])
+ss.h_and_grad_batch([[0.5, 0.0, 0.3]], [[1, 0, 0, 0]])
 bad = [m for m in {HEAVY!r} if m in sys.modules]
 assert not bad, bad
 print("ok")
@@ -54,14 +55,16 @@ def test_inspect_cli(artifact: Path) -> None:
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     out = res.stdout
-    for needle in ("p_x", "phi_z", "step", "tau", "h_out", "fraction", "support", "inside", "encoder",
-                   "test-encoder", "params", "checksums     verified"):
+    for needle in ("p_x", "phi_z", "step", "tau", "kappa", "h_out", "dt ", "gamma", "recovery", "camera", "goal",
+                   "constraints", "theta_max_deg", "fraction", "support", "inside", "encoder", "test-encoder", "params",
+                   "checksums     verified"):
         assert needle in out, f"{needle!r} missing from:\n{out}"
 
     res = subprocess.run([sys.executable, "-m", "safeset", "inspect", "--json", str(artifact)], cwd=REPO,
                          capture_output=True, text=True, timeout=120)
     summary = json.loads(res.stdout)
-    assert summary["tau"] == 0.25 and summary["schema_version"] == 1
+    assert summary["tau"] == 0.3 and summary["schema_version"] == 2
+    assert summary["dt"] == 0.05 and summary["gamma"] == 0.5 and summary["constraints"]["z_min"] == 0.14
     assert 0 < summary["fraction_inside"] <= summary["fraction_support"] < 1
     assert [a["n"] for a in summary["axes"]] == [6, 6, 6, 4, 4, 4]
 

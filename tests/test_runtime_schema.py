@@ -24,12 +24,12 @@ from safeset.schema import (
     verify_artifact,
     write_safeset,
 )
-from tests.safeset_factory import Analytic, write_analytic
+from tests.safeset_factory import Scene, write_analytic
 
 SMALL = dict(shape=(7, 7, 7, 5, 5, 5), step=(0.05, 0.05, 0.05, 0.3, 0.3, 0.3),
              lower=(0.35, -0.15, 0.15, -0.6, -0.6, -0.6))
-# Support a ball of 0.1 m around the centre: most position nodes are outside it.
-SPEC = Analytic(support_radius=0.1, **SMALL)
+# Support a ball of 0.1 m around the grid's centre: most position nodes are outside it.
+SPEC = Scene(support_radius=0.1, **SMALL)
 ATOL_F32 = 1e-6  # float32 storage of values of order 1
 
 
@@ -45,39 +45,73 @@ def _chunk_files(path: Path, name: str) -> list[Path]:
 def test_round_trip_attributes(artifact: Path) -> None:
     ss = safeset.load(artifact)
     a = ss.attrs
-    assert a["schema"] == SCHEMA and a["schema_version"] == SCHEMA_VERSION
+    assert a["schema"] == SCHEMA and a["schema_version"] == SCHEMA_VERSION == 2
     assert a["conventions"] == conventions_dict()
     assert a["axes"]["shape"] == list(SPEC.shape)
     np.testing.assert_allclose(a["axes"]["lower"], SPEC.lower)
     np.testing.assert_allclose(a["axes"]["step"], SPEC.step)
     np.testing.assert_allclose(ss.reference_quat_xyzw, SPEC.reference_quat_xyzw, atol=1e-12)
-    assert (ss.tau, ss.kappa, ss.h_out, ss.alpha) == (0.25, 1.0, SPEC.h_out, SPEC.alpha)
+    assert (ss.tau, ss.kappa, ss.h_out, ss.alpha, ss.dt) == (SPEC.tau, SPEC.kappa, SPEC.h_out, SPEC.alpha, SPEC.dt)
+    assert ss.gamma == min(1.0, SPEC.alpha * SPEC.dt)  # the default
+    assert ss.rot_scale == pytest.approx(0.05 / 0.3)  # mean position step / mean rotation step
+    assert ss.recovery_speed == (0.05, 0.25)
+    np.testing.assert_allclose(ss.camera["K"], SPEC.K)
+    np.testing.assert_allclose(ss.camera["eef_from_cam"], SPEC.eef_from_cam)
+    assert (ss.camera["width"], ss.camera["height"], ss.fov_sigma) == (SPEC.width, SPEC.height, SPEC.fov_sigma)
+    np.testing.assert_allclose(ss.goal_position, SPEC.goal)
+    assert ss.constraints == SPEC.constraints
     assert a["encoder"] == {"id": "test-encoder", "hash": "sha256:0"}
     assert a["input_hashes"] == {"score": "sha256:1"}
-    assert a["params"]["kind"] == "quadratic"
-    assert set(a["checksums"]) == {"h", "grad_h", "support", "fov", "recog", "m_low"}
+    assert a["params"]["rho"] == "smooth"
+    assert a["components"] == ["recog"]
+    assert set(a["checksums"]) == {"rho", "sdist", "support", "h", "recog"}
+    assert 0 < a["inside_nodes"] < a["support_nodes"] < np.prod(SPEC.shape)
 
 
-def test_arrays_round_trip_and_outside_support_is_h_out(artifact: Path) -> None:
-    xi = SPEC.nodes()
-    support = SPEC.support(xi)
+def test_arrays_round_trip_and_h_is_the_node_formula(artifact: Path) -> None:
+    support = SPEC.support()
     with open_artifact(artifact) as art:
-        h = art.array("h")[...]
-        grad = art.array("grad_h")[...]
-        np.testing.assert_array_equal(art.array("support")[...], support)
-        np.testing.assert_allclose(art.array("fov")[...], np.where(support, 0.9, 0.0), atol=ATOL_F32)
-    np.testing.assert_allclose(h[support], SPEC.h(xi)[support], atol=ATOL_F32)
-    np.testing.assert_allclose(grad[support], SPEC.grad(xi)[support], atol=ATOL_F32)
+        rho = art.read("rho")
+        h = art.read("h").astype(float)
+        np.testing.assert_array_equal(art.read("support"), support)
+        np.testing.assert_allclose(art.read("recog"), np.where(support, SPEC.rho_field(), 0.0), atol=ATOL_F32)
+    np.testing.assert_allclose(rho[support], SPEC.rho_field()[support], atol=ATOL_F32)
+    assert np.all(rho[~support] == 0)  # rho is 0 off the support
     assert np.all(h[~support] == np.float32(SPEC.h_out))
-    assert np.all(grad[~support] == 0)
+    xi = SPEC.nodes()[support]
+    np.testing.assert_allclose(h[support], SPEC.h_direct(xi), atol=ATOL_F32)  # at nodes: no interpolation
+
+
+def test_sdist_is_the_signed_distance_to_the_inside_nodes(artifact: Path) -> None:
+    """Against brute force: the distance (positions in m, rotations x rot_scale) to the nearest inside node
+    for outside nodes, minus the distance to the nearest outside node (or beyond the grid) for inside nodes."""
+    with open_artifact(artifact) as art:
+        h = art.read("h").astype(float)
+        sdist = art.read("sdist").astype(float)
+        rot_scale = art.attrs["rot_scale"]
+    inside = h >= 0
+    idx = np.argwhere(np.ones(SPEC.shape, bool))
+    metric = np.array(SPEC.step[:3] + tuple(s * rot_scale for s in SPEC.step[3:]))
+    pts = idx * metric
+    rng = np.random.default_rng(0)
+    ins, outs = pts[inside.ravel()], pts[~inside.ravel()]
+    for k in rng.choice(len(idx), 200, replace=False):
+        node = tuple(idx[k])
+        if inside[node]:
+            border = min(min(i + 1, n - i) * m for i, n, m in zip(node, SPEC.shape, metric, strict=True))
+            want = -min(np.min(np.linalg.norm(outs - pts[k], axis=1)), border)
+        else:
+            want = np.min(np.linalg.norm(ins - pts[k], axis=1))
+        assert sdist[node] == pytest.approx(want, rel=1e-6, abs=1e-7)
+    assert np.all((sdist < 0) == inside)
 
 
 def test_empty_chunks_are_not_written(artifact: Path) -> None:
     with open_artifact(artifact) as art:
         grid = [-(-n // c) for n, c in zip(SPEC.shape, art.array("h").chunks, strict=True)]
-        stored = art.stored_chunks("h")
+        stored = art.stored_chunks("rho")
     assert 0 < len(stored) < np.prod(grid)
-    assert len(_chunk_files(artifact, "h")) == len(stored)
+    assert len(_chunk_files(artifact, "rho")) == len(stored)
 
 
 def test_zip_layout_loads_like_the_directory(tmp_path: Path, artifact: Path) -> None:
@@ -87,9 +121,10 @@ def test_zip_layout_loads_like_the_directory(tmp_path: Path, artifact: Path) -> 
     assert b.layout == "zip" and a.layout == "directory"
     assert a.attrs["checksums"] == b.attrs["checksums"]
     rng = np.random.default_rng(1)
-    pos = np.array(SPEC.center) + rng.uniform(-0.1, 0.1, (50, 3))
+    pos = np.array(SPEC.goal) + [0, 0, 0.15] + rng.uniform(-0.1, 0.1, (50, 3))
     quat = np.tile(SPEC.reference_quat_xyzw, (50, 1))
     np.testing.assert_array_equal(a.h_batch(pos, quat), b.h_batch(pos, quat))
+    assert np.any(a.h_batch(pos, quat) >= 0)
 
 
 def test_checksums_ignore_compression_level(tmp_path: Path) -> None:
@@ -110,8 +145,8 @@ def test_checksum_skips_fill_chunks_however_stored() -> None:
 
 def test_deleted_chunk_fails_the_checksum(tmp_path: Path) -> None:
     path = write_analytic(tmp_path / "safeset.zarr", SPEC, chunks=(2, 2, 2, 5, 5, 5))
-    _chunk_files(path, "grad_h")[0].unlink()
-    with pytest.raises(ArtifactError, match="checksum mismatch for array 'grad_h'"):
+    _chunk_files(path, "rho")[0].unlink()
+    with pytest.raises(ArtifactError, match="checksum mismatch for array 'rho'"):
         safeset.load(path)
     safeset.load(path, verify=False)  # the flag skips it; the missing chunk reads as outside
 
@@ -119,18 +154,18 @@ def test_deleted_chunk_fails_the_checksum(tmp_path: Path) -> None:
 def test_modified_component_fails_verification(tmp_path: Path) -> None:
     path = write_analytic(tmp_path / "safeset.zarr", SPEC, chunks=(2, 2, 2, 5, 5, 5))
     g = zarr.open_group(str(path), mode="r+")
-    fov = g["fov"][...]
-    fov[fov > 0] = 0.5
-    g["fov"][...] = fov
-    with pytest.raises(ArtifactError, match="checksum mismatch for array 'fov'"):
+    recog = g["recog"][...]
+    recog[recog > 0] = 0.5
+    g["recog"][...] = recog
+    with pytest.raises(ArtifactError, match="checksum mismatch for array 'recog'"):
         verify_artifact(path)
-    with pytest.raises(ArtifactError, match="fov"):
+    with pytest.raises(ArtifactError, match="recog"):
         safeset.load(path)
 
 
 def test_truncated_chunk_is_a_clear_error(tmp_path: Path) -> None:
     path = write_analytic(tmp_path / "safeset.zarr", SPEC, chunks=(2, 2, 2, 5, 5, 5))
-    chunk = _chunk_files(path, "h")[0]
+    chunk = _chunk_files(path, "sdist")[0]
     chunk.write_bytes(chunk.read_bytes()[:10])
     with pytest.raises(ArtifactError, match="truncated or corrupt"):
         safeset.load(path)
@@ -174,6 +209,13 @@ def _edit_attrs(path: Path, **changes: object) -> None:
     meta_path.write_text(json.dumps(meta))
 
 
+def test_schema_v1_must_be_rebuilt(tmp_path: Path) -> None:
+    path = write_analytic(tmp_path / "safeset.zarr", SPEC)
+    _edit_attrs(path, schema_version=1)
+    with pytest.raises(ArtifactError, match=r"schema v1 .*rebuild the artifact with `dvc repro grid`"):
+        safeset.load(path)
+
+
 def test_newer_schema_version_says_upgrade(tmp_path: Path) -> None:
     path = write_analytic(tmp_path / "safeset.zarr", SPEC)
     _edit_attrs(path, schema_version=SCHEMA_VERSION + 1)
@@ -185,44 +227,68 @@ def test_inconsistent_metadata(tmp_path: Path) -> None:
     path = write_analytic(tmp_path / "safeset.zarr", SPEC)
     _edit_attrs(path, axes={**json.loads((path / "zarr.json").read_text())["attributes"]["axes"],
                             "shape": [8, 7, 7, 5, 5, 5]})
-    with pytest.raises(ArtifactError, match="array 'h' has shape"):
+    with pytest.raises(ArtifactError, match="array 'rho' has shape"):
         safeset.load(path)
-    path = write_analytic(tmp_path / "b.zarr", SPEC)
-    _edit_attrs(path, h_out=0.5)
-    with pytest.raises(ArtifactError, match="h_out"):
-        safeset.load(path)
+    for key, value in (("h_out", 0.5), ("h_out", -0.2), ("gamma", 1.5), ("dt", 0.0), ("recovery_speed", [0.1]),
+                       ("camera", {"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "width": 8, "height": 8}),
+                       ("constraints", {"d_min": 0.0}), ("goal_position", [0, 0])):
+        path = write_analytic(tmp_path / f"{key}.zarr", SPEC)
+        _edit_attrs(path, **{key: value})
+        with pytest.raises(ArtifactError, match=key):
+            safeset.load(path)
 
 
 def test_missing_array(tmp_path: Path) -> None:
     path = write_analytic(tmp_path / "safeset.zarr", SPEC)
     import shutil
 
-    shutil.rmtree(path / "grad_h")
-    with pytest.raises(ArtifactError, match="array 'grad_h' is missing"):
+    shutil.rmtree(path / "sdist")
+    with pytest.raises(ArtifactError, match="array 'sdist' is missing"):
         safeset.load(path)
 
 
 def _kwargs() -> dict:
-    shape = (3, 3, 3, 2, 2, 2)
-    return dict(h=np.zeros(shape), grad_h=np.zeros(shape + (6,)), support=np.ones(shape, bool), lower=np.zeros(6),
-                step=np.ones(6), reference_quat_xyzw=[0, 0, 0, 1], tau=0.1, kappa=1.0, h_out=-1.0, alpha=1.0)
+    scene = Scene(shape=(3, 3, 3, 2, 2, 2), holes=0, lower=(0.45, -0.05, 0.2, -0.1, -0.1, -0.1),
+                  step=(0.05, 0.05, 0.05, 0.2, 0.2, 0.2))
+    shape = scene.shape
+    return dict(rho=np.full(shape, 0.9), support=np.ones(shape, bool), lower=scene.lower, step=scene.step,
+                reference_quat_xyzw=scene.reference_quat_xyzw, camera=scene.camera, goal_position=scene.goal,
+                fov_sigma=0.35, constraints=scene.constraints, tau=0.1, kappa=0.5, h_out=-1.0, alpha=10.0, dt=0.05)
+
+
+S = (3, 3, 3, 2, 2, 2)
 
 
 @pytest.mark.parametrize(
     ("change", "message"),
     [
         ({"h_out": 0.0}, "h_out must be < 0"),
+        ({"h_out": -0.4}, "must be < -tau"),
+        ({"kappa": 2.0}, "<= -kappa"),
         ({"alpha": 0.0}, "alpha must be > 0"),
-        ({"h": np.full((3, 3, 3, 2, 2, 2), np.nan)}, "h is not finite at node"),
-        ({"h": np.full((3, 3, 3, 2, 2, 2), -5.0)}, "must not exceed min"),
-        ({"grad_h": np.zeros((3, 3, 3, 2, 2, 2, 3))}, "grad_h must have shape"),
-        ({"support": np.ones((3, 3, 3, 2, 2, 2))}, "support must be a bool array"),
+        ({"dt": 0.0}, "dt must be > 0"),
+        ({"gamma": 0.0}, r"gamma must be in \(0, 1\]"),
+        ({"gamma": 1.5}, "gamma"),
+        ({"rot_scale": -1.0}, "rot_scale must be > 0"),
+        ({"recovery_speed": (0.1, 0.0)}, "recovery_speed"),
+        ({"rho": np.full(S, np.nan)}, "rho is not finite at node"),
+        ({"rho": np.full(S, 1.5)}, r"rho must be in \[0, 1\]"),
+        ({"rho": np.zeros(S)}, "no node is inside the safe set"),
+        ({"tau": 0.99}, "an empty safe set is not an artifact"),
+        ({"rho": np.zeros((3, 3, 3, 2, 2, 3))}, "rho must have shape"),
+        ({"support": np.ones(S)}, "support must be a 6-D bool array"),
         ({"reference_quat_xyzw": [0, 0, 0, 2]}, "unit quaternion"),
         ({"step": [1, 1, 1, 1, 1, 0]}, "step must be finite and > 0"),
-        ({"h": np.zeros((3, 3, 3, 2, 2, 1)), "grad_h": np.zeros((3, 3, 3, 2, 2, 1, 6)),
-          "support": np.ones((3, 3, 3, 2, 2, 1), bool)}, "integers >= 2"),
+        ({"rho": np.zeros((3, 3, 3, 2, 2, 1)), "support": np.ones((3, 3, 3, 2, 2, 1), bool)}, "integers >= 2"),
         ({"layout": "tar"}, "layout must be"),
-        ({"fov": np.zeros((3, 3, 3, 2, 2, 3))}, "fov must have shape"),
+        ({"components": {"fov": np.zeros((3, 3, 3, 2, 2, 3))}}, "component fov must have shape"),
+        ({"components": {"rho": np.zeros(S)}}, "component name 'rho'"),
+        ({"camera": {"K": np.eye(3), "width": 84, "height": 84}}, "camera lacks 'eef_from_cam'"),
+        ({"camera": {"K": np.eye(3), "width": 84.5, "height": 84, "eef_from_cam": np.eye(4)}}, "positive integers"),
+        ({"camera": {"K": np.eye(3), "width": 84, "height": 84, "eef_from_cam": 2 * np.eye(4)}}, "rigid"),
+        ({"goal_position": [0, 0]}, "goal_position must be 3 finite numbers"),
+        ({"fov_sigma": 0.0}, "fov_sigma must be > 0"),
+        ({"constraints": {"d_min": 0.0}}, "constraints lack 'd_max'"),
     ],
 )
 def test_writer_validates(tmp_path: Path, change: dict, message: str) -> None:

@@ -1,4 +1,5 @@
-"""The numba fast paths (safeset._numba) against the numpy reference: values, statuses and errors."""
+"""The numba fast paths (safeset._numba, compiling safeset._kernels) against the numpy reference running the
+same source: values, statuses, errors, unusual inputs, threads."""
 
 from __future__ import annotations
 
@@ -7,33 +8,30 @@ import pytest
 
 import safeset
 from safeset import SafeSet
-from safeset.conventions import matrix_to_quat, quat_to_matrix, so3_exp
-from tests.safeset_factory import Analytic, write_analytic
+from tests.safeset_factory import Scene, write_scene
 
 pytest.importorskip("numba")
 
-SPEC = Analytic(kind="quadratic", support_radius=0.1, phi_center=(0.05, -0.1, 0.0), alpha=3.0,
-                lower=(0.35, -0.15, 0.15, -0.6, -0.6, -0.6), step=(0.05, 0.05, 0.05, 0.3, 0.3, 0.3),
-                shape=(7, 7, 7, 5, 5, 5))
-VALUE_TOL = 1e-12  # the same multilinear interpolation summed in another order, float64
-U_TOL = 1e-10  # filtered actions (the multiplier divides by |grad|^2)
+SCENE = Scene(seed=5, holes=8, support_radius=0.15)
+VALUE_TOL = 1e-9  # the same arithmetic compiled and interpreted (libm may differ in the last bits)
+U_TOL = 1e-9  # filtered actions
 
 
 @pytest.fixture(scope="module", params=["float32", "float64"])
 def pair(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> tuple[SafeSet, SafeSet]:
-    """(numpy, numba) views of one artifact, for both value-table dtypes."""
-    path = write_analytic(tmp_path_factory.mktemp("speed") / "safeset.zarr", SPEC, dtype=request.param)
+    """(numpy, numba) views of one artifact, for both node-table dtypes."""
+    path = write_scene(tmp_path_factory.mktemp("speed") / "safeset.zarr", SCENE, dtype=request.param)
     a = safeset.load(path, backend="numpy")
     return a, a.with_backend("numba")
 
 
 def _poses(n: int, seed: int, spread: float = 1.3) -> tuple[np.ndarray, np.ndarray]:
-    """pos [n, 3], quat [n, 4]: inside the grid, across the support boundary, and some outside."""
+    """pos [n, 3], quat [n, 4]: inside the grid, across the support boundary, and some off the grid."""
     rng = np.random.default_rng(seed)
-    lo, step, shape = (np.asarray(x, dtype=float) for x in (SPEC.lower, SPEC.step, SPEC.shape))
+    lo, step, shape = (np.asarray(x, dtype=float) for x in (SCENE.lower, SCENE.step, SCENE.shape))
     xi = lo + step * (shape - 1) * (0.5 + spread * (rng.random((n, 6)) - 0.5))
-    R = quat_to_matrix(SPEC.reference_quat_xyzw) @ so3_exp(xi[:, 3:])
-    return xi[:, :3].copy(), matrix_to_quat(R) * rng.uniform(0.995, 1.005, (n, 1))  # norms within tolerance
+    pos, quat = SCENE.pose(xi)
+    return pos, quat * rng.uniform(0.995, 1.005, (n, 1))  # norms within tolerance
 
 
 def test_batch_kernels_equal_numpy(pair: tuple[SafeSet, SafeSet]) -> None:
@@ -46,7 +44,7 @@ def test_batch_kernels_equal_numpy(pair: tuple[SafeSet, SafeSet]) -> None:
     np.testing.assert_allclose(g_b, g_a, rtol=0, atol=VALUE_TOL)
     xi = a.xi_batch(pos, quat)
     np.testing.assert_allclose(b.h_xi_batch(xi), a.h_xi_batch(xi), rtol=0, atol=VALUE_TOL)
-    assert np.any(h_a == a.h_out) and np.any(h_a > 0)  # the sample covers outside and inside the support
+    assert np.any(h_a == a.h_out) and np.any(h_a > 0)  # the sample covers outside and inside
 
 
 def test_single_kernels_equal_numpy(pair: tuple[SafeSet, SafeSet]) -> None:
@@ -63,23 +61,22 @@ def test_single_kernels_equal_numpy(pair: tuple[SafeSet, SafeSet]) -> None:
 
 
 def test_constant_h_stays_exact(pair: tuple[SafeSet, SafeSet]) -> None:
-    """Far from the support every corner holds h_out: the interpolated h is exactly h_out."""
+    """Off the grid, and where the goal is out of view on the support, h is exactly h_out and -tau."""
     a, b = pair
-    xi = np.array([*(np.array(SPEC.center) - 0.14), 0.0, 0.0, 0.0])
-    pos, quat = xi[None, :3], matrix_to_quat(quat_to_matrix(SPEC.reference_quat_xyzw))[None]
+    pos, quat = _poses(2000, 2)
     for ss in (a, b):
-        assert ss.h(pos[0], quat[0]) == ss.h_out
-        assert ss.h_batch(pos, quat)[0] == ss.h_out
-        assert ss.h_and_grad_batch(pos, quat)[0][0] == ss.h_out
+        h = ss.h_batch(pos, quat)
+        assert np.any(h == ss.h_out) and np.any(h == -ss.tau)
+        assert np.all((h >= -ss.tau) | (h == ss.h_out))  # nothing between h_out and -tau on this scene
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"u_min": -1.0, "u_max": 1.0}, {"weights": [1, 2, 3, 1, 2, 3]},
                                     {"u_min": [-0.2] * 6, "u_max": np.full(6, 0.3), "weights": np.arange(1.0, 7.0)},
                                     {"u_min": 0.05, "u_max": 0.1}, {"action": "delta_pose", "dt": 0.1},
-                                    {"alpha": 0.5}])
+                                    {"alpha": 0.5}, {"gamma": 0.05}, {"dt": 0.2}])
 def test_filter_kernels_equal_numpy(pair: tuple[SafeSet, SafeSet], kwargs: dict) -> None:
     a, b = pair
-    pos, quat = _poses(200, 2)
+    pos, quat = _poses(200, 3)
     rng = np.random.default_rng(3)
     statuses = set()
     for i in range(len(pos)):
@@ -87,13 +84,14 @@ def test_filter_kernels_equal_numpy(pair: tuple[SafeSet, SafeSet], kwargs: dict)
         ra, rb = a.filter(pos[i], quat[i], u, **kwargs), b.filter(pos[i], quat[i], u, **kwargs)
         assert (rb.status, rb.intervened) == (ra.status, ra.intervened)
         assert isinstance(rb.h, float) and rb.h == pytest.approx(ra.h, abs=VALUE_TOL)
+        assert rb.h_next == pytest.approx(ra.h_next, abs=VALUE_TOL)
         np.testing.assert_allclose(rb.u, ra.u, rtol=0, atol=U_TOL)
         np.testing.assert_allclose(rb.grad, ra.grad, rtol=0, atol=VALUE_TOL)
         assert rb.multiplier == pytest.approx(ra.multiplier, rel=1e-9, abs=1e-12)
         # Lists take the reference checks, then the same kernel.
         rl = b.filter(pos[i].tolist(), quat[i].tolist(), u.tolist(), **kwargs)
         assert rl.status == rb.status
-        np.testing.assert_allclose(rl.u, rb.u, rtol=0, atol=U_TOL)  # normalized in Python: rounding
+        np.testing.assert_allclose(rl.u, rb.u, rtol=0, atol=U_TOL)
         statuses.add(ra.status)
     assert len(statuses) >= 2  # the sample exercises more than one branch
 
@@ -124,7 +122,8 @@ BAD_FILTER = [
     (([0.5, 0, 0.3], [0, 0, 0, 1], [0, 0, np.nan, 0, 0, 0]), {}, "u_nominal contains NaN"),
     (([0.5, 0, 0.3], [0, 0, 0, 1], np.zeros(5)), {}, r"u_nominal must have shape \(6,\)"),
     (([0.5, 0, 0.3], [0, 0, 0, 1], np.zeros(6)), {"alpha": -1.0}, "alpha must be finite and >= 0"),
-    (([0.5, 0, 0.3], [0, 0, 0, 1], np.zeros(6)), {"action": "delta_pose"}, "dt must be"),
+    (([0.5, 0, 0.3], [0, 0, 0, 1], np.zeros(6)), {"dt": 0.0}, "dt must be"),
+    (([0.5, 0, 0.3], [0, 0, 0, 1], np.zeros(6)), {"gamma": np.nan}, "gamma must be"),
     (([0.5, 0, 0.3], [0, 0, 0, 1], np.zeros(6)), {"weights": [1, 1, 1, 1, 1, -1]}, "weights must be > 0"),
     (([0.5, 0, 0.3], [0, 0, 0, 1], np.zeros(6)), {"weights": [1.0]}, r"weights must have shape \(6,\)"),
     (([0.5, 0, 0.3], [0, 0, 0, 1], np.zeros(6)), {"u_min": np.ones((1, 6))}, r"u_min must have shape \(6,\)"),
@@ -172,9 +171,16 @@ def test_norm_at_the_tolerance_follows_the_reference(pair: tuple[SafeSet, SafeSe
     """A row the kernel's norm check flags but the reference accepts is evaluated, not rejected."""
     a, b = pair
     pos, quat = _poses(300, 6)
-    from safeset.conventions import QUAT_NORM_TOL
+    from safeset.conventions import QUAT_NORM_TOL, normalize_quat
 
-    quat[10] *= (1.0 + QUAT_NORM_TOL) / np.linalg.norm(quat[10])  # exactly at the tolerance
+    for k in range(50):  # at the tolerance, as close as the reference still accepts
+        q = quat[10] * (1.0 + QUAT_NORM_TOL - k * 1e-16) / np.linalg.norm(quat[10])
+        try:
+            normalize_quat(q)
+        except ValueError:
+            continue
+        quat[10] = q
+        break
     np.testing.assert_allclose(b.h_batch(pos, quat), a.h_batch(pos, quat), rtol=0, atol=VALUE_TOL)
 
 
@@ -201,9 +207,18 @@ def test_threads_share_one_instance(pair: tuple[SafeSet, SafeSet]) -> None:
 def test_warm_up_compiles_batches_without_changing_them(pair: tuple[SafeSet, SafeSet]) -> None:
     """warm_up() is a no-op on numpy and leaves the numba batch results as they were."""
     a, b = pair
-    pos, quat = _poses(50, 7)
+    pos, quat = _poses(50, 8)
     before = b.h_batch(pos, quat)
     a.warm_up()
     b.warm_up()
     np.testing.assert_array_equal(b.h_batch(pos, quat), before)
     np.testing.assert_allclose(before, a.h_batch(pos, quat), rtol=0, atol=VALUE_TOL)
+
+
+def test_one_source() -> None:
+    """The compiled kernels are the numpy path's own functions (no second implementation to drift)."""
+    from safeset import _kernels, _numba
+
+    assert _numba.pose_eval is _kernels.pose_eval
+    assert _numba.single_kernels(np.dtype(np.float32)).filter_one.py_func is _kernels.filter_one
+    assert _numba.qp_box.py_func is _kernels.qp_box
