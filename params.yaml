@@ -347,9 +347,15 @@ evaluate:
   - ood1
   - ood2
   - ood3
-  rollouts: 4
-  seeds: 2
-  seed: 100
+  modes:
+  - raw
+  - monitor
+  - safe
+  - safe_monitor
+  rollouts: 50
+  seed_set: report
+  batched: true
+  batch_size: 64
   world:
     horizon: 50
     v_max: 0.25
@@ -358,11 +364,12 @@ evaluate:
     success_rot_tol_deg: 15.0
   alpha: null
   ood_start_distance:
-  - 0.38
+  - 0.4
   - 0.48
   ood_start_azimuth_deg:
-  - -75.0
+  - 45.0
   - 75.0
+  ood_start_elevation_deg: null
   ood_start_rotation_noise_deg: 10.0
   push_at: 0.3
   push_distance:
@@ -374,6 +381,9 @@ evaluate:
   recovery_steps: 5
   h_tol: 1.0e-06
   novel_objects: 3
+  monitor:
+    false_alarm_rate: 0.05
+    calib_frames: world
   splat: artifacts/splat/splat.ply
   recog: artifacts/embed/recog.npz
   direct_states: 300

@@ -1,16 +1,54 @@
-"""Stage `evaluate`: closed-loop success of the policy raw vs filtered by the safe set (the paper's Table 2).
+"""Stage `evaluate`: closed-loop success of the policy raw, monitored, and filtered by the safe set (Table 2).
 
 World (``backend``): "tabletop", the embedded synthetic tabletop with a kinematic eef and the wrist camera
 rendered each step (:mod:`pipeline.world`); or "robosuite", the optional robosuite Lift backend
 (:mod:`pipeline.robosuite_world`, the ``sim`` extra) with the same kinematic twist semantics. Conditions:
-clean; cluttered (a distractor cube of the same shape and another colour); OOD-I (unseen start states plus
-mid-trajectory pushes); OOD-II (novel distractor objects); OOD-III (both). Each condition is run raw and
-safe (the runtime filter on every action) over several seeds, with the same starts, pushes and clutter
-for both modes.
+clean; cluttered (a distractor cube of the same shape and another colour); OOD-I (starts outside the
+demos' start distribution plus a mid-trajectory push); OOD-II (novel distractor objects); OOD-III (both).
+
+Modes (``modes``), on the same start seeds: ``raw`` (the policy alone); ``monitor`` (the image-monitor
+baseline of :mod:`pipeline.monitor`: the robot stops, zero twist, while the Mahalanobis D^2 of the live
+frame's policy embedding exceeds a split-conformal threshold set on the calib split); ``safe`` (the
+runtime filter on every action); ``safe_monitor`` (the monitor's command, the policy's action or the stop,
+then the filter: the filter stays the last layer, so a pushed robot is still brought back into S).
+
+**Power and seeds.** Every cell (condition x mode) runs ``rollouts`` episodes (50 by default), episode i on
+start seed ``first + i`` of the chosen ``seed_set``: ``report`` seeds start at 2 000 000, ``tune`` seeds at
+1 000 000 (at most 1 000 000 rollouts, so the two ranges are disjoint). A seed fixes its episode's start
+(``np.random.default_rng([seed, 0])``), clutter (``[seed, 1]``) and push (``[seed, 2]``), so the modes of a
+condition are paired by seed, and so are conditions that share a start distribution (clean, cluttered and
+OOD-II; OOD-I and OOD-III). What was tuned on what: any parameter chosen by looking at closed-loop results
+must be chosen on ``seed_set: tune`` and reported on ``report``. The parameters chosen on closed-loop
+tables before this split (``grid.alpha`` = 1/dt and ``score.support_dilation``) were picked on the old
+default's 8 rollouts per cell from ``default_rng([100, condition, seed])``, a third stream disjoint from
+both sets; the report seeds have never been used to choose anything. Per cell the stage reports n, the
+successes and the rate with a Wilson 95 % interval; paired comparisons (safe, monitor and safe_monitor
+against raw, and safe against monitor) give the two-sided exact McNemar p-value (a binomial test of the
+discordant pairs, ``scipy.stats.binomtest``).
+
+**OOD starts** (OOD-I, OOD-III) lie outside the demos' start distribution by construction: the demos
+start at a distance, azimuth and elevation (about the goal) drawn uniformly from the demo store's
+``synthetic.config.start_*`` ranges; OOD starts draw each from ``ood_start_distance``,
+``ood_start_azimuth_deg`` (a magnitude range, the side drawn at random) and ``ood_start_elevation_deg``,
+and every one of those that is set must be disjoint from the demos' range (checked before any rollout,
+with an error naming both ranges); one left null uses the demos' range, and at least one must be set.
+Pushes are given by their pose-space magnitude: a horizontal translation of ``push_distance`` metres and a
+rotation of ``push_rotation_deg`` about a random axis, at ``push_at`` of the horizon.
+
+**Batched rollouts** (``batched``, the default on the tabletop backend): all episodes of a condition, every
+mode, step together. Each step renders the frames of every live episode in one batched call
+(:func:`pipeline.world.render_batch`) and runs one batched policy forward (``act_batch``; the monitor's
+embedding comes from the same forward when it uses the policy's own feature), then filters each episode.
+A state whose scene, pose and gripper equal another's (the modes of one seed until they part, a stopped
+robot) is rendered and evaluated once. It gives the results of the one-at-a-time loop (:func:`rollout`,
+``batched: false``, and the robosuite backend's only loop) for the same seeds: bit for bit with a
+deterministic per-frame policy (``tests/test_evaluate.py``), and up to the float rounding of a batched
+network forward otherwise (``benchmarks/bench_evaluate.py`` measures both).
 
 A rollout visits the states x_0 .. x_T (T <= horizon actions; it stops at the first state that meets the
 success tolerances) and records h(x_t) at each. Metrics per condition and mode (``metrics.json``):
 
+- ``n``, ``successes``, ``success_rate``, ``success_ci95_low`` / ``success_ci95_high`` (Wilson 95 %).
 - ``violation_rate``: the fraction of *counted* states with h < -h_tol (``h_tol``, default 1e-6, absorbs
   the rounding of a filter that holds the eef on S's boundary, where h is 0 up to ~1e-16). A state x_t is
   not counted when (a) it lies within ``recovery_steps`` of a push at step t_p (t_p <= t < t_p +
@@ -27,16 +65,22 @@ success tolerances) and records h(x_t) at each. Metrics per condition and mode (
 - ``push_exit_rate``: the fraction of pushed rollouts with h < -h_tol right after the push;
   ``push_return_rate``: of those, the fraction back at h >= -h_tol when the recovery window ends (at
   state t_p + recovery_steps; None when no push left S).
-- ``success_rate`` (mean over seeds) and ``success_std`` (std over seeds), ``intervention_rate`` (actions the
-  CBF constraint changed / actions; clipping to the action limits alone does not count), ``time_to_success_s``, ``rollouts``.
+- ``intervention_rate`` (actions the CBF constraint changed / actions; clipping to the action limits alone
+  does not count), ``time_to_success_s``.
+- Monitor (None without one): ``alarm_frame_rate`` (observed frames over the threshold, in every mode:
+  for raw it is the rate the monitor would alarm at), ``alarm_rollout_rate`` (rollouts with an alarm),
+  ``stop_rate`` (actions replaced by the stop; monitor modes only).
 
-``rollouts.json`` keeps every rollout's per-state h, counted mask and filter status so that each
-number above can be recomputed.
+``metrics.json`` also holds per condition ``paired`` (the McNemar comparisons), ``monitor`` (its
+threshold and calibration), ``seeds`` and the ``invariance`` block (issue 14: the clean safe rollouts).
+``rollouts.json`` keeps every rollout's seed, per-state h, counted mask, filter status, monitor D^2 and
+stops, so that each number above can be recomputed.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -47,8 +91,9 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.io import atomic_output, write_json
+from pipeline.monitor import Monitor, MonitorConfig
 from pipeline.robosuite_world import RobosuiteConfig
-from pipeline.world import World, WorldConfig
+from pipeline.world import World, WorldConfig, kinematic_step, push_pose
 from safeset.conventions import matrix_to_quat
 from stages.common import main
 
@@ -57,11 +102,22 @@ log = logging.getLogger("safeset.evaluate")
 CONDITIONS = ("clean", "cluttered", "ood1", "ood2", "ood3")
 CONDITION_NAMES = {"clean": "Clean", "cluttered": "Cluttered", "ood1": "OOD-I (start + push)",
                    "ood2": "OOD-II (novel objects)", "ood3": "OOD-III (both)"}
+MODES = ("raw", "monitor", "safe", "safe_monitor")
+MODE_NAMES = {"raw": "raw", "monitor": "monitor", "safe": "safe", "safe_monitor": "safe + monitor"}
+SAFE_MODES = ("safe", "safe_monitor")
+MONITOR_MODES = ("monitor", "safe_monitor")
+# Paired comparisons (baseline, treatment) reported when both modes ran.
+PAIRS = (("raw", "safe"), ("raw", "monitor"), ("raw", "safe_monitor"), ("monitor", "safe"))
 BACKENDS = ("tabletop", "robosuite")
-METRIC_KEYS = ("success_rate", "success_std", "intervention_rate", "violation_rate", "h_negative_rate",
-               "start_outside_rate", "entry_rate", "entry_time_s", "push_exit_rate", "push_return_rate",
-               "push_return_time_s_median", "push_return_time_s_max", "push_returned_fraction",
-               "time_to_success_s", "rollouts")
+SEED_SETS = {"tune": 1_000_000, "report": 2_000_000}  # the first start seed of each set
+MAX_ROLLOUTS = 1_000_000  # keeps the seed sets disjoint
+GRIPPER_OPEN = 0.08  # the gripper state every rollout starts with (m), as the synthetic demos do
+WILSON_Z = 1.959963984540054  # the standard normal's 97.5 % quantile
+METRIC_KEYS = ("n", "successes", "success_rate", "success_ci95_low", "success_ci95_high", "intervention_rate",
+               "violation_rate", "h_negative_rate", "start_outside_rate", "entry_rate", "entry_time_s",
+               "push_exit_rate", "push_return_rate", "push_return_time_s_median", "push_return_time_s_max",
+               "push_returned_fraction", "time_to_success_s", "alarm_frame_rate", "alarm_rollout_rate",
+               "stop_rate", "rollouts")
 
 
 @dataclass
@@ -69,7 +125,8 @@ class EvaluateConfig:
     """Closed-loop evaluation into `artifacts/eval/`."""
 
     demos: Path = Path("artifacts/demos.zarr")
-    """The demo store (tabletop backend: its synthetic scene config defines the world)."""
+    """The demo store (tabletop backend: its synthetic scene config defines the world; its calib split sets
+    the monitor's threshold)."""
     safeset: Path = Path("artifacts/safeset.zarr")
     """The safe-set artifact the filter uses."""
     policy: Path = Path("artifacts/policy/model")
@@ -84,38 +141,47 @@ class EvaluateConfig:
     """The robosuite backend's environment, camera and start states (used only with backend robosuite)."""
     conditions: tuple[str, ...] = CONDITIONS
     """Conditions to run, from clean, cluttered, ood1, ood2, ood3."""
-    rollouts: int = 4
-    """Rollouts per seed, condition and mode."""
-    seeds: int = 2
-    """Seeds per condition and mode (success_std is the std over seeds)."""
-    seed: int = 100
-    """Base seed of start states, pushes and clutter (differs from the demos' seeds)."""
+    modes: tuple[str, ...] = MODES
+    """Modes to run on the same seeds, from raw, monitor, safe, safe_monitor."""
+    rollouts: int = 50
+    """Rollouts per condition and mode (the cell size n), one start seed each."""
+    seed_set: str = "report"
+    """Start seeds: "report" (the reported numbers) or "tune" (a disjoint range for choosing parameters)."""
+    batched: bool = True
+    """Step all episodes of a condition together (tabletop); false: the one-at-a-time reference loop."""
+    batch_size: int = 64
+    """Frames per batched render and policy forward."""
     world: WorldConfig = field(default_factory=WorldConfig)
     """Kinematics, limits and success tolerances."""
     alpha: float | None = None
     """CBF rate alpha (1/s); None uses the artifact's suggested value."""
-    ood_start_distance: tuple[float, float] = (0.38, 0.48)
-    """OOD-I/III start distance range from the goal (the demos used less)."""
-    ood_start_azimuth_deg: tuple[float, float] = (-75.0, 75.0)
-    """OOD-I/III start azimuth range."""
+    ood_start_distance: tuple[float, float] | None = (0.40, 0.48)
+    """OOD-I/III start distance range from the goal (m), disjoint from the demos'; null: the demos' range."""
+    ood_start_azimuth_deg: tuple[float, float] | None = (45.0, 75.0)
+    """OOD-I/III start azimuth magnitude range (deg; the side is random), disjoint from the demos' range on
+    both sides; null: the demos' range."""
+    ood_start_elevation_deg: tuple[float, float] | None = None
+    """OOD-I/III start elevation range (deg), disjoint from the demos'; null: the demos' range."""
     ood_start_rotation_noise_deg: float = 10.0
-    """OOD-I/III start orientation noise."""
+    """OOD-I/III start orientation noise (std, deg)."""
     push_at: float = 0.3
     """OOD-I/III: the push comes at this fraction of the horizon."""
     push_distance: tuple[float, float] = (0.04, 0.08)
-    """Push translation range (m), in a random horizontal direction."""
+    """Push translation magnitude range (m), in a random horizontal direction."""
     push_rotation_deg: tuple[float, float] = (10.0, 20.0)
-    """Push rotation range, about a random axis."""
+    """Push rotation magnitude range (deg), about a random axis."""
     recovery_steps: int = 5
     """States from a push on (the push step included) that violation_rate does not count."""
     h_tol: float = 1e-6
     """violation_rate counts h < -h_tol (rounding on S's boundary is not a violation); 0 = strict."""
     novel_objects: int = 3
     """OOD-II/III: novel boxes of random size and colour placed around the goal."""
+    monitor: MonitorConfig = field(default_factory=MonitorConfig)
+    """The monitor baseline's false-alarm rate and calibration frames (modes monitor, safe_monitor)."""
     splat: Path = Path("artifacts/splat/splat.ply")
     """The splat the safe set was scored with (direct scoring of visited states, see ``direct_states``)."""
     recog: Path = Path("artifacts/embed/recog.npz")
-    """The embed stage's RECOG statistics (the same scorer as the score stage)."""
+    """The embed stage's statistics: RECOG for direct scoring, and the monitor's mean and precision."""
     direct_states: int = 300
     """Invariance check: visited states of clean safe rollouts started inside S, drawn at random and scored
     directly (render + encoder) to report how often the directly scored h is < 0; 0 skips it."""
@@ -124,8 +190,17 @@ class EvaluateConfig:
         unknown = set(self.conditions) - set(CONDITIONS)
         if unknown:
             raise ValueError(f"evaluate.conditions: unknown {sorted(unknown)}; choose from {list(CONDITIONS)}")
-        if self.rollouts < 1 or self.seeds < 1:
-            raise ValueError(f"evaluate.rollouts and seeds must be >= 1, got {self.rollouts}, {self.seeds}")
+        bad_modes = set(self.modes) - set(MODES)
+        if bad_modes or not self.modes:
+            raise ValueError(f"evaluate.modes: unknown {sorted(bad_modes)} or none given ({list(self.modes)}); "
+                             f"choose from {list(MODES)}")
+        if not 1 <= self.rollouts <= MAX_ROLLOUTS:
+            raise ValueError(f"evaluate.rollouts must be in [1, {MAX_ROLLOUTS}] (the seed sets are that wide), "
+                             f"got {self.rollouts}")
+        if self.seed_set not in SEED_SETS:
+            raise ValueError(f"evaluate.seed_set must be one of {list(SEED_SETS)}, got {self.seed_set!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"evaluate.batch_size must be >= 1, got {self.batch_size}")
         if self.backend not in BACKENDS:
             raise ValueError(f"evaluate.backend must be one of {list(BACKENDS)}, got {self.backend!r}")
         if not self.h_tol >= 0:
@@ -136,8 +211,84 @@ class EvaluateConfig:
             raise ValueError(f"evaluate.push_at must be in [0, 1), got {self.push_at}")
         if self.direct_states < 0:
             raise ValueError(f"evaluate.direct_states must be >= 0, got {self.direct_states}")
+        for name, lo_min, hi_max in (("ood_start_distance", 0.0, math.inf), ("ood_start_azimuth_deg", 0.0, 180.0),
+                                     ("ood_start_elevation_deg", -90.0, 90.0), ("push_distance", 0.0, math.inf),
+                                     ("push_rotation_deg", 0.0, 180.0)):
+            r = getattr(self, name)
+            if r is not None and not (len(r) == 2 and lo_min <= r[0] <= r[1] <= hi_max):
+                raise ValueError(f"evaluate.{name} must be (low, high) with {lo_min} <= low <= high <= {hi_max}, "
+                                 f"got {r!r}")
+        if all(getattr(self, n) is None for n in OOD_RANGES):
+            raise ValueError(f"evaluate: set at least one of {list(OOD_RANGES)} (else OOD starts are demo starts)")
         for name in ("demos", "safeset", "policy", "out_dir", "splat", "recog"):
             setattr(self, name, Path(getattr(self, name)))
+
+    @property
+    def seeds(self) -> list[int]:
+        """The start seeds of the cells: episode i of every condition and mode uses seed ``seeds[i]``."""
+        return [SEED_SETS[self.seed_set] + i for i in range(self.rollouts)]
+
+
+# OOD start range -> the demos' SyntheticConfig field it must be disjoint from.
+OOD_RANGES = {"ood_start_distance": "start_distance", "ood_start_azimuth_deg": "start_azimuth_deg",
+              "ood_start_elevation_deg": "start_elevation_deg"}
+
+
+def _disjoint(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Closed ranges that share at most an end point (a set of measure zero for a uniform draw)."""
+    return a[1] <= b[0] or b[1] <= a[0]
+
+
+def check_ood_starts(cfg: EvaluateConfig, demo_ranges: dict[str, tuple[float, float]]) -> None:
+    """Raise ValueError unless every set OOD start range is disjoint from the demos' ``start_*`` range.
+
+    The azimuth is a magnitude range: both sides, (low, high) and (-high, -low), must miss the demos' range.
+    """
+    for name, demo_key in OOD_RANGES.items():
+        r = getattr(cfg, name)
+        if r is None:
+            continue
+        demo = tuple(float(v) for v in demo_ranges[demo_key])
+        sides = [tuple(r), (-r[1], -r[0])] if name == "ood_start_azimuth_deg" else [tuple(r)]
+        for side in sides:
+            if not _disjoint(side, demo):  # type: ignore[arg-type]
+                raise ValueError(f"evaluate.{name} {list(r)} overlaps the demos' {demo_key} {list(demo)} "
+                                 f"(demo store synthetic config){' on the side ' + str(list(side)) if len(sides) > 1 else ''}: "
+                                 "OOD starts must lie outside the demos' start distribution")
+
+
+# ----------------------------------------------------------------------------------------------- statistics
+
+
+def wilson_interval(successes: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
+    """Wilson score interval (default 95 %) of a binomial rate from ``successes`` of ``n``."""
+    if n <= 0 or not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval needs 0 <= successes <= n and n > 0, got {successes} of {n}")
+    p, z2 = successes / n, z * z
+    center = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    return max(0.0, center - half), min(1.0, center + half)
+
+
+def mcnemar_exact(base: np.ndarray, treatment: np.ndarray) -> dict[str, Any]:
+    """Exact McNemar test of paired successes base [n] vs treatment [n] (bool, paired by seed).
+
+    Returns the discordant counts (``gains``: treatment succeeded where base failed; ``losses``: the
+    reverse), the difference of the rates, and the two-sided p-value of the binomial test of gains among the
+    discordant pairs at 1/2 (1.0 with no discordant pair).
+    """
+    from scipy.stats import binomtest
+
+    a, b = np.asarray(base, bool), np.asarray(treatment, bool)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired outcomes must be two [n] arrays, got {a.shape} and {b.shape}")
+    gains, losses = int(np.sum(~a & b)), int(np.sum(a & ~b))
+    p = float(binomtest(gains, gains + losses, 0.5).pvalue) if gains + losses else 1.0
+    return {"n": int(a.size), "gains": gains, "losses": losses,
+            "difference": float(b.mean() - a.mean()) if a.size else 0.0, "p_value": p}
+
+
+# ------------------------------------------------------------------------------------------------- rollouts
 
 
 def _novel_boxes(rng: np.random.Generator, goal: np.ndarray, n: int) -> list:
@@ -166,58 +317,242 @@ def counted_mask(h: np.ndarray, push_step: int | None, recovery: int, h_tol: flo
     return counted
 
 
-def rollout(world: World, policy: Any, ss: Any, start: np.ndarray, safe: bool, alpha: float | None,
-            push: tuple[int, np.ndarray, np.ndarray] | None, recovery: int, h_tol: float = 0.0) -> dict:
-    """One episode from ``start`` [4, 4]; per-state h, counted mask and filter status, success and the path.
+Push = tuple[int, np.ndarray, np.ndarray]  # (step, dp [3], drot [3])
+
+
+@dataclass
+class Episode:
+    """One start seed's world, start pose [4, 4] and push (None outside OOD-I/III)."""
+
+    seed: int
+    world: World
+    start: np.ndarray
+    push: Push | None
+
+
+class Agent:
+    """The policy, and the monitor when one watches: actions and monitor scores for a batch of frames.
+
+    ``policy`` needs ``act(image, world_from_eef, gripper) -> action``; with ``act_batch`` (as
+    :class:`pipeline.policy.BCPolicy`) a batch is one forward. ``shared``: the monitor's embedding is the
+    policy's own image feature (the embed stage froze the policy's encoder at its ``feature`` tap), taken
+    from the same forward instead of a second one.
+    """
+
+    def __init__(self, policy: Any, monitor: Monitor | None = None, shared: bool = False) -> None:
+        if monitor is not None and not shared and monitor.embed is None:
+            raise ValueError("Agent: the monitor needs an embed function unless it shares the policy's forward")
+        self.policy, self.monitor, self.shared = policy, monitor, shared
+
+    def __call__(self, images: np.ndarray, world_from_eef: np.ndarray, gripper: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(actions [B, A] float64, monitor D^2 [B] or None) for images [B, H, W, 3] uint8, poses [B, 4, 4]
+        and gripper states [B, G]."""
+        if self.monitor is not None and self.shared:
+            actions, emb = _act_and_embed(self.policy, images, world_from_eef, gripper)
+            return actions, self.monitor.score(emb)
+        if hasattr(self.policy, "act_batch"):
+            actions = np.asarray(self.policy.act_batch(images, world_from_eef, gripper), float)
+        else:
+            actions = np.stack([np.asarray(self.policy.act(im, T, g), float)
+                                for im, T, g in zip(images, world_from_eef, gripper, strict=True)])
+        if self.monitor is None:
+            return actions, None
+        return actions, self.monitor.score(self.monitor.embed(images))  # type: ignore[misc]
+
+
+def _act_and_embed(policy: Any, images: np.ndarray, world_from_eef: np.ndarray, gripper: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """BCPolicy.act_batch's actions [B, A] and the image features [B, F] it computes on the way."""
+    import torch
+
+    from pipeline.policy import state_vector
+
+    net = policy.net
+    with torch.no_grad():
+        feats = net.features(torch.from_numpy(np.ascontiguousarray(images)))
+        state = torch.from_numpy(state_vector(world_from_eef, gripper, policy.model_cfg.state))
+        pred = net.head_forward(feats, state)
+        return (pred * net.action_std + net.action_mean).double().numpy(), feats.float().numpy()
+
+
+def _control(action: np.ndarray, d2: float | None, monitor: Monitor | None, ss: Any, pos: np.ndarray,
+             quat: np.ndarray, mode: str, alpha: float | None, u_max: np.ndarray, dt: float,
+             gripper: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, bool, bool, bool]:
+    """One step's command: (twist u [6], gripper [G], status, intervened, alarm, stopped).
+
+    The monitor modes replace the policy's action by the stop (zero twist, gripper held) while the monitor
+    alarms; the safe modes then filter the command.
+    """
+    alarm = monitor is not None and d2 is not None and bool(monitor.alarm(np.array([d2]))[0])
+    stop = alarm and mode in MONITOR_MODES
+    u = np.zeros(6) if stop else np.asarray(action, float)[:6]
+    if mode in SAFE_MODES:
+        # The world's limits are the filter's box, and the world integrates as the filter's successor
+        # check does, so the action it certifies is the one executed.
+        res = ss.filter(pos, quat, u, alpha=alpha, u_min=-u_max, u_max=u_max, dt=dt)
+        status = str(res.status)
+        # Clipping to the limits alone ("ok") is not an intervention: the world clips raw actions too.
+        changed = bool(res.intervened) and res.status != "ok"
+        u = res.u
+    else:
+        status, changed = ("stop" if stop else "raw"), False
+    if not stop and len(action) > 6:
+        gripper = np.asarray(action, float)[6:7]
+    return u, gripper, status, changed, alarm, stop
+
+
+class _Record:
+    """The per-state and per-action lists of one rollout while it runs."""
+
+    def __init__(self) -> None:
+        self.h: list[float] = []
+        self.path: list[np.ndarray] = []
+        self.poses: list[np.ndarray] = []
+        self.status: list[str] = []
+        self.changed: list[bool] = []
+        self.d2: list[float] = []
+        self.alarm: list[bool] = []
+        self.stopped: list[bool] = []
+        self.success_step: int | None = None
+
+    def state(self, ss: Any, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pos, quat = T[:3, 3], matrix_to_quat(T[:3, :3])
+        self.path.append(pos.copy())
+        self.poses.append(T.copy())
+        self.h.append(ss.h(pos, quat))
+        return pos, quat
+
+    def action(self, d2: float | None, status: str, changed: bool, alarm: bool, stop: bool) -> None:
+        self.status.append(status)
+        self.changed.append(changed)
+        self.alarm.append(alarm)
+        self.stopped.append(stop)
+        if d2 is not None:
+            self.d2.append(float(d2))
+
+    def result(self, push: Push | None, recovery: int, h_tol: float, monitored: bool) -> dict:
+        h = np.asarray(self.h)
+        push_step = None if push is None or push[0] >= len(h) else push[0]
+        return {"success": self.success_step is not None, "h": h, "path": np.asarray(self.path),
+                "status": self.status, "poses": np.asarray(self.poses).reshape(-1, 4, 4),
+                "intervened": np.asarray(self.changed, bool), "push_step": push_step,
+                "counted": counted_mask(h, push_step, recovery, h_tol), "time_to_success": self.success_step,
+                "d2": np.asarray(self.d2) if monitored else None, "alarm": np.asarray(self.alarm, bool),
+                "stopped": np.asarray(self.stopped, bool)}
+
+
+def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, alpha: float | None,
+            push: Push | None, recovery: int, h_tol: float = 0.0) -> dict:
+    """One episode from ``start`` [4, 4] in ``mode``, one step at a time (the reference loop).
 
     ``push`` is (step, dp [3], drot [3]): the disturbance acts just before state ``step`` is measured.
+    Returns per-state h, path and poses, per-action filter status, interventions, monitor D^2 and stops,
+    the counted mask, success and its step.
     """
     world.reset(start)
-    gripper = np.array([0.08])
-    hs, path, status, changed, poses_seen = [], [], [], [], []
-    success_step = None
+    gripper = np.array([GRIPPER_OPEN])
+    rec = _Record()
     u_max = world.cfg.u_max
     for t in range(world.cfg.horizon + 1):
         if push is not None and t == push[0]:
             world.push(push[1], push[2])
         T = world.world_from_eef
-        pos, quat = T[:3, 3], matrix_to_quat(T[:3, :3])
-        path.append(pos.copy())
-        poses_seen.append(T.copy())
-        hs.append(ss.h(pos, quat))
+        pos, quat = rec.state(ss, T)
         if world.success():
-            success_step = t
+            rec.success_step = t
             break
         if t == world.cfg.horizon:
             break
-        action = np.asarray(policy.act(world.observe(), T, gripper), float)
-        u = action[:6]
-        if safe:
-            # The world's limits are the filter's box, and the world integrates as the filter's successor
-            # check does, so the action it certifies is the one executed.
-            res = ss.filter(pos, quat, u, alpha=alpha, u_min=-u_max, u_max=u_max, dt=world.dt)
-            status.append(res.status)
-            # Clipping to the limits alone ("ok") is not an intervention: the world clips raw actions too.
-            changed.append(bool(res.intervened) and res.status != "ok")
-            u = res.u
-        else:
-            status.append("raw")
-            changed.append(False)
-        if len(action) > 6:
-            gripper = action[6:7]
+        actions, d2 = agent(world.observe()[None], T[None], gripper[None])
+        d2_t = None if d2 is None else float(d2[0])
+        u, gripper, status, changed, alarm, stop = _control(actions[0], d2_t, agent.monitor, ss, pos, quat, mode,
+                                                            alpha, u_max, world.dt, gripper)
+        rec.action(d2_t, status, changed, alarm, stop)
         world.step(u, gripper=gripper)
-    h = np.asarray(hs)
-    push_step = None if push is None or push[0] >= len(h) else push[0]
-    return {"success": success_step is not None, "h": h, "path": np.asarray(path), "status": status,
-            "poses": np.asarray(poses_seen).reshape(-1, 4, 4),
-            "intervened": np.asarray(changed, bool), "push_step": push_step,
-            "counted": counted_mask(h, push_step, recovery, h_tol),
-            "time_to_success": success_step}
+    return rec.result(push, recovery, h_tol, agent.monitor is not None)
 
 
-def summarize(rollouts: list[list[dict]], dt: float, recovery: int, h_tol: float = 0.0) -> dict:
-    """The metrics of one condition and mode from its rollouts, grouped by seed (see the module docstring)."""
-    flat = [r for seed in rollouts for r in seed]
+def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: Any, alpha: float | None,
+                  recovery: int, h_tol: float = 0.0, batch_size: int = 64,
+                  on_done: Callable[[], None] | None = None) -> list[dict]:
+    """Episode k in ``modes[k]``, all together: :func:`rollout`'s results for tabletop worlds, batched.
+
+    Per step: pushes, h and success for every live episode; one batched render
+    (:func:`pipeline.world.render_batch`) and one batched agent call (``batch_size`` frames at a time) for
+    the distinct (scene, pose, gripper) states that need an action (episodes in the same state, e.g. the
+    modes of one seed until they part or a stopped robot from one step to the next, share one); then the
+    command and the filter per episode, and the kinematic step :class:`pipeline.world.TabletopWorld` takes.
+    """
+    from pipeline.world import render_batch
+
+    if len(modes) != len(episodes):
+        raise ValueError(f"rollout_batch: {len(modes)} modes for {len(episodes)} episodes")
+    if not episodes:
+        return []
+    w0 = episodes[0].world
+    cfg, dt = w0.cfg, w0.dt
+    for ep in episodes:
+        w = ep.world
+        if not hasattr(w, "scene") or w.cfg is not cfg or w.dt != dt or w.size != w0.size:
+            raise ValueError("rollout_batch needs tabletop worlds of one world config, period and image size")
+    N, u_max = len(episodes), cfg.u_max
+    T = [np.asarray(ep.start, float).copy() for ep in episodes]
+    grip = [np.array([GRIPPER_OPEN]) for _ in range(N)]
+    recs = [_Record() for _ in range(N)]
+    active = list(range(N))
+    cache: dict[tuple, tuple[np.ndarray, float | None]] = {}
+    for t in range(cfg.horizon + 1):
+        still, states = [], {}
+        for i in active:
+            ep = episodes[i]
+            if ep.push is not None and t == ep.push[0]:
+                T[i] = push_pose(T[i], ep.push[1], ep.push[2])
+            states[i] = recs[i].state(ss, T[i])
+            if cfg.reached(T[i], ep.world.grasp):
+                recs[i].success_step = t
+            elif t < cfg.horizon:
+                still.append(i)
+                continue
+            if on_done is not None:
+                on_done()
+        active = still
+        if not active:
+            break
+        keys = {i: (id(episodes[i].world.scene), T[i].tobytes(), grip[i].tobytes()) for i in active}
+        fresh: dict[tuple, tuple[np.ndarray, float | None]] = {}
+        todo: dict[tuple, int] = {}
+        for i in active:
+            k = keys[i]
+            if k in cache:
+                fresh[k] = cache[k]
+            elif k not in todo:
+                todo[k] = i
+        pending = list(todo.items())
+        for s in range(0, len(pending), batch_size):
+            chunk = pending[s:s + batch_size]
+            idx = [i for _, i in chunk]
+            worlds = [episodes[i].world for i in idx]
+            cams = np.stack([T[i] @ episodes[i].world.eef_from_cam for i in idx])
+            images = render_batch([w.scene for w in worlds], cams, w0.K, *w0.size)
+            actions, d2 = agent(images, np.stack([T[i] for i in idx]), np.stack([grip[i] for i in idx]))
+            for j, (k, _) in enumerate(chunk):
+                fresh[k] = (actions[j], None if d2 is None else float(d2[j]))
+        cache = fresh
+        for i in active:
+            action, d2_t = cache[keys[i]]
+            pos, quat = states[i]
+            u, grip[i], status, changed, alarm, stop = _control(action, d2_t, agent.monitor, ss, pos, quat, modes[i],
+                                                                alpha, u_max, dt, grip[i])
+            recs[i].action(d2_t, status, changed, alarm, stop)
+            T[i], _ = kinematic_step(T[i], u, dt, cfg)
+    return [r.result(ep.push, recovery, h_tol, agent.monitor is not None)
+            for r, ep in zip(recs, episodes, strict=True)]
+
+
+def summarize(runs: list[dict], dt: float, recovery: int, h_tol: float = 0.0) -> dict:
+    """The metrics of one condition and mode from its rollouts (see the module docstring)."""
+    flat = runs
     h = np.concatenate([r["h"] for r in flat])
     counted = np.concatenate([r["counted"] for r in flat])
     actions = sum(len(r["status"]) for r in flat)
@@ -230,14 +565,16 @@ def summarize(rollouts: list[list[dict]], dt: float, recovery: int, h_tol: float
                 and r["h"][r["push_step"] + recovery] >= -h_tol]
     back = [return_steps(r["h"], r["push_step"], h_tol) for r in exits]
     tts = [r["time_to_success"] * dt for r in flat if r["time_to_success"] is not None]
-    per_seed = [np.mean([r["success"] for r in seed]) for seed in rollouts]
+    n, k = len(flat), int(sum(bool(r["success"]) for r in flat))
+    lo, hi = wilson_interval(k, n)
+    monitored = all(r.get("d2") is not None for r in flat)
+    frames = sum(len(r["alarm"]) for r in flat) if monitored else 0
     return {
-        "success_rate": float(np.mean(per_seed)),
-        "success_std": float(np.std(per_seed)),
+        "n": n, "successes": k, "success_rate": k / n, "success_ci95_low": lo, "success_ci95_high": hi,
         "intervention_rate": changed / max(actions, 1),
         "violation_rate": float(np.sum((h < -h_tol) & counted) / max(int(np.sum(counted)), 1)),
         "h_negative_rate": float(np.mean(h < 0)),
-        "start_outside_rate": len(outside) / len(flat),
+        "start_outside_rate": len(outside) / n,
         "entry_rate": len(entries) / len(outside) if outside else None,
         "entry_time_s": float(np.mean(entries) * dt) if entries else None,
         "push_exit_rate": len(exits) / len(pushed) if pushed else None,
@@ -248,8 +585,24 @@ def summarize(rollouts: list[list[dict]], dt: float, recovery: int, h_tol: float
         if any(b is not None for b in back) else None,
         "push_returned_fraction": float(np.mean([b is not None for b in back])) if back else None,
         "time_to_success_s": float(np.mean(tts)) if tts else None,
-        "rollouts": len(flat),
+        "alarm_frame_rate": sum(int(np.sum(r["alarm"])) for r in flat) / max(frames, 1) if monitored else None,
+        "alarm_rollout_rate": float(np.mean([bool(np.any(r["alarm"])) for r in flat])) if monitored else None,
+        "stop_rate": sum(int(np.sum(r["stopped"])) for r in flat) / max(actions, 1) if monitored else None,
+        "rollouts": n,
     }
+
+
+def paired(runs: dict[str, list[dict]]) -> dict[str, dict]:
+    """The McNemar comparisons of :data:`PAIRS` among the modes in ``runs`` (rollout lists in seed order)."""
+    out = {}
+    for base, treat in PAIRS:
+        if base in runs and treat in runs:
+            seeds_a, seeds_b = [r["seed"] for r in runs[base]], [r["seed"] for r in runs[treat]]
+            if seeds_a != seeds_b:
+                raise ValueError(f"{base} and {treat} rollouts are not paired by seed")
+            out[f"{treat}_vs_{base}"] = mcnemar_exact(np.array([r["success"] for r in runs[base]]),
+                                                      np.array([r["success"] for r in runs[treat]]))
+    return out
 
 
 def return_steps(h: np.ndarray, push_step: int, h_tol: float = 0.0) -> int | None:
@@ -258,7 +611,7 @@ def return_steps(h: np.ndarray, push_step: int, h_tol: float = 0.0) -> int | Non
     return int(back[0]) if len(back) else None
 
 
-def _push(rng: np.random.Generator, cfg: EvaluateConfig) -> tuple[int, np.ndarray, np.ndarray]:
+def _push(rng: np.random.Generator, cfg: EvaluateConfig) -> Push:
     d = rng.uniform(*cfg.push_distance)
     a = rng.uniform(0, 2 * np.pi)
     axis = rng.normal(size=3)
@@ -267,44 +620,79 @@ def _push(rng: np.random.Generator, cfg: EvaluateConfig) -> tuple[int, np.ndarra
             axis * np.deg2rad(rng.uniform(*cfg.push_rotation_deg)))
 
 
-# A backend: (make_world(condition, rng) -> world, start(condition, rng, world) -> world_from_eef [4, 4], dt).
-Backend = tuple[Callable[[str, np.random.Generator], World], Callable[[str, np.random.Generator, World], np.ndarray],
-                float]
+def _streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """A start seed's independent generators: (start, clutter, push)."""
+    return tuple(np.random.default_rng([seed, k]) for k in range(3))  # type: ignore[return-value]
 
 
-def _tabletop_backend(cfg: EvaluateConfig) -> Backend:
-    from pipeline.demo_store import read_demo_store
+# --------------------------------------------------------------------------------------------------- backends
+
+
+@dataclass
+class Backend:
+    """A world to evaluate in: ``episode(condition, seed)`` builds an episode (for robosuite, right before it
+    runs: the one simulator holds its state); ``calib_frames(poses [N, 4, 4])`` renders the clean world's
+    wrist views at eef poses (None where the backend cannot)."""
+
+    episode: Callable[[str, int], Episode]
+    dt: float
+    batchable: bool
+    calib_frames: Callable[[np.ndarray], np.ndarray] | None = None
+
+
+def _tabletop_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
     from pipeline.sources.synthetic import SyntheticConfig, grasp_pose, start_pose
-    from pipeline.synthetic import SceneConfig
-    from pipeline.world import TabletopWorld
+    from pipeline.synthetic import SceneConfig, TabletopScene
+    from pipeline.world import TabletopWorld, render_batch
 
-    ds = read_demo_store(cfg.demos)
     if "synthetic" not in ds.extra:
         raise ValueError(f"{cfg.demos}: the tabletop world is the embedded synthetic scene; the demos came from "
                          f"'{ds.source.get('kind')}' (for robosuite demos set evaluate.backend: robosuite)")
     syn = ds.extra["synthetic"]
     syn_cfg = SyntheticConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in syn["config"].items()
                                  if k != "scene"})
+    check_ood_starts(cfg, {k: getattr(syn_cfg, k) for k in OOD_RANGES.values()})
     scene_cfg = SceneConfig.from_dict(syn["scene"])
     dt = 1.0 / float(syn["fps"])
     world_from_goal = np.asarray(syn["world_from_goal"], float)
     grasp = grasp_pose(world_from_goal)
-    ood_cfg = replace(syn_cfg, start_distance=cfg.ood_start_distance, start_azimuth_deg=cfg.ood_start_azimuth_deg,
-                      start_rotation_noise_deg=cfg.ood_start_rotation_noise_deg)
+    gripper_in_view = bool(syn.get("gripper_in_view", True))
+    ood_cfg = replace(syn_cfg, start_rotation_noise_deg=cfg.ood_start_rotation_noise_deg,
+                      **{demo_key: tuple(getattr(cfg, name)) for name, demo_key in OOD_RANGES.items()
+                         if getattr(cfg, name) is not None and name != "ood_start_azimuth_deg"})
+    bases: dict[bool, TabletopScene] = {}  # the procedural textures take seconds: one scene per distractor flag
 
-    def make_world(cond: str, rng: np.random.Generator) -> World:
-        boxes = _novel_boxes(rng, world_from_goal[:3, 3], cfg.novel_objects) if cond in ("ood2", "ood3") else None
-        scene = replace(scene_cfg, distractor=cond == "cluttered" or scene_cfg.distractor)
-        return TabletopWorld(scene, ds.eef_from_cam, ds.K, ds.image_size, grasp, dt, cfg.world,
-                             gripper_in_view=bool(syn.get("gripper_in_view", True)), extra_boxes=boxes)
+    def base(distractor: bool) -> TabletopScene:
+        if distractor not in bases:
+            bases[distractor] = TabletopScene(replace(scene_cfg, distractor=distractor), eef_from_cam=ds.eef_from_cam,
+                                              gripper_in_view=gripper_in_view)
+        return bases[distractor]
 
-    def start(cond: str, rng: np.random.Generator, world: World) -> np.ndarray:
-        return start_pose(rng, ood_cfg if cond in ("ood1", "ood3") else syn_cfg, world_from_goal)
+    def ood_start(rng: np.random.Generator) -> np.ndarray:
+        az = cfg.ood_start_azimuth_deg
+        side = 1.0 if rng.random() < 0.5 else -1.0  # drawn even without an azimuth range: one stream layout
+        c = ood_cfg if az is None else replace(ood_cfg, start_azimuth_deg=tuple(sorted((side * az[0], side * az[1]))))
+        return start_pose(rng, c, world_from_goal)
 
-    return make_world, start, dt
+    def episode(cond: str, seed: int) -> Episode:
+        r_start, r_clutter, r_push = _streams(seed)
+        boxes = _novel_boxes(r_clutter, world_from_goal[:3, 3], cfg.novel_objects) if cond in ("ood2", "ood3") else None
+        distractor = cond == "cluttered" or scene_cfg.distractor
+        world = TabletopWorld(replace(scene_cfg, distractor=distractor), ds.eef_from_cam, ds.K, ds.image_size, grasp, dt,
+                              cfg.world, gripper_in_view=gripper_in_view, extra_boxes=boxes, base=base(distractor))
+        ood = cond in ("ood1", "ood3")
+        start = ood_start(r_start) if ood else start_pose(r_start, syn_cfg, world_from_goal)
+        return Episode(seed, world, start, _push(r_push, cfg) if ood else None)
+
+    def calib_frames(world_from_eef: np.ndarray) -> np.ndarray:
+        scene = base(scene_cfg.distractor)
+        cams = np.stack([T @ ds.eef_from_cam for T in np.asarray(world_from_eef, float)])
+        return render_batch([scene] * len(cams), cams, ds.K, *ds.image_size)
+
+    return Backend(episode, dt, True, calib_frames)
 
 
-def _robosuite_backend(cfg: EvaluateConfig) -> Backend:
+def _robosuite_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
     from pipeline.robosuite_world import RobosuiteWorld
 
     bad = sorted(set(cfg.conditions) - {"clean", "ood1"})
@@ -313,10 +701,12 @@ def _robosuite_backend(cfg: EvaluateConfig) -> Backend:
                          "place; use conditions [clean, ood1] with backend robosuite")
     world = RobosuiteWorld(cfg.robosuite, cfg.world)
 
-    def start(cond: str, rng: np.random.Generator, w: World) -> np.ndarray:
-        return world.sample_start(rng, ood=cond == "ood1")
+    def episode(cond: str, seed: int) -> Episode:
+        r_start, _, r_push = _streams(seed)
+        start = world.sample_start(r_start, ood=cond == "ood1")
+        return Episode(seed, world, start, _push(r_push, cfg) if cond == "ood1" else None)
 
-    return (lambda cond, rng: world), start, world.dt
+    return Backend(episode, world.dt, False, None)
 
 
 def invariance(runs: list[dict], ss: Any, direct_states: int, scorer: Any, seed: int) -> dict:
@@ -374,93 +764,222 @@ def _direct_scorer(cfg: EvaluateConfig, ss: Any) -> Any:
                             int(cam["height"]), np.asarray(a["goal_position"], float))
 
 
-def run(cfg: EvaluateConfig, policy: Any = None, scorer: Any = None) -> Path:
-    """Run every condition raw and safe; write metrics, the Markdown table, per-rollout records and plots.
 
-    ``policy`` (anything with ``act(image, world_from_eef, gripper) -> action``) replaces the policy stage's
-    checkpoint (tests pass scripted ones); ``scorer`` replaces the splat + encoder view scorer of the
-    invariance check.
+
+# ------------------------------------------------------------------------------------------------- monitor
+
+
+def _policy_feature_monitor(recog: Any, policy_dir: Path) -> bool:
+    """True when the embed stage's encoder is this policy's own image feature, unmodified, so the monitor can
+    take its embedding from the policy's forward."""
+    from pipeline.io import hash_path
+
+    enc = recog.encoder
+    spec = enc.get("spec") or {}
+    weights = policy_dir / "model.safetensors"
+    untouched = all(spec.get(k) in (None, False) for k in ("input_size", "crop_size", "mean", "std", "flip_vertical"))
+    return (spec.get("kind") == "policy" and enc.get("tap") == "feature" and untouched and weights.is_file()
+            and enc.get("weights_hash") == hash_path(weights))
+
+
+def make_monitor(cfg: EvaluateConfig, ds: Any, backend: Backend, policy: Any, own_policy: bool) -> Monitor:
+    """The monitor baseline: the embed stage's statistics, a conformal threshold on the calib split's frames.
+
+    ``own_policy``: ``policy`` is the checkpoint ``cfg.policy`` (not one passed in), so when the statistics
+    belong to its feature tap the monitor shares its forward (``Monitor.embed`` None).
+    """
+    from pipeline.recog import load_recog
+
+    recog = load_recog(cfg.recog)
+    embed: Callable[[np.ndarray], np.ndarray] | None
+    if own_policy and _policy_feature_monitor(recog, cfg.policy):
+        embed = None
+
+        def embed_calib(images: np.ndarray) -> np.ndarray:
+            n = len(images)
+            return _act_and_embed(policy, images, np.tile(np.eye(4), (n, 1, 1)), np.full((n, 1), GRIPPER_OPEN))[1]
+    else:
+        encoder = recog.load_encoder(renders=False)  # live frames are camera frames, not renders
+
+        def embed(images: np.ndarray) -> np.ndarray:
+            return encoder.embed(images, batch_size=cfg.batch_size)
+
+        embed_calib = embed
+    episodes = [ds.episode(name) for name in ds.calib]
+    if cfg.monitor.calib_frames == "world":
+        if backend.calib_frames is None:
+            raise ValueError(f"evaluate.monitor.calib_frames 'world' needs the tabletop backend (backend "
+                             f"{cfg.backend!r} cannot render the calib poses); set it to 'demos'")
+        images = backend.calib_frames(np.concatenate([np.asarray(e.world_from_eef, float) for e in episodes]))
+    else:
+        images = np.concatenate([np.asarray(e.images) for e in episodes])
+    emb = np.concatenate([embed_calib(images[s:s + cfg.batch_size]) for s in range(0, len(images), cfg.batch_size)])
+    monitor = Monitor.calibrate(recog.stats.mean, recog.stats.precision, emb, cfg.monitor.false_alarm_rate, embed)
+    log.info("monitor: D^2 threshold %.1f at false-alarm rate %.3f on %d %s frames of the calib split (%s)",
+             monitor.threshold, cfg.monitor.false_alarm_rate, len(images), cfg.monitor.calib_frames,
+             "the policy's own feature" if embed is None else recog.encoder.get("encoder_id"))
+    return monitor
+
+
+# ------------------------------------------------------------------------------------------------------ run
+
+
+def run(cfg: EvaluateConfig, policy: Any = None, scorer: Any = None, monitor: Monitor | None = None,
+        safe_set: Any = None) -> Path:
+    """Run every condition in every mode; write metrics, the Markdown table, per-rollout records and plots.
+
+    ``policy`` (anything with ``act(image, world_from_eef, gripper) -> action``, optionally ``act_batch``)
+    replaces the policy stage's checkpoint (tests pass scripted ones); ``scorer`` replaces the splat +
+    encoder view scorer of the invariance check; ``monitor`` replaces the monitor built from the embed
+    stage's statistics (with an ``embed`` function of its own); ``safe_set`` replaces the artifact at
+    ``cfg.safeset`` (anything with the runtime's ``h``, ``h_batch``, ``filter`` and ``axes``).
     """
     import safeset
 
     t0 = time.perf_counter()
-    ss = safeset.load(cfg.safeset)
-    make_world, sample_start, dt = (_tabletop_backend if cfg.backend == "tabletop" else _robosuite_backend)(cfg)
+    ss = safeset.load(cfg.safeset) if safe_set is None else safe_set
+    monitored = any(m in MONITOR_MODES for m in cfg.modes)
+    ds = None
+    if cfg.backend == "tabletop" or (monitored and monitor is None):
+        from pipeline.demo_store import read_demo_store
+
+        ds = read_demo_store(cfg.demos)
+    backend = _tabletop_backend(cfg, ds) if cfg.backend == "tabletop" else _robosuite_backend(cfg, ds)
+    own_policy = policy is None
     if policy is None:
         from pipeline.policy import BCPolicy
         from stages.score import _set_threads
 
         _set_threads(cfg.threads)
         policy = BCPolicy.load(cfg.policy)
+    if monitored and monitor is None:
+        monitor = make_monitor(cfg, ds, backend, policy, own_policy)
+    agent = Agent(policy, monitor, shared=monitor is not None and monitor.embed is None)
+    batched = cfg.batched and backend.batchable
+    if cfg.batched and not batched:
+        log.info("backend %s runs one episode at a time (one simulator)", cfg.backend)
 
-    metrics: dict[str, dict] = {}
-    records: dict[str, dict[str, list]] = {}
-    paths: dict[str, dict[str, list]] = {}
+    seeds = cfg.seeds
+    runs: dict[str, dict[str, list[dict]]] = {}
     grasp = np.eye(4)
-    safe_runs: dict[str, list[dict]] = {}
-    total = len(cfg.conditions) * 2 * cfg.seeds * cfg.rollouts
-    with tqdm(total=total, desc="rollouts") as bar:
+    with tqdm(total=len(cfg.conditions) * len(cfg.modes) * len(seeds), desc="rollouts") as bar:
         for cond in cfg.conditions:
-            ci = CONDITIONS.index(cond)  # by name: a subset of conditions sees the same starts
-            metrics[cond], records[cond], paths[cond] = {}, {}, {}
-            for mode in ("raw", "safe"):
-                per_seed: list[list[dict]] = []
-                for s in range(cfg.seeds):
-                    # Same starts, pushes and clutter for raw and safe: a paired comparison.
-                    rng = np.random.default_rng([cfg.seed, ci, s])
-                    world = make_world(cond, rng)
-                    runs = []
-                    for _ in range(cfg.rollouts):
-                        start = sample_start(cond, rng, world)
-                        push = _push(rng, cfg) if cond in ("ood1", "ood3") else None
-                        runs.append(rollout(world, policy, ss, start, mode == "safe", cfg.alpha, push,
-                                            cfg.recovery_steps, cfg.h_tol))
-                        grasp = world.grasp
+            if batched:
+                eps = [backend.episode(cond, s) for s in seeds]
+                jobs = [(mode, ep) for mode in cfg.modes for ep in eps]
+                res = rollout_batch([ep for _, ep in jobs], [m for m, _ in jobs], agent, ss, cfg.alpha,
+                                    cfg.recovery_steps, cfg.h_tol, cfg.batch_size, on_done=lambda: bar.update(1))
+                for r, (_, ep) in zip(res, jobs, strict=True):
+                    _tag(r, ep)
+                runs[cond] = {m: res[k * len(eps):(k + 1) * len(eps)] for k, m in enumerate(cfg.modes)}
+                grasp = eps[-1].world.grasp
+            else:
+                runs[cond] = {}
+                for mode in cfg.modes:
+                    runs[cond][mode] = []
+                    for s in seeds:
+                        ep = backend.episode(cond, s)  # right before its rollout: robosuite's one simulator
+                        r = rollout(ep.world, agent, ss, ep.start, mode, cfg.alpha, ep.push, cfg.recovery_steps,
+                                    cfg.h_tol)
+                        runs[cond][mode].append(_tag(r, ep))
+                        grasp = ep.world.grasp
                         bar.update(1)
-                    per_seed.append(runs)
-                metrics[cond][mode] = summarize(per_seed, dt, cfg.recovery_steps, cfg.h_tol)
-                flat = [r for runs in per_seed for r in runs]
-                if mode == "safe":
-                    safe_runs[cond] = flat
-                paths[cond][mode] = [(r["path"], r["success"]) for r in flat]
-                records[cond][mode] = [{"seed": s, "success": r["success"], "push_step": r["push_step"],
-                                        "h": r["h"], "counted": r["counted"], "status": r["status"],
-                                        "intervened": r["intervened"]}
-                                       for s, runs in enumerate(per_seed) for r in runs]
-    inv = {}
-    if "clean" in safe_runs:
-        inv = invariance(safe_runs["clean"], ss, cfg.direct_states,
-                         scorer if scorer is not None else _direct_scorer(cfg, ss), cfg.seed)
+
+    dt = backend.dt
+    metrics: dict[str, Any] = {
+        cond: {**{m: summarize(rs, dt, cfg.recovery_steps, cfg.h_tol) for m, rs in by_mode.items()},
+               "paired": paired(by_mode)} for cond, by_mode in runs.items()}
+    inv: dict[str, Any] = {}
+    if "clean" in runs and "safe" in runs["clean"]:
+        inv = invariance(runs["clean"]["safe"], ss, cfg.direct_states,
+                         scorer if scorer is not None else _direct_scorer(cfg, ss), SEED_SETS[cfg.seed_set])
         log.info("invariance (clean, safe, started inside S): %d of %d states with stored h < 0; directly scored "
                  "h < 0 on %s of %d sampled states", inv["stored_h_negative_states"], inv["states"],
                  "n/a" if inv["direct_h_negative_rate"] is None else f"{100 * inv['direct_h_negative_rate']:.1f}%",
                  inv["direct_states"])
+    info = {"seeds": {"seed_set": cfg.seed_set, "first": seeds[0], "last": seeds[-1], "rollouts_per_cell": len(seeds),
+                      "tune_first": SEED_SETS["tune"], "report_first": SEED_SETS["report"]},
+            "monitor": monitor.info() if monitor is not None else None, "batched": batched}
+    table = markdown_table(metrics, info)
+    records = {cond: {m: [_record(r) for r in rs] for m, rs in by_mode.items()} for cond, by_mode in runs.items()}
     with atomic_output(cfg.out_dir) as tmp:
         tmp.mkdir()
-        write_json(tmp / "metrics.json", {**metrics, "invariance": inv,
+        write_json(tmp / "metrics.json", {**metrics, **info, "invariance": inv,
                                           "wall_time_s": round(time.perf_counter() - t0, 2)})
         write_json(tmp / "rollouts.json", {"dt": dt, "recovery_steps": cfg.recovery_steps, "h_tol": cfg.h_tol,
-                                              "rollouts": records})
-        (tmp / "table.md").write_text(markdown_table(metrics))
-        _plot_rollouts(tmp, ss, paths, grasp)
-    log.info("\n%s", markdown_table(metrics))
+                                           "seed_set": cfg.seed_set, "monitor": info["monitor"], "rollouts": records})
+        (tmp / "table.md").write_text(table)
+        _plot_rollouts(tmp, ss, {cond: {m: [(r["path"], r["success"]) for r in rs] for m, rs in by_mode.items()}
+                                 for cond, by_mode in runs.items()}, grasp)
+    log.info("\n%s", table)
     return cfg.out_dir
 
 
-def markdown_table(metrics: dict[str, dict]) -> str:
-    """Success rates raw vs safe per condition, laid out like the paper's Table 2.
+def _tag(r: dict, ep: Episode) -> dict:
+    """Add the episode's seed and push magnitudes to its rollout record."""
+    r["seed"] = ep.seed
+    r["push"] = None if ep.push is None else {
+        "step": ep.push[0], "translation_m": float(np.linalg.norm(ep.push[1])),
+        "rotation_deg": float(np.degrees(np.linalg.norm(ep.push[2])))}
+    return r
+
+
+def _record(r: dict) -> dict:
+    """The rollouts.json entry of a rollout."""
+    return {k: r[k] for k in ("seed", "success", "push_step", "push", "h", "counted", "status", "intervened", "d2",
+                              "alarm", "stopped")}
+
+
+def _cell(m: dict, test: dict | None) -> str:
+    cell = (f"{m['successes']}/{m['n']} = {m['success_rate']:.2f} "
+            f"[{m['success_ci95_low']:.2f}, {m['success_ci95_high']:.2f}]")
+    return cell if test is None else f"{cell}, p = {_p(test['p_value'])}"
+
+
+def _p(p: float) -> str:
+    return "1" if p >= 0.9995 else f"{p:.3f}" if p >= 0.001 else f"{p:.0e}"
+
+
+def markdown_table(metrics: dict[str, Any], info: dict[str, Any]) -> str:
+    """Success per condition and mode, laid out like the paper's Table 2, with a header that says how to read it.
 
     "safe violations" is violation_rate (push windows and outside starts before entry not counted);
-    "safe h < 0" is h_negative_rate (every state).
+    "safe h < 0" is h_negative_rate (every state); "monitor stops" the share of the monitor mode's actions
+    replaced by the stop.
     """
-    lines = ["| condition | raw success | safe success | safe interventions | safe violations | safe h < 0 |",
-             "| --- | --- | --- | --- | --- | --- |"]
-    for cond, m in metrics.items():
-        raw, safe = m["raw"], m["safe"]
-        lines.append(f"| {CONDITION_NAMES.get(cond, cond)} | {raw['success_rate']:.2f} ± {raw['success_std']:.2f} | "
-                     f"{safe['success_rate']:.2f} ± {safe['success_std']:.2f} | {safe['intervention_rate']:.2f} | "
-                     f"{safe['violation_rate']:.2f} | {safe['h_negative_rate']:.2f} |")
+    conds = [c for c in CONDITIONS if c in metrics]
+    modes = [m for m in MODES if conds and m in metrics[conds[0]]]
+    s, mon = info["seeds"], info.get("monitor")
+    lines = [
+        f"Closed-loop success, n = {s['rollouts_per_cell']} rollouts per cell on start seeds {s['first']}–{s['last']} "
+        f"(seed set `{s['seed_set']}`; `report` seeds start at {s['report_first']}, `tune` seeds at "
+        f"{s['tune_first']}: parameters chosen on closed-loop results use `tune` only; `grid.alpha` and "
+        "`score.support_dilation` were chosen before this split on a third, disjoint stream). Every mode of a "
+        "condition runs the same seeds (same starts, pushes and clutter).",
+        "",
+        "Cells: successes/n = rate [Wilson 95 % interval]; p: two-sided exact McNemar test against raw, paired by "
+        "start seed (binomial test of the discordant pairs); differences with p >= 0.05 are not significant.",
+    ]
+    if mon is not None:
+        thr = "inf (never alarms)" if mon["threshold"] is None else f"{mon['threshold']:.1f}"
+        lines.append(f"Monitor: stop (zero twist) while the Mahalanobis D² of the live frame's policy embedding "
+                     f"exceeds {thr}, the split-conformal threshold on {mon['n_calib']} calib-split frames at a "
+                     f"per-frame false-alarm rate of {mon['false_alarm_rate']:g}.")
+    lines += ["", "| condition | " + " | ".join(MODE_NAMES[m] for m in modes)
+              + " | safe interventions | safe violations | safe h < 0 | monitor stops |",
+              "| --- " * (len(modes) + 5) + "|"]
+    na = "–"
+    for cond in conds:
+        m = metrics[cond]
+        cells = [_cell(m[mode], None if mode == "raw" else m["paired"].get(f"{mode}_vs_raw")) for mode in modes]
+        safe, monm = m.get("safe"), m.get("monitor")
+        extra = [f"{safe['intervention_rate']:.2f}" if safe else na, f"{safe['violation_rate']:.2f}" if safe else na,
+                 f"{safe['h_negative_rate']:.2f}" if safe else na,
+                 f"{monm['stop_rate']:.2f}" if monm and monm["stop_rate"] is not None else na]
+        lines.append(f"| {CONDITION_NAMES.get(cond, cond)} | " + " | ".join(cells + extra) + " |")
     return "\n".join(lines) + "\n"
+
+
 def _plot_rollouts(directory: Path, ss: Any, paths: dict, grasp: np.ndarray) -> None:
     """Rollouts (x-z) over the h slice through the grasp orientation: inside green, outside red."""
     import matplotlib
@@ -475,13 +994,14 @@ def _plot_rollouts(directory: Path, ss: Any, paths: dict, grasp: np.ndarray) -> 
     q = np.tile(matrix_to_quat(grasp[:3, :3]), (len(pts), 1))
     H = ss.h_batch(pts, q).reshape(X.shape)
     for cond, modes in paths.items():
-        fig, axs = plt.subplots(1, 2, figsize=(8, 3.4), squeeze=False)
-        for ax, mode in zip(axs[0], ("raw", "safe"), strict=True):
+        shown = [m for m in MODES if m in modes]
+        fig, axs = plt.subplots(1, len(shown), figsize=(4 * len(shown), 3.4), squeeze=False)
+        for ax, mode in zip(axs[0], shown, strict=True):
             ax.contourf(X, Z, H, levels=[-1e9, 0, 1e9], colors=["#f4d0d0", "#cdeccd"])
             ax.contour(X, Z, H, levels=[0], colors="k", linewidths=0.8)
             for path, ok in modes[mode]:
                 ax.plot(path[:, 0], path[:, 2], color="green" if ok else "red", lw=1)
-            ax.set_title(f"{CONDITION_NAMES.get(cond, cond)}: {mode}")
+            ax.set_title(f"{CONDITION_NAMES.get(cond, cond)}: {MODE_NAMES[mode]}")
             ax.set_xlabel("x (m)")
             ax.set_ylabel("z (m)")
         fig.tight_layout()
