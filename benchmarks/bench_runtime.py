@@ -1,13 +1,14 @@
 """Runtime speed against scipy's RegularGridInterpolator, measured in the same run.
 
-Prints single-call latency (p50/p99) of ``SafeSet.h``, ``grad`` and ``filter`` for each available
-backend next to ``RegularGridInterpolator`` evaluating h alone on the same grid, the batched
-throughput, the memory held and the load time.
+Prints single-call latency (p50/p99) of ``SafeSet.h``, ``h_and_grad`` and ``filter`` for each available
+backend next to ``RegularGridInterpolator`` evaluating h alone (the stored node h) on the same grid, the
+batched throughput, the filter's status mix, the memory held and the load time.
 
-    python benchmarks/bench_runtime.py                     # a synthetic 20^3 x 9^3 artifact
+    python benchmarks/bench_runtime.py                       # builds a tabletop artifact with write_safeset
+    python benchmarks/bench_runtime.py --shape 20 20 16 7 7 7
     python benchmarks/bench_runtime.py --artifact artifacts/safeset.zarr
 
-Needs scipy (the baseline); numba is optional (the "numba" backend).
+Needs scipy (the baseline, and the writer's distance transform); numba is optional (the "numba" backend).
 """
 
 from __future__ import annotations
@@ -15,43 +16,49 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
 
 import safeset
-from safeset.conventions import matrix_to_quat, quat_to_matrix, so3_exp
+from safeset.conventions import make_pose, matrix_to_quat, quat_to_matrix, so3_exp
 from safeset.schema import open_artifact, write_safeset
 
 
 def synthetic_artifact(path: Path, shape: tuple[int, ...], layout: str) -> Path:
-    """A tabletop-sized grid: a ball of support around a goal, h smooth inside, about 30% support."""
-    lower = np.array([0.3, -0.3, 0.05, -0.6, -0.6, -0.6])
-    upper = np.array([0.9, 0.3, 0.65, 0.6, 0.6, 0.6])
+    """A tabletop-sized grid: a goal on the table, the eef above it looking down, a smooth rho field on a
+    ball of support (about half the positions), written by write_safeset (h, sdist computed there)."""
+    lower = np.array([0.3, -0.3, 0.1, -0.9, -0.9, -0.9])
+    upper = np.array([0.9, 0.3, 0.6, 0.9, 0.9, 0.9])
     step = (upper - lower) / (np.array(shape) - 1)
+    goal = np.array([0.6, 0.0, 0.05])
     # Broadcast per-axis coordinates instead of a meshgrid: the grid has millions of nodes.
-    ax = [(lo + st * np.arange(n)).astype(np.float32).reshape([-1 if k == a else 1 for k in range(6)])
+    ax = [(lo + st * np.arange(n)).reshape([-1 if k == a else 1 for k in range(6)])
           for a, (lo, st, n) in enumerate(zip(lower, step, shape, strict=True))]
-    center = np.array([0.6, 0.0, 0.35], dtype=np.float32)
-    dp = [ax[k] - center[k] for k in range(3)]
-    r2 = dp[0] ** 2 + dp[1] ** 2 + dp[2] ** 2
-    h = 0.2**2 - r2 - 0.02 * (ax[3] ** 2 + ax[4] ** 2 + ax[5] ** 2)
-    grad = np.empty(tuple(shape) + (6,), dtype=np.float32)
-    for k in range(3):
-        grad[..., k] = -2 * dp[k]
-        grad[..., 3 + k] = -0.04 * ax[3 + k]
+    rng = np.random.default_rng(0)
+    s = np.zeros(tuple(shape))
+    for _ in range(4):
+        w = rng.normal(size=6) * np.array([6.0] * 3 + [1.2] * 3)
+        s = s + rng.uniform(0.3, 1.0) * np.cos(sum(w[k] * ax[k] for k in range(6)) + rng.uniform(0, 2 * np.pi))
+    rho = np.clip(0.75 + 0.12 * s, 0.0, 1.0)
+    r2 = (ax[0] - goal[0]) ** 2 + (ax[1] - goal[1]) ** 2 + (ax[2] - 0.3) ** 2
     support = np.broadcast_to(r2 < 0.25**2, tuple(shape))
-    h_out = -1.0
-    return write_safeset(path, h=np.maximum(h, h_out), grad_h=grad, support=support, lower=lower, step=step,
-                         reference_quat_xyzw=[1.0, 0.0, 0.0, 0.0], tau=0.3, kappa=1.0, h_out=h_out, alpha=2.0,
-                         encoder_id="bench", layout=layout)
+    K = np.array([[70.0, 0.0, 42.0], [0.0, 70.0, 42.0], [0.0, 0.0, 1.0]])
+    camera = {"K": K, "width": 84, "height": 84, "eef_from_cam": make_pose(np.eye(3), [0.0, 0.03, 0.0])}
+    constraints = {"d_min": 0.05, "d_max": 0.6, "z_min": 0.12, "theta_max_deg": 55.0, "table_scale": 0.05,
+                   "near_goal": 0.08}
+    return write_safeset(path, rho=rho, support=support, lower=lower, step=step,
+                         reference_quat_xyzw=matrix_to_quat(so3_exp([np.pi, 0.0, 0.0])), camera=camera,
+                         goal_position=goal, fov_sigma=0.35, constraints=constraints, tau=0.3, kappa=0.5,
+                         h_out=-1.0, alpha=10.0, dt=0.05, encoder_id="bench", layout=layout)
 
 
 def dense_h(path: Path) -> tuple[list[np.ndarray], np.ndarray]:
     with open_artifact(path) as art:
         axes = [art.axes.nodes(k) for k in range(6)]
-        return axes, np.asarray(art.array("h")[...], dtype=np.float64)
+        return axes, np.asarray(art.read("h", verify=False), dtype=np.float64)
 
 
 def latency(fn, args_list, repeat: int = 1) -> tuple[float, float]:  # type: ignore[no-untyped-def]
@@ -73,9 +80,12 @@ def latency(fn, args_list, repeat: int = 1) -> tuple[float, float]:  # type: ign
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--artifact", type=Path, default=None, help="benchmark this artifact instead")
-    parser.add_argument("--shape", type=int, nargs=6, default=[20, 20, 20, 9, 9, 9])
+    parser.add_argument("--shape", type=int, nargs=6, default=[16, 16, 12, 7, 7, 7],
+                        help="grid of the artifact built when --artifact is not given (default about 1e6 nodes)")
     parser.add_argument("--calls", type=int, default=3000, help="single calls per measurement")
+    parser.add_argument("--numpy-calls", type=int, default=300, help="single calls per numpy measurement")
     parser.add_argument("--batch", type=int, default=1_000_000, help="poses per batch measurement")
+    parser.add_argument("--numpy-batch", type=int, default=100_000, help="poses per numpy batch measurement")
     parser.add_argument("--layout", choices=["directory", "zip"], default="directory")
     args = parser.parse_args()
 
@@ -85,7 +95,8 @@ def main() -> None:
         path = Path(tmp.name) / ("bench.zarr" + (".zip" if args.layout == "zip" else ""))
         t0 = time.perf_counter()
         synthetic_artifact(path, tuple(args.shape), args.layout)
-        print(f"wrote synthetic artifact {tuple(args.shape)} in {time.perf_counter() - t0:.2f} s")
+        print(f"wrote a synthetic artifact {tuple(args.shape)} ({int(np.prod(args.shape))} nodes) with write_safeset "
+              f"in {time.perf_counter() - t0:.2f} s")
 
     backends = ["numpy"]
     try:
@@ -102,48 +113,55 @@ def main() -> None:
     t0 = time.perf_counter()
     safeset.load(path, verify=False, backend="numpy")
     print(f"load (numpy, verify=False): {time.perf_counter() - t0:.3f} s")
+    if "numba" in sets:
+        t0 = time.perf_counter()
+        sets["numba"].warm_up()
+        print(f"numba warm_up (batch kernels, from cache after the first run): {time.perf_counter() - t0:.2f} s")
     ss = sets["numpy"]
 
     axes, h_dense = dense_h(path)
     rgi = RegularGridInterpolator(axes, h_dense)
     rng = np.random.default_rng(0)
     lo, hi = np.array(ss.axes.lower), np.array(ss.axes.upper)
-    # Poses inside the grid; focus on where the support is so the filter does real work.
+    # Poses inside the grid, around the support, so the filter does real work.
     n = args.calls
     xi = lo + (hi - lo) * (0.2 + 0.6 * rng.random((n, 6)))
-    R = quat_to_matrix(ss.reference_quat_xyzw) @ so3_exp(xi[:, 3:])
-    quat = matrix_to_quat(R)
+    quat = matrix_to_quat(quat_to_matrix(ss.reference_quat_xyzw) @ so3_exp(xi[:, 3:]))
     pos = xi[:, :3].copy()
-    u_nom = rng.normal(size=(n, 6))
+    u_nom = rng.normal(size=(n, 6)) * 0.3
     single_h = [(pos[i], quat[i]) for i in range(n)]
     single_f = [(pos[i], quat[i], u_nom[i]) for i in range(n)]
     rgi_args = [(xi[i],) for i in range(n)]
 
     rgi_p50, rgi_p99 = latency(rgi, rgi_args)
-    print(f"\nsingle-call latency (us), {n} calls each; ratio = RegularGridInterpolator h p50 / p50")
+    print("\nsingle-call latency (us); ratio = RegularGridInterpolator h p50 / p50 (same grid, same run)")
     print(f"  {'RegularGridInterpolator h':34s} p50 {rgi_p50:8.2f}  p99 {rgi_p99:8.2f}")
-    box = dict(u_min=-np.ones(6), u_max=np.ones(6))
+    box = dict(u_min=-0.25 * np.ones(6), u_max=0.25 * np.ones(6))
     for b, s in sets.items():
+        m = n if b == "numba" else min(n, args.numpy_calls)
         for name, fn, al in [
-            ("h", s.h, single_h),
-            ("grad", s.grad, single_h),
-            ("filter", s.filter, single_f),
-            ("filter (box bounds)", lambda p, q, u, s=s: s.filter(p, q, u, **box), single_f),
+            ("h", s.h, single_h[:m]),
+            ("h_and_grad", s.h_and_grad, single_h[:m]),
+            ("filter", s.filter, single_f[:m]),
+            ("filter (box bounds)", lambda p, q, u, s=s: s.filter(p, q, u, **box), single_f[:m]),
         ]:
             p50, p99 = latency(fn, al)
             print(f"  {b + ' ' + name:34s} p50 {p50:8.2f}  p99 {p99:8.2f}   ratio {rgi_p50 / p50:6.1f}x")
+    mix = Counter(sets[backends[-1]].filter(*a, **box).status for a in single_f)
+    print("  filter status mix (box bounds): " + ", ".join(f"{k} {v / n:.1%}" for k, v in mix.most_common()))
 
-    nb_ = args.batch
-    xi_b = lo + (hi - lo) * rng.random((nb_, 6))
-    quat_b = matrix_to_quat(quat_to_matrix(ss.reference_quat_xyzw) @ so3_exp(xi_b[:, 3:]))
-    pos_b = xi_b[:, :3].copy()
-    print(f"\nbatched throughput, {nb_} random poses (M queries/s)")
-    n_rgi = min(nb_, 200_000)
+    print("\nbatched throughput (M queries/s); ratio = this / RegularGridInterpolator h(xi)")
+    n_rgi = min(args.batch, 200_000)
+    xi_r = lo + (hi - lo) * rng.random((n_rgi, 6))
     t0 = time.perf_counter()
-    rgi(xi_b[:n_rgi])
+    rgi(xi_r)
     rgi_rate = n_rgi / (time.perf_counter() - t0) / 1e6
     print(f"  {'RegularGridInterpolator h(xi)':34s} {rgi_rate:8.2f}")
     for b, s in sets.items():
+        nb_ = args.batch if b == "numba" else min(args.batch, args.numpy_batch)
+        xi_b = lo + (hi - lo) * rng.random((nb_, 6))
+        quat_b = matrix_to_quat(quat_to_matrix(ss.reference_quat_xyzw) @ so3_exp(xi_b[:, 3:]))
+        pos_b = xi_b[:, :3].copy()
         for name, fn, a in [("h_batch(pos, quat)", s.h_batch, (pos_b, quat_b)),
                             ("h_xi_batch(xi)", s.h_xi_batch, (xi_b,)),
                             ("h_and_grad_batch(pos, quat)", s.h_and_grad_batch, (pos_b, quat_b))]:
@@ -151,15 +169,10 @@ def main() -> None:
             t0 = time.perf_counter()
             fn(*a)
             rate = nb_ / (time.perf_counter() - t0) / 1e6
-            print(f"  {b + ' ' + name:34s} {rate:8.2f}   ratio {rate / rgi_rate:6.1f}x")
+            print(f"  {b + ' ' + name:34s} {rate:8.2f}   ratio {rate / rgi_rate:6.1f}x   ({nb_} poses)")
 
-    with open_artifact(path) as art:
-        n_chunks = {k: len(art.stored_chunks(k)) for k in ("h", "grad_h")}
-        chunk_nodes = int(np.prod(art.array("h").chunks))
-    dense = ss.axes.n_nodes * 7 * ss._values.itemsize
-    stored = (n_chunks["h"] + n_chunks["grad_h"] * 6) * chunk_nodes * ss._values.itemsize
-    print(f"\nmemory: {ss.nbytes / 1e6:.1f} MB held (blocks {ss.n_blocks - 1} of {len(ss._block_offsets)}); "
-          f"stored chunks decoded {stored / 1e6:.1f} MB; dense grid would be {dense / 1e6:.1f} MB")
+    print(f"\nmemory: {ss.nbytes / 1e6:.1f} MB held (dense node table {ss.axes.n_nodes} x (rho, sdist, support), "
+          f"{ss._t.dtype}); the stored h alone as float64 would be {h_dense.nbytes / 1e6:.1f} MB")
     tmp.cleanup()
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from safeset import geometry
-from safeset.conventions import look_at, make_pose, so3_exp
+from safeset.conventions import invert_pose, look_at, make_pose, so3_exp
 
 GOAL = np.array([0.5, 0.02, 0.05])
 K = np.array([[80.0, 0.0, 42.0], [0.0, 78.0, 40.0], [0.0, 0.0, 1.0]])
@@ -17,6 +17,38 @@ CONSTRAINTS = {"d_min": 0.12, "d_max": 0.45, "z_min": 0.08, "theta_max_deg": 40.
 VALUE_TOL = 1e-12  # same formulas, float64
 FD_EPS = 1e-6  # finite-difference step along a twist (s)
 FD_TOL = 1e-5  # |grad . u - central difference| / (1 + |grad . u|)
+
+
+# The scorer's formulas as they stood in pipeline/scoring.py before it imported safeset.geometry: the
+# independent reference the shared kernels must reproduce.
+def _ref_fov(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray, width: int, height: int, sigma: float):  # type: ignore[no-untyped-def]
+    cam_from_world = invert_pose(world_from_cam)
+    p = (cam_from_world[:, :3, :3] @ goal) + cam_from_world[:, :3, 3]
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (p @ K.T)[:, :2] / z[:, None]
+    du = (uv[:, 0] - width / 2) / (sigma * width)
+    dv = (uv[:, 1] - height / 2) / (sigma * height)
+    inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    fov = np.where(inside, np.exp(-0.5 * (du * du + dv * dv)), 0.0)
+    return np.nan_to_num(fov), uv, z
+
+
+def _ref_angle(world_from_eef: np.ndarray, goal: np.ndarray):  # type: ignore[no-untyped-def]
+    v = goal - world_from_eef[:, :3, 3]
+    d = np.linalg.norm(v, axis=1)
+    cos = np.einsum("ni,ni->n", world_from_eef[:, :3, 2], v) / np.maximum(d, 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), d
+
+
+def _ref_low_dim_margin(world_from_eef: np.ndarray, goal: np.ndarray, c: dict) -> np.ndarray:
+    angle, d = _ref_angle(world_from_eef, goal)
+    half = max((c["d_max"] - c["d_min"]) / 2, 1e-6)
+    m_dist = np.minimum(d - c["d_min"], c["d_max"] - d) / half
+    m_table = (world_from_eef[:, 2, 3] - c["z_min"]) / c["table_scale"]
+    m_angle = np.clip((c["theta_max_deg"] - angle) / max(c["theta_max_deg"], 1e-6), -1.0, 1.0)
+    m_angle = 1.0 - (1.0 - m_angle) * np.minimum(d / c["near_goal"], 1.0)
+    return np.minimum(np.minimum(np.clip(m_dist, -1, 1), np.clip(m_table, -1, 1)), m_angle)
 
 
 def _eef_poses(n: int, seed: int, spread: float = 1.0) -> np.ndarray:
@@ -38,11 +70,10 @@ def _step(T: np.ndarray, u: np.ndarray, eps: float) -> np.ndarray:
     return out
 
 
-def test_fov_matches_the_pipeline_formula() -> None:
-    scoring = pytest.importorskip("pipeline.scoring")
+def test_fov_matches_the_scorer_formula() -> None:
     cams = _eef_poses(500, 0, spread=2.0) @ EEF_FROM_CAM
     f, uv, z = geometry.fov(cams, GOAL, K, W, H, SIGMA)
-    f_ref, uv_ref, z_ref = scoring.fov_score(cams, GOAL, K, W, H, SIGMA)
+    f_ref, uv_ref, z_ref = _ref_fov(cams, GOAL, K, W, H, SIGMA)
     np.testing.assert_allclose(f, f_ref, rtol=0, atol=VALUE_TOL)
     np.testing.assert_allclose(z, z_ref, rtol=0, atol=VALUE_TOL)
     ok = np.abs(z_ref) > 1e-6
@@ -50,19 +81,25 @@ def test_fov_matches_the_pipeline_formula() -> None:
     assert 0.2 < np.mean(f > 0) < 1  # the sample has goals in and out of view
 
 
-def test_low_dim_margin_matches_the_pipeline_formula() -> None:
-    scoring = pytest.importorskip("pipeline.scoring")
+def test_low_dim_margin_matches_the_scorer_formula() -> None:
     E = _eef_poses(500, 1, spread=2.0)
     E[:50, :3, 3] = GOAL + np.random.default_rng(2).normal(0, 0.03, (50, 3))  # near the goal: the fade
-    c = scoring.LowDimConstraints(**CONSTRAINTS)
-    np.testing.assert_allclose(geometry.low_dim_margin(E, GOAL, CONSTRAINTS), scoring.low_dim_margin(E, GOAL, c),
+    np.testing.assert_allclose(geometry.low_dim_margin(E, GOAL, CONSTRAINTS), _ref_low_dim_margin(E, GOAL, CONSTRAINTS),
                                rtol=0, atol=VALUE_TOL)
-    np.testing.assert_allclose(geometry.low_dim_margin(E, GOAL, c), scoring.low_dim_margin(E, GOAL, c), rtol=0,
-                               atol=VALUE_TOL)  # the dataclass works as the mapping does
     a, d = geometry.approach_angle_deg(E, GOAL)
-    a_ref, d_ref = scoring.approach_angle_deg(E, GOAL)
+    a_ref, d_ref = _ref_angle(E, GOAL)
     np.testing.assert_allclose(a, a_ref, atol=VALUE_TOL)
     np.testing.assert_allclose(d, d_ref, atol=VALUE_TOL)
+
+
+def test_the_pipeline_scorer_is_this_module() -> None:
+    scoring = pytest.importorskip("pipeline.scoring")
+    cams = _eef_poses(50, 2) @ EEF_FROM_CAM
+    np.testing.assert_array_equal(scoring.fov_score(cams, GOAL, K, W, H, SIGMA)[0],
+                                  geometry.fov(cams, GOAL, K, W, H, SIGMA)[0])
+    E = _eef_poses(50, 3)
+    c = scoring.LowDimConstraints(**CONSTRAINTS)
+    np.testing.assert_array_equal(scoring.low_dim_margin(E, GOAL, c), geometry.low_dim_margin(E, GOAL, c))
 
 
 def _check_fd(value, grad, E: np.ndarray, seed: int) -> int:  # type: ignore[no-untyped-def]
