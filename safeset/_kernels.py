@@ -487,27 +487,33 @@ def h_grad_one(pos, quat, m, t, out):  # type: ignore[no-untyped-def]
     return 0 if r[0] and r[1] else (1 if r[0] else 2)
 
 
-def filter_one(pos, quat, un, box, rate, dt, gamma, delta, m, t, out):  # type: ignore[no-untyped-def]
-    """The filter at one pose, checking its inputs; box [3, 6] = (weights, u_min, u_max).
+def filter_one(pos, quat, un, w, lo, hi, prm, m, t, out):  # type: ignore[no-untyped-def]
+    """The filter at one pose, checking its inputs; w, lo, hi [6] weights and bounds (+-inf for none),
+    prm [4] = (rate, dt, gamma, delta as 0/1).
 
     out [17] as :func:`filter_core`. Returns the code of filter_core, -1 if the pose or u_nominal fails the
     checks, -2 if the weights, bounds, rate, dt or gamma do (nothing computed then).
     """
-    if un.shape[0] != 6 or not math.isfinite(un[0] + un[1] + un[2] + un[3] + un[4] + un[5]):
+    if len(un) != 6 or len(w) != 6 or len(lo) != 6 or len(hi) != 6 or len(prm) != 4:
+        return -2
+    if not math.isfinite(un[0] + un[1] + un[2] + un[3] + un[4] + un[5]):
         return -1
     for i in range(6):
-        wi, lo, hi = box[0, i], box[1, i], box[2, i]
-        if not (math.isfinite(wi) and wi > 0.0) or not (lo <= hi) or lo == math.inf or hi == -math.inf:
+        wi, a, b = w[i], lo[i], hi[i]
+        if not (math.isfinite(wi) and wi > 0.0) or not (a <= b) or a == math.inf or b == -math.inf:
             return -2
+    rate, dt, gamma = prm[0], prm[1], prm[2]
     if not (math.isfinite(rate) and rate >= 0.0 and math.isfinite(dt) and dt > 0.0 and gamma > 0.0
             and gamma <= 1.0):
         return -2
     ok, px, py, pz, qx, qy, qz, qw = pose_in(pos, quat, m[QTOL])
     if not ok:
         return -1
-    return filter_core(px, py, pz, qx, qy, qz, qw, un, box[0], box[1], box[2], rate, dt, gamma, delta, m, t,
-                       np.empty(NWORK), out, np.empty(6), np.empty(6), np.empty(6), np.empty(6), np.empty(NQP),
-                       np.empty(NQP))
+    wk = np.empty(NWORK + 4 * 6 + 2 * NQP)  # one allocation for all the work buffers
+    b0 = NWORK
+    return filter_core(px, py, pz, qx, qy, qz, qw, un, w, lo, hi, rate, dt, gamma, prm[3] != 0.0, m, t,
+                       wk[:b0], out, wk[b0:b0 + 6], wk[b0 + 6:b0 + 12], wk[b0 + 12:b0 + 18], wk[b0 + 18:b0 + 24],
+                       wk[b0 + 24:b0 + 24 + NQP], wk[b0 + 24 + NQP:b0 + 24 + 2 * NQP])
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -198,7 +198,6 @@ def h_xis(xi, m, t, out):  # type: ignore[no-untyped-def]
 
 _V1 = types.Array(types.float64, 1, "A")
 _C1 = types.Array(types.float64, 1, "C")
-_BOX = types.Array(types.float64, 2, "C")
 _SINGLE: dict[str, SingleKernels] = {}
 
 
@@ -210,8 +209,7 @@ class SingleKernels:
         tt = types.Array(f, 2, "C")
         self.h_one = nb.njit([types.float64(_V1, _V1, _C1, tt)], **_OPTS)(_k.h_one)
         self.h_grad_one = nb.njit([types.int64(_V1, _V1, _C1, tt, _C1)], **_OPTS)(_k.h_grad_one)
-        f64 = types.float64
-        self.filter_one = nb.njit([types.int64(_V1, _V1, _V1, _BOX, f64, f64, f64, types.boolean, _C1, tt, _C1)],
+        self.filter_one = nb.njit([types.int64(_V1, _V1, _V1, _V1, _V1, _V1, _C1, _C1, tt, _C1)],
                                   **_OPTS)(_k.filter_one)
 
 

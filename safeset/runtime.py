@@ -159,19 +159,30 @@ def _scalar(x: Any, default: float) -> float | None:
         return None
 
 
-def _box_row(x: Any, default: float) -> Any:
-    """A weights/bounds argument as numpy may assign it to a [6] row; ValueError where only the reference
-    check (qp.check_bounds) can judge it (the numba filter then takes the reference path)."""
+_ROWS: dict[float, NDArray[np.float64]] = {}  # [6] rows of scalar bounds, made once (the kernel never writes them)
+
+
+def _row6(x: Any, default: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """A weights/bounds argument as a [6] float64 array the kernel takes as it is (None: the default row), or
+    None where only the reference check (qp.check_bounds) can judge it (the numba filter then takes the
+    reference path)."""
     if x is None:
         return default
-    if isinstance(x, (int, float)):
-        return x
     if type(x) is np.ndarray:
-        if x.dtype is _F64 and x.shape == (6,):
-            return x
-    elif type(x) in (list, tuple) and len(x) == 6:
-        return x
-    raise ValueError
+        return x if x.dtype is _F64 and x.shape == (6,) else None
+    if isinstance(x, (int, float)):
+        row = _ROWS.get(x)
+        if row is None:
+            row = np.full(6, float(x))
+            if len(_ROWS) < 256 and x == x:
+                _ROWS[x] = row
+        return row
+    if type(x) in (list, tuple) and len(x) == 6:
+        try:
+            return np.array(x, dtype=np.float64)
+        except (TypeError, ValueError):
+            return None
+    return None
 
 
 def _finite_array(x: ArrayLike, shape_tail: tuple[int, ...], name: str) -> NDArray[np.float64]:
@@ -234,7 +245,8 @@ class SafeSet:
             sigma=self.fov_sigma, eef_from_cam=self.camera["eef_from_cam"], constraints=self.constraints,
             recovery_speed=self.recovery_speed, boundary_tol=_BOUNDARY_TOL, quat_tol=QUAT_NORM_TOL)
         self._ml = self._m.tolist()  # the model as Python floats, for the reference path
-        self._box_default = np.array([_ONES6, _NEG_INF6, _INF6])
+        self._w_default, self._lo_default, self._hi_default = np.ones(6), np.full(6, -math.inf), np.full(6, math.inf)
+        self._prm_default = np.array([self.alpha, self.dt, self.gamma, 0.0])  # the control loop's call
         self._nb: Any = None
         self._nb1: Any = None  # single-pose kernels for this table dtype
         self.backend = "numpy"
@@ -297,19 +309,16 @@ class SafeSet:
     # ------------------------------------------------------------------------------------------------------
     # Single pose
 
-    def _use_nb(self, *arrays: Any) -> bool:
-        """True when the compiled kernels can take these inputs as they are (writeable float64 arrays)."""
-        try:
-            return all(a.dtype is _F64 and a.flags.writeable for a in arrays)
-        except AttributeError:
-            return False
-
     def _h_grad(self, pos: Any, quat_xyzw: Any) -> list[float]:
         """[h, grad (6)] at a pose, raising ValueError on bad input."""
         if self._nb is not None:
             out = np.empty(7)
-            if self._use_nb(pos, quat_xyzw) and self._nb1.h_grad_one(pos, quat_xyzw, self._m, self._t, out) >= 0:
-                return out  # type: ignore[return-value]
+            try:
+                if (pos.dtype is _F64 and quat_xyzw.dtype is _F64
+                        and self._nb1.h_grad_one(pos, quat_xyzw, self._m, self._t, out) >= 0):
+                    return out  # type: ignore[return-value]
+            except (AttributeError, TypeError):  # not arrays, or read-only ones: checked and converted below
+                pass
             p, q = np.array(_floats(pos, 3, "pos")), np.array(_quat(quat_xyzw))
             self._nb1.h_grad_one(p, q, self._m, self._t, out)
             return out  # type: ignore[return-value]
@@ -331,10 +340,13 @@ class SafeSet:
             ValueError: if an input is NaN or inf, has the wrong shape, or the quaternion is far from unit.
         """
         if self._nb is not None:
-            if self._use_nb(pos, quat_xyzw):
-                v = self._nb1.h_one(pos, quat_xyzw, self._m, self._t)
-                if v == v:  # NaN: the kernel's checks failed; the reference checks below raise
-                    return v  # type: ignore[no-any-return]
+            try:
+                if pos.dtype is _F64 and quat_xyzw.dtype is _F64:  # type: ignore[union-attr]
+                    v = self._nb1.h_one(pos, quat_xyzw, self._m, self._t)
+                    if v == v:  # NaN: the kernel's checks failed; the reference checks below raise
+                        return v  # type: ignore[no-any-return]
+            except (AttributeError, TypeError):  # not arrays, or read-only ones: checked and converted below
+                pass
             p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
             return self._nb1.h_one(np.array(p), np.array(q), self._m, self._t)  # type: ignore[no-any-return]
         p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
@@ -426,6 +438,18 @@ class SafeSet:
             :class:`FilterResult`.
         """
         if self._nb is not None:
+            if (alpha is None and dt is None and gamma is None and weights is None and u_min is None and u_max is None
+                    and action == "twist"):  # the control loop's call, straight into the kernel
+                try:
+                    if pos.dtype is _F64 and quat_xyzw.dtype is _F64 and u_nominal.dtype is _F64:  # type: ignore[union-attr]
+                        out = np.empty(17)
+                        code = self._nb1.filter_one(pos, quat_xyzw, u_nominal, self._w_default, self._lo_default,
+                                                    self._hi_default, self._prm_default, self._m, self._t, out)
+                        if code >= 0:
+                            return FilterResult(out[7:13], out.item(0), code >= 16, STATUSES[code & 15], out[1:7],
+                                                out.item(13), out.item(14))
+                except (AttributeError, TypeError):  # not arrays, or read-only ones (no compiled signature)
+                    pass
             res = self._filter_nb(pos, quat_xyzw, u_nominal, alpha, u_min, u_max, weights, action, dt, gamma)
             if res is not None:
                 return res
@@ -450,8 +474,9 @@ class SafeSet:
         p, q = _floats(pos, 3, "pos"), _quat(quat_xyzw)
         if self._nb is not None:  # all checked: the compiled filter on clean arrays
             out = np.empty(17)
-            code = self._nb1.filter_one(np.array(p), np.array(q), np.array(un), np.array([w, lo, hi]), rate, period,
-                                        g_, delta, self._m, self._t, out)
+            code = self._nb1.filter_one(np.array(p), np.array(q), np.array(un), np.array(w), np.array(lo),
+                                        np.array(hi), np.array([rate, period, g_, float(delta)]), self._m, self._t,
+                                        out)
             return FilterResult(out[7:13], out.item(0), code >= 16, STATUSES[code & 15], out[1:7], out.item(13),
                                 out.item(14))
         o = [0.0] * 17
@@ -463,29 +488,32 @@ class SafeSet:
 
     def _filter_nb(self, pos: Any, quat_xyzw: Any, u_nominal: Any, alpha: Any, u_min: Any, u_max: Any, weights: Any,
                    action: Any, dt: Any, gamma: Any) -> FilterResult | None:
-        """:meth:`filter` in one compiled call on writeable float64 arrays as they are (the kernel checks
+        """:meth:`filter` in one compiled call on float64 arrays as they are (the kernel checks
         them); None for any other input or any value the kernel rejects: the caller runs the reference
         checks, which raise (or convert)."""
-        if not self._use_nb(pos, quat_xyzw, u_nominal):
-            return None
-        rate, period, g_ = _scalar(alpha, self.alpha), _scalar(dt, self.dt), _scalar(gamma, self.gamma)
-        if rate is None or period is None or g_ is None or action not in ("twist", "delta_pose"):
-            return None
-        delta = action == "delta_pose"
-        if delta:
-            rate *= period
-        if weights is None and u_min is None and u_max is None:
-            box = self._box_default
-        else:
-            box = np.empty((3, 6))
-            try:
-                box[0] = _box_row(weights, 1.0)
-                box[1] = _box_row(u_min, -math.inf)
-                box[2] = _box_row(u_max, math.inf)
-            except (TypeError, ValueError):  # not a shape the kernel takes: the reference checks judge it
+        try:
+            if not (pos.dtype is _F64 and quat_xyzw.dtype is _F64 and u_nominal.dtype is _F64):
                 return None
+        except AttributeError:  # not arrays
+            return None
+        if alpha is None and dt is None and gamma is None and action == "twist":  # the control loop's call
+            prm = self._prm_default
+        else:
+            rate, period, g_ = _scalar(alpha, self.alpha), _scalar(dt, self.dt), _scalar(gamma, self.gamma)
+            if rate is None or period is None or g_ is None or action not in ("twist", "delta_pose"):
+                return None
+            delta = action == "delta_pose"
+            prm = np.array([rate * period if delta else rate, period, g_, float(delta)])
+        w = _row6(weights, self._w_default)
+        lo = _row6(u_min, self._lo_default)
+        hi = _row6(u_max, self._hi_default)
+        if w is None or lo is None or hi is None:
+            return None
         out = np.empty(17)
-        code = self._nb1.filter_one(pos, quat_xyzw, u_nominal, box, rate, period, g_, delta, self._m, self._t, out)
+        try:
+            code = self._nb1.filter_one(pos, quat_xyzw, u_nominal, w, lo, hi, prm, self._m, self._t, out)
+        except TypeError:  # read-only arrays (no compiled signature): the reference path copies them
+            return None
         if code < 0:
             return None
         return FilterResult(out[7:13], out.item(0), code >= 16, STATUSES[code & 15], out[1:7], out.item(13),
