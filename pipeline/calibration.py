@@ -64,24 +64,28 @@ def grid_terms(rho: np.ndarray, lower: np.ndarray, step: np.ndarray, xi: np.ndar
     return GridTerms(fov, interpolate(rho, lower, step, xi, 0.0), low_dim_margin(world_from_eef, goal, constraints))
 
 
-def candidate_cells(rho: np.ndarray, threshold: float) -> np.ndarray:
-    """Origins [C, 6] of the cells with a corner whose rho is >= threshold (where FOV * rho can reach it)."""
+def candidate_cells(rho: np.ndarray, rho_min: float) -> np.ndarray:
+    """Origins [C, 6] of the cells with a corner whose rho is > 0 and >= rho_min (where FOV * rho can reach it)."""
     shape = np.array(rho.shape)
-    nodes = np.argwhere(rho >= threshold)
+    nodes = np.argwhere((rho > 0) & (rho >= rho_min))
     corners = np.array(np.meshgrid(*[[0, 1]] * 6, indexing="ij")).reshape(6, -1).T  # [64, 6]
-    origins = (nodes[:, None, :] - corners[None]).reshape(-1, 6)
-    origins = origins[np.all((origins >= 0) & (origins <= shape - 2), axis=1)]
-    return np.unique(origins, axis=0)
+    cells = []
+    for s in range(0, len(nodes), 4096):  # bounded temporaries: 4096 nodes x 64 corners at a time
+        o = (nodes[s:s + 4096, None, :] - corners[None]).reshape(-1, 6)
+        cells.append(np.unique(o[np.all((o >= 0) & (o <= shape - 2), axis=1)], axis=0))
+    return np.unique(np.concatenate(cells), axis=0) if cells else np.zeros((0, 6), np.int64)
 
 
 def sample_probes(rng: np.random.Generator, rho: np.ndarray, lower: np.ndarray, step: np.ndarray, n: int,
-                  h_of: Callable[[np.ndarray], np.ndarray], floor: float, max_draws: int = 200) -> np.ndarray:
+                  h_of: Callable[[np.ndarray], np.ndarray], floor: float, rho_min: float,
+                  max_draws: int = 200) -> np.ndarray:
     """n coordinates xi [n, 6] uniform over {xi in a grid cell : h_of(xi) >= floor}.
 
-    ``h_of`` maps xi [K, 6] to the grid's h at the node-level tau (cheap: no renders). Cells are those
-    where rho can reach ``floor``'s threshold; points are drawn uniformly in them and kept where h_of >= floor.
+    ``h_of`` maps xi [K, 6] to the grid's h at the node-level tau (cheap: no renders); ``rho_min`` is a rho
+    that every such point's cell must reach at a corner (h >= floor needs FOV * rho >= tau + floor, so
+    tau + floor is one). Points are drawn uniformly in those cells and kept where h_of >= floor.
     """
-    cells = candidate_cells(rho, 0.0 if floor < 0 else floor)
+    cells = candidate_cells(rho, rho_min)
     if len(cells) == 0 or n == 0:
         return np.zeros((0, 6))
     out: list[np.ndarray] = []

@@ -186,7 +186,7 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
         # Off-node probes, uniform in the cells near S; half calibrate the margin, half are kept for the report.
         rng = np.random.default_rng(p.seed)
         probe_xi = sample_probes(rng, rho, lower, step, p.n_probes, lambda x: terms(x).h(tau_gate, p.kappa),
-                                 -p.probe_band)
+                                 -p.probe_band, tau_gate - p.probe_band)
         probe = _direct(xi_to_pose(probe_xi, goal.R_ref), eef_from_cam, goal.position, ds, constraints, scorer,
                         cfg, cache, bar)
         test = _direct(test_poses, eef_from_cam, goal.position, ds, constraints, scorer, cfg, cache, bar)
