@@ -98,7 +98,8 @@ def unseen_poses(world_from_eef: np.ndarray, eef_from_cam: np.ndarray, goal: np.
     """The poses [N, 4, 4] turned about the camera's y axis until the goal projects ``border_px`` beyond
     the nearer left/right image border (the smallest turn that takes the goal out of view sideways)."""
     cam = world_from_eef @ eef_from_cam
-    p = np.einsum("nij,nj->ni", invert_pose(cam)[:, :3, :3], goal) + invert_pose(cam)[:, :3, 3]
+    cam_from_world = invert_pose(cam)
+    p = np.einsum("nij,j->ni", cam_from_world[:, :3, :3], goal) + cam_from_world[:, :3, 3]
     az = np.arctan2(p[:, 0], p[:, 2])  # the goal's azimuth in the camera (x right, z forward)
     right = np.arctan((width + border_px - K[0, 2]) / K[0, 0])
     left = np.arctan((-border_px - K[0, 2]) / K[0, 0])

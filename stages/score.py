@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.calibration import GridTerms, calibrate, grid_terms, sample_probes
+from pipeline.calibration import CalibrationError, GridTerms, calibrate, grid_terms, sample_probes
 from pipeline.candidates import (
     CandidateConfig,
     LatticeConfig,
@@ -184,18 +184,34 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
                               ds.image_size, p.fov_sigma, constraints)
 
         # Off-node probes, uniform in the cells near S; half calibrate the margin, half are kept for the report.
+        # They must cover the shipped set (tau_grid >= tau_probe - band); if the calibration ends lower, they
+        # are drawn again there (at most 3 rounds).
         rng = np.random.default_rng(p.seed)
-        probe_xi = sample_probes(rng, rho, lower, step, p.n_probes, lambda x: terms(x).h(tau_gate, p.kappa),
-                                 -p.probe_band, tau_gate - p.probe_band)
-        probe = _direct(xi_to_pose(probe_xi, goal.R_ref), eef_from_cam, goal.position, ds, constraints, scorer,
-                        cfg, cache, bar)
+        calib_xi = pose_to_xi(calib_poses, goal.R_ref)
+        calib_terms = terms(calib_xi)
+        tau_probe, probe_renders = tau_gate, 0
+        for _ in range(3):
+            probe_xi = sample_probes(rng, rho, lower, step, p.n_probes,
+                                     lambda x, t=tau_probe: terms(x).h(t, p.kappa), -p.probe_band,
+                                     tau_probe - p.probe_band)
+            probe = _direct(xi_to_pose(probe_xi, goal.R_ref), eef_from_cam, goal.position, ds, constraints, scorer,
+                            cfg, cache, bar)
+            probe_renders += len(probe_xi)
+            probe_split = (rng.permutation(len(probe_xi)) % 2).astype(np.uint8)  # 0 calib, 1 test
+            is_cal = probe_split == 0
+            cal = calibrate(calib_terms, _subset(terms(probe_xi), is_cal), _subset(probe, is_cal), p)
+            if cal.tau_grid >= tau_probe - p.probe_band - 1e-9:
+                break
+            log.info("tau_grid %.3f is below the probes' cover (%.3f - %.2f): drawing probes again there",
+                     cal.tau_grid, tau_probe, p.probe_band)
+            tau_probe = cal.tau_grid
+        else:
+            raise CalibrationError(f"the off-node probes do not cover the shipped set after 3 rounds (tau_grid "
+                                   f"{cal.tau_grid:.3f} < {tau_probe:.3f} - {p.probe_band}): raise "
+                                   "score.scoring.probe_band")
         test = _direct(test_poses, eef_from_cam, goal.position, ds, constraints, scorer, cfg, cache, bar)
         views = bar.n
     render_s = time.perf_counter() - t_render
-    probe_split = (rng.permutation(len(probe_xi)) % 2).astype(np.uint8)  # 0 calib, 1 test
-    is_cal = probe_split == 0
-    calib_xi = pose_to_xi(calib_poses, goal.R_ref)
-    cal = calibrate(terms(calib_xi), _subset(terms(probe_xi), is_cal), _subset(probe, is_cal), p, tau_gate)
     log.info("tau %.4f (node-level %.4f) + off-node margin %.4f = %.4f on the grid: %.1f%% of the calib demo "
              "states inside; %d of %d calib probes inside the grid are truly outside", cal.tau, tau_gate,
              cal.margin, cal.tau_grid, 100 * cal.calib_demo_inside, cal.calib_false_inside, cal.calib_probes_inside)
@@ -254,7 +270,8 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
             "calib_demo_inside_fraction": round(cal.calib_demo_inside, 4),
             "calib_probes_inside": cal.calib_probes_inside,
             "calib_probes_false_inside": cal.calib_false_inside,
-            "probe_renders": int(len(probe_xi)),
+            "probe_renders": probe_renders,
+            "probe_tau": round(tau_probe, 4),
             "views_scored": views,
             "views_from_cache": cache.hit_views,
             # Only views rendered in this run count: a resumed run reads the rest from the cache.

@@ -57,7 +57,7 @@ def test_artifact_and_metrics(built) -> None:
     # Off-node fidelity on test probes the calibration never saw (an analytic, smooth RECOG).
     assert m["offnode_inside_probes"] > 50 and m["offnode_false_inside_rate"] <= 0.1
     assert m["tau_grid"] == pytest.approx(m["tau"] + m["offnode_margin"]) and m["offnode_margin"] >= 0
-    assert sm["probe_renders"] == SCORING.n_probes
+    assert sm["probe_renders"] >= SCORING.n_probes
     assert m["inside_nodes"] > 0 and m["safe_set_volume"] > 0
     assert (tmp / "grid" / "slices.png").exists()
     assert sm["verify_sign_changes"] == 0 and sm["renders"] < sm["support_nodes"]
