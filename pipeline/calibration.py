@@ -13,9 +13,10 @@ largest whose shipped grid keeps ``inside_fraction`` of the *calib* demo states 
 and test demo states are never looked at here: the grid stage reports fidelity and coverage on them
 (DESIGN.md corrections 8 and 9).
 
-Probes are poses drawn uniformly inside grid cells where h_grid at the node-level tau is >= -probe_band,
-an exact superset of the shipped S and its boundary band whenever tau_grid >= tau_gate - probe_band
-(checked), so probes conditioned on h_grid >= 0 are uniform over the shipped S.
+Probes are poses drawn uniformly inside grid cells where h_grid at a probe threshold tau_probe (first the
+node-level tau) is >= -probe_band, an exact superset of the shipped S and its boundary band whenever
+tau_grid >= tau_probe - probe_band, so probes conditioned on h_grid >= 0 are uniform over the shipped S. When
+the calibration ends below that, the stage redraws probes at tau_probe = tau_grid and calibrates again.
 """
 
 from __future__ import annotations
@@ -134,9 +135,12 @@ def smallest_margin(grid: GridTerms, direct: PoseScores, tau: float, kappa: floa
 
 
 def calibrate(demo_grid: GridTerms, probe_grid: GridTerms, probe_direct: PoseScores, params: ScoreParams,
-              tau_gate: float, n_tau: int = 200) -> Calibration:
+              n_tau: int = 200) -> Calibration:
     """The largest tau (with its smallest margin) whose shipped grid keeps ``inside_fraction`` of the calib
-    demo states inside; raises :class:`CalibrationError` with the numbers when none does."""
+    demo states inside; raises :class:`CalibrationError` with the numbers when none does.
+
+    The probes must cover the shipped set: drawn where h_grid(tau_probe) >= -band, they do whenever the
+    result's tau_grid >= tau_probe - band (the caller checks and redraws)."""
     p = params
     margins = np.arange(0.0, p.max_margin + 1e-12, 0.0025)
     taus = np.linspace(p.tau_min, 1.0, n_tau)[::-1]
@@ -153,10 +157,6 @@ def calibrate(demo_grid: GridTerms, probe_grid: GridTerms, probe_direct: PoseSco
                     f"tau sits at its clamp tau_min={p.tau_min}: even there the shipped grid keeps "
                     f"{100 * cover:.1f}% of the calib demo states inside. Lower score.scoring.tau_min only if "
                     f"the encoder separates views well (embed AUROC), or refine the lattice")
-            if tau + margin < tau_gate - p.probe_band:
-                raise CalibrationError(
-                    f"tau_grid={tau + margin:.3f} is below the node-level tau {tau_gate:.3f} minus probe_band "
-                    f"{p.probe_band}: the probes no longer cover the shipped set; raise score.scoring.probe_band")
             return Calibration(float(tau), margin, cover, n, k)
         if best is None or cover > best[0]:
             best = (cover, float(tau))
