@@ -171,7 +171,7 @@ def main() -> None:
             rate = nb_ / (time.perf_counter() - t0) / 1e6
             print(f"  {b + ' ' + name:34s} {rate:8.2f}   ratio {rate / rgi_rate:6.1f}x   ({nb_} poses)")
 
-    print(f"\nmemory: {ss.nbytes / 1e6:.1f} MB held (dense node table {ss.axes.n_nodes} x (rho, sdist, support), "
+    print(f"\nmemory: {ss.nbytes / 1e6:.1f} MB held (dense node table (rho, sdist, support) x {ss.axes.n_nodes}, "
           f"{ss._t.dtype}); the stored h alone as float64 would be {h_dense.nbytes / 1e6:.1f} MB")
     tmp.cleanup()
 

@@ -54,7 +54,7 @@ NWORK = 7 * 64  # work buffer of one interpolation: 64 corner values + 6 rows of
 BISECT = 12  # bisection steps of the back-off (the last certified fraction is within 2**-12 of the best)
 NQP = 2 * 6 + 1  # breakpoints of the 6-D box QP (+ 0)
 
-# Table columns (T [n_nodes, 3])
+# Table rows (t [3, n_nodes]: each quantity contiguous over the nodes, so a query's 64 corners share cache lines)
 RHO, SDIST, SUPPORT = 0, 1, 2
 
 # Filter status codes (runtime.STATUSES in this order); bit 4 of the returned code: u != u_nominal
@@ -319,6 +319,24 @@ def _axis(x, k, m):  # type: ignore[no-untyped-def]
     return ins, to_int(i), clip(g - i, 0.0, 1.0)
 
 
+def cell(x0, x1, x2, x3, x4, x5, m):  # type: ignore[no-untyped-def]
+    """(on the grid, first node of the cell, nearest node (largest interpolation weight), fractions [6]) of xi."""
+    i0_, i0, f0 = _axis(x0, 0, m)
+    i1_, i1, f1 = _axis(x1, 1, m)
+    i2_, i2, f2 = _axis(x2, 2, m)
+    i3_, i3, f3 = _axis(x3, 3, m)
+    i4_, i4, f4 = _axis(x4, 4, m)
+    i5_, i5, f5 = _axis(x5, 5, m)
+    on_grid = i0_ & i1_ & i2_ & i3_ & i4_ & i5_
+    s0, s1, s2, s3, s4, s5 = (to_int(m[STR]), to_int(m[STR + 1]), to_int(m[STR + 2]), to_int(m[STR + 3]),
+                              to_int(m[STR + 4]), to_int(m[STR + 5]))
+    base = i0 * s0 + i1 * s1 + i2 * s2 + i3 * s3 + i4 * s4 + i5 * s5
+    near = (base + to_int(where(f0 >= 0.5, m[STR], 0.0)) + to_int(where(f1 >= 0.5, m[STR + 1], 0.0))
+            + to_int(where(f2 >= 0.5, m[STR + 2], 0.0)) + to_int(where(f3 >= 0.5, m[STR + 3], 0.0))
+            + to_int(where(f4 >= 0.5, m[STR + 4], 0.0)) + to_int(where(f5 >= 0.5, m[STR + 5], 0.0)))
+    return on_grid, base, near, f0, f1, f2, f3, f4, f5
+
+
 def _level(w, k, half, fk, grad):  # type: ignore[no-untyped-def]
     """Contract axis k (corners j and j + half) of the work buffer w in place; with grad, also the partial
     derivatives: row q (q = 1..k) holds d/df_{q-1}, row k + 1 starts here."""
@@ -340,7 +358,7 @@ def interp(t, col, base, f0, f1, f2, f3, f4, f5, m, w, grad):  # type: ignore[no
     Corner j of the cell is node base + m[OFF + j]: bit 5 - k of j is the offset along axis k.
     """
     for j in range(64):
-        w[j] = tofloat(t[base + to_int(m[OFF + j]), col])
+        w[j] = tofloat(t[col, base + to_int(m[OFF + j])])
     _level(w, 0, 32, f0, grad)
     _level(w, 1, 16, f1, grad)
     _level(w, 2, 8, f2, grad)
@@ -362,20 +380,8 @@ def pose_eval(px, py, pz, qx, qy, qz, qw, x3, x4, x5, m, t, w, grad):  # type: i
     point (metres and radians alike), mapped as a gradient. s is -grad(sdist) everywhere on the grid.
     """
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = quat_to_rot(qx, qy, qz, qw)
-    i0_, i0, f0 = _axis(px, 0, m)
-    i1_, i1, f1 = _axis(py, 1, m)
-    i2_, i2, f2 = _axis(pz, 2, m)
-    i3_, i3, f3 = _axis(x3, 3, m)
-    i4_, i4, f4 = _axis(x4, 4, m)
-    i5_, i5, f5 = _axis(x5, 5, m)
-    on_grid = i0_ & i1_ & i2_ & i3_ & i4_ & i5_
-    s0, s1, s2, s3, s4, s5 = (to_int(m[STR]), to_int(m[STR + 1]), to_int(m[STR + 2]), to_int(m[STR + 3]),
-                              to_int(m[STR + 4]), to_int(m[STR + 5]))
-    base = i0 * s0 + i1 * s1 + i2 * s2 + i3 * s3 + i4 * s4 + i5 * s5
-    near = (base + to_int(where(f0 >= 0.5, m[STR], 0.0)) + to_int(where(f1 >= 0.5, m[STR + 1], 0.0))
-            + to_int(where(f2 >= 0.5, m[STR + 2], 0.0)) + to_int(where(f3 >= 0.5, m[STR + 3], 0.0))
-            + to_int(where(f4 >= 0.5, m[STR + 4], 0.0)) + to_int(where(f5 >= 0.5, m[STR + 5], 0.0)))
-    on_sup = tofloat(t[near, SUPPORT]) > 0.5
+    on_grid, base, near, f0, f1, f2, f3, f4, f5 = cell(px, py, pz, x3, x4, x5, m)
+    on_sup = tofloat(t[SUPPORT, near]) > 0.5
     inside = on_grid & on_sup
     rho, dr0, dr1, dr2, dr3, dr4, dr5 = interp(t, RHO, base, f0, f1, f2, f3, f4, f5, m, w, grad)
     # the camera: world_from_cam = world_from_eef @ eef_from_cam

@@ -52,8 +52,8 @@ compiles the same source (:mod:`safeset._numba`); the tests check one against th
 ``load`` compiles the single-pose kernels, so the first control step is not the one that pays; the parallel
 batch kernels compile on their first call, or in :meth:`SafeSet.warm_up`.
 
-Memory: one dense node table [n_nodes, 3] (rho, sdist, support) in the artifact's dtype (12 bytes a node in
-float32), plus the model scalars.
+Memory: one dense node table [3, n_nodes] (rho, sdist, support, each contiguous over the nodes) in the
+artifact's dtype (12 bytes a node in float32), plus the model scalars.
 """
 
 from __future__ import annotations
@@ -214,7 +214,7 @@ class SafeSet:
         *,
         axes: GridAxes,
         attrs: dict[str, Any],
-        table: NDArray[np.floating],  # [n_nodes, 3] (rho, sdist, support as 0/1), C order of the grid
+        table: NDArray[np.floating],  # [3, n_nodes] (rho, sdist, support as 0/1), nodes in C order of the grid
         path: Path | None = None,
         layout: str | None = None,
         backend: Backend = "auto",
@@ -235,8 +235,8 @@ class SafeSet:
         self.constraints = dict(a["constraints"])
         self.path, self.layout = path, layout
         self.load_seconds = 0.0  # wall time of load(), set by it
-        if table.shape != (axes.n_nodes, 3):
-            raise ValueError(f"table must have shape ({axes.n_nodes}, 3), got {table.shape}")
+        if table.shape != (3, axes.n_nodes):
+            raise ValueError(f"table must have shape (3, {axes.n_nodes}), got {table.shape}")
         self._t = np.ascontiguousarray(table)
         self._m = _k.pack_model(
             lower=axes.lower, step=axes.step, shape=axes.shape, reference_quat_xyzw=self.reference_quat_xyzw,
@@ -645,10 +645,10 @@ def load(path: str | os.PathLike[str], *, verify: bool = True, backend: Backend 
         if verify:
             art.verify(tuple(n for n in art.array_names() if n not in ("rho", "sdist", "support")))
         dtype = np.result_type(rho.dtype, sdist.dtype)
-        table = np.empty((art.axes.n_nodes, 3), dtype=dtype)
-        table[:, _k.RHO] = rho.reshape(-1)
-        table[:, _k.SDIST] = sdist.reshape(-1)
-        table[:, _k.SUPPORT] = support.reshape(-1)
+        table = np.empty((3, art.axes.n_nodes), dtype=dtype)
+        table[_k.RHO] = rho.reshape(-1)
+        table[_k.SDIST] = sdist.reshape(-1)
+        table[_k.SUPPORT] = support.reshape(-1)
         ss = SafeSet(axes=art.axes, attrs=art.attrs, table=table, path=path, layout=art.layout, backend=backend)
     ss.load_seconds = time.perf_counter() - t0
     return ss
