@@ -355,7 +355,8 @@ evaluate:
   rollouts: 50
   seed_set: report
   batched: true
-  batch_size: 64
+  batch_size: 32
+  render_ahead: true
   world:
     horizon: 50
     v_max: 0.25

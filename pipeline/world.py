@@ -224,7 +224,7 @@ def _render_chunk(scenes: list[TabletopScene], poses: np.ndarray, d_cam: np.ndar
     """:func:`render_batch` of a few cameras poses [B, 4, 4] with camera-frame rays d_cam [H, W, 3]."""
     import open3d as o3d
 
-    from pipeline.synthetic import _AMBIENT, _DIFFUSE, _LIGHT_DIR, _bilinear
+    from pipeline.synthetic import _AMBIENT, _DIFFUSE, _LIGHT_DIR
 
     B, (H, W) = len(poses), d_cam.shape[:2]
     # Per camera as TabletopScene._shade computes it (one [H, W, 3] @ [3, 3] product each).
@@ -275,7 +275,7 @@ def _render_chunk(scenes: list[TabletopScene], poses: np.ndarray, d_cam: np.ndar
         shade = lit(m)
         points = origin[cam[m]] + d_world[m] * t_hit[m][:, None]
         rel = points - p.origin
-        albedo = _bilinear(p.texture, (rel @ p.u) / p.size[0], (rel @ p.v) / p.size[1])
+        albedo = _bilinear_quad(p.texture, (rel @ p.u) / p.size[0], (rel @ p.v) / p.size[1])
         rgb[m] = albedo * shade[:, None]
     m = box_px >= 0
     if np.any(m):
@@ -290,6 +290,36 @@ def _render_chunk(scenes: list[TabletopScene], poses: np.ndarray, d_cam: np.ndar
         front = np.isfinite(gt) & (gt < depth[b])
         rgb[b][front] = color[front]
     return np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)
+
+
+_QUADS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _bilinear_quad(tex: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``pipeline.synthetic._bilinear(tex, s, t)`` bit for bit (the same operations in the same order), with the
+    four texels of a pixel gathered as one 48-byte row of a cached [H-1, W-1, 12] copy of ``tex`` [H, W, 3]:
+    one cache miss per pixel instead of four, which is most of a frame's shading time."""
+    entry = _QUADS.get(id(tex))
+    if entry is None or entry[0] is not tex:
+        if len(_QUADS) > 16:
+            _QUADS.clear()
+        quad = np.concatenate([tex[:-1, :-1], tex[:-1, 1:], tex[1:, :-1], tex[1:, 1:]], axis=-1)
+        entry = _QUADS[id(tex)] = (tex, np.ascontiguousarray(quad))
+    quad = entry[1]
+    H, W, _ = tex.shape
+    x = np.clip(s * W - 0.5, 0, W - 1.001)
+    y = np.clip(t * H - 0.5, 0, H - 1.001)
+    x0, y0 = x.astype(int), y.astype(int)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    q = quad[y0, x0]  # [m, 12]: texels (y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)
+    gx, gy = 1 - fx, 1 - fy
+    out = q[:, 0:3] * gx
+    out *= gy
+    for k, (a, b) in enumerate(((fx, gy), (gx, fy), (fx, fy)), start=1):
+        term = q[:, 3 * k:3 * k + 3] * a
+        term *= b
+        out += term
+    return out
 
 
 _GRIPPER_CACHE: dict[int, tuple[object, bytes, np.ndarray, np.ndarray]] = {}

@@ -83,6 +83,8 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -149,8 +151,10 @@ class EvaluateConfig:
     """Start seeds: "report" (the reported numbers) or "tune" (a disjoint range for choosing parameters)."""
     batched: bool = True
     """Step all episodes of a condition together (tabletop); false: the one-at-a-time reference loop."""
-    batch_size: int = 64
+    batch_size: int = 32
     """Frames per batched render and policy forward."""
+    render_ahead: bool = True
+    """Batched: render the next frames in a second thread (a second core) while the policy runs on these."""
     world: WorldConfig = field(default_factory=WorldConfig)
     """Kinematics, limits and success tolerances."""
     alpha: float | None = None
@@ -474,7 +478,7 @@ def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, a
 
 
 def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: Any, alpha: float | None,
-                  recovery: int, h_tol: float = 0.0, batch_size: int = 64,
+                  recovery: int, h_tol: float = 0.0, batch_size: int = 32, render_ahead: bool = True,
                   on_done: Callable[[], None] | None = None) -> list[dict]:
     """Episode k in ``modes[k]``, all together: :func:`rollout`'s results for tabletop worlds, batched.
 
@@ -483,6 +487,7 @@ def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: A
     the distinct (scene, pose, gripper) states that need an action (episodes in the same state, e.g. the
     modes of one seed until they part or a stopped robot from one step to the next, share one); then the
     command and the filter per episode, and the kinematic step :class:`pipeline.world.TabletopWorld` takes.
+    ``render_ahead``: render the next ``batch_size`` frames in a second thread while the agent runs.
     """
     from pipeline.world import render_batch
 
@@ -497,55 +502,66 @@ def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: A
         if not hasattr(w, "scene") or w.cfg is not cfg or w.dt != dt or w.size != w0.size:
             raise ValueError("rollout_batch needs tabletop worlds of one world config, period and image size")
     N, u_max = len(episodes), cfg.u_max
-    T = [np.asarray(ep.start, float).copy() for ep in episodes]
-    grip = [np.array([GRIPPER_OPEN]) for _ in range(N)]
-    recs = [_Record() for _ in range(N)]
-    active = list(range(N))
-    cache: dict[tuple, tuple[np.ndarray, float | None]] = {}
-    for t in range(cfg.horizon + 1):
-        still, states = [], {}
-        for i in active:
-            ep = episodes[i]
-            if ep.push is not None and t == ep.push[0]:
-                T[i] = push_pose(T[i], ep.push[1], ep.push[2])
-            states[i] = recs[i].state(ss, T[i])
-            if cfg.reached(T[i], ep.world.grasp):
-                recs[i].success_step = t
-            elif t < cfg.horizon:
-                still.append(i)
-                continue
-            if on_done is not None:
-                on_done()
-        active = still
-        if not active:
-            break
-        keys = {i: (id(episodes[i].world.scene), T[i].tobytes(), grip[i].tobytes()) for i in active}
-        fresh: dict[tuple, tuple[np.ndarray, float | None]] = {}
-        todo: dict[tuple, int] = {}
-        for i in active:
-            k = keys[i]
-            if k in cache:
-                fresh[k] = cache[k]
-            elif k not in todo:
-                todo[k] = i
-        pending = list(todo.items())
-        for s in range(0, len(pending), batch_size):
-            chunk = pending[s:s + batch_size]
-            idx = [i for _, i in chunk]
-            worlds = [episodes[i].world for i in idx]
-            cams = np.stack([T[i] @ episodes[i].world.eef_from_cam for i in idx])
-            images = render_batch([w.scene for w in worlds], cams, w0.K, *w0.size)
-            actions, d2 = agent(images, np.stack([T[i] for i in idx]), np.stack([grip[i] for i in idx]))
-            for j, (k, _) in enumerate(chunk):
-                fresh[k] = (actions[j], None if d2 is None else float(d2[j]))
-        cache = fresh
-        for i in active:
-            action, d2_t = cache[keys[i]]
-            pos, quat = states[i]
-            u, grip[i], status, changed, alarm, stop = _control(action, d2_t, agent.monitor, ss, pos, quat, modes[i],
-                                                                alpha, u_max, dt, grip[i])
-            recs[i].action(d2_t, status, changed, alarm, stop)
-            T[i], _ = kinematic_step(T[i], u, dt, cfg)
+    with ExitStack() as stack:
+        pool = (stack.enter_context(ThreadPoolExecutor(max_workers=1, thread_name_prefix="render"))
+                if render_ahead else None)
+        T = [np.asarray(ep.start, float).copy() for ep in episodes]
+        grip = [np.array([GRIPPER_OPEN]) for _ in range(N)]
+        recs = [_Record() for _ in range(N)]
+        active = list(range(N))
+        cache: dict[tuple, tuple[np.ndarray, float | None]] = {}
+        for t in range(cfg.horizon + 1):
+            still, states = [], {}
+            for i in active:
+                ep = episodes[i]
+                if ep.push is not None and t == ep.push[0]:
+                    T[i] = push_pose(T[i], ep.push[1], ep.push[2])
+                states[i] = recs[i].state(ss, T[i])
+                if cfg.reached(T[i], ep.world.grasp):
+                    recs[i].success_step = t
+                elif t < cfg.horizon:
+                    still.append(i)
+                    continue
+                if on_done is not None:
+                    on_done()
+            active = still
+            if not active:
+                break
+            keys = {i: (id(episodes[i].world.scene), T[i].tobytes(), grip[i].tobytes()) for i in active}
+            fresh: dict[tuple, tuple[np.ndarray, float | None]] = {}
+            todo: dict[tuple, int] = {}
+            for i in active:
+                k = keys[i]
+                if k in cache:
+                    fresh[k] = cache[k]
+                elif k not in todo:
+                    todo[k] = i
+            pending = list(todo.items())
+            chunks = [[i for _, i in pending[s:s + batch_size]] for s in range(0, len(pending), batch_size)]
+
+            def render(idx: list[int]) -> np.ndarray:
+                cams = np.stack([T[i] @ episodes[i].world.eef_from_cam for i in idx])
+                return render_batch([episodes[i].world.scene for i in idx], cams, w0.K, *w0.size)
+
+            # The next chunk renders (numpy and the ray caster release the GIL) while the agent runs on this one.
+            ahead = pool.submit(render, chunks[0]) if pool is not None and chunks else None
+            for c, idx in enumerate(chunks):
+                if ahead is not None:
+                    images = ahead.result()
+                    ahead = pool.submit(render, chunks[c + 1]) if c + 1 < len(chunks) else None
+                else:
+                    images = render(idx)
+                actions, d2 = agent(images, np.stack([T[i] for i in idx]), np.stack([grip[i] for i in idx]))
+                for j, i in enumerate(idx):
+                    fresh[keys[i]] = (actions[j], None if d2 is None else float(d2[j]))
+            cache = fresh
+            for i in active:
+                action, d2_t = cache[keys[i]]
+                pos, quat = states[i]
+                u, grip[i], status, changed, alarm, stop = _control(action, d2_t, agent.monitor, ss, pos, quat, modes[i],
+                                                                    alpha, u_max, dt, grip[i])
+                recs[i].action(d2_t, status, changed, alarm, stop)
+                T[i], _ = kinematic_step(T[i], u, dt, cfg)
     return [r.result(ep.push, recovery, h_tol, agent.monitor is not None)
             for r, ep in zip(recs, episodes, strict=True)]
 
@@ -796,8 +812,10 @@ def make_monitor(cfg: EvaluateConfig, ds: Any, backend: Backend, policy: Any, ow
         embed = None
 
         def embed_calib(images: np.ndarray) -> np.ndarray:
-            n = len(images)
-            return _act_and_embed(policy, images, np.tile(np.eye(4), (n, 1, 1)), np.full((n, 1), GRIPPER_OPEN))[1]
+            import torch
+
+            with torch.no_grad():  # the features _act_and_embed takes from the policy's forward
+                return policy.net.features(torch.from_numpy(np.ascontiguousarray(images))).float().numpy()
     else:
         encoder = recog.load_encoder(renders=False)  # live frames are camera frames, not renders
 
@@ -868,7 +886,8 @@ def run(cfg: EvaluateConfig, policy: Any = None, scorer: Any = None, monitor: Mo
                 eps = [backend.episode(cond, s) for s in seeds]
                 jobs = [(mode, ep) for mode in cfg.modes for ep in eps]
                 res = rollout_batch([ep for _, ep in jobs], [m for m, _ in jobs], agent, ss, cfg.alpha,
-                                    cfg.recovery_steps, cfg.h_tol, cfg.batch_size, on_done=lambda: bar.update(1))
+                                    cfg.recovery_steps, cfg.h_tol, cfg.batch_size, cfg.render_ahead,
+                                    on_done=lambda: bar.update(1))
                 for r, (_, ep) in zip(res, jobs, strict=True):
                     _tag(r, ep)
                 runs[cond] = {m: res[k * len(eps):(k + 1) * len(eps)] for k, m in enumerate(cfg.modes)}

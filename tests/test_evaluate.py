@@ -497,7 +497,7 @@ def test_stage_on_a_v2_artifact_with_the_runtime_filter(demo_store, tmp_path) ->
 
     cfg = evaluate.EvaluateConfig(demos=tmp / "demos.zarr", safeset=tmp_path / "safeset.zarr", out_dir=tmp_path / "eval",
                                   conditions=("clean", "ood1"), modes=("raw", "safe"), rollouts=3,
-                                  world=WorldConfig(horizon=12), direct_states=20)
+                                  world=WorldConfig(horizon=12), direct_states=20, render_ahead=False)
     evaluate.run(cfg, policy=BatchedDriftingGoToGrasp(grasp), scorer=scorer)
     m = json.loads((cfg.out_dir / "metrics.json").read_text())
     assert m["clean"]["safe"]["n"] == 3 and m["monitor"] is None
