@@ -134,6 +134,25 @@ def clip(x, lo, hi):  # type: ignore[no-untyped-def]
     return fmin(fmax(x, lo), hi)
 
 
+class ModelList(list):  # type: ignore[type-arg]
+    """The model as Python floats (the reference and vectorized paths), with the 64 corner offsets as an index
+    array for :func:`gather64`."""
+
+    offs: np.ndarray
+
+
+def gather64(t, row, base, m, w):  # type: ignore[no-untyped-def]
+    """w[j] = t[row, base + m[OFF + j]] (as float64) for the 64 corners j of a cell: one numpy gather here, a loop
+    compiled (safeset._numba)."""
+    offs = m.offs if isinstance(m, ModelList) else np.asarray(m[OFF:OFF + 64], dtype=np.int64)
+    if isinstance(base, np.ndarray):
+        vals = t[row][base[None, :] + offs[:, None]].astype(np.float64)  # [64, N]
+        for j in range(64):
+            w[j] = vals[j]
+    else:
+        w[:64] = t[row, base + offs].tolist()
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Rotations
 
@@ -357,8 +376,7 @@ def interp(t, col, base, f0, f1, f2, f3, f4, f5, m, w, grad):  # type: ignore[no
 
     Corner j of the cell is node base + m[OFF + j]: bit 5 - k of j is the offset along axis k.
     """
-    for j in range(64):
-        w[j] = tofloat(t[col, base + to_int(m[OFF + j])])
+    gather64(t, col, base, m, w)
     _level(w, 0, 32, f0, grad)
     _level(w, 1, 16, f1, grad)
     _level(w, 2, 8, f2, grad)

@@ -122,6 +122,14 @@ def _tofloat(x):  # type: ignore[no-untyped-def]
     return lambda x: float(x)
 
 
+@overload(_k.gather64)
+def _gather64(t, row, base, m, w):  # type: ignore[no-untyped-def]
+    def impl(t, row, base, m, w):  # type: ignore[no-untyped-def]
+        for j in range(64):
+            w[j] = float(t[row, base + int(m[_k.OFF + j])])
+    return impl
+
+
 for _fn in (_k.clip, _k.quat_to_rot, _k.quat_mul, _k.quat_from_rotvec, _k.rel_rotvec, _k.quat_of_xi, _k.twist_map,
             _k.fov_cols, _k.mlow_cols, _k._axis, _k.cell, _k._level, _k.interp, _k.pose_eval, _k.successor, _k.h_pose,
             _k.h_after, _k.pose_in, _k.pose_row, _k.qp_box, _k._recover, _k._not_faster, _k.filter_core):

@@ -244,7 +244,8 @@ class SafeSet:
             goal=self.goal_position, K=self.camera["K"], width=self.camera["width"], height=self.camera["height"],
             sigma=self.fov_sigma, eef_from_cam=self.camera["eef_from_cam"], constraints=self.constraints,
             recovery_speed=self.recovery_speed, boundary_tol=_BOUNDARY_TOL, quat_tol=QUAT_NORM_TOL)
-        self._ml = self._m.tolist()  # the model as Python floats, for the reference path
+        self._ml = _k.ModelList(self._m.tolist())  # the model as Python floats, for the reference path
+        self._ml.offs = self._m[_k.OFF:_k.OFF + 64].astype(np.int64)
         self._w_default, self._lo_default, self._hi_default = np.ones(6), np.full(6, -math.inf), np.full(6, math.inf)
         self._prm_default = np.array([self.alpha, self.dt, self.gamma, 0.0])  # the control loop's call
         self._nb: Any = None
