@@ -266,6 +266,9 @@ def test_recovery_is_never_bang_bang(ss: SafeSet) -> None:
     assert res.status == "outside"
     np.testing.assert_array_equal(res.u[1:], 0.0)
     assert res.u[0] == pytest.approx(-ss.recovery_speed[0])
+    p[1] = ss.axes.upper[1] + 1e-12  # a negligible component: it stays negligible (the old fallback hit the bound)
+    res = ss.filter(p, q, np.ones(6), u_min=-0.5, u_max=0.5)
+    assert res.status == "outside" and 0 < -res.u[1] < 1e-9 and res.u[0] == pytest.approx(-ss.recovery_speed[0])
     # h < 0 on the support: the recovery move is parallel to its direction (one factor for all axes)
     pos, quat, h = _sample(ss, 4000, 10, margin=0.3)
     on = ~np.isnan(SCENE.h_direct(ss.xi_batch(pos, quat)))
