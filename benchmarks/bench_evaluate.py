@@ -140,7 +140,7 @@ def main() -> None:
           f"{cfg.render_ahead}")
     shared = monitor is not None and monitor.embed is None
 
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     seq_agent = Counting(evaluate.Agent(policy, monitor, shared=shared))
     seq = {}
     for cond in cfg.conditions:
@@ -149,9 +149,9 @@ def main() -> None:
                 ep = backend.episode(cond, s)
                 seq[cond, mode, s] = evaluate.rollout(ep.world, seq_agent, ss, ep.start, mode, cfg.alpha, ep.push,
                                                       cfg.recovery_steps, cfg.h_tol)
-    t_seq = time.perf_counter() - t
+    t_seq, cpu_seq = time.perf_counter() - t, time.process_time() - cpu
 
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     bat_agent = Counting(evaluate.Agent(policy, monitor, shared=shared))
     bat = {}
     for cond in cfg.conditions:
@@ -161,7 +161,7 @@ def main() -> None:
                                      cfg.recovery_steps, cfg.h_tol, cfg.batch_size)
         for (m, ep), r in zip(jobs, res, strict=True):
             bat[cond, m, ep.seed] = r
-    t_bat = time.perf_counter() - t
+    t_bat, cpu_bat = time.perf_counter() - t, time.process_time() - cpu
 
     n = len(seq)
     steps = sum(len(r["status"]) for r in seq.values())
@@ -169,11 +169,11 @@ def main() -> None:
     dh = max(float(np.max(np.abs(seq[k]["h"] - bat[k]["h"]))) if len(seq[k]["h"]) == len(bat[k]["h"]) else np.inf
              for k in seq)
     agree = sum(seq[k]["success"] == bat[k]["success"] for k in seq)
-    print(f"one at a time: {t_seq:7.1f} s  {seq_agent.frames:6d} frames in {seq_agent.calls} calls  "
+    print(f"one at a time: {t_seq:7.1f} s (CPU {cpu_seq:6.1f} s)  {seq_agent.frames:6d} frames in {seq_agent.calls} calls  "
           f"({1e3 * t_seq / steps:.1f} ms per action)")
-    print(f"batched:       {t_bat:7.1f} s  {bat_agent.frames:6d} frames in {bat_agent.calls} calls  "
+    print(f"batched:       {t_bat:7.1f} s (CPU {cpu_bat:6.1f} s)  {bat_agent.frames:6d} frames in {bat_agent.calls} calls  "
           f"({1e3 * t_bat / steps:.1f} ms per action)")
-    print(f"speedup: {t_seq / t_bat:.2f}x  ({n} episodes, {steps} actions)")
+    print(f"speedup: {t_seq / t_bat:.2f}x wall, {cpu_seq / cpu_bat:.2f}x CPU  ({n} episodes, {steps} actions)")
     print(f"agreement: identical h sequences {'yes' if dh == 0 else 'no'} (max |dh| {dh:.3g}, same lengths "
           f"{same_len}); successes agree on {agree}/{n} episodes")
 
@@ -184,16 +184,17 @@ def main() -> None:
             eps = [backend.episode(cond, s) for s in c.seeds]
             jobs = [(m, ep) for m in modes for ep in eps]
             agent = Counting(evaluate.Agent(policy, monitor, shared=shared))
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.process_time()
             res = evaluate.rollout_batch([ep for _, ep in jobs], [m for m, _ in jobs], agent, ss, cfg.alpha,
                                          cfg.recovery_steps, cfg.h_tol, cfg.batch_size, cfg.render_ahead)
-            dt = time.perf_counter() - t
+            dt, cpu = time.perf_counter() - t, time.process_time() - cpu
             total += dt
             actions = sum(len(r["status"]) for r in res)
             ok = {m: sum(r["success"] for (mm, _), r in zip(jobs, res, strict=True) if mm == m) for m in modes}
             alarms = np.mean([np.mean(r["alarm"]) for (mm, _), r in zip(jobs, res, strict=True)
                               if mm == "raw" and len(r["alarm"])])
-            print(f"batched {cond} cell, {args.cell} seeds x {len(modes)} modes: {dt:.1f} s, {agent.frames} frames "
+            print(f"batched {cond} cell, {args.cell} seeds x {len(modes)} modes: {dt:.1f} s (CPU {cpu:.1f} s), "
+                  f"{agent.frames} frames "
                   f"for {actions} actions ({1e3 * dt / max(agent.frames, 1):.1f} ms per frame); successes {ok}; monitor "
                   f"alarms on {100 * alarms:.0f} % of raw frames")
         print(f"estimated default evaluate (5 conditions): ~{5 * total / len(cfg.conditions) / 60:.1f} min")

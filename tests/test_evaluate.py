@@ -258,6 +258,53 @@ def test_monitor_that_always_alarms_never_moves(demo_store) -> None:
     assert not free["alarm"].any() and free["status"] == raw["status"]
 
 
+def test_make_monitor_from_the_embed_stage_statistics(demo_store, tmp_path) -> None:
+    """The stage's monitor: the recog.npz mean and precision, the threshold set on the calib split's frames as the
+    world renders them; with the policy's own feature tap it shares the policy's forward, and the separately
+    loaded encoder gives the same threshold."""
+    from dataclasses import asdict
+
+    import torch
+
+    from pipeline.encoders import EncoderSpec, load_encoder
+    from pipeline.policy import FORMAT, FORMAT_VERSION, BCModelConfig, BCNet, BCPolicy
+    from pipeline.recog import Recog, calibrate, fit_gaussian
+
+    tmp, ds = demo_store
+    torch.manual_seed(0)
+    model = BCModelConfig(resize=(64, 64), crop=None, num_keypoints=8, feature_dim=6, hidden=(8,))
+    H, W = ds.image_size[1], ds.image_size[0]
+    policy = BCPolicy(BCNet(model, (H, W), 10, 7), {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "model": asdict(model), "image_hw": [H, W],
+        "state_dim": 10, "action_dim": 7})
+    (tmp_path / "policy").mkdir()
+    policy.save(tmp_path / "policy")
+    encoder = load_encoder(EncoderSpec(kind="policy", path=str(tmp_path / "policy")))
+    frames = np.concatenate([np.asarray(e.images) for e in ds.episodes])
+    Recog(stats=fit_gaussian(encoder.embed(frames)), calibration=calibrate(np.ones(2), "paper"),
+          encoder=encoder.info()).save(tmp_path / "recog.npz")
+    cfg = evaluate.EvaluateConfig(demos=tmp / "demos.zarr", policy=tmp_path / "policy", recog=tmp_path / "recog.npz",
+                                  monitor=MonitorConfig(false_alarm_rate=0.2))
+    backend = evaluate._tabletop_backend(cfg, ds)
+    policy = BCPolicy.load(tmp_path / "policy")
+    shared = evaluate.make_monitor(cfg, ds, backend, policy, own_policy=True)
+    apart = evaluate.make_monitor(cfg, ds, backend, policy, own_policy=False)
+    assert shared.embed is None and apart.embed is not None
+    poses = np.concatenate([np.asarray(ds.episode(n).world_from_eef) for n in ds.calib])
+    calib = backend.calib_frames(poses)
+    assert shared.n_calib == len(calib) == len(poses)
+    d2 = apart.score(encoder.embed(calib))
+    assert apart.threshold == pytest.approx(conformal_threshold(d2, 0.2), rel=1e-5)
+    assert shared.threshold == pytest.approx(apart.threshold, rel=1e-5)
+    # The shared forward's actions are act_batch's; its embedding is the encoder's.
+    T, g = poses[:3], np.full((3, 1), 0.08)
+    actions, emb = evaluate._act_and_embed(policy, calib[:3], T, g)
+    np.testing.assert_array_equal(actions, policy.act_batch(calib[:3], T, g))
+    np.testing.assert_allclose(emb, encoder.embed(calib[:3]), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="calib_frames 'world' needs the tabletop backend"):
+        evaluate.make_monitor(cfg, ds, replace(backend, calib_frames=None), policy, own_policy=True)
+
+
 def test_conformal_threshold_controls_false_alarms() -> None:
     """On held-out in-distribution frames the alarm rate is the chosen rate: exactly 1 - k / (n + 1) in
     expectation over the calibration draw, within binomial noise for each draw."""
