@@ -40,10 +40,11 @@ mode, step together. Each step renders the frames of every live episode in one b
 (:func:`pipeline.world.render_batch`) and runs one batched policy forward (``act_batch``; the monitor's
 embedding comes from the same forward when it uses the policy's own feature), then filters each episode.
 A state whose scene, pose and gripper equal another's (the modes of one seed until they part, a stopped
-robot) is rendered and evaluated once. It gives the results of the one-at-a-time loop (:func:`rollout`,
-``batched: false``, and the robosuite backend's only loop) for the same seeds: bit for bit with a
-deterministic per-frame policy (``tests/test_evaluate.py``), and up to the float rounding of a batched
-network forward otherwise (``benchmarks/bench_evaluate.py`` measures both).
+robot) is rendered and evaluated once; frames go through in chunks of ``batch_size``, and with
+``render_ahead`` the next chunk renders in a second thread while the policy runs. It gives the results of
+the one-at-a-time loop (:func:`rollout`, ``batched: false``, and the robosuite backend's only loop) for the
+same seeds: bit for bit with a deterministic per-frame policy (``tests/test_evaluate.py``), and up to the
+float rounding of a batched network forward otherwise (``benchmarks/bench_evaluate.py`` measures both).
 
 A rollout visits the states x_0 .. x_T (T <= horizon actions; it stops at the first state that meets the
 success tolerances) and records h(x_t) at each. Metrics per condition and mode (``metrics.json``):
@@ -69,7 +70,7 @@ success tolerances) and records h(x_t) at each. Metrics per condition and mode (
   does not count), ``time_to_success_s``.
 - Monitor (None without one): ``alarm_frame_rate`` (observed frames over the threshold, in every mode:
   for raw it is the rate the monitor would alarm at), ``alarm_rollout_rate`` (rollouts with an alarm),
-  ``stop_rate`` (actions replaced by the stop; monitor modes only).
+  ``stop_rate`` (actions replaced by the stop; 0 outside the monitor modes).
 
 ``metrics.json`` also holds per condition ``paired`` (the McNemar comparisons), ``monitor`` (its
 threshold and calibration), ``seeds`` and the ``invariance`` block (issue 14: the clean safe rollouts).
