@@ -834,6 +834,10 @@ def make_monitor(cfg: EvaluateConfig, ds: Any, backend: Backend, policy: Any, ow
         images = np.concatenate([np.asarray(e.images) for e in episodes])
     emb = np.concatenate([embed_calib(images[s:s + cfg.batch_size]) for s in range(0, len(images), cfg.batch_size)])
     monitor = Monitor.calibrate(recog.stats.mean, recog.stats.precision, emb, cfg.monitor.false_alarm_rate, embed)
+    if not math.isfinite(monitor.threshold):
+        log.warning("monitor: %d calib frames are too few for a false-alarm rate of %g (a split-conformal threshold "
+                    "needs at least %d): the monitor never alarms", len(images), cfg.monitor.false_alarm_rate,
+                    math.ceil(1 / cfg.monitor.false_alarm_rate) - 1)
     log.info("monitor: D^2 threshold %.1f at false-alarm rate %.3f on %d %s frames of the calib split (%s)",
              monitor.threshold, cfg.monitor.false_alarm_rate, len(images), cfg.monitor.calib_frames,
              "the policy's own feature" if embed is None else recog.encoder.get("encoder_id"))
@@ -981,7 +985,8 @@ def markdown_table(metrics: dict[str, Any], info: dict[str, Any]) -> str:
         "start seed (binomial test of the discordant pairs); differences with p >= 0.05 are not significant.",
     ]
     if mon is not None:
-        thr = "inf (never alarms)" if mon["threshold"] is None else f"{mon['threshold']:.1f}"
+        thr = "∞ (too few calib frames for the rate: it never alarms)" if mon["threshold"] is None \
+            else f"{mon['threshold']:.1f}"
         lines.append(f"Monitor: stop (zero twist) while the Mahalanobis D² of the live frame's policy embedding "
                      f"exceeds {thr}, the split-conformal threshold on {mon['n_calib']} calib-split frames at a "
                      f"per-frame false-alarm rate of {mon['false_alarm_rate']:g}.")
