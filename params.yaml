@@ -222,6 +222,7 @@ sfm:
     pose_prior_max_angle_deg: 35.0
     max_ratio: 0.8
     min_num_inliers: 15
+    num_threads: 1
   mapper:
     init_min_num_inliers: 100
     abs_pose_min_num_inliers: 30

@@ -19,6 +19,25 @@ Small policy images (84-128 px) give SIFT few keypoints: frames are upscaled by 
 extraction (``FeatureOptions.upscale``) and the model is rescaled back, so every pixel quantity the
 result reports (intrinsics, keypoints, reprojection errors) is in the demo images' own pixels.
 
+Determinism: rerunning on the same demos and parameters writes byte-identical artifacts (``model/``,
+``points.ply``, ``alignment.json``) on the same machine, and they do not depend on ``sfm.num_threads``:
+
+- Feature extraction runs on ``sfm.num_threads`` threads, but parallel extractors hand images to COLMAP's
+  database writer as they finish, so the image ids (and with them pair ids and orientations, the order
+  images are triangulated in, point ids) followed thread timing. Features go to a scratch database and
+  are copied in frame order (:func:`renumber_images`); extraction itself is per image and exact.
+- Descriptor matching runs on ``matching.num_threads`` = 1: COLMAP's multi-threaded CPU matcher now and then
+  returns different matches for a pair (2 of 7016 pairs, both with one image, in one of four runs of the
+  default). Geometric verification runs apart on ``sfm.num_threads``: each pair's RANSAC is reseeded with
+  ``seed``, so it gives the same two-view geometries on any thread count.
+- Mapping and triangulation run on ``mapper.num_threads`` = 1 with every RANSAC seeded (the options' seeds
+  and ``pycolmap.set_random_seed``): COLMAP's multi-threaded RANSAC and Ceres bundle adjustment are not
+  reproducible.
+- Pair lists are sorted, the alignment's RANSAC and hand-eye draws are seeded NumPy generators, and the
+  PLY lists points in id order, as COLMAP's binary model does.
+
+Other CPUs may differ in the last bits (SIFT, faiss and Ceres use the vector instructions they find).
+
 Convention: image names are ``<episode>/<frame:05d>.png``; poses ``a_from_b`` 4x4, OpenCV camera axes;
 COLMAP's ``cam_from_world`` is ``cam_from_sfm`` before the alignment and ``cam_from_world`` (robot
 base) after it.
@@ -105,8 +124,14 @@ class MatchingOptions:
     """Lowe's ratio test threshold."""
     min_num_inliers: int = 15
     """Geometric verification keeps a pair with at least this many inlier matches."""
+    num_threads: int = 1
+    """Threads of descriptor matching (verification always uses `sfm.num_threads`). 1 makes the matches
+    reproducible: COLMAP's multi-threaded CPU matcher now and then returns different matches for a pair (seen
+    for 2 of 7016 pairs in one of four runs of the default); -1 = all cores, faster."""
 
     def __post_init__(self) -> None:
+        if self.num_threads == 0 or self.num_threads < -1:
+            raise ValueError(f"matching.num_threads must be -1 (all cores) or >= 1, got {self.num_threads}")
         if self.method not in MATCHERS:
             raise ValueError(f"matching.method must be one of {list(MATCHERS)}, got {self.method!r}")
         if self.overlap < 1 or self.pose_prior_neighbors < 0:
@@ -271,6 +296,41 @@ def write_images(image_dir: Path, frames: Frames, upscale: int = 1, mask: np.nda
     return mask_dir
 
 
+def renumber_images(src: Path, dst: Path, names: list[str]) -> None:
+    """Copy cameras, rigs, images, frames, keypoints and descriptors from database ``src`` into a new ``dst``,
+    with image and frame ids 1, 2, ... in ``names`` order (names ``src`` lacks are skipped).
+
+    Everything after extraction (pair ids, pair orientation, the order images are triangulated in, point
+    ids) follows the image ids, so canonical ids make the reconstruction independent of extraction threads.
+    """
+    import pycolmap
+
+    dst = Path(dst)
+    dst.unlink(missing_ok=True)
+    a, b = pycolmap.Database.open(src), pycolmap.Database.open(dst)
+    try:
+        by_name = {im.name: im for im in a.read_all_images()}
+        rig_of = {d.id: f.rig_id for f in a.read_all_frames() for d in f.image_ids}
+        with pycolmap.DatabaseTransaction(b):
+            for cam in sorted(a.read_all_cameras(), key=lambda c: c.camera_id):
+                b.write_camera(cam, use_camera_id=True)
+            for rig in sorted(a.read_all_rigs(), key=lambda r: r.rig_id):
+                b.write_rig(rig, use_rig_id=True)
+            for new_id, name in enumerate((n for n in names if n in by_name), start=1):
+                old = by_name[name]
+                im = pycolmap.Image(name=name, camera_id=old.camera_id, image_id=new_id)
+                b.write_image(im, use_image_id=True)
+                frame = pycolmap.Frame()
+                frame.frame_id, frame.rig_id = new_id, rig_of[old.image_id]
+                frame.add_data_id(im.data_id)
+                b.write_frame(frame, use_frame_id=True)
+                b.write_keypoints(new_id, a.read_keypoints(old.image_id))
+                b.write_descriptors(new_id, a.read_descriptors(old.image_id))
+    finally:
+        a.close()
+        b.close()
+
+
 def extract_features(database: Path, image_dir: Path, frames: Frames, K: np.ndarray, opts: FeatureOptions,
                      mask_path: Path | None = None, num_threads: int = -1) -> np.ndarray:
     """SIFT features of every frame into ``database``, with one fixed PINHOLE camera from ``K``.
@@ -307,8 +367,14 @@ def extract_features(database: Path, image_dir: Path, frames: Frames, K: np.ndar
     ext.sift.peak_threshold = opts.peak_threshold
     ext.sift.edge_threshold = opts.edge_threshold
     ext.sift.first_octave = opts.first_octave
-    pycolmap.extract_features(database, image_dir, image_names=frames.names, camera_mode=pycolmap.CameraMode.SINGLE,
+    # Parallel extractors hand images to the database writer as they finish, so the ids it assigns follow
+    # thread timing. Extract into a scratch database and copy into ``database`` in ``frames`` order.
+    scratch = Path(database).with_name(Path(database).stem + "_extraction.db")
+    scratch.unlink(missing_ok=True)
+    pycolmap.extract_features(scratch, image_dir, image_names=frames.names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+    renumber_images(scratch, database, frames.names)
+    scratch.unlink()
     db = pycolmap.Database.open(database)
     try:
         ids = {im.name: im.image_id for im in db.read_all_images()}
@@ -391,6 +457,8 @@ def match(database: Path, frames: Frames, opts: MatchingOptions, world_from_cam:
     Args:
         world_from_cam: [N, 4, 4] robot-frame camera (or eef) poses for the pose-prior pairs.
         work_dir: where the pair list is written.
+        num_threads: threads of geometric verification (matching uses ``opts.num_threads``).
+        seed: RANSAC seed of every pair's verification.
     """
     import pycolmap
 
@@ -398,9 +466,11 @@ def match(database: Path, frames: Frames, opts: MatchingOptions, world_from_cam:
     if method == "auto":
         method = "exhaustive" if len(frames) <= opts.exhaustive_max_images else "sequential"
     mopts = pycolmap.FeatureMatchingOptions()
-    mopts.num_threads = num_threads
+    mopts.num_threads = opts.num_threads
     mopts.use_gpu = False
     mopts.sift.max_ratio = opts.max_ratio
+    # Matching and verification run apart so that each gets its own threads: see the module docstring.
+    mopts.skip_geometric_verification = True
     vopts = pycolmap.TwoViewGeometryOptions()
     vopts.min_num_inliers = opts.min_num_inliers
     vopts.ransac.random_seed = seed
@@ -421,6 +491,10 @@ def match(database: Path, frames: Frames, opts: MatchingOptions, world_from_cam:
         pycolmap.match_image_pairs(database, matching_options=mopts, pairing_options=popts,
                                    verification_options=vopts, device=pycolmap.Device.cpu)
         n_pairs = n_seq + n_prior
+    # Each pair's RANSAC is reseeded with `seed`, so verification gives the same result on any thread count.
+    verifier = pycolmap.GeometricVerifierOptions()
+    verifier.num_threads = num_threads
+    pycolmap.geometric_verification(database, verifier_options=verifier, two_view_geometry_options=vopts)
     db = pycolmap.Database.open(database)
     try:
         verified = int(db.num_verified_image_pairs())
@@ -634,7 +708,7 @@ def write_points_ply(rec: Any, path: Path) -> int:
     """Write the 3D points with colours as a PLY (open3d); returns the number of points."""
     import open3d as o3d
 
-    pts = [(p.xyz, p.color) for p in rec.points3D.values()]
+    pts = [(rec.points3D[i].xyz, rec.points3D[i].color) for i in sorted(rec.points3D)]  # id order, as model/
     xyz = np.array([p[0] for p in pts], np.float64).reshape(-1, 3)
     rgb = np.array([p[1] for p in pts], np.float64).reshape(-1, 3) / 255.0
     pcd = o3d.geometry.PointCloud()
@@ -766,7 +840,7 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
         auto_min_registration_rate: ... and when at least this fraction of images observe triangulated points.
         sim3_max_error_m: RANSAC inlier threshold of the camera-centre alignment.
         refine_alignment: refine the centre alignment on full camera poses (see :func:`align_to_robot`).
-        num_threads: threads of feature extraction and matching (-1 = all cores).
+        num_threads: threads of feature extraction and geometric verification (-1 = all cores).
         progress: called with the name of each step as it completes (a progress bar's hook).
 
     Raises:
@@ -916,6 +990,7 @@ __all__ = [
     "match",
     "pose_prior_pairs",
     "reconstruct",
+    "renumber_images",
     "rescale_to_native",
     "sequential_pairs",
     "sfm_from_cam_poses",

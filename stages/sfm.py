@@ -95,7 +95,8 @@ class SfmConfig:
     min_alignment_inlier_fraction: float = 0.8
     """Quality gate: fail when fewer registered cameras than this fraction are Sim(3) inliers (a deformed model)."""
     num_threads: int = -1
-    """Threads of feature extraction and matching (-1 = all cores); see mapper.num_threads for mapping."""
+    """Threads of feature extraction and geometric verification (-1 = all cores); the artifacts do not depend
+    on it. matching.num_threads and mapper.num_threads set those of matching and mapping (1: reproducible)."""
     seed: int = 0
     """Seed of RANSAC and mapping."""
     work_dir: str = ""

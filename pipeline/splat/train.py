@@ -6,6 +6,14 @@ across the mask border see no artificial edge. Densification follows 3DGS/gsplat
 view-space positional gradient (in NDC units) exceeds a threshold are cloned when small and split in
 two when large; Gaussians with low opacity or a world-space scale beyond a fraction of the scene extent
 are pruned.
+
+Determinism: on the CPU backend with a fixed seed and torch thread count (the stage sets ``splat.threads``)
+training is bit-reproducible, so the stage rewrites a byte-identical ``splat.ply``: the view order and
+the split samples come from one seeded ``torch.Generator``; the rasterizer sorts by unique keys or
+stably; ``index_add_`` on the CPU accumulates in index order; densification's budget cut sorts stably.
+A different thread count may change BLAS summation order (last bits, then the run). On CUDA (gsplat) the
+backward pass accumulates gradients with atomic adds in scheduling order, so runs agree only to float
+rounding, growing with the iterations: expect the same metrics to a few 0.01 dB, not the same bytes.
 """
 
 from __future__ import annotations
@@ -185,7 +193,7 @@ def _densify(P: _Params, cfg: TrainConfig, extent: float, grow: bool, gen: torch
             if clone.numel() + split.numel() > budget:
                 # Keep the largest gradients within the budget.
                 cand = torch.cat([clone, split])
-                top = cand[torch.argsort(avg[cand], descending=True)[:budget]]
+                top = cand[torch.argsort(avg[cand], descending=True, stable=True)[:budget]]  # ties: lower index first
                 is_clone = torch.zeros(P.n, dtype=torch.bool, device=P.device)
                 is_clone[clone] = True
                 clone, split = top[is_clone[top]], top[~is_clone[top]]
