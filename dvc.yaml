@@ -192,6 +192,7 @@ stages:
       - pipeline/robosuite_world.py
       - pipeline/synthetic.py
       - pipeline/policy.py
+      - pipeline/monitor.py
       - pipeline/scoring.py
       - pipeline/views.py
       - pipeline/recog.py

@@ -129,7 +129,7 @@ def test_evaluate_every_condition(built) -> None:
 
     tmp, ds = built
     cfg = evaluate.EvaluateConfig(demos=tmp / "demos.zarr", safeset=tmp / "safeset.zarr", out_dir=tmp / "eval",
-                                  rollouts=3, seeds=1, world=WorldConfig(horizon=20), novel_objects=2,
+                                  rollouts=3, modes=("raw", "safe"), world=WorldConfig(horizon=20), novel_objects=2,
                                   direct_states=40)
     evaluate.run(cfg, policy=GoToGrasp(grasp_pose(ds.world_from_goal)), scorer=analytic_scorer(ds.world_from_goal[:3, 3]))
     m = json.loads((tmp / "eval" / "metrics.json").read_text())
@@ -148,3 +148,67 @@ def test_evaluate_every_condition(built) -> None:
     inv = m["invariance"]
     assert inv["rollouts"] > 0 and inv["stored_h_negative_states"] == 0
     assert inv["direct_states"] > 0 and 0.0 <= inv["direct_h_negative_rate"] <= 1.0
+
+
+def _poses_near_demos(ds, n, seed):
+    """Random poses around the demo states (positions +-4 cm, orientations +-10 deg): in cells, off the nodes."""
+    from safeset.conventions import matrix_to_quat, so3_exp
+
+    rng = np.random.default_rng(seed)
+    T = np.concatenate([e.world_from_eef for e in ds.episodes])[rng.integers(0, sum(e.length for e in ds.episodes), n)]
+    pos = T[:, :3, 3] + rng.uniform(-0.04, 0.04, (n, 3))
+    R = so3_exp(rng.uniform(-1, 1, (n, 3)) * np.deg2rad(10.0)) @ T[:, :3, :3]
+    return pos, matrix_to_quat(R)
+
+
+def test_pipeline_built_grid_gradient_is_the_slope_of_its_h(built) -> None:
+    """On the artifact the pipeline assembled: runtime grad vs central differences of runtime h along random
+    twists, at random in-cell points (away from min() kinks and cell faces, where h is not differentiable)."""
+    tmp, ds = built
+    from safeset.conventions import matrix_to_quat, quat_to_matrix, so3_exp
+
+    ss = safeset.load(tmp / "safeset.zarr")
+    pos, quat = _poses_near_demos(ds, 3000, 1)
+    h, g = ss.h_and_grad_batch(pos, quat)
+    rng = np.random.default_rng(2)
+    u = rng.normal(size=(len(pos), 6))
+    R = quat_to_matrix(quat)
+
+    def h_at(eps):
+        Rn = so3_exp(u[:, 3:] * eps) @ R
+        return ss.h_batch(pos + u[:, :3] * eps, matrix_to_quat(Rn))
+
+    eps = 1e-6
+    fd, fd2 = (h_at(eps) - h_at(-eps)) / (2 * eps), (h_at(2 * eps) - h_at(-2 * eps)) / (4 * eps)
+    smooth = (h != ss.h_out) & (np.abs(fd - fd2) < 1e-6 * (1 + np.abs(fd)))
+    assert smooth.sum() > 0.5 * len(pos)
+    pred = np.einsum("ni,ni->n", g, u)
+    np.testing.assert_allclose(pred[smooth], fd[smooth], rtol=1e-4, atol=1e-4)
+
+
+def test_pipeline_built_grid_one_step_invariance(built) -> None:
+    """Property on the pipeline's artifact: 10^5 random states inside S and nominal actions in the evaluation
+    world's box; the returned action's successor keeps h >= (1 - gamma) h on the shipped grid."""
+    from pipeline.world import WorldConfig, step_pose
+    from safeset.conventions import matrix_to_quat, pose_from_pos_quat
+
+    tmp, ds = built
+    ss = safeset.load(tmp / "safeset.zarr")
+    n = 100_000 if ss.backend == "numba" else 3_000
+    pos, quat = _poses_near_demos(ds, 6 * n, 3)
+    h = ss.h_batch(pos, quat)
+    keep = np.flatnonzero(h >= 0)[:n]
+    assert len(keep) == n
+    rng = np.random.default_rng(4)
+    u_max = WorldConfig().u_max
+    u_nom = rng.normal(size=(n, 6)) * u_max * rng.choice([0.1, 1.0, 5.0], size=(n, 1))
+    statuses = {}
+    succ = np.empty((n, 4, 4))
+    for j, i in enumerate(keep):
+        res = ss.filter(pos[i], quat[i], u_nom[j], u_min=-u_max, u_max=u_max)
+        statuses[res.status] = statuses.get(res.status, 0) + 1
+        assert np.all(np.abs(res.u) <= u_max + 1e-12)
+        succ[j] = step_pose(pose_from_pos_quat(pos[i], quat[i]), res.u, ss.dt)
+    h_next = ss.h_batch(succ[:, :3, 3], matrix_to_quat(succ[:, :3, :3]))
+    assert int(np.sum(h_next < (1 - ss.gamma) * h[keep] - 1e-9)) == 0
+    assert set(statuses) <= {"ok", "intervened", "backoff"} and statuses.get("intervened", 0) > 0
