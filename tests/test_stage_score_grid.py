@@ -136,7 +136,7 @@ def test_evaluate_every_condition(built) -> None:
     for cond in evaluate.CONDITIONS:
         for mode in ("raw", "safe"):
             r = m[cond][mode]
-            assert set(r) >= {"success_rate", "success_std", "intervention_rate", "violation_rate"}
+            assert set(r) >= {"n", "successes", "success_rate", "success_ci95_low", "intervention_rate", "violation_rate"}
             assert 0 <= r["success_rate"] <= 1 and 0 <= r["violation_rate"] <= 1
         assert m[cond]["raw"]["intervention_rate"] == 0
         assert (tmp / "eval" / f"rollouts_{cond}.png").exists()
