@@ -2,8 +2,10 @@
 
 Compared byte for byte: sfm's ``model/`` (COLMAP binary), ``points.ply``, ``alignment.json``, ``mask.png``;
 splat's ``splat.ply`` and ``compare/`` images. ``metrics.json`` and ``training.csv`` are compared with their
-timings left out (the only fields that may differ). Both builds use all cores for feature extraction and
-matching (``sfm.num_threads = -1``, the default), where thread timing used to decide the image ids.
+timings left out (the only fields that may differ). Both builds run feature extraction and verification on
+all cores (``sfm.num_threads = -1``, the default), where thread timing used to decide COLMAP's image ids.
+The splat runs on the CPU backend: gsplat's CUDA backward is not bit-reproducible (see
+:mod:`pipeline.splat.train`).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 import pytest
 
 from pipeline.demo_store import assign_seeded_splits, write_demo_store
+from pipeline.sfm import MatchingOptions
 from pipeline.sources.synthetic import SyntheticConfig, make_synthetic
 from pipeline.splat.train import TrainConfig
 from stages.sfm import SfmConfig
@@ -23,9 +26,10 @@ from stages.sfm import run as run_sfm
 from stages.splat import SplatConfig
 from stages.splat import run as run_splat
 
-# Big enough for sequential + pose-prior matching (more images than exhaustive takes) and for the
-# known-pose path the default takes; small enough to build twice in a test.
+# Small enough to build twice in a test (48 images after the stationary ones are skipped).
 SCENE = SyntheticConfig(n_demos=4, frames=16, width=96, height=96, supersample=2)
+# The default's path: sequential + pose-prior pairs (it has more images than exhaustive matching takes).
+SEQUENTIAL = MatchingOptions(exhaustive_max_images=20)
 TIMINGS = {"wall_time_s", "train_time_s", "time_s"}
 TINY_TRAIN = TrainConfig(iterations=30, densify_start=10, densify_every=10)
 
@@ -36,8 +40,8 @@ def store(tmp_path_factory) -> Path:
     return write_demo_store(ds, tmp_path_factory.mktemp("determinism") / "demos.zarr")
 
 
-def _build(store: Path, root: Path, **sfm_options) -> Path:
-    sfm_dir = run_sfm(SfmConfig(demos=store, out_dir=root / "sfm", **sfm_options))
+def _build(store: Path, root: Path) -> Path:
+    sfm_dir = run_sfm(SfmConfig(demos=store, out_dir=root / "sfm", matching=SEQUENTIAL))
     run_splat(SplatConfig(demos=store, sfm_dir=sfm_dir, out_dir=root / "splat", init="sfm", backend="cpu",
                           heldout_every=4, init_max_points=1500, novel_views=2, compare_images=1, train=TINY_TRAIN))
     return root
@@ -69,6 +73,7 @@ def test_rebuild_gives_identical_artifacts(store: Path, tmp_path: Path) -> None:
     a = _build(store, tmp_path / "a")
     b = _build(store, tmp_path / "b")
     assert json.loads((a / "sfm" / "alignment.json").read_text())["mode"] == "known_poses"  # the default path
+    assert json.loads((a / "sfm" / "metrics.json").read_text())["matching_pairs"] < 48 * 47 // 2  # sequential
     for rel in ("sfm/model/images.bin", "sfm/model/points3D.bin", "sfm/points.ply", "splat/splat.ply"):
         assert (a / rel).stat().st_size > 0
     assert_same_artifacts(a, b)
@@ -76,7 +81,8 @@ def test_rebuild_gives_identical_artifacts(store: Path, tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_incremental_rebuild_gives_identical_artifacts(store: Path, tmp_path: Path) -> None:
-    """Incremental mapping (seeded, one mapper thread) and the robust Sim(3) alignment rerun identically."""
+    """Incremental mapping (seeded, one mapper thread) and the robust Sim(3) alignment rerun identically
+    (exhaustive matching here)."""
     a = run_sfm(SfmConfig(demos=store, out_dir=tmp_path / "a", mode="incremental"))
     b = run_sfm(SfmConfig(demos=store, out_dir=tmp_path / "b", mode="incremental"))
     assert json.loads((a / "alignment.json").read_text())["mode"] == "incremental"
