@@ -14,6 +14,7 @@ from pipeline.masks import MaskConfig, iou, load_mask, resolve_mask, save_mask, 
 from pipeline.sfm import (
     FeatureOptions,
     Frames,
+    MatchingOptions,
     SfmError,
     collect_frames,
     drop_stationary,
@@ -118,6 +119,8 @@ def test_config_names_bad_values() -> None:
         SfmConfig(mode="bogus")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="1.5"):
         SfmConfig(min_registration_rate=1.5)
+    with pytest.raises(ValueError, match="matching.num_threads.*got 0"):
+        MatchingOptions(num_threads=0)
 
 
 @pytest.mark.slow
