@@ -34,7 +34,7 @@ TINY = {
     # Plumbing, not quality: a 2-step policy's encoder and a 30-iteration splat cannot meet the trust gates of
     # the default (tau off its clamp, 95 % of calib states inside with 2 % false inside, 80 % of test states).
     "grid": {"min_demo_inside": 0.0},
-    "evaluate": {"rollouts": 1, "seeds": 1, "world": {"horizon": 4}, "novel_objects": 1, "direct_states": 4},
+    "evaluate": {"rollouts": 2, "world": {"horizon": 4}, "novel_objects": 1, "direct_states": 4},
 }
 
 
