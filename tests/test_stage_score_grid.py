@@ -212,3 +212,22 @@ def test_pipeline_built_grid_one_step_invariance(built) -> None:
     h_next = ss.h_batch(succ[:, :3, 3], matrix_to_quat(succ[:, :3, :3]))
     assert int(np.sum(h_next < (1 - ss.gamma) * h[keep] - 1e-9)) == 0
     assert set(statuses) <= {"ok", "intervened", "backoff"} and statuses.get("intervened", 0) > 0
+
+
+def test_score_and_grid_rerun_from_scratch_are_identical(built) -> None:
+    """Issue 15 item 6: the same inputs, no cache: identical scores (nodes, probes, calibration) and artifact."""
+    import zarr
+
+    tmp, ds = built
+    scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score3",
+                             cache_dir=tmp / "cache3", candidates=CANDIDATES, lattice=LATTICE, scoring=SCORING)
+    score.run(scfg, scorer=analytic_scorer(ds.world_from_goal[:3, 3]), identity={"encoder_id": "analytic"})
+    a, b = np.load(tmp / "score" / "scores.npz"), np.load(tmp / "score3" / "scores.npz")
+    assert set(a.files) == set(b.files)
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    grid.run(grid.GridStageConfig(scores=tmp / "score3", out=tmp / "safeset3.zarr", report_dir=tmp / "grid3",
+                                  extra_layouts=[]))
+    for name in ("rho", "h", "sdist", "support"):
+        np.testing.assert_array_equal(zarr.open_group(str(tmp / "safeset.zarr"), mode="r")[name][...],
+                                      zarr.open_group(str(tmp / "safeset3.zarr"), mode="r")[name][...], err_msg=name)
