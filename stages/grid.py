@@ -26,7 +26,7 @@ import numpy as np
 from pipeline.calibration import fidelity
 from pipeline.candidates import xi_to_pose
 from pipeline.io import atomic_output, hash_path, write_json
-from pipeline.scoring import STATUS_RENDERED, SupportScores, dense_components, dense_rho
+from pipeline.scoring import STATUS_RENDERED, SupportScores, combine_h, dense_components, dense_rho
 from safeset.conventions import invert_pose, matrix_to_quat, so3_exp
 from safeset.schema import write_safeset
 from stages.common import main
@@ -138,7 +138,7 @@ def run(cfg: GridStageConfig) -> Path:
                     "calib_episodes": meta["calib_episodes"], "test_episodes": meta["test_episodes"]},
     )
 
-    # Measure before shipping: a temporary artifact beside the output, loaded with the runtime.
+    # Measured with the runtime on the written artifact; removed again when it excludes the test demos.
     R_ref = np.asarray(meta["world_from_ref"])[:3, :3]
     probe_test = arrays["probe_split"] == 1
 
@@ -147,7 +147,7 @@ def run(cfg: GridStageConfig) -> Path:
         return ss.h_batch(T[:, :3, 3], matrix_to_quat(T[:, :3, :3]))
 
     def direct_h(s: np.ndarray, m: np.ndarray) -> np.ndarray:
-        return np.minimum(s - tau, kappa * m)
+        return combine_h(s, 1.0, m, tau, kappa)
 
     write_safeset(cfg.out, layout=cfg.layout, **common)
     ss = safeset.load(cfg.out)
@@ -159,9 +159,7 @@ def run(cfg: GridStageConfig) -> Path:
     calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], float(meta["boundary_band"]))
     demo_inside = float(np.mean(h_test_demo >= 0))
     if demo_inside < cfg.min_demo_inside:
-        import shutil
-
-        shutil.rmtree(cfg.out, ignore_errors=True)
+        _remove(cfg.out)
         raise ValueError(f"only {100 * demo_inside:.1f}% of the test demo states are inside the shipped safe set "
                          f"(grid.min_demo_inside {100 * cfg.min_demo_inside:.0f}%; calib split "
                          f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test demos "
@@ -194,7 +192,7 @@ def run(cfg: GridStageConfig) -> Path:
             "demo_inside_direct_fraction": float(np.mean(direct_h(arrays["test_s"], arrays["test_m"]) >= 0)),
             "unseen_outside_fraction": float(np.mean(h_unseen < 0)),
             **test_fid,
-            "calib_probes": {k: v for k, v in calib_fid.items()},
+            "calib_probes": calib_fid,
             "probe_renders": int(len(arrays["probe_xi"])),
             "tau": tau,
             "offnode_margin": margin,
@@ -213,6 +211,16 @@ def run(cfg: GridStageConfig) -> Path:
              _pct(test_fid["offnode_false_inside_rate"]), test_fid["offnode_inside_probes"],
              _pct(test_fid["boundary_sign_agreement"]), test_fid["boundary_probes"])
     return cfg.out
+
+
+def _remove(path: Path) -> None:
+    """Delete an artifact of either layout (a zarr directory or a zip file)."""
+    import shutil
+
+    if path.is_dir():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def _pct(x: float | None) -> str:

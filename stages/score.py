@@ -4,9 +4,10 @@ FOV (goal projection, occlusion from the splat's depth), RECOG (splat render -> 
 calibrated recognizability) and the low-dimensional margins. Candidates come from the train split; the
 node-level tau (gating) from direct renders at the calib split's demo states; then probes off the nodes
 calibrate tau and the off-node margin against the h the runtime evaluates (:mod:`pipeline.calibration`),
-and the test split's states and probes are scored for the grid stage's report. Renders only where the sign of h is not already known (gating), refines near the zero
-level set, and verifies on a random subset that this changed no sign. Resumable: finished chunks
-of views are cached under `cache_dir` and reused by a restarted run.
+and the test split's states and probes are scored for the grid stage's report. Renders only where the
+sign of h is not already known (gating), refines near the zero level set, and verifies on a random
+subset that this changed no sign. Resumable: finished chunks of views are cached under `cache_dir` and
+reused by a restarted run.
 """
 
 from __future__ import annotations
