@@ -2,13 +2,16 @@ stages:
   demos:
     cmd: python -m stages.demos
     deps:
+      - stages/__init__.py
       - stages/demos.py
       - stages/common.py
+      - pipeline/__init__.py
       - pipeline/demo_store.py
       - pipeline/io.py
       - pipeline/synthetic.py
       - pipeline/sources
-      - safeset/conventions.py
+      - safeset
+      - ${demos.path}
     params:
       - demos
     outs:
@@ -23,13 +26,17 @@ stages:
   policy:
     cmd: python -m stages.policy
     deps:
+      - stages/__init__.py
       - stages/policy.py
       - stages/common.py
+      - pipeline/__init__.py
       - pipeline/policy.py
       - pipeline/encoders
       - pipeline/demo_store.py
       - pipeline/io.py
+      - safeset
       - artifacts/demos.zarr
+      - ${policy.checkpoint}
     params:
       - policy
     outs:
@@ -49,20 +56,24 @@ stages:
   embed:
     cmd: python -m stages.embed
     deps:
+      - stages/__init__.py
       - stages/embed.py
       - stages/common.py
+      - pipeline/__init__.py
       - pipeline/recog.py
       - pipeline/encoders
       - pipeline/policy.py
+      - pipeline/candidates.py
+      - pipeline/goal.py
       - pipeline/demo_store.py
       - pipeline/io.py
       - pipeline/synthetic.py
-      - safeset/conventions.py
+      - pipeline/splat
+      - safeset
       - artifacts/demos.zarr
       - artifacts/policy/model
       - artifacts/sfm/alignment.json
       - artifacts/splat/splat.ply
-      - pipeline/splat
     params:
       - embed
     outs:
@@ -77,14 +88,16 @@ stages:
   sfm:
     cmd: python -m stages.sfm
     deps:
+      - stages/__init__.py
       - stages/sfm.py
       - stages/common.py
+      - pipeline/__init__.py
       - pipeline/sfm.py
       - pipeline/sim3.py
       - pipeline/masks.py
       - pipeline/demo_store.py
       - pipeline/io.py
-      - safeset/conventions.py
+      - safeset
       - artifacts/demos.zarr
     params:
       - sfm
@@ -99,14 +112,16 @@ stages:
   splat:
     cmd: python -m stages.splat
     deps:
+      - stages/__init__.py
       - stages/splat.py
       - stages/common.py
+      - pipeline/__init__.py
       - pipeline/splat
       - pipeline/masks.py
       - pipeline/demo_store.py
       - pipeline/io.py
       - pipeline/synthetic.py
-      - safeset/conventions.py
+      - safeset
       - artifacts/demos.zarr
       - artifacts/sfm/points.ply
       - artifacts/sfm/alignment.json
@@ -128,8 +143,10 @@ stages:
   score:
     cmd: python -m stages.score
     deps:
+      - stages/__init__.py
       - stages/score.py
       - stages/common.py
+      - pipeline/__init__.py
       - pipeline/candidates.py
       - pipeline/scoring.py
       - pipeline/calibration.py
@@ -137,12 +154,12 @@ stages:
       - pipeline/views.py
       - pipeline/recog.py
       - pipeline/encoders
+      - pipeline/policy.py
       - pipeline/splat
+      - pipeline/synthetic.py
       - pipeline/demo_store.py
       - pipeline/io.py
-      - safeset/conventions.py
-      - safeset/geometry.py
-      - safeset/schema.py
+      - safeset
       - artifacts/demos.zarr
       - artifacts/sfm/alignment.json
       - artifacts/splat/splat.ply
@@ -162,8 +179,10 @@ stages:
   grid:
     cmd: python -m stages.grid
     deps:
+      - stages/__init__.py
       - stages/grid.py
       - stages/common.py
+      - pipeline/__init__.py
       - pipeline/scoring.py
       - pipeline/calibration.py
       - pipeline/candidates.py
@@ -186,22 +205,28 @@ stages:
   evaluate:
     cmd: python -m stages.evaluate
     deps:
+      - stages/__init__.py
       - stages/evaluate.py
+      - stages/score.py
       - stages/common.py
+      - pipeline/__init__.py
       - pipeline/world.py
       - pipeline/robosuite_world.py
       - pipeline/synthetic.py
       - pipeline/policy.py
       - pipeline/monitor.py
       - pipeline/scoring.py
+      - pipeline/calibration.py
+      - pipeline/candidates.py
+      - pipeline/goal.py
       - pipeline/views.py
       - pipeline/recog.py
       - pipeline/encoders
       - pipeline/splat
       - pipeline/demo_store.py
+      - pipeline/sources/common.py
       - pipeline/sources/synthetic.py
       - pipeline/io.py
-      - stages/score.py
       - safeset
       - artifacts/demos.zarr
       - artifacts/safeset.zarr

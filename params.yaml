@@ -2,7 +2,7 @@
 # `python -m stages.<name> --help` documents every key. Regenerate defaults with scripts/dump_params.py.
 demos:
   source: synthetic
-  path: ''
+  path: inputs/none
   split:
     method: auto
     calib_fraction: 0.16666666666666666
@@ -122,7 +122,7 @@ demos:
 policy:
   demos: artifacts/demos.zarr
   out_dir: artifacts/policy
-  checkpoint: ''
+  checkpoint: inputs/none
   checkpoint_kind: lerobot
   checkpoint_options:
     camera: ''

@@ -30,7 +30,7 @@ from pipeline.sources.lerobot import LerobotConfig
 from pipeline.sources.mcap import McapConfig
 from pipeline.sources.robomimic import RobomimicConfig
 from pipeline.sources.synthetic import SyntheticConfig
-from stages.common import main
+from stages.common import NO_INPUT, main, outside_input
 
 log = logging.getLogger("safeset.demos")
 
@@ -71,8 +71,9 @@ class DemosConfig:
     source: Literal["synthetic", "robomimic", "lerobot", "mcap"] = "synthetic"
     """Where the demos come from: the embedded synthetic tabletop, a robomimic HDF5 file, a LeRobot dataset
     folder, or a ROS 2 MCAP file (or folder of them, one episode each)."""
-    path: str = ""
-    """The source file or folder (unused for `synthetic`)."""
+    path: str = str(NO_INPUT)
+    """The source file or folder; unused for `synthetic`, whose default is the placeholder `inputs/none`
+    (dvc.yaml hashes the file or folder it names)."""
     split: SplitConfig = field(default_factory=SplitConfig)
     """Assignment of the episodes to the train, calib and test splits."""
     out: Path = Path("artifacts/demos.zarr")
@@ -93,7 +94,7 @@ class DemosConfig:
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
             raise ValueError(f"demos.source must be one of {list(SOURCES)}, got {self.source!r}")
-        if self.source != "synthetic" and not self.path:
+        if self.source != "synthetic" and outside_input(self.path) is None:
             raise ValueError(f"demos.path must name the {self.source} file or folder")
         self.out, self.report_dir = Path(self.out), Path(self.report_dir)
 

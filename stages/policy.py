@@ -1,6 +1,6 @@
 """Stage `policy`: train the embedded default's visuomotor BC policy, or point at a given checkpoint.
 
-With `checkpoint` empty (the embedded default) it trains a small behaviour-cloning policy on the
+With `checkpoint` none (`inputs/none`, the embedded default) it trains a small behaviour-cloning policy on the
 `train` split (validation loss and action RMSE on the `calib` split; `test` stays unseen) (ResNet-18 + GroupNorm + spatial softmax, MLP head on image feature + eef state,
 predicting the demos' eef velocity actions) and writes it to `artifacts/policy/model/`
 (`config.json`, `model.safetensors`). With a checkpoint it checks that its encoder loads and records
@@ -24,7 +24,7 @@ import numpy as np
 from pipeline.encoders import KINDS, EncoderOptions, EncoderSpec
 from pipeline.io import atomic_output, write_json
 from pipeline.policy import BCModelConfig, BCTrainConfig
-from stages.common import main
+from stages.common import NO_INPUT, main, outside_input
 
 log = logging.getLogger("safeset.policy")
 
@@ -37,8 +37,9 @@ class PolicyConfig:
     """The demo store."""
     out_dir: Path = Path("artifacts/policy")
     """Where model/ (checkpoint + encoder.json), metrics.json and the loss curves go."""
-    checkpoint: str = ""
-    """A trained policy to use instead of training one (file or folder); empty: train the BC policy."""
+    checkpoint: str = str(NO_INPUT)
+    """A trained policy to use instead of training one (file or folder); `inputs/none` (or empty): train the BC
+    policy. dvc.yaml hashes the file or folder it names."""
     checkpoint_kind: Literal["lerobot", "diffusion_policy", "robomimic", "torchvision", "torchscript",
                              "policy"] = "lerobot"
     """Format of `checkpoint` (see pipeline/encoders/formats.py)."""
@@ -61,7 +62,7 @@ def run(cfg: PolicyConfig) -> Path:
     model_dir = cfg.out_dir / "model"
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     history: list[dict] = []
-    if cfg.checkpoint:
+    if outside_input(cfg.checkpoint) is not None:
         metrics = _record_checkpoint(cfg, model_dir)
     else:
         metrics, history = _train(cfg, model_dir)
