@@ -141,13 +141,62 @@ def test_deps_cover_every_imported_project_file(name: str) -> None:
     assert not missing, f"dvc.yaml stage {name!r} ({module}) imports files missing from its deps: {missing}"
 
 
+@pytest.mark.parametrize("name", list(_dvc()))
+def test_code_deps_are_imported(name: str) -> None:
+    """The other way round: a dep on project code the stage no longer imports reruns it for nothing."""
+    stage = _dvc()[name]
+    module = stage["cmd"].removeprefix("python -m ").split()[0]
+    reached = [PurePosixPath(p.relative_to(ROOT).as_posix()) for p in reached_files(module)]
+    stale = [str(d) for d in _deps(stage, _params())
+             if d.parts[0] in PACKAGES and not any(_covered(r, [d]) for r in reached)]
+    assert not stale, f"dvc.yaml stage {name!r} depends on project code {module} does not import: {stale}"
+
+
 def test_every_dep_exists_or_is_an_upstream_output() -> None:
     dvc, params = _dvc(), _params()
+    empty = [f"{name}: {d!r}" for name, stage in dvc.items() for d in stage.get("deps", [])
+             if not resolve_template(d, params).strip()]
+    assert not empty, f"dvc.yaml deps that resolve to an empty path (DVC cannot load them): {empty}"
     outs = {PurePosixPath(next(iter(o)) if isinstance(o, dict) else o)
             for s in dvc.values() for key in ("outs", "metrics", "plots") for o in s.get(key, [])}
     bad = [f"{name}: {d}" for name, stage in dvc.items() for d in _deps(stage, params)
            if not (ROOT / d).exists() and not _covered(d, sorted(outs))]
     assert not bad, f"dvc.yaml deps that neither exist nor are a stage's output: {bad}"
+
+
+# -- outside inputs -------------------------------------------------------------------------------------------
+
+OUTSIDE_INPUTS = {"demos": "demos.path", "policy": "policy.checkpoint"}  # stage: the param naming its input
+
+
+@pytest.mark.parametrize("name", list(OUTSIDE_INPUTS))
+def test_outside_inputs_are_templated_deps(name: str) -> None:
+    """DVC hashes the file or folder the param names: a changed file at the same path reruns the stage."""
+    key = OUTSIDE_INPUTS[name]
+    assert f"${{{key}}}" in _dvc()[name]["deps"], f"dvc.yaml stage {name!r} does not depend on ${{{key}}}"
+
+
+@pytest.mark.parametrize("name", list(OUTSIDE_INPUTS))
+def test_default_outside_input_is_the_tracked_placeholder(name: str) -> None:
+    """DVC cannot depend on an empty path: the embedded default names `inputs/none`, tracked in git, which
+    the stages read as no outside input."""
+    import subprocess
+
+    from stages.common import NO_INPUT, outside_input
+
+    value = _lookup(_params(), OUTSIDE_INPUTS[name])
+    assert Path(value) == NO_INPUT and (ROOT / NO_INPUT).is_file()
+    assert outside_input(value) is None and outside_input("") is None
+    assert outside_input("data/demos.hdf5") == Path("data/demos.hdf5")
+    tracked = subprocess.run(["git", "ls-files", "--error-unmatch", str(NO_INPUT)], cwd=ROOT, capture_output=True)
+    assert tracked.returncode == 0, f"{NO_INPUT} is not tracked in git"
+
+
+def test_resolve_template_reads_params() -> None:
+    params = {"demos": {"path": "/data/x.hdf5"}, "n": 3}
+    assert resolve_template("${demos.path}", params) == "/data/x.hdf5"
+    assert resolve_template("a/${ n }/b", params) == "a/3/b"
+    assert resolve_template("stages/demos.py", params) == "stages/demos.py"
 
 
 # -- the resolver itself --------------------------------------------------------------------------------------
