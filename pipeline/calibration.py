@@ -36,11 +36,12 @@ from pipeline.scoring import (
     interpolate,
     low_dim_margin,
 )
+from safeset.errors import SafesetInputError
 
 log = logging.getLogger("safeset.calibration")
 
 
-class CalibrationError(ValueError):
+class CalibrationError(SafesetInputError):
     """tau or the margin cannot be calibrated: the message gives the measured numbers and what to change."""
 
 

@@ -32,6 +32,7 @@ import zarr
 
 from pipeline.io import atomic_output, to_jsonable
 from safeset.conventions import conventions_dict, is_rigid
+from safeset.errors import SafesetInputError
 
 SCHEMA = "safeset.demos"
 SCHEMA_VERSION = 2
@@ -39,7 +40,7 @@ SPLITS = ("train", "calib", "test")
 _EPISODE_ARRAYS = ("images", "world_from_eef", "gripper", "actions", "timestamps")
 
 
-class DemoError(ValueError):
+class DemoError(SafesetInputError):
     """Bad demo input: the message names the file, episode and key."""
 
     def __init__(self, message: str, *, file: str | Path | None = None, episode: str | None = None,

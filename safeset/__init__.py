@@ -1,6 +1,7 @@
 """safeset runtime: load a safe-set artifact and filter a policy's actions (numpy + zarr only)."""
 
+from safeset.errors import SafesetInputError
 from safeset.runtime import FilterResult, SafeSet, load
 from safeset.schema import ArtifactError, ArtifactNotFoundError
 
-__all__ = ["ArtifactError", "ArtifactNotFoundError", "FilterResult", "SafeSet", "load"]
+__all__ = ["ArtifactError", "ArtifactNotFoundError", "FilterResult", "SafeSet", "SafesetInputError", "load"]

@@ -58,6 +58,7 @@ from numpy.typing import ArrayLike, NDArray
 from safeset import geometry
 from safeset._atomic import atomic_output
 from safeset.conventions import QUAT_NORM_TOL, conventions_dict, is_rigid, make_pose, quat_to_matrix, so3_exp
+from safeset.errors import SafesetInputError
 
 SCHEMA = "safeset.safeset"
 SCHEMA_VERSION = 2
@@ -77,7 +78,7 @@ _TARGET_CHUNK_NODES = 1 << 16
 Layout = Literal["directory", "zip"]
 
 
-class ArtifactError(ValueError):
+class ArtifactError(SafesetInputError):
     """A missing, truncated, corrupt or foreign safe-set artifact; the message names file and key."""
 
     def __init__(self, message: str, *, path: str | Path | None = None, key: str | None = None) -> None:

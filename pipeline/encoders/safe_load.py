@@ -14,10 +14,12 @@ from typing import Any
 
 import torch
 
+from safeset.errors import SafesetInputError
+
 log = logging.getLogger("safeset.encoders")
 
 
-class PickleRefusedError(ValueError):
+class PickleRefusedError(SafesetInputError):
     """A checkpoint needs full unpickling (it may run code) and ``allow_pickle`` was not given."""
 
 
