@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safeset.conventions import make_pose, so3_exp, so3_log
+from safeset.errors import ConfigError
 from safeset.schema import GridAxes
 
 
@@ -37,11 +38,11 @@ class CandidateConfig:
 
     def __post_init__(self) -> None:
         if self.demo_stride < 1:
-            raise ValueError(f"candidates.demo_stride must be >= 1, got {self.demo_stride}")
+            raise ConfigError(f"candidates.demo_stride must be >= 1, got {self.demo_stride}")
         if self.n_rpy < 0 or self.rpy_max_deg < 0 or self.cube_side < 0 or self.cube_side_near < 0:
-            raise ValueError("candidates: counts and sizes must be non-negative")
+            raise ConfigError("candidates: counts and sizes must be non-negative")
         if self.cube_ramp <= 0:
-            raise ValueError(f"candidates.cube_ramp must be > 0, got {self.cube_ramp}")
+            raise ConfigError(f"candidates.cube_ramp must be > 0, got {self.cube_ramp}")
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -117,9 +118,9 @@ class LatticeConfig:
 
     def __post_init__(self) -> None:
         if self.pos_step <= 0 or self.rot_step_deg <= 0:
-            raise ValueError(f"grid steps must be > 0, got pos_step={self.pos_step}, rot_step_deg={self.rot_step_deg}")
+            raise ConfigError(f"grid steps must be > 0, got pos_step={self.pos_step}, rot_step_deg={self.rot_step_deg}")
         if self.margin_nodes < 1 or self.support_dilation < 0:
-            raise ValueError("grid.margin_nodes must be >= 1 and support_dilation >= 0")
+            raise ConfigError("grid.margin_nodes must be >= 1 and support_dilation >= 0")
 
 
 def grid_axes(xi: np.ndarray, cfg: LatticeConfig) -> GridAxes:

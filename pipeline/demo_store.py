@@ -32,7 +32,7 @@ import zarr
 
 from pipeline.io import atomic_output, to_jsonable
 from safeset.conventions import conventions_dict, is_rigid
-from safeset.errors import SafesetInputError
+from safeset.errors import ConfigError, SafesetInputError
 
 SCHEMA = "safeset.demos"
 SCHEMA_VERSION = 2
@@ -323,15 +323,15 @@ def seeded_splits(names: list[str], calib_fraction: float = 1 / 6, test_fraction
     (24 episodes at 1/6 and 1/6: 16 / 4 / 4). The same names, fractions and seed give the same splits.
 
     Raises:
-        ValueError: a fraction outside (0, 1) or fractions summing to 1 or more.
+        ConfigError: a fraction outside (0, 1) or fractions summing to 1 or more.
         DemoError: too few episodes for three non-empty splits (naming the split left empty).
     """
     for label, f in (("calib_fraction", calib_fraction), ("test_fraction", test_fraction)):
         if not 0.0 < f < 1.0:
-            raise ValueError(f"demos.split.{label} must be in (0, 1), got {f}")
+            raise ConfigError(f"demos.split.{label} must be in (0, 1), got {f}")
     if calib_fraction + test_fraction >= 1.0:
-        raise ValueError(f"demos.split.calib_fraction + test_fraction must be < 1 (train keeps the rest), got "
-                         f"{calib_fraction} + {test_fraction}")
+        raise ConfigError(f"demos.split.calib_fraction + test_fraction must be < 1 (train keeps the rest), got "
+                          f"{calib_fraction} + {test_fraction}")
     n = len(names)
     k_calib = max(1, int(round(calib_fraction * n)))
     k_test = max(1, int(round(test_fraction * n)))

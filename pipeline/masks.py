@@ -17,6 +17,8 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage
 
+from safeset.errors import ConfigError
+
 __all__ = ["MaskConfig", "colmap_mask_image", "iou", "load_mask", "resolve_mask", "save_mask", "static_mask"]
 
 
@@ -36,11 +38,11 @@ class MaskConfig:
 
     def __post_init__(self) -> None:
         if self.source not in ("auto", "file", "none"):
-            raise ValueError(f"mask.source must be 'auto', 'file' or 'none', got {self.source!r}")
+            raise ConfigError(f"mask.source must be 'auto', 'file' or 'none', got {self.source!r}")
         if self.source == "file" and not self.path:
-            raise ValueError("mask.source='file' needs mask.path")
+            raise ConfigError("mask.source='file' needs mask.path")
         if self.threshold <= 0 or self.dilate_px < 0:
-            raise ValueError(f"mask.threshold must be > 0 and dilate_px >= 0, got {self.threshold}, {self.dilate_px}")
+            raise ConfigError(f"mask.threshold must be > 0 and dilate_px >= 0, got {self.threshold}, {self.dilate_px}")
 
 
 def resolve_mask(cfg: MaskConfig, images: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from safeset.errors import ConfigError
+
 CALIB_FRAMES = ("world", "demos")
 
 
@@ -45,9 +47,9 @@ class MonitorConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 < self.false_alarm_rate < 1.0:
-            raise ValueError(f"monitor.false_alarm_rate must be in (0, 1), got {self.false_alarm_rate}")
+            raise ConfigError(f"monitor.false_alarm_rate must be in (0, 1), got {self.false_alarm_rate}")
         if self.calib_frames not in CALIB_FRAMES:
-            raise ValueError(f"monitor.calib_frames must be one of {list(CALIB_FRAMES)}, got {self.calib_frames!r}")
+            raise ConfigError(f"monitor.calib_frames must be one of {list(CALIB_FRAMES)}, got {self.calib_frames!r}")
 
 
 def conformal_threshold(scores: np.ndarray, false_alarm_rate: float) -> float:

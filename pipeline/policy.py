@@ -28,6 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from pipeline.encoders.nets import ImagePreprocess, VisualEncoder, resnet_trunk
+from safeset.errors import ConfigError, MissingInputError
 
 STATE_PARTS = {"position": 3, "rotation": 6, "gripper": None}
 FORMAT = "safeset.bc_policy"
@@ -56,16 +57,16 @@ class BCModelConfig:
     def __post_init__(self) -> None:
         bad = [s for s in self.state if s not in STATE_PARTS]
         if bad:
-            raise ValueError(f"policy.model.state entries must be in {list(STATE_PARTS)}, got {bad}")
+            raise ConfigError(f"policy.model.state entries must be in {list(STATE_PARTS)}, got {bad}")
         if self.num_keypoints < 1 or self.feature_dim < 1:
-            raise ValueError(f"policy.model num_keypoints/feature_dim must be >= 1, got "
-                             f"{self.num_keypoints}/{self.feature_dim}")
+            raise ConfigError(f"policy.model num_keypoints/feature_dim must be >= 1, got "
+                              f"{self.num_keypoints}/{self.feature_dim}")
         if any(h < 1 for h in self.hidden):
-            raise ValueError(f"policy.model.hidden widths must be >= 1, got {list(self.hidden)}")
+            raise ConfigError(f"policy.model.hidden widths must be >= 1, got {list(self.hidden)}")
         for name in ("resize", "crop"):
             v = getattr(self, name)
             if v is not None and (len(v) != 2 or min(v) <= 0):
-                raise ValueError(f"policy.model.{name} must be (H, W) with positive sizes or null, got {v!r}")
+                raise ConfigError(f"policy.model.{name} must be (H, W) with positive sizes or null, got {v!r}")
 
 
 @dataclass
@@ -98,12 +99,12 @@ class BCTrainConfig:
     def __post_init__(self) -> None:
         for name in ("batch_size", "head_batch_size", "log_every"):
             if getattr(self, name) < 1:
-                raise ValueError(f"policy.train.{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"policy.train.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("steps", "head_steps", "threads"):
             if getattr(self, name) < 0:
-                raise ValueError(f"policy.train.{name} must be >= 0, got {getattr(self, name)}")
+                raise ConfigError(f"policy.train.{name} must be >= 0, got {getattr(self, name)}")
         if self.lr <= 0 or self.head_lr <= 0:
-            raise ValueError(f"policy.train learning rates must be positive, got {self.lr} / {self.head_lr}")
+            raise ConfigError(f"policy.train learning rates must be positive, got {self.lr} / {self.head_lr}")
 
 
 def state_vector(world_from_eef: np.ndarray, gripper: np.ndarray, parts: tuple[str, ...]) -> np.ndarray:
@@ -201,7 +202,7 @@ class BCPolicy:
         cfg_file, weights = directory / "config.json", directory / "model.safetensors"
         for f in (cfg_file, weights):
             if not f.is_file():
-                raise FileNotFoundError(f"BC policy folder '{directory}' has no {f.name}")
+                raise MissingInputError(f"BC policy folder '{directory}' has no {f.name}")
         config = json.loads(cfg_file.read_text())
         if config.get("format") != FORMAT:
             raise ValueError(f"file '{cfg_file}': format {config.get('format')!r} is not {FORMAT!r}")

@@ -27,6 +27,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from safeset.errors import MissingInputError
+
 SCHEMA = "safeset.recog"
 SCHEMA_VERSION = 1
 METHODS = ("loglogistic", "chi2", "paper")
@@ -216,7 +218,7 @@ def load_recog(path: str | Path) -> Recog:
     """Read the statistics file written by :meth:`Recog.save` (``artifacts/embed/recog.npz``)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"RECOG statistics file '{path}' does not exist")
+        raise MissingInputError(f"RECOG statistics file '{path}' does not exist")
     with np.load(path, allow_pickle=False) as z:
         if "schema" not in z or str(z["schema"]) != SCHEMA:
             raise ValueError(f"file '{path}': not a {SCHEMA} file")

@@ -33,6 +33,7 @@ import numpy as np
 
 from pipeline.world import WorldConfig, pose_error, push_pose, step_pose
 from safeset.conventions import make_pose, so3_exp, so3_log
+from safeset.errors import ConfigError
 
 QUAT_KEYS = ("robot0_eef_quat", "robot0_eef_quat_site")
 _IK_STEP_M, _IK_STEP_RAD = 0.03, 0.15  # largest task-space step of one IK iteration
@@ -72,16 +73,16 @@ class RobosuiteConfig:
 
     def __post_init__(self) -> None:
         if self.quat_key not in QUAT_KEYS:
-            raise ValueError(f"robosuite.quat_key must be one of {list(QUAT_KEYS)}, got {self.quat_key!r}")
+            raise ConfigError(f"robosuite.quat_key must be one of {list(QUAT_KEYS)}, got {self.quat_key!r}")
         if self.width < 1 or self.height < 1 or self.control_freq <= 0:
-            raise ValueError(f"robosuite: width, height and control_freq must be > 0, got {self.width}, "
-                             f"{self.height}, {self.control_freq}")
+            raise ConfigError(f"robosuite: width, height and control_freq must be > 0, got {self.width}, "
+                              f"{self.height}, {self.control_freq}")
         if self.ik_tol <= 0 or self.ik_max_iters < 1 or self.ik_damping < 0:
-            raise ValueError(f"robosuite: ik_tol > 0, ik_max_iters >= 1, ik_damping >= 0 needed, got "
-                             f"{self.ik_tol}, {self.ik_max_iters}, {self.ik_damping}")
+            raise ConfigError(f"robosuite: ik_tol > 0, ik_max_iters >= 1, ik_damping >= 0 needed, got "
+                              f"{self.ik_tol}, {self.ik_max_iters}, {self.ik_damping}")
         lo, hi = self.ood_start_offset
         if not 0 <= lo <= hi:
-            raise ValueError(f"robosuite.ood_start_offset must be 0 <= low <= high, got {self.ood_start_offset}")
+            raise ConfigError(f"robosuite.ood_start_offset must be 0 <= low <= high, got {self.ood_start_offset}")
 
 
 class RobosuiteWorld:

@@ -31,6 +31,7 @@ import numpy as np
 
 from safeset import geometry
 from safeset.conventions import invert_pose
+from safeset.errors import ConfigError
 
 log = logging.getLogger("safeset.scoring")
 
@@ -304,15 +305,15 @@ class ScoreParams:
 
     def __post_init__(self) -> None:
         if not 0.0 < self.inside_fraction <= 1.0:
-            raise ValueError(f"scoring.inside_fraction must be in (0, 1], got {self.inside_fraction}")
+            raise ConfigError(f"scoring.inside_fraction must be in (0, 1], got {self.inside_fraction}")
         if self.fov_sigma <= 0 or self.kappa <= 0:
-            raise ValueError(f"scoring.fov_sigma and kappa must be > 0, got {self.fov_sigma}, {self.kappa}")
+            raise ConfigError(f"scoring.fov_sigma and kappa must be > 0, got {self.fov_sigma}, {self.kappa}")
         if self.chunk_size < 1 or self.coarse_radius < 0:
-            raise ValueError("scoring.chunk_size must be >= 1 and coarse_radius >= 0")
+            raise ConfigError("scoring.chunk_size must be >= 1 and coarse_radius >= 0")
         if self.unresolved not in ("outside", "predict"):
-            raise ValueError(f"scoring.unresolved must be 'outside' or 'predict', got {self.unresolved!r}")
+            raise ConfigError(f"scoring.unresolved must be 'outside' or 'predict', got {self.unresolved!r}")
         if self.n_probes < 0 or not 0.0 < self.false_inside_target < 1.0 or self.max_margin < 0:
-            raise ValueError("scoring.n_probes must be >= 0, false_inside_target in (0, 1) and max_margin >= 0")
+            raise ConfigError("scoring.n_probes must be >= 0, false_inside_target in (0, 1) and max_margin >= 0")
 
 
 @dataclass

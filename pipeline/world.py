@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from safeset.conventions import make_pose, so3_exp, so3_log
+from safeset.errors import ConfigError
 
 if TYPE_CHECKING:
     from pipeline.synthetic import SceneConfig, TabletopScene
@@ -47,7 +48,7 @@ class WorldConfig:
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.v_max <= 0 or self.w_max <= 0:
-            raise ValueError("world: horizon must be >= 1 and v_max, w_max > 0")
+            raise ConfigError("world: horizon must be >= 1 and v_max, w_max > 0")
 
     @property
     def u_max(self) -> np.ndarray:

@@ -30,6 +30,7 @@ from pipeline.sources.lerobot import LerobotConfig
 from pipeline.sources.mcap import McapConfig
 from pipeline.sources.robomimic import RobomimicConfig
 from pipeline.sources.synthetic import SyntheticConfig
+from safeset.errors import ConfigError
 from stages.common import main
 
 log = logging.getLogger("safeset.demos")
@@ -55,13 +56,13 @@ class SplitConfig:
 
     def __post_init__(self) -> None:
         if self.method not in SPLIT_METHODS:
-            raise ValueError(f"demos.split.method must be one of {list(SPLIT_METHODS)}, got {self.method!r}")
+            raise ConfigError(f"demos.split.method must be one of {list(SPLIT_METHODS)}, got {self.method!r}")
         for name in ("calib_fraction", "test_fraction"):
             if not 0.0 < getattr(self, name) < 1.0:
-                raise ValueError(f"demos.split.{name} must be in (0, 1), got {getattr(self, name)}")
+                raise ConfigError(f"demos.split.{name} must be in (0, 1), got {getattr(self, name)}")
         if self.calib_fraction + self.test_fraction >= 1.0:
-            raise ValueError(f"demos.split.calib_fraction + test_fraction must be < 1 (train keeps the rest), got "
-                             f"{self.calib_fraction} + {self.test_fraction}")
+            raise ConfigError(f"demos.split.calib_fraction + test_fraction must be < 1 (train keeps the rest), got "
+                              f"{self.calib_fraction} + {self.test_fraction}")
 
 
 @dataclass
@@ -92,9 +93,9 @@ class DemosConfig:
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
-            raise ValueError(f"demos.source must be one of {list(SOURCES)}, got {self.source!r}")
+            raise ConfigError(f"demos.source must be one of {list(SOURCES)}, got {self.source!r}")
         if self.source != "synthetic" and not self.path:
-            raise ValueError(f"demos.path must name the {self.source} file or folder")
+            raise ConfigError(f"demos.path must name the {self.source} file or folder")
         self.out, self.report_dir = Path(self.out), Path(self.report_dir)
 
 

@@ -25,6 +25,7 @@ from typing import Literal
 import numpy as np
 
 from pipeline.io import atomic_output, write_json
+from safeset.errors import ConfigError, MissingInputError, SafesetInputError
 from stages.common import main
 
 log = logging.getLogger("safeset.embed")
@@ -88,25 +89,25 @@ class EmbedConfig:
         for name in ("demos", "policy", "splat", "alignment", "out_dir"):
             setattr(self, name, Path(getattr(self, name)))
         if not 0.0 < self.anchor_quantile < 1.0:
-            raise ValueError(f"embed.anchor_quantile must be in (0, 1), got {self.anchor_quantile}")
+            raise ConfigError(f"embed.anchor_quantile must be in (0, 1), got {self.anchor_quantile}")
         if self.threads < 0:
-            raise ValueError(f"embed.threads must be >= 0, got {self.threads}")
+            raise ConfigError(f"embed.threads must be >= 0, got {self.threads}")
         for name in ("render_stride", "batch_size", "gt_supersample"):
             if getattr(self, name) < 1:
-                raise ValueError(f"embed.{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"embed.{name} must be >= 1, got {getattr(self, name)}")
         if self.n_perturbed < 2:
-            raise ValueError(f"embed.n_perturbed must be >= 2, got {self.n_perturbed}")
+            raise ConfigError(f"embed.n_perturbed must be >= 2, got {self.n_perturbed}")
         if self.n_step_views < 2:
-            raise ValueError(f"embed.n_step_views must be >= 2, got {self.n_step_views}")
+            raise ConfigError(f"embed.n_step_views must be >= 2, got {self.n_step_views}")
         for name in ("lattice_pos_step", "lattice_rot_step_deg"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"embed.{name} must be positive, got {getattr(self, name)}")
+                raise ConfigError(f"embed.{name} must be positive, got {getattr(self, name)}")
         for name in ("perturb_rotation_deg", "perturb_translation_m"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
-                raise ValueError(f"embed.{name} must be (low, high) with 0 < low <= high, got {(lo, hi)}")
+                raise ConfigError(f"embed.{name} must be (low, high) with 0 < low <= high, got {(lo, hi)}")
         if self.method not in ("loglogistic", "chi2", "paper"):
-            raise ValueError(f"embed.method must be loglogistic, chi2 or paper, got {self.method!r}")
+            raise ConfigError(f"embed.method must be loglogistic, chi2 or paper, got {self.method!r}")
 
 
 def load_encoder_for(cfg: EmbedConfig):
@@ -115,13 +116,14 @@ def load_encoder_for(cfg: EmbedConfig):
 
     pointer_file = cfg.policy / "encoder.json"
     if not pointer_file.is_file():
-        raise FileNotFoundError(f"{pointer_file} is missing: run `dvc repro policy`")
+        raise MissingInputError(f"{pointer_file} is missing: run `dvc repro policy`")
     pointer = json.loads(pointer_file.read_text())
     spec = EncoderSpec.from_dict({**pointer["spec"], "tap": cfg.tap})
     encoder = load_encoder(spec)
     if pointer.get("weights_hash") and encoder.weights_hash != pointer["weights_hash"]:
-        raise ValueError(f"file '{pointer_file}': the checkpoint's weights changed since the policy stage recorded "
-                         f"them (sha256 {encoder.weights_hash[:12]} != {pointer['weights_hash'][:12]})")
+        raise SafesetInputError(f"file '{pointer_file}': the checkpoint's weights changed since the policy stage "
+                                f"recorded them (sha256 {encoder.weights_hash[:12]} != "
+                                f"{pointer['weights_hash'][:12]})")
     return encoder
 
 
@@ -130,14 +132,14 @@ def make_renderer(cfg: EmbedConfig, ds):
     use_splat = cfg.renderer == "splat" or (cfg.renderer == "auto" and cfg.splat.exists())
     if use_splat:
         if not cfg.splat.exists():
-            raise FileNotFoundError(f"embed.renderer is splat but {cfg.splat} is missing: run `dvc repro splat`")
+            raise MissingInputError(f"embed.renderer is splat but {cfg.splat} is missing: run `dvc repro splat`")
         from pipeline.splat import SplatRenderer
 
         return SplatRenderer.from_ply(str(cfg.splat)), "splat"
     synthetic = ds.extra.get("synthetic", {})
     if "scene" not in synthetic:
-        raise ValueError(f"no splat at {cfg.splat} and the demos are not synthetic (no ground-truth scene to "
-                         "render): run the splat stage first")
+        raise MissingInputError(f"no splat at {cfg.splat} and the demos are not synthetic (no ground-truth scene to "
+                                "render): run the splat stage first")
     from pipeline.recog import GroundTruthRenderer
 
     return GroundTruthRenderer(synthetic["scene"], supersample=cfg.gt_supersample), "ground_truth"
@@ -150,8 +152,8 @@ def eef_from_cam_for(cfg: EmbedConfig, ds) -> np.ndarray:
         if data.get("eef_from_cam") is not None:
             return np.asarray(data["eef_from_cam"], float)
     if ds.eef_from_cam is None:
-        raise ValueError(f"eef_from_cam is unknown: the demo store has none and {cfg.alignment} is missing "
-                         "(run the sfm stage to estimate it)")
+        raise MissingInputError(f"eef_from_cam is unknown: the demo store has none and {cfg.alignment} is missing "
+                                "(run the sfm stage to estimate it)")
     return np.asarray(ds.eef_from_cam, float)
 
 
@@ -222,15 +224,15 @@ def run(cfg: EmbedConfig) -> Path:
     far_eef, far_kind = perturbed_poses(rng, test_poses, poses_a, cfg.n_perturbed, cfg.perturb_rotation_deg,
                                         cfg.perturb_translation_m, min_z=min_z, eef_from_cam=eef_from_cam)
     if len(far_eef) < 2:
-        raise ValueError("could not sample far poses away from every demo pose; widen embed.perturb_*")
+        raise ConfigError("could not sample far poses away from every demo pose; widen embed.perturb_*")
     R_ref = estimate_goal(ds, ds.train).R_ref  # the score stage's grid axes
     step_eef, step_kind, step_count = [], [], []
     for k in (1, 2):
         T, kind = lattice_step_poses(rng, test_poses, R_ref, cfg.n_step_views, k, cfg.lattice_pos_step,
                                      cfg.lattice_rot_step_deg, min_z=min_z, eef_from_cam=eef_from_cam)
         if len(T) < 2:
-            raise ValueError(f"could not sample poses {k} lattice step(s) from the test poses above the lowest demo "
-                             "camera; check embed.lattice_pos_step / lattice_rot_step_deg")
+            raise ConfigError(f"could not sample poses {k} lattice step(s) from the test poses above the lowest demo "
+                              "camera; check embed.lattice_pos_step / lattice_rot_step_deg")
         step_eef.append(T)
         step_kind.append(kind)
         step_count.append(np.full(len(T), k))

@@ -98,6 +98,7 @@ from pipeline.monitor import Monitor, MonitorConfig
 from pipeline.robosuite_world import RobosuiteConfig
 from pipeline.world import World, WorldConfig, kinematic_step, push_pose
 from safeset.conventions import matrix_to_quat
+from safeset.errors import ConfigError, MissingInputError
 from stages.common import main
 
 log = logging.getLogger("safeset.evaluate")
@@ -194,37 +195,37 @@ class EvaluateConfig:
     def __post_init__(self) -> None:
         unknown = set(self.conditions) - set(CONDITIONS)
         if unknown:
-            raise ValueError(f"evaluate.conditions: unknown {sorted(unknown)}; choose from {list(CONDITIONS)}")
+            raise ConfigError(f"evaluate.conditions: unknown {sorted(unknown)}; choose from {list(CONDITIONS)}")
         bad_modes = set(self.modes) - set(MODES)
         if bad_modes or not self.modes:
-            raise ValueError(f"evaluate.modes: unknown {sorted(bad_modes)} or none given ({list(self.modes)}); "
-                             f"choose from {list(MODES)}")
+            raise ConfigError(f"evaluate.modes: unknown {sorted(bad_modes)} or none given ({list(self.modes)}); "
+                              f"choose from {list(MODES)}")
         if not 1 <= self.rollouts <= MAX_ROLLOUTS:
-            raise ValueError(f"evaluate.rollouts must be in [1, {MAX_ROLLOUTS}] (the seed sets are that wide), "
-                             f"got {self.rollouts}")
+            raise ConfigError(f"evaluate.rollouts must be in [1, {MAX_ROLLOUTS}] (the seed sets are that wide), "
+                              f"got {self.rollouts}")
         if self.seed_set not in SEED_SETS:
-            raise ValueError(f"evaluate.seed_set must be one of {list(SEED_SETS)}, got {self.seed_set!r}")
+            raise ConfigError(f"evaluate.seed_set must be one of {list(SEED_SETS)}, got {self.seed_set!r}")
         if self.batch_size < 1:
-            raise ValueError(f"evaluate.batch_size must be >= 1, got {self.batch_size}")
+            raise ConfigError(f"evaluate.batch_size must be >= 1, got {self.batch_size}")
         if self.backend not in BACKENDS:
-            raise ValueError(f"evaluate.backend must be one of {list(BACKENDS)}, got {self.backend!r}")
+            raise ConfigError(f"evaluate.backend must be one of {list(BACKENDS)}, got {self.backend!r}")
         if not self.h_tol >= 0:
-            raise ValueError(f"evaluate.h_tol must be >= 0, got {self.h_tol}")
+            raise ConfigError(f"evaluate.h_tol must be >= 0, got {self.h_tol}")
         if self.recovery_steps < 0:
-            raise ValueError(f"evaluate.recovery_steps must be >= 0, got {self.recovery_steps}")
+            raise ConfigError(f"evaluate.recovery_steps must be >= 0, got {self.recovery_steps}")
         if not 0.0 <= self.push_at < 1.0:
-            raise ValueError(f"evaluate.push_at must be in [0, 1), got {self.push_at}")
+            raise ConfigError(f"evaluate.push_at must be in [0, 1), got {self.push_at}")
         if self.direct_states < 0:
-            raise ValueError(f"evaluate.direct_states must be >= 0, got {self.direct_states}")
+            raise ConfigError(f"evaluate.direct_states must be >= 0, got {self.direct_states}")
         for name, lo_min, hi_max in (("ood_start_distance", 0.0, math.inf), ("ood_start_azimuth_deg", 0.0, 180.0),
                                      ("ood_start_elevation_deg", -90.0, 90.0), ("push_distance", 0.0, math.inf),
                                      ("push_rotation_deg", 0.0, 180.0)):
             r = getattr(self, name)
             if r is not None and not (len(r) == 2 and lo_min <= r[0] <= r[1] <= hi_max):
-                raise ValueError(f"evaluate.{name} must be (low, high) with {lo_min} <= low <= high <= {hi_max}, "
-                                 f"got {r!r}")
+                raise ConfigError(f"evaluate.{name} must be (low, high) with {lo_min} <= low <= high <= {hi_max}, "
+                                  f"got {r!r}")
         if all(getattr(self, n) is None for n in OOD_RANGES):
-            raise ValueError(f"evaluate: set at least one of {list(OOD_RANGES)} (else OOD starts are demo starts)")
+            raise ConfigError(f"evaluate: set at least one of {list(OOD_RANGES)} (else OOD starts are demo starts)")
         for name in ("demos", "safeset", "policy", "out_dir", "splat", "recog"):
             setattr(self, name, Path(getattr(self, name)))
 
@@ -245,7 +246,7 @@ def _disjoint(a: tuple[float, float], b: tuple[float, float]) -> bool:
 
 
 def check_ood_starts(cfg: EvaluateConfig, demo_ranges: dict[str, tuple[float, float]]) -> None:
-    """Raise ValueError unless every set OOD start range is disjoint from the demos' ``start_*`` range.
+    """Raise ConfigError unless every set OOD start range is disjoint from the demos' ``start_*`` range.
 
     The azimuth is a magnitude range: both sides, (low, high) and (-high, -low), must miss the demos' range.
     """
@@ -257,9 +258,9 @@ def check_ood_starts(cfg: EvaluateConfig, demo_ranges: dict[str, tuple[float, fl
         sides = [tuple(r), (-r[1], -r[0])] if name == "ood_start_azimuth_deg" else [tuple(r)]
         for side in sides:
             if not _disjoint(side, demo):  # type: ignore[arg-type]
-                raise ValueError(f"evaluate.{name} {list(r)} overlaps the demos' {demo_key} {list(demo)} "
-                                 f"(demo store synthetic config){' on the side ' + str(list(side)) if len(sides) > 1 else ''}: "
-                                 "OOD starts must lie outside the demos' start distribution")
+                raise ConfigError(f"evaluate.{name} {list(r)} overlaps the demos' {demo_key} {list(demo)} "
+                                  f"(demo store synthetic config){' on the side ' + str(list(side)) if len(sides) > 1 else ''}: "
+                                  "OOD starts must lie outside the demos' start distribution")
 
 
 # ----------------------------------------------------------------------------------------------- statistics
@@ -663,8 +664,8 @@ def _tabletop_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
     from pipeline.world import TabletopWorld, render_batch
 
     if "synthetic" not in ds.extra:
-        raise ValueError(f"{cfg.demos}: the tabletop world is the embedded synthetic scene; the demos came from "
-                         f"'{ds.source.get('kind')}' (for robosuite demos set evaluate.backend: robosuite)")
+        raise ConfigError(f"{cfg.demos}: the tabletop world is the embedded synthetic scene; the demos came from "
+                          f"'{ds.source.get('kind')}' (for robosuite demos set evaluate.backend: robosuite)")
     syn = ds.extra["synthetic"]
     syn_cfg = SyntheticConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in syn["config"].items()
                                  if k != "scene"})
@@ -714,8 +715,8 @@ def _robosuite_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
 
     bad = sorted(set(cfg.conditions) - {"clean", "ood1"})
     if bad:
-        raise ValueError(f"evaluate.conditions {bad} need clutter, which the robosuite Lift backend does not "
-                         "place; use conditions [clean, ood1] with backend robosuite")
+        raise ConfigError(f"evaluate.conditions {bad} need clutter, which the robosuite Lift backend does not "
+                          "place; use conditions [clean, ood1] with backend robosuite")
     world = RobosuiteWorld(cfg.robosuite, cfg.world)
 
     def episode(cond: str, seed: int) -> Episode:
@@ -767,7 +768,7 @@ def _direct_scorer(cfg: EvaluateConfig, ss: Any) -> Any:
         return None
     for f in (cfg.splat, cfg.recog):
         if not f.exists():
-            raise FileNotFoundError(f"{f} is missing (evaluate.direct_states > 0 scores visited states directly)")
+            raise MissingInputError(f"{f} is missing (evaluate.direct_states > 0 scores visited states directly)")
     from pipeline.recog import load_recog
     from pipeline.splat import SplatRenderer
     from pipeline.views import make_view_scorer
@@ -827,8 +828,8 @@ def make_monitor(cfg: EvaluateConfig, ds: Any, backend: Backend, policy: Any, ow
     episodes = [ds.episode(name) for name in ds.calib]
     if cfg.monitor.calib_frames == "world":
         if backend.calib_frames is None:
-            raise ValueError(f"evaluate.monitor.calib_frames 'world' needs the tabletop backend (backend "
-                             f"{cfg.backend!r} cannot render the calib poses); set it to 'demos'")
+            raise ConfigError(f"evaluate.monitor.calib_frames 'world' needs the tabletop backend (backend "
+                              f"{cfg.backend!r} cannot render the calib poses); set it to 'demos'")
         images = backend.calib_frames(np.concatenate([np.asarray(e.world_from_eef, float) for e in episodes]))
     else:
         images = np.concatenate([np.asarray(e.images) for e in episodes])

@@ -28,6 +28,7 @@ from pipeline.candidates import xi_to_pose
 from pipeline.io import atomic_output, hash_path, write_json
 from pipeline.scoring import STATUS_RENDERED, SupportScores, combine_h, dense_components, dense_rho
 from safeset.conventions import invert_pose, matrix_to_quat, so3_exp
+from safeset.errors import ConfigError, MissingInputError, SafesetInputError
 from safeset.schema import write_safeset
 from stages.common import main
 
@@ -67,13 +68,13 @@ class GridStageConfig:
 
     def __post_init__(self) -> None:
         if self.h_out >= 0:
-            raise ValueError(f"grid.h_out must be < 0, got {self.h_out}")
+            raise ConfigError(f"grid.h_out must be < 0, got {self.h_out}")
         if self.alpha <= 0:
-            raise ValueError(f"grid.alpha must be > 0, got {self.alpha}")
+            raise ConfigError(f"grid.alpha must be > 0, got {self.alpha}")
         if self.gamma is not None and not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"grid.gamma must be in (0, 1] or null, got {self.gamma}")
+            raise ConfigError(f"grid.gamma must be in (0, 1] or null, got {self.gamma}")
         if not 0.0 <= self.min_demo_inside <= 1.0:
-            raise ValueError(f"grid.min_demo_inside must be in [0, 1], got {self.min_demo_inside}")
+            raise ConfigError(f"grid.min_demo_inside must be in [0, 1], got {self.min_demo_inside}")
         self.scores, self.out, self.report_dir = Path(self.scores), Path(self.out), Path(self.report_dir)
 
 
@@ -82,7 +83,7 @@ def load_scores(directory: Path) -> tuple[dict, SupportScores, dict]:
     npz, meta_file = directory / "scores.npz", directory / "score.json"
     for f in (npz, meta_file):
         if not f.exists():
-            raise FileNotFoundError(f"{f} is missing: run `dvc repro score`")
+            raise MissingInputError(f"{f} is missing: run `dvc repro score`")
     with np.load(npz) as z:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads(meta_file.read_text())
@@ -160,10 +161,10 @@ def run(cfg: GridStageConfig) -> Path:
     demo_inside = float(np.mean(h_test_demo >= 0))
     if demo_inside < cfg.min_demo_inside:
         _remove(cfg.out)
-        raise ValueError(f"only {100 * demo_inside:.1f}% of the test demo states are inside the shipped safe set "
-                         f"(grid.min_demo_inside {100 * cfg.min_demo_inside:.0f}%; calib split "
-                         f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test demos "
-                         "are not like the calib demos, or the lattice is too coarse (score.lattice)")
+        raise SafesetInputError(f"only {100 * demo_inside:.1f}% of the test demo states are inside the shipped "
+                                f"safe set (grid.min_demo_inside {100 * cfg.min_demo_inside:.0f}%; calib split "
+                                f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test "
+                                "demos are not like the calib demos, or the lattice is too coarse (score.lattice)")
     for layout in cfg.extra_layouts:
         write_safeset(cfg.out.with_name(cfg.out.name + ".zip") if layout == "zip" else cfg.out, layout=layout, **common)
 

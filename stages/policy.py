@@ -24,6 +24,7 @@ import numpy as np
 from pipeline.encoders import KINDS, EncoderOptions, EncoderSpec
 from pipeline.io import atomic_output, write_json
 from pipeline.policy import BCModelConfig, BCTrainConfig
+from safeset.errors import ConfigError
 from stages.common import main
 
 log = logging.getLogger("safeset.policy")
@@ -52,7 +53,7 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         self.demos, self.out_dir = Path(self.demos), Path(self.out_dir)
         if self.checkpoint_kind not in KINDS:
-            raise ValueError(f"policy.checkpoint_kind must be one of {list(KINDS)}, got {self.checkpoint_kind!r}")
+            raise ConfigError(f"policy.checkpoint_kind must be one of {list(KINDS)}, got {self.checkpoint_kind!r}")
 
 
 def run(cfg: PolicyConfig) -> Path:

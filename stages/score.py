@@ -53,6 +53,7 @@ from pipeline.scoring import (
     score_support,
 )
 from safeset.conventions import matrix_to_quat
+from safeset.errors import MissingInputError
 from stages.common import main
 
 log = logging.getLogger("safeset.score")
@@ -97,7 +98,7 @@ def load_eef_from_cam(alignment: Path, demo_eef_from_cam: np.ndarray | None) -> 
         if data.get("eef_from_cam") is not None:
             return np.asarray(data["eef_from_cam"], float)
     if demo_eef_from_cam is None:
-        raise ValueError(f"eef_from_cam is unknown: run the sfm stage to estimate it ({alignment} is missing)")
+        raise MissingInputError(f"eef_from_cam is unknown: run the sfm stage to estimate it ({alignment} is missing)")
     return np.asarray(demo_eef_from_cam, float)
 
 
@@ -116,7 +117,7 @@ def build_view_scorer(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], go
     from pipeline.views import make_view_scorer
 
     if not cfg.splat.exists():
-        raise FileNotFoundError(f"{cfg.splat} is missing: run `dvc repro splat`")
+        raise MissingInputError(f"{cfg.splat} is missing: run `dvc repro splat`")
     recog = load_recog(cfg.recog)
     encoder = recog.load_encoder()
     renderer = SplatRenderer.from_ply(str(cfg.splat))

@@ -37,6 +37,7 @@ from pipeline.sfm import (
 )
 from pipeline.sim3 import rotation_angle_deg
 from safeset.conventions import invert_pose
+from safeset.errors import ConfigError
 from stages.common import main
 
 log = logging.getLogger("safeset.sfm")
@@ -104,22 +105,22 @@ class SfmConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"sfm.mode must be one of {list(MODES)}, got {self.mode!r}")
+            raise ConfigError(f"sfm.mode must be one of {list(MODES)}, got {self.mode!r}")
         if self.episodes not in ("all", "train"):
-            raise ValueError(f"sfm.episodes must be 'all' or 'train', got {self.episodes!r}")
+            raise ConfigError(f"sfm.episodes must be 'all' or 'train', got {self.episodes!r}")
         if self.frame_stride < 1:
-            raise ValueError(f"sfm.frame_stride must be >= 1, got {self.frame_stride}")
+            raise ConfigError(f"sfm.frame_stride must be >= 1, got {self.frame_stride}")
         if self.min_frame_motion_m < 0 or self.min_frame_motion_deg < 0:
-            raise ValueError(f"sfm.min_frame_motion_m and min_frame_motion_deg must be >= 0, got "
-                             f"{self.min_frame_motion_m}, {self.min_frame_motion_deg}")
+            raise ConfigError(f"sfm.min_frame_motion_m and min_frame_motion_deg must be >= 0, got "
+                              f"{self.min_frame_motion_m}, {self.min_frame_motion_deg}")
         if not 0.0 <= self.min_registration_rate <= 1.0:
-            raise ValueError(f"sfm.min_registration_rate must be in [0, 1], got {self.min_registration_rate}")
+            raise ConfigError(f"sfm.min_registration_rate must be in [0, 1], got {self.min_registration_rate}")
         if self.max_alignment_rmse_m <= 0 or self.sim3_max_error_m <= 0:
-            raise ValueError(f"sfm.max_alignment_rmse_m and sim3_max_error_m must be positive, got "
-                             f"{self.max_alignment_rmse_m}, {self.sim3_max_error_m}")
+            raise ConfigError(f"sfm.max_alignment_rmse_m and sim3_max_error_m must be positive, got "
+                              f"{self.max_alignment_rmse_m}, {self.sim3_max_error_m}")
         if not 0.0 <= self.min_alignment_inlier_fraction <= 1.0:
-            raise ValueError(f"sfm.min_alignment_inlier_fraction must be in [0, 1], got "
-                             f"{self.min_alignment_inlier_fraction}")
+            raise ConfigError(f"sfm.min_alignment_inlier_fraction must be in [0, 1], got "
+                              f"{self.min_alignment_inlier_fraction}")
         self.demos, self.out_dir = Path(self.demos), Path(self.out_dir)
 
 

@@ -31,6 +31,7 @@ from pipeline.splat.metrics import perturb_poses, psnr, side_by_side, ssim, to_u
 from pipeline.splat.model import GaussianSplat, save_ply
 from pipeline.splat.render import render, resolve_backend
 from pipeline.splat.train import TrainConfig, Views, train
+from safeset.errors import ConfigError, MissingInputError, SafesetInputError
 from stages.common import main
 
 log = logging.getLogger("safeset.splat")
@@ -102,24 +103,24 @@ class SplatConfig:
 
     def __post_init__(self) -> None:
         if self.init not in INIT_PATHS:
-            raise ValueError(f"splat.init must be one of {list(INIT_PATHS)}, got {self.init!r}")
+            raise ConfigError(f"splat.init must be one of {list(INIT_PATHS)}, got {self.init!r}")
         if self.backend not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"splat.backend must be 'auto', 'cpu' or 'cuda', got {self.backend!r}")
+            raise ConfigError(f"splat.backend must be 'auto', 'cpu' or 'cuda', got {self.backend!r}")
         if self.sh_degree not in (0, 1):
-            raise ValueError(f"splat.sh_degree must be 0 or 1, got {self.sh_degree}")
+            raise ConfigError(f"splat.sh_degree must be 0 or 1, got {self.sh_degree}")
         if self.train_splits not in ("train", "train+calib"):
-            raise ValueError(f"splat.train_splits must be 'train' or 'train+calib', got {self.train_splits!r}")
+            raise ConfigError(f"splat.train_splits must be 'train' or 'train+calib', got {self.train_splits!r}")
         if self.heldout_every == 1 or self.heldout_every < 0:
-            raise ValueError(f"splat.heldout_every must be 0 (none) or >= 2, got {self.heldout_every}")
+            raise ConfigError(f"splat.heldout_every must be 0 (none) or >= 2, got {self.heldout_every}")
         for name in ("init_max_points", "init_frame_stride", "init_pixel_stride"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"splat.{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"splat.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 < self.init_opacity < 1.0:
-            raise ValueError(f"splat.init_opacity must be in (0, 1), got {self.init_opacity}")
+            raise ConfigError(f"splat.init_opacity must be in (0, 1), got {self.init_opacity}")
         if len(self.background) != 3 or not all(0.0 <= c <= 1.0 for c in self.background):
-            raise ValueError(f"splat.background must be 3 values in [0, 1], got {self.background}")
+            raise ConfigError(f"splat.background must be 3 values in [0, 1], got {self.background}")
         if self.threads < 0:
-            raise ValueError(f"splat.threads must be >= 0, got {self.threads}")
+            raise ConfigError(f"splat.threads must be >= 0, got {self.threads}")
         self.demos, self.sfm_dir, self.out_dir = Path(self.demos), Path(self.sfm_dir), Path(self.out_dir)
 
 
@@ -158,7 +159,7 @@ def _eef_from_cam(cfg: SplatConfig, ds: DemoDataset) -> tuple[np.ndarray, str]:
         if info.get("eef_from_cam") is not None:
             T = np.asarray(info["eef_from_cam"], np.float64)
             if T.shape != (4, 4):
-                raise ValueError(f"'{path}': eef_from_cam must be 4x4, got shape {T.shape}")
+                raise SafesetInputError(f"'{path}': eef_from_cam must be 4x4, got shape {T.shape}")
             return T, "sfm"
     if ds.eef_from_cam is None:
         raise DemoError("eef_from_cam is unknown and the sfm stage wrote none (run `dvc repro sfm`)",
@@ -193,7 +194,7 @@ def _initial_points(cfg: SplatConfig, ds: DemoDataset, frames: _Frames, exclude:
             ply = cfg.sfm_dir / "points.ply"
             if not ply.is_file():
                 if cfg.init == "sfm":
-                    raise FileNotFoundError(f"splat.init='sfm' but '{ply}' does not exist (run `dvc repro sfm`)")
+                    raise MissingInputError(f"splat.init='sfm' but '{ply}' does not exist (run `dvc repro sfm`)")
                 continue
             pts, cols = _read_points(ply)
             info["sfm_points"] = len(pts)
@@ -203,7 +204,7 @@ def _initial_points(cfg: SplatConfig, ds: DemoDataset, frames: _Frames, exclude:
                 pts, cols = voxel_dedup(pts, cols, 0.0, cfg.init_max_points, rng)
                 return pts, cols, "sfm", info
             if cfg.init == "sfm":
-                raise ValueError(f"splat.init='sfm' but only {len(pts)} SfM points survive filtering in '{ply}'")
+                raise SafesetInputError(f"splat.init='sfm' but only {len(pts)} SfM points survive filtering in '{ply}'")
             log.warning("only %d SfM points after filtering (< %d): falling back", len(pts), cfg.min_sfm_points)
         elif path == "depth":
             if frames.depth is None:

@@ -21,6 +21,7 @@ from pipeline.encoders.formats import READERS, EncoderParts
 from pipeline.encoders.nets import TAPS, ImagePreprocess, SpatialSoftmax, VisualEncoder, resnet_trunk
 from pipeline.encoders.safe_load import PickleRefusedError, load_checkpoint
 from pipeline.io import hash_path
+from safeset.errors import ConfigError, MissingInputError
 
 __all__ = ["KINDS", "TAPS", "Encoder", "EncoderOptions", "EncoderSpec", "ImagePreprocess", "PickleRefusedError", "SpatialSoftmax",
            "VisualEncoder", "load_checkpoint", "load_encoder", "load_encoders", "resnet_trunk"]
@@ -70,19 +71,19 @@ class EncoderSpec(EncoderOptions):
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
-            raise ValueError(f"encoder kind must be one of {list(KINDS)}, got {self.kind!r}")
+            raise ConfigError(f"encoder kind must be one of {list(KINDS)}, got {self.kind!r}")
         if self.tap not in TAPS:
-            raise ValueError(f"encoder tap must be one of {list(TAPS)}, got {self.tap!r}")
+            raise ConfigError(f"encoder tap must be one of {list(TAPS)}, got {self.tap!r}")
         if not self.path:
-            raise ValueError("encoder path must name the checkpoint file or folder")
+            raise ConfigError("encoder path must name the checkpoint file or folder")
         for name in ("input_size", "crop_size"):
             v = getattr(self, name)
             if v is not None and (len(v) != 2 or min(v) <= 0):
-                raise ValueError(f"encoder {name} must be (H, W) with positive sizes, got {v!r}")
+                raise ConfigError(f"encoder {name} must be (H, W) with positive sizes, got {v!r}")
         for name in ("mean", "std"):
             v = getattr(self, name)
             if v is not None and len(v) != 3:
-                raise ValueError(f"encoder {name} must have 3 channels, got {v!r}")
+                raise ConfigError(f"encoder {name} must have 3 channels, got {v!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able fields."""
@@ -175,7 +176,7 @@ def load_encoders(spec: EncoderSpec) -> list[Encoder]:
     separate encoders per camera)."""
     path = Path(spec.path)
     if not path.exists():
-        raise FileNotFoundError(f"encoder {spec.kind} checkpoint '{path}' does not exist")
+        raise MissingInputError(f"encoder {spec.kind} checkpoint '{path}' does not exist")
     parts: list[EncoderParts] = READERS[spec.kind](path, spec)
     encoders = []
     for p in parts:

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from pipeline.encoders.nets import ImagePreprocess, VisualEncoder, resnet_trunk
 from pipeline.encoders.safe_load import load_checkpoint
+from safeset.errors import MissingInputError
 
 log = logging.getLogger("safeset.encoders")
 
@@ -120,7 +121,7 @@ def read_lerobot(path: Path, spec: Any) -> list[EncoderParts]:
     cfg_file, weights = path / "config.json", path / "model.safetensors"
     for f in (cfg_file, weights):
         if not f.is_file():
-            raise FileNotFoundError(f"LeRobot policy folder '{path}' has no {f.name}")
+            raise MissingInputError(f"LeRobot policy folder '{path}' has no {f.name}")
     cfg = json.loads(cfg_file.read_text())
     if cfg.get("type") != "diffusion":
         raise ValueError(f"file '{cfg_file}': policy type {cfg.get('type')!r} is not supported; only LeRobot "
@@ -167,7 +168,7 @@ def _lerobot_image_stats(path: Path, sd: dict[str, Tensor]) -> dict[str, dict[st
             if is_norm and step.get("state_file"):
                 state_file = path / step["state_file"]
                 if not state_file.is_file():
-                    raise FileNotFoundError(f"file '{proc}' names the state file '{state_file}', which is missing")
+                    raise MissingInputError(f"file '{proc}' names the state file '{state_file}', which is missing")
                 for flat, t in load_file(str(state_file)).items():
                     key, stat = flat.rsplit(".", 1)
                     stats.setdefault(key, {})[stat] = t
@@ -373,7 +374,7 @@ def read_torchvision(path: Path, spec: Any) -> list[EncoderParts]:
 def read_torchscript(path: Path, spec: Any) -> list[EncoderParts]:
     """A TorchScript module taking the preprocessed [B, 3, h, w] image (ImageNet statistics by default)."""
     if not path.is_file():
-        raise FileNotFoundError(f"TorchScript file '{path}' does not exist")
+        raise MissingInputError(f"TorchScript file '{path}' does not exist")
     try:
         module = torch.jit.load(str(path), map_location="cpu")
     except RuntimeError as exc:

@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from safeset.errors import SafesetInputError
+from safeset.errors import MissingInputError, SafesetInputError
 
 log = logging.getLogger("safeset.encoders")
 
@@ -38,7 +38,7 @@ def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint file '{path}' does not exist")
+        raise MissingInputError(f"checkpoint file '{path}' does not exist")
     if path.suffix == ".safetensors":
         from safetensors.torch import load_file
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from pipeline.demo_store import DemoError
 from safeset.conventions import is_rigid
+from safeset.errors import ConfigError
 
 
 @dataclass
@@ -27,11 +28,11 @@ class CameraConfig:
 
     def __post_init__(self) -> None:
         if self.fovy_deg is not None and not 0.0 < self.fovy_deg < 180.0:
-            raise ValueError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
+            raise ConfigError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
         if self.K is not None and np.asarray(self.K).shape != (3, 3):
-            raise ValueError(f"camera.K must be 3x3, got {self.K}")
+            raise ConfigError(f"camera.K must be 3x3, got {self.K}")
         if self.eef_from_cam is not None and not is_rigid(np.asarray(self.eef_from_cam, float), atol=1e-5):
-            raise ValueError(f"camera.eef_from_cam must be a rigid 4x4 transform, got {self.eef_from_cam}")
+            raise ConfigError(f"camera.eef_from_cam must be a rigid 4x4 transform, got {self.eef_from_cam}")
 
     def intrinsics(self, width: int, height: int, source_K: np.ndarray | None = None,
                    file: str | None = None) -> np.ndarray:

@@ -55,6 +55,7 @@ from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_datase
 from pipeline.io import hash_path
 from pipeline.sources.common import CameraConfig, source_splits
 from safeset.conventions import make_pose, normalize_quat, quat_to_matrix, so3_exp, wxyz_to_xyzw
+from safeset.errors import ConfigError
 
 ORIENTATION_FORMATS = ("quat_xyzw", "quat_wxyz", "axis_angle")
 _V2 = ("v2.0", "v2.1")
@@ -94,21 +95,21 @@ class LerobotConfig:
 
     def __post_init__(self) -> None:
         if self.orientation_format not in ORIENTATION_FORMATS:
-            raise ValueError(f"lerobot.orientation_format must be one of {ORIENTATION_FORMATS}, "
-                             f"got {self.orientation_format!r}")
+            raise ConfigError(f"lerobot.orientation_format must be one of {ORIENTATION_FORMATS}, "
+                              f"got {self.orientation_format!r}")
         n_rot = 3 if self.orientation_format == "axis_angle" else 4
         if len(self.orientation_indices) != n_rot:
-            raise ValueError(f"lerobot.orientation_indices must have {n_rot} entries for "
-                             f"{self.orientation_format}, got {self.orientation_indices}")
+            raise ConfigError(f"lerobot.orientation_indices must have {n_rot} entries for "
+                              f"{self.orientation_format}, got {self.orientation_indices}")
         if len(self.position_indices) != 3:
-            raise ValueError(f"lerobot.position_indices must have 3 entries, got {self.position_indices}")
+            raise ConfigError(f"lerobot.position_indices must have 3 entries, got {self.position_indices}")
         for name in ("position_indices", "orientation_indices", "gripper_indices"):
             if any(i < 0 for i in getattr(self, name)):
-                raise ValueError(f"lerobot.{name} must be non-negative, got {getattr(self, name)}")
+                raise ConfigError(f"lerobot.{name} must be non-negative, got {getattr(self, name)}")
         if not self.state_key:
-            raise ValueError("lerobot.state_key must not be empty")
+            raise ConfigError("lerobot.state_key must not be empty")
         if self.tolerance_s is not None and not self.tolerance_s > 0:
-            raise ValueError(f"lerobot.tolerance_s must be positive, got {self.tolerance_s}")
+            raise ConfigError(f"lerobot.tolerance_s must be positive, got {self.tolerance_s}")
 
 
 @dataclass

@@ -45,6 +45,7 @@ from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_datase
 from pipeline.io import hash_path
 from pipeline.sources.common import CameraConfig, natural_key
 from safeset.conventions import invert_pose, normalize_quat, pose_from_pos_quat, so3_log
+from safeset.errors import ConfigError
 
 POSE_SOURCES = ("tf", "pose_topic")
 _RAW_ENCODINGS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
@@ -86,16 +87,16 @@ class McapConfig:
 
     def __post_init__(self) -> None:
         if self.pose_source not in POSE_SOURCES:
-            raise ValueError(f"mcap.pose_source must be one of {POSE_SOURCES}, got {self.pose_source!r}")
+            raise ConfigError(f"mcap.pose_source must be one of {POSE_SOURCES}, got {self.pose_source!r}")
         if not self.image_topic:
-            raise ValueError("mcap.image_topic must not be empty")
+            raise ConfigError("mcap.image_topic must not be empty")
         if self.pose_source == "pose_topic" and not self.pose_topic:
-            raise ValueError("mcap.pose_topic must be set when pose_source is 'pose_topic'")
+            raise ConfigError("mcap.pose_topic must be set when pose_source is 'pose_topic'")
         if self.pose_source == "tf" and not (self.tf_topic and self.base_frame and self.eef_frame):
-            raise ValueError(f"mcap.tf_topic, base_frame and eef_frame must be set for pose_source 'tf', got "
-                             f"{self.tf_topic!r}, {self.base_frame!r}, {self.eef_frame!r}")
+            raise ConfigError(f"mcap.tf_topic, base_frame and eef_frame must be set for pose_source 'tf', got "
+                              f"{self.tf_topic!r}, {self.base_frame!r}, {self.eef_frame!r}")
         if not self.sync_tolerance_s > 0:
-            raise ValueError(f"mcap.sync_tolerance_s must be positive, got {self.sync_tolerance_s}")
+            raise ConfigError(f"mcap.sync_tolerance_s must be positive, got {self.sync_tolerance_s}")
 
 
 

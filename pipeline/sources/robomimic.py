@@ -45,6 +45,7 @@ from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_datase
 from pipeline.io import hash_path
 from pipeline.sources.common import CameraConfig, intrinsics_from_fovy, natural_key, source_splits
 from safeset.conventions import normalize_quat, pose_from_pos_quat
+from safeset.errors import ConfigError
 
 # h5py raises these for truncated files, bad offsets and failed filters.
 _H5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)
@@ -85,13 +86,13 @@ class RobomimicConfig:
 
     def __post_init__(self) -> None:
         if not self.camera_key:
-            raise ValueError("robomimic.camera_key must not be empty")
+            raise ConfigError("robomimic.camera_key must not be empty")
         if not self.pos_key or not self.quat_key:
-            raise ValueError(f"robomimic.pos_key and quat_key must be set, got {self.pos_key!r}, {self.quat_key!r}")
+            raise ConfigError(f"robomimic.pos_key and quat_key must be set, got {self.pos_key!r}, {self.quat_key!r}")
         if self.control_freq is not None and not self.control_freq > 0:
-            raise ValueError(f"robomimic.control_freq must be positive, got {self.control_freq}")
+            raise ConfigError(f"robomimic.control_freq must be positive, got {self.control_freq}")
         if not 0.0 < self.fovy_deg < 180.0:
-            raise ValueError(f"robomimic.fovy_deg must be in (0, 180), got {self.fovy_deg}")
+            raise ConfigError(f"robomimic.fovy_deg must be in (0, 180), got {self.fovy_deg}")
 
 
 

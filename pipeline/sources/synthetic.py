@@ -17,6 +17,7 @@ from pipeline.demo_store import DemoDataset, Episode
 from pipeline.sources.common import intrinsics_from_fovy
 from pipeline.synthetic import SceneConfig, TabletopScene
 from safeset.conventions import invert_pose, make_pose, so3_exp, so3_log
+from safeset.errors import ConfigError
 
 GRIPPER_OPEN = 0.08  # finger opening (m)
 
@@ -69,11 +70,11 @@ class SyntheticConfig:
     def __post_init__(self) -> None:
         for name in ("n_demos", "frames", "width", "height", "supersample"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"synthetic.{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"synthetic.{name} must be >= 1, got {getattr(self, name)}")
         if self.frames < 4:
-            raise ValueError(f"synthetic.frames must be >= 4 for an approach and a grasp, got {self.frames}")
+            raise ConfigError(f"synthetic.frames must be >= 4 for an approach and a grasp, got {self.frames}")
         if self.fps <= 0:
-            raise ValueError(f"synthetic.fps must be positive, got {self.fps}")
+            raise ConfigError(f"synthetic.fps must be positive, got {self.fps}")
 
 
 def camera_mount(cfg: SyntheticConfig) -> np.ndarray:

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from pipeline.io import atomic_output, to_jsonable
 from pipeline.splat.rasterize import SH_C0
+from safeset.errors import MissingInputError
 
 PLY_FRAME = "robot_base"
 _META_PREFIX = "comment safeset "
@@ -136,7 +137,7 @@ def load_ply(path: str | Path) -> GaussianSplat:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"splat PLY '{path}' does not exist (run `dvc repro splat`)")
+        raise MissingInputError(f"splat PLY '{path}' does not exist (run `dvc repro splat`)")
     raw = path.read_bytes()
     end = raw.find(b"end_header\n")
     if not raw.startswith(b"ply") or end < 0:

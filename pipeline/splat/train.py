@@ -33,6 +33,7 @@ from pipeline.splat.metrics import masked_mean, ssim_map
 from pipeline.splat.model import GaussianSplat
 from pipeline.splat.rasterize import quat_to_rotmat
 from pipeline.splat.render import rasterize_splat
+from safeset.errors import ConfigError
 
 log = logging.getLogger("safeset.splat")
 
@@ -83,11 +84,11 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("iterations", "batch_views", "densify_every", "max_gaussians"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"train.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.ssim_lambda <= 1.0:
-            raise ValueError(f"train.ssim_lambda must be in [0, 1], got {self.ssim_lambda}")
+            raise ConfigError(f"train.ssim_lambda must be in [0, 1], got {self.ssim_lambda}")
         if not 0.0 <= self.densify_stop_fraction <= 1.0:
-            raise ValueError(f"train.densify_stop_fraction must be in [0, 1], got {self.densify_stop_fraction}")
+            raise ConfigError(f"train.densify_stop_fraction must be in [0, 1], got {self.densify_stop_fraction}")
 
 
 @dataclass
