@@ -16,6 +16,7 @@ from pipeline.demo_store import (
     validate_dataset,
     write_demo_store,
 )
+from safeset.errors import ConfigError
 
 
 def _copy(ds):
@@ -191,9 +192,9 @@ def test_seeded_splits_deterministic_and_counted() -> None:
         seeded_splits(names[:2], 0.2, 0.2)
     with pytest.raises(DemoError, match="split 'train' would be empty"):
         seeded_splits(names[:4], 0.45, 0.45)
-    with pytest.raises(ValueError, match="test_fraction"):
+    with pytest.raises(ConfigError, match="test_fraction"):
         seeded_splits(names, 0.2, 0.0)
-    with pytest.raises(ValueError, match="must be < 1"):
+    with pytest.raises(ConfigError, match="must be < 1"):
         seeded_splits(names, 0.5, 0.5)
 
 

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from safeset.errors import ConfigError
+
 torch = pytest.importorskip("torch")
 
 # Test demo views vs views rotated >= 30 deg or moved >= 15 cm from every demo pose (the bar).
@@ -111,7 +113,7 @@ def test_embed_refuses_a_store_without_three_splits(tmp_path: Path, tiny_synthet
     assert not (tmp_path / "e").exists()
     for bad in ({"anchor_quantile": 1.5}, {"lattice_pos_step": 0.0}, {"lattice_rot_step_deg": -20.0},
                 {"n_step_views": 1}):
-        with pytest.raises(ValueError, match=next(iter(bad))):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
             EmbedConfig(**bad)
 
 

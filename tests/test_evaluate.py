@@ -21,6 +21,7 @@ import pytest
 from pipeline.monitor import Monitor, MonitorConfig, conformal_threshold
 from pipeline.world import WorldConfig, pose_error
 from safeset.conventions import so3_log
+from safeset.errors import ConfigError
 from stages import evaluate
 
 Y_MAX = 0.02  # S = {y <= Y_MAX}; the grasp is at y = 0, so S's boundary is inside the success tolerance
@@ -301,7 +302,7 @@ def test_make_monitor_from_the_embed_stage_statistics(demo_store, tmp_path) -> N
     actions, emb = evaluate._act_and_embed(policy, calib[:3], T, g)
     np.testing.assert_array_equal(actions, policy.act_batch(calib[:3], T, g))
     np.testing.assert_allclose(emb, encoder.embed(calib[:3]), rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError, match="calib_frames 'world' needs the tabletop backend"):
+    with pytest.raises(ConfigError, match="calib_frames 'world' needs the tabletop backend"):
         evaluate.make_monitor(cfg, ds, replace(backend, calib_frames=None), policy, own_policy=True)
 
 
@@ -329,7 +330,7 @@ def test_conformal_threshold_controls_false_alarms() -> None:
     assert conformal_threshold(s[:18], 0.05) == np.inf
     with pytest.raises(ValueError, match="false_alarm_rate"):
         conformal_threshold(s, 0.0)
-    with pytest.raises(ValueError, match="false_alarm_rate"):
+    with pytest.raises(ConfigError, match="false_alarm_rate"):
         MonitorConfig(false_alarm_rate=1.5)
 
 
@@ -375,11 +376,11 @@ def test_ood_starts_are_outside_the_demo_start_ranges(demo_store) -> None:
     assert cfg.push_distance[0] <= np.linalg.norm(ep.push[1]) <= cfg.push_distance[1]
     assert cfg.push_rotation_deg[0] <= np.degrees(np.linalg.norm(ep.push[2])) <= cfg.push_rotation_deg[1]
     ranges = {"start_distance": (0.28, 0.40), "start_azimuth_deg": (-45.0, 45.0), "start_elevation_deg": (35.0, 65.0)}
-    with pytest.raises(ValueError, match=r"ood_start_distance \[0.38, 0.48\] overlaps the demos' start_distance"):
+    with pytest.raises(ConfigError, match=r"ood_start_distance \[0.38, 0.48\] overlaps the demos' start_distance"):
         evaluate.check_ood_starts(replace(cfg, ood_start_distance=(0.38, 0.48)), ranges)
-    with pytest.raises(ValueError, match="ood_start_azimuth_deg"):
+    with pytest.raises(ConfigError, match="ood_start_azimuth_deg"):
         evaluate.check_ood_starts(replace(cfg, ood_start_azimuth_deg=(30.0, 75.0)), ranges)
-    with pytest.raises(ValueError, match="ood_start_elevation_deg"):
+    with pytest.raises(ConfigError, match="ood_start_elevation_deg"):
         evaluate.check_ood_starts(replace(cfg, ood_start_elevation_deg=(60.0, 80.0)), ranges)
     evaluate.check_ood_starts(replace(cfg, ood_start_elevation_deg=(65.0, 80.0)), ranges)  # touching is disjoint
 
@@ -448,23 +449,23 @@ def test_summarize_against_hand_count() -> None:
 
 
 def test_rejects_bad_config(tmp_path) -> None:
-    with pytest.raises(ValueError, match="backend"):
+    with pytest.raises(ConfigError, match="backend"):
         evaluate.EvaluateConfig(backend="gazebo")
-    with pytest.raises(ValueError, match="recovery_steps"):
+    with pytest.raises(ConfigError, match="recovery_steps"):
         evaluate.EvaluateConfig(recovery_steps=-1)
-    with pytest.raises(ValueError, match="h_tol"):
+    with pytest.raises(ConfigError, match="h_tol"):
         evaluate.EvaluateConfig(h_tol=-1.0)
-    with pytest.raises(ValueError, match="ood9"):
+    with pytest.raises(ConfigError, match="ood9"):
         evaluate.EvaluateConfig(conditions=("clean", "ood9"))
-    with pytest.raises(ValueError, match="seed_set"):
+    with pytest.raises(ConfigError, match="seed_set"):
         evaluate.EvaluateConfig(seed_set="train")
-    with pytest.raises(ValueError, match="modes"):
+    with pytest.raises(ConfigError, match="modes"):
         evaluate.EvaluateConfig(modes=("raw", "shielded"))
-    with pytest.raises(ValueError, match="ood_start_azimuth_deg"):
+    with pytest.raises(ConfigError, match="ood_start_azimuth_deg"):
         evaluate.EvaluateConfig(ood_start_azimuth_deg=(-75.0, 75.0))  # a magnitude range
-    with pytest.raises(ValueError, match="at least one"):
+    with pytest.raises(ConfigError, match="at least one"):
         evaluate.EvaluateConfig(ood_start_distance=None, ood_start_azimuth_deg=None)
-    with pytest.raises(ValueError, match="calib_frames"):
+    with pytest.raises(ConfigError, match="calib_frames"):
         MonitorConfig(calib_frames="train")
     # The seed sets are disjoint, whatever the cell size.
     tune, report = (evaluate.EvaluateConfig(seed_set=s, rollouts=evaluate.MAX_ROLLOUTS).seeds for s in ("tune", "report"))
@@ -632,5 +633,5 @@ def test_robosuite_lift_world_with_filter(tmp_path) -> None:
         for r in rec["rollouts"][cond]["safe"]:
             h = np.asarray(r["h"])
             assert np.all(h[np.asarray(r["counted"], bool)] >= -IK_TOL)
-    with pytest.raises(ValueError, match="clutter"):
+    with pytest.raises(ConfigError, match="clutter"):
         evaluate.run(replace(cfg, conditions=("clean", "cluttered")), policy=Descend(), safe_set=Floor())

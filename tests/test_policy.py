@@ -13,6 +13,7 @@ torch = pytest.importorskip("torch")
 
 from pipeline.encoders import EncoderSpec, load_encoder  # noqa: E402
 from pipeline.policy import BCModelConfig, BCPolicy, BCTrainConfig, frames_of, state_vector, train_bc  # noqa: E402
+from safeset.errors import ConfigError  # noqa: E402
 
 SMALL = BCModelConfig(resize=None, crop=(40, 40), num_keypoints=8, feature_dim=16, hidden=(32,))
 PARITY_ATOL = 1e-5
@@ -75,9 +76,9 @@ def test_state_vector_layout() -> None:
 
 
 def test_bad_config_and_checkpoint(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="velocity"):
+    with pytest.raises(ConfigError, match="velocity"):
         BCModelConfig(state=("velocity",))
-    with pytest.raises(ValueError, match="-1"):
+    with pytest.raises(ConfigError, match="-1"):
         BCTrainConfig(steps=-1)
     with pytest.raises(FileNotFoundError, match="config.json"):
         BCPolicy.load(tmp_path)

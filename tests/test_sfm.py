@@ -24,6 +24,7 @@ from pipeline.sfm import (
 from pipeline.sources.synthetic import SyntheticConfig, make_synthetic
 from pipeline.synthetic import LABEL_GRIPPER, SceneConfig, TabletopScene
 from safeset.conventions import make_pose, so3_exp
+from safeset.errors import ConfigError
 from stages.sfm import SfmConfig, run
 
 # Tolerances of issue 3 (the embedded default's checks).
@@ -115,9 +116,9 @@ def test_pair_selection() -> None:
 
 
 def test_config_names_bad_values() -> None:
-    with pytest.raises(ValueError, match="'bogus'"):
+    with pytest.raises(ConfigError, match="'bogus'"):
         SfmConfig(mode="bogus")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="1.5"):
+    with pytest.raises(ConfigError, match="1.5"):
         SfmConfig(min_registration_rate=1.5)
     with pytest.raises(ValueError, match="matching.num_threads.*got 0"):
         MatchingOptions(num_threads=0)
@@ -262,5 +263,5 @@ def test_mask_from_file_round_trip(tmp_path: Path) -> None:
     assert not resolve_mask(MaskConfig(source="none"), np.zeros((2, 12, 16, 3), np.uint8), (16, 12)).any()
     with pytest.raises(ValueError, match="16x12.*20x12"):
         load_mask(tmp_path / "m.png", (20, 12))
-    with pytest.raises(ValueError, match="mask.path"):
+    with pytest.raises(ConfigError, match="mask.path"):
         MaskConfig(source="file")

@@ -15,6 +15,7 @@ from PIL import Image
 from pipeline.demo_store import DemoError, assign_seeded_splits, read_demo_store, write_demo_store
 from pipeline.sources.common import CameraConfig, intrinsics_from_fovy
 from pipeline.sources.lerobot import LerobotConfig, read_lerobot
+from safeset.errors import ConfigError
 from tests.source_writers import (
     LEROBOT_IMAGE_KEY,
     VIDEO_MAX_ABS_ERR,
@@ -393,9 +394,9 @@ def test_no_calibration(tmp_path):
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="orientation_format"):
+    with pytest.raises(ConfigError, match="orientation_format"):
         LerobotConfig(orientation_format="euler")
-    with pytest.raises(ValueError, match="orientation_indices"):
+    with pytest.raises(ConfigError, match="orientation_indices"):
         LerobotConfig(orientation_format="axis_angle")
-    with pytest.raises(ValueError, match="position_indices"):
+    with pytest.raises(ConfigError, match="position_indices"):
         LerobotConfig(position_indices=[0, 1])

@@ -9,6 +9,7 @@ from pipeline.demo_store import DemoError, assign_seeded_splits, read_demo_store
 from pipeline.sources.common import CameraConfig, intrinsics_from_fovy
 from pipeline.sources.mcap import McapConfig, read_mcap
 from safeset.conventions import so3_log
+from safeset.errors import ConfigError
 from tests.source_writers import GRIPPER_JOINTS, check_demo_error, jpeg_roundtrip, write_mcap
 
 POSE_ATOL = 1e-9  # float64 on the wire; the tf chain composes three transforms
@@ -305,7 +306,7 @@ def test_corrupt_compressed_image(tmp_path):
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="pose_source"):
+    with pytest.raises(ConfigError, match="pose_source"):
         McapConfig(pose_source="odom")
-    with pytest.raises(ValueError, match="sync_tolerance_s"):
+    with pytest.raises(ConfigError, match="sync_tolerance_s"):
         McapConfig(sync_tolerance_s=0.0)

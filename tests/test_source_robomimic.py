@@ -9,6 +9,7 @@ import pytest
 from pipeline.demo_store import DemoError, read_demo_store, write_demo_store
 from pipeline.sources.common import CameraConfig, intrinsics_from_fovy
 from pipeline.sources.robomimic import RobomimicConfig, read_robomimic
+from safeset.errors import ConfigError
 from tests.source_writers import check_demo_error, write_robomimic
 
 POSE_ATOL = 1e-12  # float64 in the file: only the quaternion -> matrix conversion rounds
@@ -323,7 +324,7 @@ def test_wrong_image_shape(source):
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="control_freq"):
+    with pytest.raises(ConfigError, match="control_freq"):
         RobomimicConfig(control_freq=0.0)
-    with pytest.raises(ValueError, match="fovy_deg"):
+    with pytest.raises(ConfigError, match="fovy_deg"):
         RobomimicConfig(fovy_deg=180.0)

@@ -13,6 +13,7 @@ from pipeline.demo_store import DemoError, assign_seeded_splits, read_demo_store
 from pipeline.splat import SplatRenderer, load_ply
 from pipeline.splat.metrics import psnr
 from pipeline.splat.train import TrainConfig
+from safeset.errors import ConfigError
 from stages.splat import SplatConfig, run
 
 HELDOUT_PSNR_MIN = 25.0  # dB, issue: held-out frames of the embedded default
@@ -143,5 +144,5 @@ def test_explicit_init_errors_name_the_missing_input(tiny_store: Path, tmp_path:
                                  {"init_opacity": 1.0}, {"background": (0.0, 2.0, 0.0)}, {"backend": "metal"},
                                  {"train_splits": "all"}])
 def test_config_validation_names_the_value(bad: dict) -> None:
-    with pytest.raises(ValueError, match=str(next(iter(bad.values())))[:4].replace("(", r"\(")):
+    with pytest.raises(ConfigError, match=str(next(iter(bad.values())))[:4].replace("(", r"\(")):
         SplatConfig(**bad)

@@ -11,6 +11,7 @@ import pytest
 
 from pipeline.demo_store import DemoError, read_demo_store
 from pipeline.sources.synthetic import SyntheticConfig
+from safeset.errors import ConfigError
 from stages.common import from_dict
 from stages.demos import DemosConfig, run
 
@@ -54,11 +55,11 @@ def test_missing_source_file_leaves_nothing(tmp_path) -> None:
 
 
 def test_bad_config_values() -> None:
-    with pytest.raises(ValueError, match="demos.source must be one of"):
+    with pytest.raises(ConfigError, match="demos.source must be one of"):
         DemosConfig(source="csv")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="demos.path"):
+    with pytest.raises(ConfigError, match="demos.path"):
         DemosConfig(source="mcap")
-    with pytest.raises(ValueError, match=r"unknown key\(s\) \['n_demo'\]"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['n_demo'\]"):
         from_dict(DemosConfig, {"synthetic": {"n_demo": 3}}, "params.yaml:demos")
 
 
