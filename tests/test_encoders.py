@@ -14,6 +14,7 @@ from torch import nn  # noqa: E402
 
 from pipeline.encoders import EncoderSpec, PickleRefusedError, load_encoder, load_encoders  # noqa: E402
 from pipeline.encoders.nets import resnet_trunk  # noqa: E402
+from safeset.errors import ConfigError, SafesetInputError  # noqa: E402
 
 # Our embedding vs the policy's internal feature: float32 round-off of the same operations.
 PARITY_ATOL = 1e-5
@@ -276,13 +277,13 @@ def test_torchscript_module(tmp_path: Path) -> None:
 
 
 def test_bad_inputs_are_named(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="'resnet50x'"):
+    with pytest.raises(ConfigError, match="'resnet50x'"):
         EncoderSpec(kind="resnet50x")  # type: ignore[arg-type]
     with pytest.raises(FileNotFoundError, match="nothing.pth"):
         load_encoder(EncoderSpec(kind="torchvision", path=str(tmp_path / "nothing.pth")))
     junk = tmp_path / "junk.pth"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="junk.pth"):
+    with pytest.raises(SafesetInputError, match="junk.pth"):
         load_encoder(EncoderSpec(kind="torchvision", path=str(junk)))
     torch.save({"foo.weight": torch.zeros(3)}, tmp_path / "other.pth")
     with pytest.raises(ValueError, match="foo.weight"):

@@ -32,9 +32,9 @@ def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
             code: only for files you trust). A warning is logged when it is used.
 
     Raises:
-        FileNotFoundError: the file does not exist.
+        MissingInputError (a FileNotFoundError): the file does not exist.
         PickleRefusedError: the file needs pickle and ``allow_pickle`` is False.
-        ValueError: the file is not a readable checkpoint.
+        SafesetInputError: the file is not a readable checkpoint.
     """
     path = Path(path)
     if not path.is_file():
@@ -45,7 +45,7 @@ def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
         try:
             return load_file(str(path), device="cpu")
         except Exception as exc:  # safetensors raises its own error types
-            raise ValueError(f"file '{path}': not a readable safetensors file ({exc})") from exc
+            raise SafesetInputError(f"file '{path}': not a readable safetensors file ({exc})") from exc
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -56,7 +56,7 @@ def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
                 "unpickling can run arbitrary code: set allow_pickle: true for this encoder only if you "
                 "trust the file") from None
     except (RuntimeError, EOFError, OSError) as exc:
-        raise ValueError(f"file '{path}': not a readable torch checkpoint ({exc})") from exc
+        raise SafesetInputError(f"file '{path}': not a readable torch checkpoint ({exc})") from exc
     log.warning("loading '%s' with full pickle (allow_pickle=true): this can run code stored in the file", path)
     try:
         import dill  # diffusion_policy saves with pickle_module=dill
@@ -67,5 +67,5 @@ def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=False, pickle_module=pickle_module)
     except ModuleNotFoundError as exc:
-        raise ValueError(f"file '{path}': unpickling needs the Python module '{exc.name}' "
-                         f"(for diffusion_policy checkpoints: pip install omegaconf dill)") from exc
+        raise SafesetInputError(f"file '{path}': unpickling needs the Python module '{exc.name}' "
+                                f"(for diffusion_policy checkpoints: pip install omegaconf dill)") from exc
