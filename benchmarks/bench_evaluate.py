@@ -67,7 +67,7 @@ def _setup(args):
     from pipeline.recog import fit_gaussian
     from pipeline.sources.synthetic import SyntheticConfig, grasp_pose
     from safeset.conventions import matrix_to_quat
-    from safeset.schema import write_safeset
+    from safeset.schema import ArtifactInfo, Camera, FilterSettings, SafeSetGrid, ScoringSettings, write_safeset
     from stages import demos
 
     syn = SyntheticConfig(n_demos=3, frames=10)
@@ -84,16 +84,21 @@ def _setup(args):
     grasp = grasp_pose(ds.world_from_goal)
     # A constant-RECOG schema-v2 artifact: h = min(FOV * 0.9 - tau, kappa * m_low) on a coarse grid.
     shape = (12, 12, 7, 5, 5, 5)
-    camera = {"K": np.asarray(ds.K, float), "width": ds.image_size[0], "height": ds.image_size[1],
-              "eef_from_cam": np.asarray(ds.eef_from_cam, float)}
+    camera = Camera(K=np.asarray(ds.K, float), width=ds.image_size[0], height=ds.image_size[1],
+                    eef_from_cam=np.asarray(ds.eef_from_cam, float))
     path = write_safeset(
-        tmp / "safeset.zarr", rho=np.full(shape, 0.9), support=np.ones(shape, bool),
-        lower=(0.0, -0.55, -0.05, -1.6, -1.6, -1.6), step=(0.1, 0.1, 0.1, 0.8, 0.8, 0.8),
-        reference_quat_xyzw=matrix_to_quat(grasp[:3, :3]), camera=camera, goal_position=tuple(ds.world_from_goal[:3, 3]),
-        fov_sigma=0.35, constraints={"d_min": 0.0, "d_max": 0.7, "z_min": 0.0, "theta_max_deg": 60.0,
-                                     "table_scale": 0.05, "near_goal": 0.08},
-        tau=0.3, kappa=0.5, h_out=-1.0, alpha=10.0, dt=0.1, components={"recog": np.full(shape, 0.9)},
-        encoder_id="bench", encoder_hash="sha256:0", input_hashes={}, params={}, provenance={"writer": __file__})
+        tmp / "safeset.zarr",
+        grid=SafeSetGrid(rho=np.full(shape, 0.9), support=np.ones(shape, bool),
+                         lower=(0.0, -0.55, -0.05, -1.6, -1.6, -1.6), step=(0.1, 0.1, 0.1, 0.8, 0.8, 0.8),
+                         reference_quat_xyzw=matrix_to_quat(grasp[:3, :3]), components={"recog": np.full(shape, 0.9)}),
+        camera=camera,
+        scoring=ScoringSettings(goal_position=tuple(ds.world_from_goal[:3, 3]), fov_sigma=0.35,
+                                constraints={"d_min": 0.0, "d_max": 0.7, "z_min": 0.0, "theta_max_deg": 60.0,
+                                             "table_scale": 0.05, "near_goal": 0.08},
+                                tau=0.3, kappa=0.5, h_out=-1.0),
+        filtering=FilterSettings(alpha=10.0, dt=0.1),
+        info=ArtifactInfo(encoder_id="bench", encoder_hash="sha256:0", input_hashes={}, params={},
+                          provenance={"writer": __file__}))
     ss = safeset.load(path)
     cfg = evaluate.EvaluateConfig(**{**cfg.__dict__, "demos": tmp / "demos.zarr"})
     backend = evaluate._tabletop_backend(cfg, ds)

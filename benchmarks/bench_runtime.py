@@ -24,7 +24,16 @@ from scipy.interpolate import RegularGridInterpolator
 
 import safeset
 from safeset.conventions import make_pose, matrix_to_quat, quat_to_matrix, so3_exp
-from safeset.schema import open_artifact, write_safeset
+from safeset.schema import (
+    ArtifactInfo,
+    Camera,
+    FilterSettings,
+    SafeSetGrid,
+    ScoringSettings,
+    StorageOptions,
+    open_artifact,
+    write_safeset,
+)
 
 
 def synthetic_artifact(path: Path, shape: tuple[int, ...], layout: str) -> Path:
@@ -46,13 +55,18 @@ def synthetic_artifact(path: Path, shape: tuple[int, ...], layout: str) -> Path:
     r2 = (ax[0] - goal[0]) ** 2 + (ax[1] - goal[1]) ** 2 + (ax[2] - 0.3) ** 2
     support = np.broadcast_to(r2 < 0.25**2, tuple(shape))
     K = np.array([[70.0, 0.0, 42.0], [0.0, 70.0, 42.0], [0.0, 0.0, 1.0]])
-    camera = {"K": K, "width": 84, "height": 84, "eef_from_cam": make_pose(np.eye(3), [0.0, 0.03, 0.0])}
+    camera = Camera(K=K, width=84, height=84, eef_from_cam=make_pose(np.eye(3), [0.0, 0.03, 0.0]))
     constraints = {"d_min": 0.05, "d_max": 0.6, "z_min": 0.12, "theta_max_deg": 55.0, "table_scale": 0.05,
                    "near_goal": 0.08}
-    return write_safeset(path, rho=rho, support=support, lower=lower, step=step,
-                         reference_quat_xyzw=matrix_to_quat(so3_exp([np.pi, 0.0, 0.0])), camera=camera,
-                         goal_position=goal, fov_sigma=0.35, constraints=constraints, tau=0.3, kappa=0.5,
-                         h_out=-1.0, alpha=10.0, dt=0.05, encoder_id="bench", layout=layout)
+    return write_safeset(
+        path,
+        grid=SafeSetGrid(rho=rho, support=support, lower=lower, step=step,
+                         reference_quat_xyzw=matrix_to_quat(so3_exp([np.pi, 0.0, 0.0]))),
+        camera=camera,
+        scoring=ScoringSettings(goal_position=goal, fov_sigma=0.35, constraints=constraints, tau=0.3, kappa=0.5,
+                                h_out=-1.0),
+        filtering=FilterSettings(alpha=10.0, dt=0.05), info=ArtifactInfo(encoder_id="bench"),
+        storage=StorageOptions(layout=layout))
 
 
 def dense_h(path: Path) -> tuple[list[np.ndarray], np.ndarray]:

@@ -1,6 +1,6 @@
 """safeset runtime: load a safe-set artifact and filter a policy's actions (numpy + zarr only)."""
 
-from safeset.runtime import FilterResult, SafeSet, load
+from safeset.runtime import FilterResult, FilterStatus, SafeSet, load
 from safeset.schema import ArtifactError, ArtifactNotFoundError
 
-__all__ = ["ArtifactError", "ArtifactNotFoundError", "FilterResult", "SafeSet", "load"]
+__all__ = ["ArtifactError", "ArtifactNotFoundError", "FilterResult", "FilterStatus", "SafeSet", "load"]

@@ -181,19 +181,25 @@ def quat_from_rotvec(a, b, c):  # type: ignore[no-untyped-def]
     return a * k, b * k, c * k, cos(0.5 * t)
 
 
+def quat_log(x, y, z, w):  # type: ignore[no-untyped-def]
+    """Log of a unit xyzw quaternion: the rotation vector phi (3 values, |phi| <= pi) of its rotation.
+
+    The one SO(3) log: :func:`rel_rotvec` runs it on conj(q_ref) * q and :func:`safeset.conventions.so3_log`
+    on the quaternion of a matrix. q and -q are the same rotation; the w >= 0 one is taken.
+    """
+    sgn = where(w < 0.0, -1.0, 1.0)
+    w, x, y, z = w * sgn, x * sgn, y * sgn, z * sgn
+    s = sqrt(x * x + y * y + z * z)
+    tiny = s < 1e-12
+    scale = where(tiny, 2.0 / fmax(w, 1e-12), 2.0 * atan2(s, w) / where(tiny, 1.0, s))
+    return x * scale, y * scale, z * scale
+
+
 def rel_rotvec(x, y, z, w, m):  # type: ignore[no-untyped-def]
     """phi = Log(R_ref^T R) (3 values) of a unit xyzw quaternion, via conj(q_ref) * q (|phi| <= pi)."""
     rx, ry, rz, rw = m[REF], m[REF + 1], m[REF + 2], m[REF + 3]
-    qw = rw * w + rx * x + ry * y + rz * z
-    qx = rw * x - w * rx - ry * z + rz * y
-    qy = rw * y - w * ry - rz * x + rx * z
-    qz = rw * z - w * rz - rx * y + ry * x
-    sgn = where(qw < 0.0, -1.0, 1.0)
-    qw, qx, qy, qz = qw * sgn, qx * sgn, qy * sgn, qz * sgn
-    s = sqrt(qx * qx + qy * qy + qz * qz)
-    tiny = s < 1e-12
-    scale = where(tiny, 2.0 / fmax(qw, 1e-12), 2.0 * atan2(s, qw) / where(tiny, 1.0, s))
-    return qx * scale, qy * scale, qz * scale
+    return quat_log(rw * x - w * rx - ry * z + rz * y, rw * y - w * ry - rz * x + rx * z,
+                    rw * z - w * rz - rx * y + ry * x, rw * w + rx * x + ry * y + rz * z)
 
 
 def quat_of_xi(a, b, c, m):  # type: ignore[no-untyped-def]
@@ -202,21 +208,34 @@ def quat_of_xi(a, b, c, m):  # type: ignore[no-untyped-def]
     return quat_mul(m[REF], m[REF + 1], m[REF + 2], m[REF + 3], ex, ey, ez, ew)
 
 
-def twist_map(a, b, c, ga, gb, gc, m):  # type: ignore[no-untyped-def]
-    """R_ref J_l(phi)^-T g (3 values): a gradient g = d/dphi mapped to world angular velocity.
+def jl_inv_coef(t2):  # type: ignore[no-untyped-def]
+    """d(t) = 1/t^2 - 1/(2 t tan(t/2)) of J_l(phi)^-1 = I - K/2 + d K^2 (K = hat(phi), t = |phi|, t2 = t^2).
 
-    With omega the world-frame angular velocity, phi_dot = J_l(phi)^-1 R_ref^T omega (DESIGN.md
-    correction 6), and J_l^-T = I + K/2 + d K^2 with K = hat(phi), d = 1/t^2 - 1/(2 t tan(t/2)).
+    The one form of the inverse left Jacobian: :func:`jl_inv_t` and
+    :func:`safeset.conventions.left_jacobian_inv` use it. Series 1/12 + t^2/720 below t = 1e-4.
     """
-    t2 = a * a + b * b + c * c
     small = t2 < 1e-8
     t2s = where(small, 1.0, t2)
     t = sqrt(t2s)
     den = 2.0 * t * tan(0.5 * t)
-    d = where(small, 1.0 / 12.0 + t2 / 720.0, 1.0 / t2s - 1.0 / where(den == 0.0, 1e-300, den))
+    return where(small, 1.0 / 12.0 + t2 / 720.0, 1.0 / t2s - 1.0 / where(den == 0.0, 1e-300, den))
+
+
+def jl_inv_t(a, b, c, ga, gb, gc):  # type: ignore[no-untyped-def]
+    """J_l(phi)^-T g = g + phi x g / 2 + d phi x (phi x g) (3 values), phi = (a, b, c), d = jl_inv_coef."""
+    d = jl_inv_coef(a * a + b * b + c * c)
     c1x, c1y, c1z = b * gc - c * gb, c * ga - a * gc, a * gb - b * ga  # phi x g
     c2x, c2y, c2z = b * c1z - c * c1y, c * c1x - a * c1z, a * c1y - b * c1x  # phi x (phi x g)
-    ax, ay, az = ga + 0.5 * c1x + d * c2x, gb + 0.5 * c1y + d * c2y, gc + 0.5 * c1z + d * c2z
+    return ga + 0.5 * c1x + d * c2x, gb + 0.5 * c1y + d * c2y, gc + 0.5 * c1z + d * c2z
+
+
+def twist_map(a, b, c, ga, gb, gc, m):  # type: ignore[no-untyped-def]
+    """R_ref J_l(phi)^-T g (3 values): a gradient g = d/dphi mapped to world angular velocity.
+
+    With omega the world-frame angular velocity, phi_dot = J_l(phi)^-1 R_ref^T omega (DESIGN.md
+    correction 6).
+    """
+    ax, ay, az = jl_inv_t(a, b, c, ga, gb, gc)
     return (m[RREF] * ax + m[RREF + 1] * ay + m[RREF + 2] * az,
             m[RREF + 3] * ax + m[RREF + 4] * ay + m[RREF + 5] * az,
             m[RREF + 6] * ax + m[RREF + 7] * ay + m[RREF + 8] * az)

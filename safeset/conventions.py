@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from safeset import _kernels as _k
+
 QUAT_ORDER = "xyzw"
 CAMERA_AXES = "opencv"  # x right, y down, z forward
 WORLD_FRAME = "robot_base"
@@ -27,8 +29,6 @@ UNITS = {"length": "m", "angle": "rad", "time": "s"}
 
 # Quaternions further than this from unit norm are rejected rather than renormalized.
 QUAT_NORM_TOL = 1e-2
-
-_EPS = 1e-12
 
 
 def conventions_dict() -> dict:
@@ -156,14 +156,14 @@ def so3_exp(phi: ArrayLike) -> NDArray[np.float64]:
 def so3_log(R: ArrayLike) -> NDArray[np.float64]:
     """Rotation vectors [..., 3] with norm in [0, pi] from rotation matrices [..., 3, 3].
 
-    Goes through the quaternion, which is accurate near 0 and near pi alike.
+    Goes through the quaternion, which is accurate near 0 and near pi alike; the log itself is the runtime's
+    (:func:`safeset._kernels.quat_log`).
     """
     q = matrix_to_quat(R)  # w >= 0
-    v = q[..., :3]
-    s = np.linalg.norm(v, axis=-1)
-    theta = 2 * np.arctan2(s, q[..., 3])
-    scale = np.where(s < 1e-12, 2.0 / np.maximum(q[..., 3], _EPS), theta / np.maximum(s, _EPS))
-    return v * scale[..., None]
+    c = q.reshape(-1, 4).T
+    with np.errstate(all="ignore"):  # both branches are computed (where): the unused one may divide by ~0
+        phi = np.stack(_k.quat_log(c[0], c[1], c[2], c[3]), axis=-1)
+    return phi.reshape(q.shape[:-1] + (3,))
 
 
 def left_jacobian(phi: ArrayLike) -> NDArray[np.float64]:
@@ -177,13 +177,11 @@ def left_jacobian(phi: ArrayLike) -> NDArray[np.float64]:
 
 
 def left_jacobian_inv(phi: ArrayLike) -> NDArray[np.float64]:
-    """Inverse of the SO(3) left Jacobian [..., 3, 3], in closed form."""
+    """Inverse of the SO(3) left Jacobian [..., 3, 3], in closed form: I - K/2 + d K^2, K = hat(phi), with the
+    runtime's coefficient d (:func:`safeset._kernels.jl_inv_coef`)."""
     phi = np.asarray(phi, dtype=np.float64)
-    theta = np.linalg.norm(phi, axis=-1)
-    small = theta < 1e-4
-    t = np.where(small, 1.0, theta)
-    # d = 1/t^2 - (1 + cos t) / (2 t sin t), series 1/12 + t^2/720 near 0.
-    d = np.where(small, 1 / 12 + theta * theta / 720, 1 / (t * t) - (1 + np.cos(t)) / (2 * t * np.sin(t)))
+    with np.errstate(all="ignore"):
+        d = np.asarray(_k.jl_inv_coef(np.sum(phi * phi, axis=-1)), dtype=np.float64)
     K = hat(phi)
     eye = np.broadcast_to(np.eye(3), K.shape)
     return eye - 0.5 * K + d[..., None, None] * (K @ K)

@@ -21,55 +21,27 @@ scalar-loop source of :func:`safeset._kernels.qp_box` that the numba filter comp
 
 from __future__ import annotations
 
+import enum
 import math
-from collections.abc import Sequence
-from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safeset import _kernels as _k
 
-QPStatus = Literal["inactive", "active", "infeasible", "no_gradient"]
+
+class QPStatus(enum.StrEnum):
+    """Outcome of the box QP (a ``str``, so ``status == "active"`` holds), in the order of the codes of
+    :func:`safeset._kernels.qp_box`."""
+
+    INACTIVE = "inactive"  # u is the clipped nominal
+    ACTIVE = "active"  # u is on the half-space
+    INFEASIBLE = "infeasible"  # no bounded u satisfies it; u maximizes g^T u
+    NO_GRADIENT = "no_gradient"  # g = 0 (or too small to step); u is the clipped nominal
+
 
 _INF = math.inf
-_STATUS: tuple[QPStatus, ...] = ("inactive", "active", "infeasible", "no_gradient")
-
-
-class QPResult(NamedTuple):
-    """Solution of :func:`solve_cbf_qp`.
-
-    Attributes:
-        u: [n] the filtered action.
-        multiplier: the KKT multiplier lam >= 0 of the half-space (inf when infeasible, 0 when inactive).
-        status: "inactive" (u is the clipped nominal), "active" (on the half-space), "infeasible" (no
-            bounded u satisfies it; u maximizes g^T u), "no_gradient" (g = 0 and b > 0, or g so small
-            that the step overflows; u is the clipped nominal and the caller decides what to do).
-    """
-
-    u: list[float]
-    multiplier: float
-    status: QPStatus
-
-
-def solve_cbf_qp_lists(
-    u_nom: Sequence[float],
-    g: Sequence[float],
-    b: float,
-    w: Sequence[float] | None = None,
-    lo: Sequence[float] | None = None,
-    hi: Sequence[float] | None = None,
-) -> QPResult:
-    """Core of :func:`solve_cbf_qp` on validated Python sequences (no checks: finite, w > 0, lo <= hi).
-
-    Runs :func:`safeset._kernels.qp_box`, the source the compiled filter runs too.
-    """
-    n = len(u_nom)
-    u = [0.0] * n
-    lam, code = _k.qp_box(list(u_nom), list(g), float(b), [1.0] * n if w is None else list(w),
-                          [-_INF] * n if lo is None else list(lo), [_INF] * n if hi is None else list(hi), u,
-                          [0.0] * n, [0.0] * (2 * n + 1), [0.0] * (2 * n + 1))
-    return QPResult(u, lam, _STATUS[code])
+_STATUS: tuple[QPStatus, ...] = tuple(QPStatus)
 
 
 def _floats(name: str, x: ArrayLike | float, n: int, allow_inf: bool = False) -> list[float]:
@@ -132,7 +104,8 @@ def solve_cbf_qp(
         u_max: [n] or scalar upper bounds (+inf allowed), default none.
 
     Returns:
-        (u [n], multiplier, status); see :class:`QPResult`.
+        (u [n] the filtered action, the multiplier lam >= 0 of the half-space (inf when infeasible, 0 when
+        inactive), the :class:`QPStatus`).
     """
     un = _floats("u_nom", u_nom, len(np.ravel(u_nom)) if np.ndim(u_nom) == 1 else -1)
     n = len(un)
@@ -140,5 +113,7 @@ def solve_cbf_qp(
     if not math.isfinite(b):
         raise ValueError(f"b must be finite, got {b}")
     w, lo, hi = check_bounds(n, weights, u_min, u_max)
-    res = solve_cbf_qp_lists(un, ga, float(b), w, lo, hi)
-    return np.array(res.u), res.multiplier, res.status
+    u = [0.0] * n
+    lam, code = _k.qp_box(un, ga, float(b), w or [1.0] * n, lo or [-_INF] * n, hi or [_INF] * n, u, [0.0] * n,
+                          [0.0] * (2 * n + 1), [0.0] * (2 * n + 1))
+    return np.array(u), lam, _STATUS[code]

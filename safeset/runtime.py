@@ -59,6 +59,7 @@ artifact's dtype (12 bytes a node in float32), plus the model scalars.
 from __future__ import annotations
 
 import copy
+import enum
 import math
 import os
 import threading
@@ -75,8 +76,21 @@ from safeset import qp as _qp
 from safeset.conventions import QUAT_NORM_TOL, normalize_quat, quat_to_matrix
 from safeset.schema import GridAxes, open_artifact
 
-Status = Literal["ok", "intervened", "backoff", "recovering", "outside", "no_gradient", "infeasible"]
-STATUSES: tuple[Status, ...] = ("ok", "intervened", "backoff", "recovering", "outside", "no_gradient", "infeasible")
+
+class FilterStatus(enum.StrEnum):
+    """What :meth:`SafeSet.filter` did (a ``str``, so ``status == "ok"`` holds); see :mod:`safeset.runtime`."""
+
+    OK = "ok"  # the clipped nominal, certified
+    INTERVENED = "intervened"  # the QP's action, certified
+    BACKOFF = "backoff"  # a fraction of the QP's action, certified
+    RECOVERING = "recovering"  # h < 0 on the support, moving back
+    OUTSIDE = "outside"  # off the grid or the support, moving back
+    NO_GRADIENT = "no_gradient"  # no direction back: the stop action clipped to the box
+    INFEASIBLE = "infeasible"  # h >= 0 but nothing in the box is certified: the stop action clipped to the box
+
+
+# Indexed by the kernels' status codes (safeset._kernels.OK ... INFEASIBLE).
+STATUSES: tuple[FilterStatus, ...] = tuple(FilterStatus)
 ActionModel = Literal["twist", "delta_pose"]
 Backend = Literal["auto", "numpy", "numba"]
 BACKEND_ENV = "SAFESET_BACKEND"  # overrides backend="auto": "numpy" or "numba"
@@ -101,9 +115,9 @@ class FilterResult:
         u: [6] the filtered action, in the action model's units.
         h: h at the pose (``h_out`` off the grid or the support).
         intervened: True if ``u`` differs from the nominal action in any way (constraint, bounds, recovery).
-        status: see :mod:`safeset.runtime`: "ok", "intervened", "backoff" (certified: h(x+) >= (1 - gamma) h),
-            "recovering" (h < 0 on the support), "outside" (off the grid or the support), "no_gradient",
-            "infeasible".
+        status: a :class:`FilterStatus` (a ``str``): "ok", "intervened", "backoff" (certified:
+            h(x+) >= (1 - gamma) h), "recovering" (h < 0 on the support), "outside" (off the grid or the
+            support), "no_gradient", "infeasible".
         grad: [6] the gradient at the pose in twist coordinates (as :meth:`SafeSet.grad`): of h on the
             support, the direction back into S off it.
         multiplier: the QP multiplier (0 when inactive or when recovering, inf when the QP was infeasible).
@@ -113,7 +127,7 @@ class FilterResult:
     u: NDArray[np.float64]
     h: float
     intervened: bool
-    status: Status
+    status: FilterStatus
     grad: NDArray[np.float64] = field(repr=False)
     multiplier: float = 0.0
     h_next: float = math.nan

@@ -244,25 +244,6 @@ def _finite_scalar(name: str, value: Any) -> float:
     return v
 
 
-def _camera(camera: Mapping[str, Any]) -> dict[str, Any]:
-    """The camera attribute, validated: K [3, 3], width, height (pixels), eef_from_cam [4, 4]."""
-    if not isinstance(camera, Mapping):
-        raise ValueError(f"camera must be a mapping with K, width, height, eef_from_cam, got {type(camera).__name__}")
-    for key in ("K", "width", "height", "eef_from_cam"):
-        if key not in camera:
-            raise ValueError(f"camera lacks {key!r} (need K, width, height, eef_from_cam)")
-    K = np.asarray(camera["K"], dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"camera K must be a finite 3x3 matrix, got {camera['K']!r}")
-    width, height = camera["width"], camera["height"]
-    if not all(isinstance(x, (int, np.integer)) and x > 0 for x in (width, height)):
-        raise ValueError(f"camera width and height must be positive integers, got {width!r}, {height!r}")
-    ec = np.asarray(camera["eef_from_cam"], dtype=np.float64)
-    if ec.shape != (4, 4) or not is_rigid(ec):
-        raise ValueError(f"camera eef_from_cam must be a rigid 4x4 pose, got {camera['eef_from_cam']!r}")
-    return {"K": K.tolist(), "width": int(width), "height": int(height), "eef_from_cam": ec.tolist()}
-
-
 def node_poses(axes: GridAxes, reference_quat_xyzw: ArrayLike, flat_index: NDArray[np.int64]
                ) -> NDArray[np.float64]:
     """world_from_eef [M, 4, 4] of grid nodes given by flat (C-order) indices: p, R = R_ref Exp(phi)."""
@@ -318,54 +299,77 @@ def signed_distance(inside: NDArray[np.bool_], sampling: ArrayLike) -> NDArray[n
     return np.where(inside, -d_in, d_out)
 
 
-def write_safeset(
-    path: str | Path,
-    *,
-    rho: ArrayLike,  # [n0..n5] in [0, 1]
-    support: ArrayLike,  # [n0..n5] bool
-    lower: ArrayLike,  # [6]
-    step: ArrayLike,  # [6]
-    reference_quat_xyzw: ArrayLike,  # [4]
-    camera: Mapping[str, Any],
-    goal_position: ArrayLike,  # [3]
-    fov_sigma: float,
-    constraints: Mapping[str, Any],
-    tau: float,
-    kappa: float,
-    h_out: float,
-    alpha: float,
-    dt: float,
-    gamma: float | None = None,
-    rot_scale: float | None = None,
-    recovery_speed: tuple[float, float] = (0.05, 0.25),
-    components: Mapping[str, ArrayLike] | None = None,
-    encoder_id: str = "",
-    encoder_hash: str = "",
-    input_hashes: Mapping[str, str] | None = None,
-    params: Mapping[str, Any] | None = None,
-    provenance: Mapping[str, Any] | None = None,
-    chunks: tuple[int, ...] | None = None,
-    dtype: str | np.dtype = "float32",
-    layout: Layout = "directory",
-    clevel: int = 5,
-) -> Path:
-    """Validate, complete and write a safe-set artifact atomically (temp path, then rename).
+@dataclass(frozen=True, kw_only=True)
+class Camera:
+    """The policy camera, rigidly mounted on the end effector (OpenCV axes, see :mod:`safeset.conventions`).
 
-    The artifact holds what the runtime needs to evaluate ``h(pose) = min(FOV(pose) * rho(xi) - tau,
-    kappa * m_low(pose))``: the grid of rho (0 off the support), the support mask, and the camera, goal and
-    constraints for the closed-form FOV and m_low. The writer also computes h at every node (array ``h``,
-    for inspection) and from its inside set {h_node >= 0} the signed distance field ``sdist`` the runtime
-    follows back into S (:func:`signed_distance`, with rotations scaled by ``rot_scale``).
+    Attributes:
+        K: [3, 3] intrinsics.
+        width: image width (pixels), a positive integer.
+        height: image height (pixels), a positive integer.
+        eef_from_cam: [4, 4] the camera's pose in the end-effector frame.
+    """
 
-    Args:
-        path: destination, e.g. ``artifacts/safeset.zarr`` (directory) or ``safeset.zarr.zip`` (zip).
+    K: ArrayLike  # [3, 3]
+    width: int
+    height: int
+    eef_from_cam: ArrayLike  # [4, 4]
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Camera:
+        """From a mapping with K, width, height, eef_from_cam (the artifact's ``camera`` attribute)."""
+        if not isinstance(d, Mapping):
+            raise ValueError(f"camera must be a mapping with K, width, height, eef_from_cam, got {type(d).__name__}")
+        for key in ("K", "width", "height", "eef_from_cam"):
+            if key not in d:
+                raise ValueError(f"camera lacks {key!r} (need K, width, height, eef_from_cam)")
+        return cls(K=d["K"], width=d["width"], height=d["height"], eef_from_cam=d["eef_from_cam"])
+
+    def to_dict(self) -> dict[str, Any]:
+        """The validated ``camera`` attribute: K and eef_from_cam as nested lists, width and height as ints.
+
+        Raises:
+            ValueError: naming the bad field.
+        """
+        K = np.asarray(self.K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise ValueError(f"camera K must be a finite 3x3 matrix, got {self.K!r}")
+        width, height = self.width, self.height
+        if not all(isinstance(x, (int, np.integer)) and x > 0 for x in (width, height)):
+            raise ValueError(f"camera width and height must be positive integers, got {width!r}, {height!r}")
+        ec = np.asarray(self.eef_from_cam, dtype=np.float64)
+        if ec.shape != (4, 4) or not is_rigid(ec):
+            raise ValueError(f"camera eef_from_cam must be a rigid 4x4 pose, got {self.eef_from_cam!r}")
+        return {"K": K.tolist(), "width": int(width), "height": int(height), "eef_from_cam": ec.tolist()}
+
+
+@dataclass(frozen=True, kw_only=True)
+class SafeSetGrid:
+    """The grid over xi = (p, phi) and the values at its nodes.
+
+    Attributes:
         rho: [n0..n5] recognizability factor at the nodes (RECOG x goal-not-occluded), in [0, 1]; set to 0
             where ``support`` is False.
         support: [n0..n5] bool, nodes with candidate support (the rest is outside S).
         lower: [6] coordinate of node 0 per axis (p in m, phi in rad).
         step: [6] node spacing per axis.
         reference_quat_xyzw: [4] R_ref as a unit (x, y, z, w) quaternion; phi = Log(R_ref^T R).
-        camera: {"K": [3, 3] intrinsics, "width": W, "height": H (pixels), "eef_from_cam": [4, 4]}.
+        components: optional named [n0..n5] arrays stored for inspection (e.g. fov, recog, m_low).
+    """
+
+    rho: ArrayLike  # [n0..n5] in [0, 1]
+    support: ArrayLike  # [n0..n5] bool
+    lower: ArrayLike  # [6]
+    step: ArrayLike  # [6]
+    reference_quat_xyzw: ArrayLike  # [4]
+    components: Mapping[str, ArrayLike] | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScoringSettings:
+    """The closed-form terms of h and its thresholds: h = min(FOV * rho - tau, kappa * m_low), h_out elsewhere.
+
+    Attributes:
         goal_position: [3] goal position in the world frame (m).
         fov_sigma: FOV Gaussian width as a fraction of the image size, > 0.
         constraints: d_min, d_max, z_min, theta_max_deg, table_scale, near_goal (see
@@ -373,43 +377,120 @@ def write_safeset(
         tau: the FOV*rho threshold of h (DESIGN.md correction 1).
         kappa: weight of the low-dimensional margin in h, > 0.
         h_out: h off the support and off the grid: < 0, < -tau and <= -kappa (the lowest value of h).
-        alpha: CBF rate alpha (1/s), > 0: the filter's default.
-        dt: control period (s), > 0: the filter's default integration step.
-        gamma: discrete-time decay in (0, 1]: the filter guarantees h(x+) >= (1 - gamma) h(x); default
+    """
+
+    goal_position: ArrayLike  # [3]
+    fov_sigma: float
+    constraints: Mapping[str, Any]
+    tau: float
+    kappa: float
+    h_out: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class FilterSettings:
+    """The filter's defaults stored with the artifact, and the metric of its way back into S.
+
+    Attributes:
+        alpha: CBF rate alpha (1/s), > 0.
+        dt: control period (s), > 0: the integration step of the certificate.
+        gamma: discrete-time decay in (0, 1]: the filter guarantees h(x+) >= (1 - gamma) h(x); None:
             min(1, alpha dt).
-        rot_scale: metres per radian in the distance field's metric, > 0; default mean position step /
-            mean rotation step (a rotation step counts as a position step).
+        rot_scale: metres per radian in the distance field's metric, > 0; None: mean position step / mean
+            rotation step (a rotation step counts as a position step).
         recovery_speed: (linear m/s, angular rad/s) > 0, the speed at which the filter returns to S.
-        components: optional named [n0..n5] arrays stored for inspection (e.g. fov, recog, m_low).
+    """
+
+    alpha: float
+    dt: float
+    gamma: float | None = None
+    rot_scale: float | None = None
+    recovery_speed: tuple[float, float] = (0.05, 0.25)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ArtifactInfo:
+    """Where the artifact came from (stored as attributes, JSON-able).
+
+    Attributes:
         encoder_id: which visual encoder scored the views (e.g. checkpoint name).
         encoder_hash: content hash of that encoder.
         input_hashes: content hashes of the stage inputs, by name.
-        params: the parameters that produced the grid (JSON-able).
-        provenance: anything else worth keeping (JSON-able), e.g. git revision, stage name.
-        chunks: grid chunk shape [6]; default :func:`default_chunks`.
+        params: the parameters that produced the grid.
+        provenance: anything else worth keeping, e.g. git revision, stage name.
+    """
+
+    encoder_id: str = ""
+    encoder_hash: str = ""
+    input_hashes: Mapping[str, str] | None = None
+    params: Mapping[str, Any] | None = None
+    provenance: Mapping[str, Any] | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class StorageOptions:
+    """How the arrays are stored (none of this changes a value the runtime reads, except ``dtype``).
+
+    Attributes:
+        chunks: grid chunk shape [6]; None: :func:`default_chunks`.
         dtype: float dtype of rho, sdist, h and the components ("float32" or "float64").
         layout: "directory" (a zarr directory store) or "zip" (one zip file holding the same store).
         clevel: Blosc/zstd compression level.
+    """
+
+    chunks: tuple[int, ...] | None = None
+    dtype: str | np.dtype = "float32"
+    layout: Layout = "directory"
+    clevel: int = 5
+
+
+def write_safeset(
+    path: str | Path,
+    *,
+    grid: SafeSetGrid,
+    camera: Camera,
+    scoring: ScoringSettings,
+    filtering: FilterSettings,
+    info: ArtifactInfo = ArtifactInfo(),
+    storage: StorageOptions = StorageOptions(),
+) -> Path:
+    """Validate, complete and write a safe-set artifact atomically (temp path, then rename).
+
+    The artifact holds what the runtime needs to evaluate ``h(pose) = min(FOV(pose) * rho(xi) - tau,
+    kappa * m_low(pose))``: the grid of rho (0 off the support), the support mask, and the camera, goal and
+    constraints for the closed-form FOV and m_low. The writer also computes h at every node (array ``h``,
+    for inspection) and from its inside set {h_node >= 0} the signed distance field ``sdist`` the runtime
+    follows back into S (:func:`signed_distance`, with rotations scaled by ``filtering.rot_scale``).
+
+    Args:
+        path: destination, e.g. ``artifacts/safeset.zarr`` (directory) or ``safeset.zarr.zip`` (zip).
+        grid: the grid and its node values (:class:`SafeSetGrid`).
+        camera: the policy camera (:class:`Camera`).
+        scoring: the terms and thresholds of h (:class:`ScoringSettings`).
+        filtering: the filter's defaults and recovery (:class:`FilterSettings`).
+        info: encoder, input hashes, params and provenance (:class:`ArtifactInfo`).
+        storage: chunks, dtype, layout and compression (:class:`StorageOptions`).
 
     Returns:
         ``path``.
 
     Raises:
-        ValueError: naming the bad argument; also when no node is inside S (an empty safe set is not an
+        ValueError: naming the bad field; also when no node is inside S (an empty safe set is not an
             artifact).
     """
     path = Path(path)
+    layout = storage.layout
     if layout not in ("directory", "zip"):
         raise ValueError(f"layout must be 'directory' or 'zip', got {layout!r}")
-    dtype = np.dtype(dtype)
+    dtype = np.dtype(storage.dtype)
     if dtype not in (np.float32, np.float64):
         raise ValueError(f"dtype must be float32 or float64, got {dtype}")
-    support_arr = np.asarray(support)
+    support_arr = np.asarray(grid.support)
     if support_arr.ndim != NDIM or support_arr.dtype != np.bool_:
         raise ValueError(f"support must be a {NDIM}-D bool array, got {support_arr.dtype} {support_arr.shape}")
     shape = tuple(int(n) for n in support_arr.shape)
-    axes = GridAxes.create(lower, step, shape)
-    rho_arr = np.array(rho, dtype=np.float64)  # a copy: masked below
+    axes = GridAxes.create(grid.lower, grid.step, shape)
+    rho_arr = np.array(grid.rho, dtype=np.float64)  # a copy: masked below
     if rho_arr.shape != shape:
         raise ValueError(f"rho must have shape {shape} (the support's), got {rho_arr.shape}")
     rho_arr[~support_arr] = 0.0
@@ -419,20 +500,23 @@ def write_safeset(
     if rho_arr.min() < 0.0 or rho_arr.max() > 1.0:
         raise ValueError(f"rho must be in [0, 1], got [{rho_arr.min()}, {rho_arr.max()}]")
     rho_arr = rho_arr.astype(dtype).astype(np.float64)  # h at the nodes from the values the runtime reads
-    q = np.asarray(reference_quat_xyzw, dtype=np.float64).ravel()
+    q = np.asarray(grid.reference_quat_xyzw, dtype=np.float64).ravel()
     if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1) > QUAT_NORM_TOL:
         raise ValueError(f"reference_quat_xyzw must be a finite unit quaternion (x, y, z, w), got {q.tolist()}")
     q = q / np.linalg.norm(q)
-    cam = _camera(camera)
-    goal = np.asarray(goal_position, dtype=np.float64).ravel()
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be a Camera, got {type(camera).__name__}")
+    cam = camera.to_dict()
+    goal = np.asarray(scoring.goal_position, dtype=np.float64).ravel()
     if goal.shape != (3,) or not np.all(np.isfinite(goal)):
-        raise ValueError(f"goal_position must be 3 finite numbers, got {goal_position!r}")
-    fov_sigma = _finite_scalar("fov_sigma", fov_sigma)
+        raise ValueError(f"goal_position must be 3 finite numbers, got {scoring.goal_position!r}")
+    fov_sigma = _finite_scalar("fov_sigma", scoring.fov_sigma)
     if fov_sigma <= 0:
         raise ValueError(f"fov_sigma must be > 0, got {fov_sigma}")
-    cons = geometry.constraints_dict(constraints)
-    tau, kappa = _finite_scalar("tau", tau), _finite_scalar("kappa", kappa)
-    h_out, alpha, dt = _finite_scalar("h_out", h_out), _finite_scalar("alpha", alpha), _finite_scalar("dt", dt)
+    cons = geometry.constraints_dict(scoring.constraints)
+    tau, kappa = _finite_scalar("tau", scoring.tau), _finite_scalar("kappa", scoring.kappa)
+    h_out = _finite_scalar("h_out", scoring.h_out)
+    alpha, dt = _finite_scalar("alpha", filtering.alpha), _finite_scalar("dt", filtering.dt)
     if kappa <= 0:
         raise ValueError(f"kappa must be > 0, got {kappa}")
     if h_out >= 0:
@@ -443,19 +527,19 @@ def write_safeset(
         raise ValueError(f"alpha must be > 0, got {alpha}")
     if dt <= 0:
         raise ValueError(f"dt must be > 0, got {dt}")
-    gamma = min(1.0, alpha * dt) if gamma is None else _finite_scalar("gamma", gamma)
+    gamma = min(1.0, alpha * dt) if filtering.gamma is None else _finite_scalar("gamma", filtering.gamma)
     if not 0 < gamma <= 1:
         raise ValueError(f"gamma must be in (0, 1], got {gamma}")
     st = np.asarray(axes.step)
-    rot_scale = float(np.mean(st[:3]) / np.mean(st[3:])) if rot_scale is None else _finite_scalar("rot_scale",
-                                                                                                   rot_scale)
+    rot_scale = (float(np.mean(st[:3]) / np.mean(st[3:])) if filtering.rot_scale is None
+                 else _finite_scalar("rot_scale", filtering.rot_scale))
     if rot_scale <= 0:
         raise ValueError(f"rot_scale must be > 0, got {rot_scale}")
-    rs = tuple(_finite_scalar("recovery_speed", v) for v in np.ravel(recovery_speed))
+    rs = tuple(_finite_scalar("recovery_speed", v) for v in np.ravel(filtering.recovery_speed))
     if len(rs) != 2 or min(rs) <= 0:
-        raise ValueError(f"recovery_speed must be two numbers > 0 (m/s, rad/s), got {recovery_speed!r}")
+        raise ValueError(f"recovery_speed must be two numbers > 0 (m/s, rad/s), got {filtering.recovery_speed!r}")
     comps: dict[str, np.ndarray] = {}
-    for name, comp in (components or {}).items():
+    for name, comp in (grid.components or {}).items():
         if not (isinstance(name, str) and name.isidentifier()) or name in REQUIRED_ARRAYS:
             raise ValueError(f"component name {name!r} must be an identifier other than {REQUIRED_ARRAYS}")
         c = np.asarray(comp, dtype=np.float64)
@@ -464,7 +548,7 @@ def write_safeset(
         if not np.all(np.isfinite(c)):
             raise ValueError(f"component {name} contains NaN or inf")
         comps[name] = c
-    chunks = default_chunks(shape) if chunks is None else tuple(int(c) for c in chunks)
+    chunks = default_chunks(shape) if storage.chunks is None else tuple(int(c) for c in storage.chunks)
     if len(chunks) != NDIM or any(c < 1 for c in chunks):
         raise ValueError(f"chunks must be {NDIM} positive integers, got {chunks}")
 
@@ -508,10 +592,10 @@ def write_safeset(
         "components": sorted(comps),
         "support_nodes": int(support_arr.sum()),
         "inside_nodes": int(inside.sum()),
-        "encoder": {"id": str(encoder_id), "hash": str(encoder_hash)},
-        "input_hashes": dict(input_hashes or {}),
-        "params": dict(params or {}),
-        "provenance": dict(provenance or {}),
+        "encoder": {"id": str(info.encoder_id), "hash": str(info.encoder_hash)},
+        "input_hashes": dict(info.input_hashes or {}),
+        "params": dict(info.params or {}),
+        "provenance": dict(info.provenance or {}),
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "checksum_algorithm": CHECKSUM_ALGORITHM,
         "checksums": checksums,
@@ -519,11 +603,11 @@ def write_safeset(
 
     with atomic_output(path) as tmp:
         if layout == "directory":
-            _write_group(tmp, arrays, attrs, clevel)
+            _write_group(tmp, arrays, attrs, storage.clevel)
         else:
             staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=tmp.parent))
             try:
-                _write_group(staging / "g.zarr", arrays, attrs, clevel)
+                _write_group(staging / "g.zarr", arrays, attrs, storage.clevel)
                 _zip_directory(staging / "g.zarr", tmp)
             finally:
                 shutil.rmtree(staging, ignore_errors=True)
@@ -766,7 +850,7 @@ def _validate_attrs(attrs: dict[str, Any], path: Path) -> GridAxes:
     if not (isinstance(rs, list) and len(rs) == 2 and all(isinstance(x, (int, float)) and x > 0 for x in rs)):
         raise ArtifactError(f"must be two numbers > 0, got {rs!r}", path=path, key="recovery_speed")
     try:
-        _camera(attrs["camera"])
+        Camera.from_dict(attrs["camera"]).to_dict()
         geometry.constraints_dict(attrs["constraints"])
     except ValueError as exc:
         raise ArtifactError(str(exc), path=path, key="camera" if "camera" in str(exc) else "constraints") from exc

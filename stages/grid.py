@@ -28,7 +28,15 @@ from pipeline.candidates import xi_to_pose
 from pipeline.io import atomic_output, hash_path, write_json
 from pipeline.scoring import STATUS_RENDERED, SupportScores, combine_h, dense_components, dense_rho
 from safeset.conventions import invert_pose, matrix_to_quat, so3_exp
-from safeset.schema import write_safeset
+from safeset.schema import (
+    ArtifactInfo,
+    Camera,
+    FilterSettings,
+    SafeSetGrid,
+    ScoringSettings,
+    StorageOptions,
+    write_safeset,
+)
 from stages.common import main
 
 log = logging.getLogger("safeset.grid")
@@ -121,21 +129,24 @@ def run(cfg: GridStageConfig) -> Path:
     lower, step = arrays["lower"], arrays["step"]
     kappa, tau, margin, tau_grid = (float(meta[k]) for k in ("kappa", "tau", "margin", "tau_grid"))
     rho, support = dense_rho(shape, scores)
-    camera = {**meta["camera"], "eef_from_cam": meta["eef_from_cam"]}
     ident = meta["identity"]
     common = dict(
-        rho=rho, support=support, lower=lower, step=step, reference_quat_xyzw=meta["reference_quat_xyzw"],
-        camera=camera, goal_position=meta["goal_position"], fov_sigma=float(meta["fov_sigma"]),
-        constraints=meta["constraints"], tau=tau_grid, kappa=kappa, h_out=cfg.h_out, alpha=cfg.alpha,
-        dt=float(meta["dt"]), gamma=cfg.gamma, recovery_speed=tuple(cfg.recovery_speed),
-        components=dense_components(shape, scores), encoder_id=ident.get("encoder_id", ""),
-        encoder_hash=ident.get("encoder_hash", ""),
-        input_hashes={k: v for k, v in ident.items() if k.endswith("_hash") and not k.startswith("encoder")}
-        | {"scores": hash_path(cfg.scores / "scores.npz")},
-        params={"score": meta["params"], "grid": asdict(cfg)},
-        provenance={"stage": "grid", "goal_source": meta["goal_source"], "tau_direct": tau, "offnode_margin": margin,
-                    "tau_gate": float(meta["tau_gate"]), "train_episodes": meta["train_episodes"],
-                    "calib_episodes": meta["calib_episodes"], "test_episodes": meta["test_episodes"]},
+        grid=SafeSetGrid(rho=rho, support=support, lower=lower, step=step,
+                         reference_quat_xyzw=meta["reference_quat_xyzw"], components=dense_components(shape, scores)),
+        camera=Camera.from_dict({**meta["camera"], "eef_from_cam": meta["eef_from_cam"]}),
+        scoring=ScoringSettings(goal_position=meta["goal_position"], fov_sigma=float(meta["fov_sigma"]),
+                                constraints=meta["constraints"], tau=tau_grid, kappa=kappa, h_out=cfg.h_out),
+        filtering=FilterSettings(alpha=cfg.alpha, dt=float(meta["dt"]), gamma=cfg.gamma,
+                                 recovery_speed=tuple(cfg.recovery_speed)),
+        info=ArtifactInfo(
+            encoder_id=ident.get("encoder_id", ""), encoder_hash=ident.get("encoder_hash", ""),
+            input_hashes={k: v for k, v in ident.items() if k.endswith("_hash") and not k.startswith("encoder")}
+            | {"scores": hash_path(cfg.scores / "scores.npz")},
+            params={"score": meta["params"], "grid": asdict(cfg)},
+            provenance={"stage": "grid", "goal_source": meta["goal_source"], "tau_direct": tau,
+                        "offnode_margin": margin, "tau_gate": float(meta["tau_gate"]),
+                        "train_episodes": meta["train_episodes"], "calib_episodes": meta["calib_episodes"],
+                        "test_episodes": meta["test_episodes"]}),
     )
 
     # Measured with the runtime on the written artifact; removed again when it excludes the test demos.
@@ -149,7 +160,7 @@ def run(cfg: GridStageConfig) -> Path:
     def direct_h(s: np.ndarray, m: np.ndarray) -> np.ndarray:
         return combine_h(s, 1.0, m, tau, kappa)
 
-    write_safeset(cfg.out, layout=cfg.layout, **common)
+    write_safeset(cfg.out, storage=StorageOptions(layout=cfg.layout), **common)
     ss = safeset.load(cfg.out)
     h_test_demo = h_at(ss, arrays["test_xi"])
     h_calib_demo = h_at(ss, arrays["calib_xi"])
@@ -165,7 +176,8 @@ def run(cfg: GridStageConfig) -> Path:
                          f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test demos "
                          "are not like the calib demos, or the lattice is too coarse (score.lattice)")
     for layout in cfg.extra_layouts:
-        write_safeset(cfg.out.with_name(cfg.out.name + ".zip") if layout == "zip" else cfg.out, layout=layout, **common)
+        write_safeset(cfg.out.with_name(cfg.out.name + ".zip") if layout == "zip" else cfg.out,
+                      storage=StorageOptions(layout=layout), **common)
 
     eef_from_cam = np.asarray(meta["eef_from_cam"], float)
     K = np.asarray(meta["camera"]["K"], float)

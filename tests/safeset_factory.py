@@ -9,7 +9,9 @@ the robot. ``h_direct`` scores a pose with the same formulas independently of th
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,7 +19,19 @@ import numpy as np
 
 from safeset import geometry
 from safeset.conventions import make_pose, matrix_to_quat, so3_exp
-from safeset.schema import write_safeset
+from safeset.schema import (
+    ArtifactInfo,
+    Camera,
+    FilterSettings,
+    SafeSetGrid,
+    ScoringSettings,
+    StorageOptions,
+    write_safeset,
+)
+
+# The option object of write_safeset that owns each field (write_options routes flat overrides by this).
+_OPTION_CLASSES = {"grid": SafeSetGrid, "scoring": ScoringSettings, "filtering": FilterSettings, "info": ArtifactInfo,
+                   "storage": StorageOptions}
 
 
 @dataclass
@@ -131,12 +145,26 @@ class Scene:
 Analytic = Scene
 
 
-def write_scene(path: Path, scene: Scene | None = None, **write_kwargs) -> Path:
-    """Write ``scene`` with :func:`safeset.schema.write_safeset` (keyword arguments override)."""
-    scene = scene or Scene()
+def write_options(**fields) -> dict:
+    """write_safeset's option objects (grid, camera, scoring, filtering, info, storage) from their fields given
+    flat (e.g. ``tau=0.3, layout="zip"``); ``camera`` may be a :class:`Camera` or a mapping."""
+    groups: dict[str, dict] = {name: {} for name in _OPTION_CLASSES}
+    camera = fields.pop("camera")
+    for key, value in fields.items():
+        owner = [name for name, cls in _OPTION_CLASSES.items() if key in {f.name for f in dataclasses.fields(cls)}]
+        if not owner:
+            raise TypeError(f"write_safeset has no option {key!r}")
+        groups[owner[0]][key] = value
+    options = {name: _OPTION_CLASSES[name](**values) for name, values in groups.items()}
+    options["camera"] = Camera.from_dict(camera) if isinstance(camera, Mapping) else camera
+    return options
+
+
+def scene_fields(scene: Scene) -> dict:
+    """The flat write_safeset fields of ``scene`` (see :func:`write_options`)."""
     support = scene.support()
     rho = scene.rho_field()
-    kwargs = dict(
+    return dict(
         rho=rho, support=support, lower=scene.lower, step=scene.step, reference_quat_xyzw=scene.reference_quat_xyzw,
         camera=scene.camera, goal_position=scene.goal, fov_sigma=scene.fov_sigma, constraints=scene.constraints,
         tau=scene.tau, kappa=scene.kappa, h_out=scene.h_out, alpha=scene.alpha, dt=scene.dt,
@@ -144,8 +172,12 @@ def write_scene(path: Path, scene: Scene | None = None, **write_kwargs) -> Path:
         encoder_id="test-encoder", encoder_hash="sha256:0", input_hashes={"score": "sha256:1"},
         params={"rho": scene.rho, "seed": scene.seed}, provenance={"writer": "tests/safeset_factory.py"},
     )
-    kwargs.update(write_kwargs)
-    return write_safeset(path, **kwargs)
+
+
+def write_scene(path: Path, scene: Scene | None = None, **overrides) -> Path:
+    """Write ``scene`` with :func:`safeset.schema.write_safeset`; ``overrides`` replace fields of its option
+    objects by name (e.g. ``dtype="float64"``, ``camera={...}``, ``provenance={...}``)."""
+    return write_safeset(path, **write_options(**(scene_fields(scene or Scene()) | overrides)))
 
 
 write_analytic = write_scene

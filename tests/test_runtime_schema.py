@@ -24,7 +24,7 @@ from safeset.schema import (
     verify_artifact,
     write_safeset,
 )
-from tests.safeset_factory import Scene, write_analytic
+from tests.safeset_factory import Scene, write_analytic, write_options
 
 SMALL = dict(shape=(7, 7, 7, 5, 5, 5), step=(0.05, 0.05, 0.05, 0.3, 0.3, 0.3),
              lower=(0.35, -0.15, 0.15, -0.6, -0.6, -0.6))
@@ -295,12 +295,12 @@ def test_writer_validates(tmp_path: Path, change: dict, message: str) -> None:
     kwargs = _kwargs()
     kwargs.update(change)
     with pytest.raises(ValueError, match=message):
-        write_safeset(tmp_path / "x.zarr", **kwargs)
+        write_safeset(tmp_path / "x.zarr", **write_options(**kwargs))
     assert not (tmp_path / "x.zarr").exists()
 
 
 def test_failed_write_leaves_the_old_artifact(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    path = write_safeset(tmp_path / "x.zarr", **_kwargs())
+    path = write_safeset(tmp_path / "x.zarr", **write_options(**_kwargs()))
     before = sorted(os.listdir(path))
     import safeset.schema as schema
 
@@ -309,7 +309,7 @@ def test_failed_write_leaves_the_old_artifact(tmp_path: Path, monkeypatch: pytes
 
     monkeypatch.setattr(schema, "_write_group", boom)
     with pytest.raises(RuntimeError, match="disk full"):
-        write_safeset(path, **_kwargs())
+        write_safeset(path, **write_options(**_kwargs()))
     assert sorted(os.listdir(path)) == before
     assert [p.name for p in tmp_path.iterdir()] == ["x.zarr"]
     safeset.load(path)
