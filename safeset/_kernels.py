@@ -57,7 +57,7 @@ NQP = 2 * 6 + 1  # breakpoints of the 6-D box QP (+ 0)
 # Table rows (t [3, n_nodes]: each quantity contiguous over the nodes, so a query's 64 corners share cache lines)
 RHO, SDIST, SUPPORT = 0, 1, 2
 
-# Filter status codes (runtime.STATUSES in this order); bit 4 of the returned code: u != u_nominal
+# Filter status codes (the order of runtime.FilterStatus); bit 4 of the returned code: u != u_nominal
 OK, INTERVENED, BACKOFF, RECOVERING, OUTSIDE, NO_GRADIENT, INFEASIBLE = 0, 1, 2, 3, 4, 5, 6
 
 _DEG = 180.0 / math.pi

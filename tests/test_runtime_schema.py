@@ -18,6 +18,10 @@ from safeset.schema import (
     SCHEMA_VERSION,
     ArtifactError,
     ArtifactNotFoundError,
+    Camera,
+    FilterSettings,
+    SafeSetGrid,
+    ScoringSettings,
     array_checksum,
     default_chunks,
     open_artifact,
@@ -66,6 +70,37 @@ def test_round_trip_attributes(artifact: Path) -> None:
     assert a["components"] == ["recog"]
     assert set(a["checksums"]) == {"rho", "sdist", "support", "h", "recog"}
     assert 0 < a["inside_nodes"] < a["support_nodes"] < np.prod(SPEC.shape)
+    # The schema v2 attributes, unchanged by the option objects of write_safeset (artifacts stay compatible).
+    assert set(a) == {"schema", "schema_version", "axes", "state", "model", "conventions", "reference_quat_xyzw",
+                      "camera", "goal_position", "fov_sigma", "constraints", "tau", "kappa", "h_out", "alpha", "dt",
+                      "gamma", "rot_scale", "recovery_speed", "components", "support_nodes", "inside_nodes",
+                      "encoder", "input_hashes", "params", "provenance", "created", "checksum_algorithm",
+                      "checksums"}
+
+
+def test_writer_takes_option_objects(tmp_path: Path) -> None:
+    """write_safeset with its option objects spelled out; the defaults of the optional ones."""
+    scene = Scene(shape=(3, 3, 3, 2, 2, 2), holes=0, lower=(0.45, -0.05, 0.2, -0.1, -0.1, -0.1),
+                  step=(0.05, 0.05, 0.05, 0.2, 0.2, 0.2))
+    shape = scene.shape
+    camera = Camera(K=scene.K, width=scene.width, height=scene.height, eef_from_cam=scene.eef_from_cam)
+    assert Camera.from_dict(camera.to_dict()).to_dict() == camera.to_dict()
+    path = write_safeset(
+        tmp_path / "x.zarr",
+        grid=SafeSetGrid(rho=np.full(shape, 0.9), support=np.ones(shape, bool), lower=scene.lower, step=scene.step,
+                         reference_quat_xyzw=scene.reference_quat_xyzw),
+        camera=camera,
+        scoring=ScoringSettings(goal_position=scene.goal, fov_sigma=0.35, constraints=scene.constraints, tau=0.1,
+                                kappa=0.5, h_out=-1.0),
+        filtering=FilterSettings(alpha=10.0, dt=0.05, recovery_speed=(0.1, 0.5)))
+    ss = safeset.load(path)
+    assert ss.camera == camera.to_dict() and ss.recovery_speed == (0.1, 0.5) and ss.gamma == 0.5
+    assert ss.attrs["encoder"] == {"id": "", "hash": ""} and ss.attrs["provenance"] == {}
+    assert ss.attrs["components"] == [] and ss.layout == "directory" and ss._t.dtype == np.float32
+    with pytest.raises(ValueError, match="camera must be a Camera"):
+        write_safeset(tmp_path / "y.zarr", **(write_options(**_kwargs()) | {"camera": camera.to_dict()}))
+    with pytest.raises(TypeError):
+        ScoringSettings(scene.goal, 0.35, scene.constraints, 0.1, 0.5, -1.0)  # keyword-only
 
 
 def test_arrays_round_trip_and_h_is_the_node_formula(artifact: Path) -> None:
