@@ -19,15 +19,13 @@ from typing import Any, Literal
 import numpy as np
 from tqdm import tqdm
 
+from pipeline.alignment import FILE_NAME as ALIGNMENT_FILE
 from pipeline.demo_store import DemoDataset, read_demo_store
 from pipeline.io import atomic_output, write_json
 from pipeline.masks import MaskConfig, resolve_mask, save_mask
 from pipeline.sfm import (
-    MODES,
-    FeatureOptions,
-    MapperOptions,
-    MatchingOptions,
     SfmError,
+    SfmOptions,
     SfmResult,
     camera_pose_errors,
     collect_frames,
@@ -37,31 +35,24 @@ from pipeline.sfm import (
 )
 from pipeline.sim3 import rotation_angle_deg
 from safeset.conventions import invert_pose
+from safeset.errors import ConfigError
 from stages.common import main
 
 log = logging.getLogger("safeset.sfm")
 
 
 @dataclass
-class SfmConfig:
-    """Reconstruct the demo scene with pycolmap and align it to the robot frame."""
+class SfmConfig(SfmOptions):
+    """Reconstruct the demo scene with pycolmap and align it to the robot frame.
+
+    The reconstruction's own options (mode, features, matching, mapper, alignment, threads, seed) are those
+    of :class:`pipeline.sfm.SfmOptions`, which this extends with the stage's inputs, outputs and quality gate.
+    """
 
     demos: Path = Path("artifacts/demos.zarr")
     """The demo store to read."""
     out_dir: Path = Path("artifacts/sfm")
     """Where model/, points.ply, alignment.json, mask.png and metrics.json go."""
-    mode: Literal["auto", "incremental", "known_poses"] = "auto"
-    """`incremental`: SfM, then a robust Sim(3) to the robot-frame camera centres (hand-eye first when
-    eef_from_cam is unknown); `known_poses`: cameras fixed at world_from_eef @ eef_from_cam, triangulation
-    only; `auto`: known poses when the calibration is given, trusted and consistent with the images, else
-    incremental."""
-    trust_calibration: bool = True
-    """`auto` may use the demo store's eef_from_cam as exact (known-pose triangulation). False: `auto` maps
-    incrementally and estimates the mount by hand-eye, reporting how far it is from the given one."""
-    auto_max_epipolar_ratio: float = 2.0
-    """`auto` distrusts the calibration (and maps incrementally, estimating the mount by hand-eye) when the
-    robot-frame poses leave the verified matches further from their epipolar lines than this factor times
-    the match noise (each pair's own geometry), measured on pairs that rotate >= 10 deg."""
     episodes: Literal["all", "train"] = "all"
     """Which episodes to reconstruct from: every one, or only the training split."""
     frame_stride: int = 1
@@ -74,52 +65,27 @@ class SfmConfig:
     """See `min_frame_motion_m`."""
     mask: MaskConfig = field(default_factory=MaskConfig)
     """Static-pixel mask (the gripper): no features are extracted there."""
-    features: FeatureOptions = field(default_factory=FeatureOptions)
-    """SIFT extraction."""
-    matching: MatchingOptions = field(default_factory=MatchingOptions)
-    """Pair selection and verification."""
-    mapper: MapperOptions = field(default_factory=MapperOptions)
-    """Incremental mapping and triangulation."""
-    sim3_max_error_m: float = 0.01
-    """RANSAC inlier threshold of the camera-centre Sim(3), in metres."""
-    refine_alignment: bool = True
-    """Refine the camera-centre Sim(3) (and the hand-eye estimate) on full camera poses, orientations included."""
-    handeye_pairs: int = 3000
-    """Hand-eye: motion pairs drawn at most."""
-    handeye_min_rotation_deg: float = 5.0
-    """Hand-eye: motion pairs rotating less than this are skipped (they carry no mount information)."""
-    min_registration_rate: float = 0.9
-    """Quality gate: fail below this fraction of images registered (incremental) or observing points (known poses)."""
     max_alignment_rmse_m: float = 0.01
     """Quality gate: fail above this camera-centre RMSE (m) after alignment."""
     min_alignment_inlier_fraction: float = 0.8
     """Quality gate: fail when fewer registered cameras than this fraction are Sim(3) inliers (a deformed model)."""
-    num_threads: int = -1
-    """Threads of feature extraction and geometric verification (-1 = all cores); the artifacts do not depend
-    on it. matching.num_threads and mapper.num_threads set those of matching and mapping (1: reproducible)."""
-    seed: int = 0
-    """Seed of RANSAC and mapping."""
     work_dir: str = ""
     """Keep the scratch folder (images, database, raw models) here for debugging; empty = a temporary folder."""
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"sfm.mode must be one of {list(MODES)}, got {self.mode!r}")
+        super().__post_init__()
         if self.episodes not in ("all", "train"):
-            raise ValueError(f"sfm.episodes must be 'all' or 'train', got {self.episodes!r}")
+            raise ConfigError(f"sfm.episodes must be 'all' or 'train', got {self.episodes!r}")
         if self.frame_stride < 1:
-            raise ValueError(f"sfm.frame_stride must be >= 1, got {self.frame_stride}")
+            raise ConfigError(f"sfm.frame_stride must be >= 1, got {self.frame_stride}")
         if self.min_frame_motion_m < 0 or self.min_frame_motion_deg < 0:
-            raise ValueError(f"sfm.min_frame_motion_m and min_frame_motion_deg must be >= 0, got "
-                             f"{self.min_frame_motion_m}, {self.min_frame_motion_deg}")
-        if not 0.0 <= self.min_registration_rate <= 1.0:
-            raise ValueError(f"sfm.min_registration_rate must be in [0, 1], got {self.min_registration_rate}")
-        if self.max_alignment_rmse_m <= 0 or self.sim3_max_error_m <= 0:
-            raise ValueError(f"sfm.max_alignment_rmse_m and sim3_max_error_m must be positive, got "
-                             f"{self.max_alignment_rmse_m}, {self.sim3_max_error_m}")
+            raise ConfigError(f"sfm.min_frame_motion_m and min_frame_motion_deg must be >= 0, got "
+                              f"{self.min_frame_motion_m}, {self.min_frame_motion_deg}")
+        if self.max_alignment_rmse_m <= 0:
+            raise ConfigError(f"sfm.max_alignment_rmse_m must be positive, got {self.max_alignment_rmse_m}")
         if not 0.0 <= self.min_alignment_inlier_fraction <= 1.0:
-            raise ValueError(f"sfm.min_alignment_inlier_fraction must be in [0, 1], got "
-                             f"{self.min_alignment_inlier_fraction}")
+            raise ConfigError(f"sfm.min_alignment_inlier_fraction must be in [0, 1], got "
+                              f"{self.min_alignment_inlier_fraction}")
         self.demos, self.out_dir = Path(self.demos), Path(self.out_dir)
 
 
@@ -149,14 +115,6 @@ def quality_gate(res: SfmResult, cfg: SfmConfig) -> None:
                 f"(max_alignment_rmse_m = {cfg.max_alignment_rmse_m * 1000:.1f} mm). Try: features.upscale higher, "
                 "a mask that hides the gripper (mask.threshold, mask.dilate_px), more overlapping demos; if the "
                 "calibration is known, check it or use mode=known_poses")
-
-
-def _vs_given(estimate: np.ndarray, given: np.ndarray | None) -> dict[str, float]:
-    """How far the hand-eye estimate is from a given (distrusted) calibration."""
-    if given is None:
-        return {}
-    return {"given_translation_difference_m": float(np.linalg.norm(estimate[:3, 3] - given[:3, 3])),
-            "given_rotation_difference_deg": float(rotation_angle_deg(estimate[:3, :3], given[:3, :3]))}
 
 
 def _ground_truth(ds: DemoDataset, res: SfmResult, names_poses: dict[str, np.ndarray]) -> dict[str, Any] | None:
@@ -199,52 +157,12 @@ def run(cfg: SfmConfig) -> Path:
                 bar.set_postfix_str(f"{name} done")
                 bar.update(1)
 
-            res = reconstruct(
-                frames, ds.K, ds.image_size, ds.eef_from_cam, work, mode=cfg.mode, mask=mask, features=cfg.features,
-                matching=cfg.matching, mapper=cfg.mapper, trust_calibration=cfg.trust_calibration,
-                auto_max_epipolar_ratio=cfg.auto_max_epipolar_ratio,
-                auto_min_registration_rate=cfg.min_registration_rate, sim3_max_error_m=cfg.sim3_max_error_m,
-                refine_alignment=cfg.refine_alignment, handeye_pairs=cfg.handeye_pairs,
-                handeye_min_rotation_deg=cfg.handeye_min_rotation_deg, num_threads=cfg.num_threads, seed=cfg.seed,
-                progress=step)
+            res = reconstruct(frames, ds.K, ds.image_size, ds.eef_from_cam, work, cfg, mask=mask, progress=step)
     log.info("sfm ran %s: %s", res.mode, res.mode_reason)
     quality_gate(res, cfg)
 
-    S = res.robot_from_sfm
-    alignment = {
-        "mode": res.mode,
-        "mode_reason": res.mode_reason,
-        "scale": S.scale,
-        "rotation": np.asarray(S.rotation),
-        "translation": np.asarray(S.translation),
-        "robot_from_sfm": S.matrix,
-        "inliers": res.alignment_inliers,
-        "registered_images": res.registered_images,
-        "images": res.num_images,
-        "camera_center_rmse_m": res.camera_center_rmse_m,
-        "rotation_error_deg": res.rotation_error_deg,
-        "eef_from_cam": res.eef_from_cam,
-        "eef_from_cam_estimated": res.eef_from_cam_estimated,
-        "eef_from_cam_given": ds.eef_from_cam,
-        "hand_eye": None if res.hand_eye is None else {
-            "rotation_residual_deg": res.hand_eye.rotation_residual_deg,
-            "translation_residual_m": res.hand_eye.translation_residual_m,
-            "scale_m_per_sfm_unit": res.hand_eye.scale,
-            "motion_pairs": res.hand_eye.num_pairs,
-            "inlier_motion_pairs": res.hand_eye.num_inlier_pairs,
-            **_vs_given(res.eef_from_cam, ds.eef_from_cam),
-        },
-        "known_pose_attempt": res.fallback,
-        "calibration_check": None if res.calibration_check is None else {
-            "epipolar_error_px": res.calibration_check.robot_px,
-            "match_noise_px": res.calibration_check.own_px,
-            "ratio": res.calibration_check.ratio,
-            "pairs": res.calibration_check.pairs,
-        },
-        "convention": "robot_from_sfm maps SfM coordinates x to scale * rotation @ x + translation (4x4 "
-                      "[[s R, t], [0, 1]]); the model in model/ is already in the robot frame",
-        "ground_truth": _ground_truth(ds, res, dict(zip(frames.names, frames.world_from_eef, strict=True))),
-    }
+    alignment = res.alignment(ds.eef_from_cam, _ground_truth(ds, res, dict(zip(frames.names, frames.world_from_eef,
+                                                                                strict=True))))
     metrics = {
         "registration_rate": round(res.registration_rate, 4),
         "mean_reprojection_error_px": round(res.mean_reprojection_error_px, 4),
@@ -268,7 +186,7 @@ def run(cfg: SfmConfig) -> Path:
         res.reconstruction.write_binary(str(tmp / "model"))
         write_points_ply(res.reconstruction, tmp / "points.ply")
         save_mask(tmp / "mask.png", mask)
-        write_json(tmp / "alignment.json", alignment)
+        alignment.save(tmp / ALIGNMENT_FILE)
         metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
         write_json(tmp / "metrics.json", metrics)
     log.info("sfm %s: %.0f%% registered, %d points, %.2f px, alignment RMSE %.2f mm, %.2f deg, %.1f s", res.mode,
