@@ -18,12 +18,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from pipeline.alignment import resolve_eef_from_cam
 from pipeline.candidates import xi_to_pose
 from pipeline.demo_store import read_demo_store
 from pipeline.goal import estimate_goal
 from pipeline.scoring import STATUS_RENDERED, combine_h, recog_variation
 from stages.common import load_params, setup_logging
-from stages.score import ScoreConfig, _set_threads, build_view_scorer, load_eef_from_cam
+from stages.score import ScoreConfig, _set_threads, build_view_scorer
 
 AXES = ("x", "y", "z", "phi_x", "phi_y", "phi_z")
 
@@ -60,7 +61,7 @@ def run(cfg: ProbeConfig, score_cfg: ScoreConfig) -> dict:
 
     ds = read_demo_store(score_cfg.demos)
     goal = estimate_goal(ds)
-    eef_from_cam = load_eef_from_cam(score_cfg.alignment, ds.eef_from_cam)
+    eef_from_cam = resolve_eef_from_cam(score_cfg.alignment, ds.eef_from_cam, demos=score_cfg.demos).eef_from_cam
     _set_threads(score_cfg.threads)
     scorer, _ = build_view_scorer(score_cfg, ds.K, ds.image_size, goal.position)
     fr = np.asarray(cfg.fractions, float)

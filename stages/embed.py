@@ -24,6 +24,7 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline.alignment import resolve_eef_from_cam
 from pipeline.io import atomic_output, write_json
 from stages.common import main
 
@@ -143,18 +144,6 @@ def make_renderer(cfg: EmbedConfig, ds):
     return GroundTruthRenderer(synthetic["scene"], supersample=cfg.gt_supersample), "ground_truth"
 
 
-def eef_from_cam_for(cfg: EmbedConfig, ds) -> np.ndarray:
-    """The camera mount: the sfm stage's (given or estimated) when present, else the demo store's."""
-    if cfg.alignment.exists():
-        data = json.loads(cfg.alignment.read_text())
-        if data.get("eef_from_cam") is not None:
-            return np.asarray(data["eef_from_cam"], float)
-    if ds.eef_from_cam is None:
-        raise ValueError(f"eef_from_cam is unknown: the demo store has none and {cfg.alignment} is missing "
-                         "(run the sfm stage to estimate it)")
-    return np.asarray(ds.eef_from_cam, float)
-
-
 SPLIT_CODES = {"train": 0, "calib": 1, "test": 2}
 
 
@@ -182,7 +171,7 @@ def run(cfg: EmbedConfig) -> Path:
     ds = read_demo_store(cfg.demos)  # three non-empty disjoint splits, or a DemoError
     encoder = load_encoder_for(cfg)
     renderer, renderer_name = make_renderer(cfg, ds)
-    eef_from_cam = eef_from_cam_for(cfg, ds)
+    eef_from_cam = resolve_eef_from_cam(cfg.alignment, ds.eef_from_cam, demos=cfg.demos).eef_from_cam
     W, H = ds.image_size
     K = np.asarray(ds.K, float)
     log.info("encoder %s (%s tap), renderer %s; episodes: %d train (statistics), %d calib (calibration), %d test "

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from pipeline.alignment import resolve_eef_from_cam
 from pipeline.calibration import CalibrationError, GridTerms, calibrate, grid_terms, sample_probes
 from pipeline.candidates import (
     CandidateConfig,
@@ -90,17 +91,6 @@ class ScoreConfig:
             setattr(self, name, Path(getattr(self, name)))
 
 
-def load_eef_from_cam(alignment: Path, demo_eef_from_cam: np.ndarray | None) -> np.ndarray:
-    """The camera mount to use: the sfm stage's (given or estimated), else the demo store's."""
-    if alignment.exists():
-        data = json.loads(alignment.read_text())
-        if data.get("eef_from_cam") is not None:
-            return np.asarray(data["eef_from_cam"], float)
-    if demo_eef_from_cam is None:
-        raise ValueError(f"eef_from_cam is unknown: run the sfm stage to estimate it ({alignment} is missing)")
-    return np.asarray(demo_eef_from_cam, float)
-
-
 def _set_threads(n: int) -> None:
     if n > 0:
         import torch
@@ -140,7 +130,7 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
     t0 = time.perf_counter()
     p = cfg.scoring
     ds = read_demo_store(cfg.demos)
-    eef_from_cam = load_eef_from_cam(cfg.alignment, ds.eef_from_cam)
+    eef_from_cam = resolve_eef_from_cam(cfg.alignment, ds.eef_from_cam, demos=cfg.demos).eef_from_cam
     goal = estimate_goal(ds, list(ds.train))
     if scorer is None:
         _set_threads(cfg.threads)

@@ -12,7 +12,6 @@ curve and side-by-side real-vs-render images. For the embedded synthetic default
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -23,6 +22,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from pipeline.alignment import FILE_NAME as ALIGNMENT_FILE
+from pipeline.alignment import resolve_eef_from_cam
 from pipeline.demo_store import DemoDataset, DemoError, read_demo_store
 from pipeline.io import atomic_output, write_json
 from pipeline.masks import MaskConfig, load_mask, resolve_mask
@@ -151,21 +152,6 @@ def _frames(ds: DemoDataset, episodes: list[str], eef_from_cam: np.ndarray, keep
                    depth=np.concatenate(deps) if has_depth and deps else None, names=names)
 
 
-def _eef_from_cam(cfg: SplatConfig, ds: DemoDataset) -> tuple[np.ndarray, str]:
-    path = cfg.sfm_dir / "alignment.json"
-    if path.is_file():
-        info = json.loads(path.read_text())
-        if info.get("eef_from_cam") is not None:
-            T = np.asarray(info["eef_from_cam"], np.float64)
-            if T.shape != (4, 4):
-                raise ValueError(f"'{path}': eef_from_cam must be 4x4, got shape {T.shape}")
-            return T, "sfm"
-    if ds.eef_from_cam is None:
-        raise DemoError("eef_from_cam is unknown and the sfm stage wrote none (run `dvc repro sfm`)",
-                        file=cfg.demos, key="eef_from_cam")
-    return np.asarray(ds.eef_from_cam, np.float64), "dataset"
-
-
 def _mask(cfg: SplatConfig, ds: DemoDataset, images: np.ndarray) -> tuple[np.ndarray, str]:
     path = cfg.sfm_dir / "mask.png"
     if cfg.mask_from_sfm and path.is_file():
@@ -267,7 +253,8 @@ def _run(cfg: SplatConfig) -> Path:
     ds = read_demo_store(cfg.demos)
     W, H = ds.image_size
     K = np.asarray(ds.K, np.float64)
-    eef_from_cam, mount_source = _eef_from_cam(cfg, ds)
+    mount = resolve_eef_from_cam(cfg.sfm_dir / ALIGNMENT_FILE, ds.eef_from_cam, demos=cfg.demos)
+    eef_from_cam, mount_source = mount.eef_from_cam, mount.source
 
     episodes = list(ds.train) + (list(ds.calib) if cfg.train_splits == "train+calib" else [])
     if not episodes:

@@ -4,18 +4,27 @@ from __future__ import annotations
 
 import copy
 import json
+import typing
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from pipeline.alignment import Alignment
 from pipeline.demo_store import DemoDataset, write_demo_store
+from pipeline.io import to_jsonable
 from pipeline.masks import MaskConfig, iou, load_mask, resolve_mask, save_mask, static_mask
 from pipeline.sfm import (
+    MATCHERS,
+    MODES,
     FeatureOptions,
     Frames,
+    MapperOptions,
     MatchingOptions,
+    MatchMethod,
+    Mode,
     SfmError,
+    SfmOptions,
     collect_frames,
     drop_stationary,
     pose_prior_pairs,
@@ -24,6 +33,7 @@ from pipeline.sfm import (
 from pipeline.sources.synthetic import SyntheticConfig, make_synthetic
 from pipeline.synthetic import LABEL_GRIPPER, SceneConfig, TabletopScene
 from safeset.conventions import make_pose, so3_exp
+from safeset.errors import ConfigError, SafesetInputError
 from stages.sfm import SfmConfig, run
 
 # Tolerances of issue 3 (the embedded default's checks).
@@ -59,7 +69,10 @@ def _store(ds: DemoDataset, tmp_path: Path, **changes) -> Path:
 
 def _run(store: Path, tmp_path: Path, **cfg) -> tuple[Path, dict, dict]:
     out = run(SfmConfig(demos=store, out_dir=tmp_path / "sfm", **cfg))
-    return out, json.loads((out / "metrics.json").read_text()), json.loads((out / "alignment.json").read_text())
+    align = json.loads((out / "alignment.json").read_text())
+    # The typed artifact reads back every key the stage wrote.
+    assert to_jsonable(Alignment.load(out / "alignment.json").to_dict()) == align
+    return out, json.loads((out / "metrics.json").read_text()), align
 
 
 def _check_artifacts(out: Path, ds: DemoDataset, n_images: int) -> None:
@@ -115,12 +128,52 @@ def test_pair_selection() -> None:
 
 
 def test_config_names_bad_values() -> None:
-    with pytest.raises(ValueError, match="'bogus'"):
+    with pytest.raises(ConfigError, match="'bogus'"):
         SfmConfig(mode="bogus")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="1.5"):
+    with pytest.raises(ConfigError, match="1.5"):
         SfmConfig(min_registration_rate=1.5)
-    with pytest.raises(ValueError, match="matching.num_threads.*got 0"):
+    with pytest.raises(ConfigError, match="'bogus'"):
+        SfmOptions(mode="bogus")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="matching.num_threads.*got 0"):
         MatchingOptions(num_threads=0)
+    with pytest.raises(ConfigError, match="'bogus'"):
+        MatchingOptions(method="bogus")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="features.upscale.*0"):
+        FeatureOptions(upscale=0)
+    with pytest.raises(ConfigError, match="ba_global_ratio.*1.0"):
+        MapperOptions(ba_global_ratio=1.0)
+    with pytest.raises(ConfigError, match="frame_stride.*0"):
+        SfmConfig(frame_stride=0)
+
+
+def test_stage_config_is_the_library_options() -> None:
+    """The stage hands its config to `reconstruct` whole: every option is a field of it, with the same default."""
+    import dataclasses
+
+    cfg, opts = SfmConfig(), SfmOptions()
+    assert isinstance(cfg, SfmOptions)
+    for f in dataclasses.fields(SfmOptions):
+        assert getattr(cfg, f.name) == getattr(opts, f.name), f.name
+    assert typing.get_args(Mode) == MODES == ("auto", "incremental", "known_poses")
+    assert typing.get_args(MatchMethod) == MATCHERS == ("auto", "sequential", "exhaustive")
+
+
+def test_sfm_error_is_bad_input_not_a_bug() -> None:
+    assert issubclass(SfmError, SafesetInputError) and not issubclass(SfmError, ValueError)
+
+
+def test_package_reexports_the_public_api() -> None:
+    """`from pipeline.sfm import X` works for every name of `__all__`, and each submodule owns what it lists."""
+    import importlib
+
+    import pipeline.sfm as sfm
+
+    for name in sfm.__all__:
+        assert hasattr(sfm, name), name
+    for mod in ("align", "epipolar", "errors", "features", "frames", "mapping", "options", "pairs", "reconstruct"):
+        m = importlib.import_module(f"pipeline.sfm.{mod}")
+        for name in m.__all__:
+            assert getattr(sfm, name) is getattr(m, name), f"pipeline.sfm.{mod}.{name}"
 
 
 @pytest.mark.slow

@@ -148,3 +148,39 @@ def test_hand_eye_rejects_single_axis_rotations() -> None:
         hand_eye_scaled(world_from_eef, sfm_from_cam)
     with pytest.raises(ValueError, match="motion pairs"):
         hand_eye_scaled(world_from_eef, sfm_from_cam, min_rotation_deg=1e3)
+
+
+def _registered(rng: np.random.Generator, X: np.ndarray, robot_from_sfm: Sim3, n: int = 40
+                ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Noiseless registered cameras ``sfm_from_cam`` and eef poses ``world_from_eef``, by image name."""
+    world_from_eef = _motions(rng, n)
+    sfm_from_cam = robot_from_sfm.inverse().transform_pose(world_from_eef @ X)
+    names = [f"e0/{t:05d}.png" for t in range(n)]
+    return dict(zip(names, sfm_from_cam, strict=True)), dict(zip(names, world_from_eef, strict=True))
+
+
+@pytest.mark.parametrize("mount_known", [True, False])
+def test_align_to_robot_takes_the_options_whole(mount_known: bool) -> None:
+    """`align_to_robot(..., SfmOptions)` recovers robot_from_sfm (and the mount by hand-eye when unknown)."""
+    from pipeline.sfm import RobotAlignment, SfmOptions, align_to_robot
+
+    rng = np.random.default_rng(3)
+    X = make_pose(so3_exp([0.15, -0.3, 0.05]), [0.0, -0.04, -0.10])
+    truth = Sim3(0.05, so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    sfm_from_cam, world_from_eef = _registered(rng, X, truth)
+    res = align_to_robot(sfm_from_cam, world_from_eef, X if mount_known else None, SfmOptions(sim3_max_error_m=1e-3))
+    assert isinstance(res, RobotAlignment) and res.inliers == len(sfm_from_cam)
+    assert (res.hand_eye is None) == mount_known
+    np.testing.assert_allclose(res.robot_from_sfm.matrix, truth.matrix, atol=HANDEYE_T_TOL_M)
+    assert np.linalg.norm(res.eef_from_cam[:3, 3] - X[:3, 3]) < HANDEYE_T_TOL_M
+    assert rotation_angle_deg(res.eef_from_cam[:3, :3], X[:3, :3]) < HANDEYE_R_TOL_DEG
+    assert res.camera_center_rmse_m < HANDEYE_T_TOL_M and res.rotation_error_deg < HANDEYE_R_TOL_DEG
+
+
+def test_align_to_robot_needs_three_images() -> None:
+    from pipeline.sfm import SfmError, SfmOptions, align_to_robot
+
+    rng = np.random.default_rng(4)
+    sfm_from_cam, world_from_eef = _registered(rng, np.eye(4), Sim3.identity(), n=2)
+    with pytest.raises(SfmError, match="only 2 images registered"):
+        align_to_robot(sfm_from_cam, world_from_eef, np.eye(4), SfmOptions())

@@ -103,7 +103,9 @@ def test_init_from_sfm_outputs(tiny_store: Path, tmp_path: Path) -> None:
     """Points, camera mount and mask from the sfm stage's files are used when present."""
     import open3d as o3d
 
+    from pipeline.alignment import Alignment
     from pipeline.masks import save_mask
+    from pipeline.sim3 import Sim3
     from pipeline.splat.init import points_from_depth
 
     ds = read_demo_store(tiny_store)
@@ -114,7 +116,9 @@ def test_init_from_sfm_outputs(tiny_store: Path, tmp_path: Path) -> None:
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd.colors = o3d.utility.Vector3dVector(cols)
     o3d.io.write_point_cloud(str(sfm / "points.ply"), pcd)
-    (sfm / "alignment.json").write_text(json.dumps({"eef_from_cam": ds.eef_from_cam.tolist()}))
+    Alignment(mode="known_poses", mode_reason="test", robot_from_sfm=Sim3.identity(), inliers=1, registered_images=1,
+              images=1, camera_center_rmse_m=0.0, rotation_error_deg=0.0, eef_from_cam=ds.eef_from_cam,
+              eef_from_cam_estimated=False).save(sfm / "alignment.json")
     mask = np.zeros((ds.image_size[1], ds.image_size[0]), bool)
     mask[-5:, :6] = True
     save_mask(sfm / "mask.png", mask)
