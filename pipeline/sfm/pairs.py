@@ -96,7 +96,7 @@ def match(database: Path, frames: Frames, opts: MatchingOptions, world_from_cam:
     mopts.num_threads = opts.num_threads
     mopts.use_gpu = False
     mopts.sift.max_ratio = opts.max_ratio
-    # Matching and verification run apart so that each gets its own threads: see the module docstring.
+    # Matching and verification run apart so that each gets its own threads: see :mod:`pipeline.sfm`.
     mopts.skip_geometric_verification = True
     vopts = pycolmap.TwoViewGeometryOptions()
     vopts.min_num_inliers = opts.min_num_inliers

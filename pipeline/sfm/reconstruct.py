@@ -79,7 +79,6 @@ class SfmResult:
     def points3d(self) -> int:
         return int(self.reconstruction.num_points3D())
 
-
     def alignment(self, eef_from_cam_given: np.ndarray | None,
                   ground_truth: dict[str, Any] | None = None) -> Alignment:
         """The sfm stage's artifact: this result's alignment, against the demo store's mount (None = unknown)."""
@@ -130,7 +129,7 @@ def _registered_known(rec: Any, min_obs: int) -> int:
 def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_from_cam: np.ndarray | None,
                 work_dir: Path, options: SfmOptions, *, mask: np.ndarray | None = None,
                 progress: Callable[[str], None] | None = None) -> SfmResult:
-    """Reconstruct ``frames`` and bring the model into the robot frame (see the module docstring).
+    """Reconstruct ``frames`` and bring the model into the robot frame (see :mod:`pipeline.sfm`).
 
     Args:
         frames: the frames and their ``world_from_eef``.
