@@ -89,9 +89,11 @@ def match(database: Path, frames: Frames, opts: MatchingOptions, world_from_cam:
     """
     import pycolmap
 
-    method = opts.method
-    if method == "auto":
+    method: Literal["sequential", "exhaustive"]
+    if opts.method == "auto":
         method = "exhaustive" if len(frames) <= opts.exhaustive_max_images else "sequential"
+    else:
+        method = opts.method
     mopts = pycolmap.FeatureMatchingOptions()
     mopts.num_threads = opts.num_threads
     mopts.use_gpu = False
