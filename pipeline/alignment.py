@@ -175,6 +175,8 @@ class Alignment:
             v = data[key]
             if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
                 raise AlignmentError(f"must be a finite number, got {v!r}", file=path, key=key)
+            if kind is int and not isinstance(v, int):
+                raise AlignmentError(f"must be an integer, got {v!r}", file=path, key=key)
             return kind(v)
 
         rotation = np.asarray(data["rotation"], np.float64)

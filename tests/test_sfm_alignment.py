@@ -101,6 +101,7 @@ def test_loads_the_unversioned_layout(tmp_path: Path) -> None:
     ({"eef_from_cam_given": np.zeros((4, 4)).tolist()}, "eef_from_cam_given", "not a rigid transform"),
     ({"rotation": [1.0, 2.0]}, "rotation", "3x3"),
     ({"scale": "big"}, "scale", "finite number"),
+    ({"inliers": 5.5}, "inliers", "integer"),
     ({"eef_from_cam_estimated": "yes"}, "eef_from_cam_estimated", "true or false"),
     ({"hand_eye": [1, 2]}, "hand_eye", "object or null"),
 ])
