@@ -67,6 +67,8 @@ stages:
       - pipeline/goal.py
       - pipeline/demo_store.py
       - pipeline/io.py
+      - pipeline/alignment.py
+      - pipeline/sim3.py
       - pipeline/synthetic.py
       - pipeline/splat
       - safeset
@@ -92,11 +94,12 @@ stages:
       - stages/sfm.py
       - stages/common.py
       - pipeline/__init__.py
-      - pipeline/sfm.py
+      - pipeline/sfm
       - pipeline/sim3.py
       - pipeline/masks.py
       - pipeline/demo_store.py
       - pipeline/io.py
+      - pipeline/alignment.py
       - safeset
       - artifacts/demos.zarr
     params:
@@ -120,6 +123,8 @@ stages:
       - pipeline/masks.py
       - pipeline/demo_store.py
       - pipeline/io.py
+      - pipeline/alignment.py
+      - pipeline/sim3.py
       - pipeline/synthetic.py
       - safeset
       - artifacts/demos.zarr
@@ -159,6 +164,8 @@ stages:
       - pipeline/synthetic.py
       - pipeline/demo_store.py
       - pipeline/io.py
+      - pipeline/alignment.py
+      - pipeline/sim3.py
       - safeset
       - artifacts/demos.zarr
       - artifacts/sfm/alignment.json
@@ -227,6 +234,8 @@ stages:
       - pipeline/sources/common.py
       - pipeline/sources/synthetic.py
       - pipeline/io.py
+      - pipeline/alignment.py
+      - pipeline/sim3.py
       - safeset
       - artifacts/demos.zarr
       - artifacts/safeset.zarr
