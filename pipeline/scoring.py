@@ -20,17 +20,20 @@ inside but truly outside (unsafe).
 
 from __future__ import annotations
 
+import enum
 import hashlib
+import json
 import logging
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from safeset import geometry
 from safeset.conventions import invert_pose
+from safeset.errors import MissingInputError, SafesetInputError
 
 log = logging.getLogger("safeset.scoring")
 
@@ -333,7 +336,16 @@ class PoseScores:
         return combine_h(self.s, 1.0, self.m_low, tau, kappa)
 
 
-@dataclass
+class NodeStatus(enum.IntEnum):
+    """How a support node's RECOG was decided (stored as uint8)."""
+
+    GATED = 0  # h < 0 whatever RECOG is (render-free upper bound below the band): never rendered, rho 0
+    PREDICTED = 1  # RECOG predicted from rendered neighbours that agree on the sign of h
+    RENDERED = 2  # rendered
+    UNRESOLVED = 3  # still uncertain when the render budget ran out: rho 0 (outside)
+
+
+@dataclass(kw_only=True)
 class SupportScores:
     """Scores at the support nodes of the grid."""
 
@@ -342,7 +354,7 @@ class SupportScores:
     rho: np.ndarray  # [M] RECOG x visible: rendered, predicted from rendered neighbours, or 0 (never rendered)
     recog: np.ndarray  # [M] RECOG as rendered or predicted (0 where never rendered)
     m_low: np.ndarray  # [M] low-dimensional margin
-    status: np.ndarray  # [M] uint8: 0 gated out (h < 0 whatever RECOG), 1 predicted, 2 rendered, 3 unresolved
+    status: np.ndarray  # [M] uint8 NodeStatus values
     tau_gate: float  # the node-level tau that gating and refinement used
     verify_checked: int  # nodes rendered only to verify the gating
     verify_sign_changes: int  # of those, how many had h of another sign than stored
@@ -358,7 +370,22 @@ class SupportScores:
         return combine_h(self.fov, self.rho, self.m_low, self.tau_gate if tau is None else tau, kappa)
 
 
-STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED, STATUS_UNRESOLVED = 0, 1, 2, 3
+@dataclass(frozen=True, kw_only=True)
+class NodeGeometry:
+    """Where the grid nodes are and what the camera sees from them: the geometry :func:`score_support` needs."""
+
+    node_xi: Callable[[np.ndarray], np.ndarray]
+    """Node indices [N, 6] -> coordinates xi [N, 6]."""
+    xi_to_cam: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+    """Coordinates [N, 6] -> (world_from_eef [N, 4, 4], world_from_cam [N, 4, 4])."""
+    goal: np.ndarray
+    """[3] goal position in the world frame (m)."""
+    K: np.ndarray
+    """[3, 3] camera intrinsics."""
+    image_size: tuple[int, int]
+    """(width, height) in pixels."""
+    constraints: LowDimConstraints
+    """The low-dimensional constraints of m_low."""
 
 
 def score_poses(world_from_eef: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray,
@@ -375,12 +402,8 @@ def score_poses(world_from_eef: np.ndarray, eef_from_cam: np.ndarray, goal: np.n
 
 def score_support(
     support_idx: np.ndarray,  # [M, 6]
-    xi_to_cam: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
-    node_xi: Callable[[np.ndarray], np.ndarray],
-    goal: np.ndarray,  # [3]
-    K: np.ndarray,  # [3, 3]
-    image_size: tuple[int, int],
-    constraints: LowDimConstraints,
+    *,
+    nodes: NodeGeometry,
     tau_gate: float,
     scorer: ViewScorer,
     params: ScoreParams,
@@ -391,10 +414,10 @@ def score_support(
 
     ``tau_gate`` is the node-level threshold (from the calib split's demo states) that decides gating and
     refinement; the final tau is calibrated afterwards on the interpolated grid (:mod:`pipeline.calibration`).
-    ``node_xi`` maps node indices [N, 6] to coordinates; ``xi_to_cam`` maps coordinates [N, 6] to
-    (world_from_eef [N, 4, 4], world_from_cam [N, 4, 4]).
+    ``nodes`` maps node indices to poses and holds the camera, goal and constraints.
     """
-    W, H = image_size
+    W, H = nodes.image_size
+    goal, K, constraints = nodes.goal, nodes.K, nodes.constraints
     p = params
     tau = tau_gate
 
@@ -403,13 +426,13 @@ def score_support(
         occluded = np.isfinite(depth) & (depth < z - p.occlusion_tol)
         return recog, (~occluded).astype(np.float64)
 
-    world_from_eef, world_from_cam = xi_to_cam(node_xi(support_idx))
+    world_from_eef, world_from_cam = nodes.xi_to_cam(nodes.node_xi(support_idx))
     fov, _, z = fov_score(world_from_cam, goal, K, W, H, p.fov_sigma)
     m_low = low_dim_margin(world_from_eef, goal, constraints)
     M = len(support_idx)
     recog = np.zeros(M)
     visible = np.zeros(M)
-    status = np.full(M, STATUS_GATED, np.uint8)
+    status = np.full(M, NodeStatus.GATED, np.uint8)
     upper = combine_h(fov, 1.0, m_low, tau, p.kappa)
     gated = upper >= -p.gate_band
 
@@ -453,33 +476,33 @@ def score_support(
         recog[new], visible[new] = rendered(world_from_cam[new], z[new])
         rendered_mask[new] = True
     keep = gated & ~rendered_mask
-    status[keep] = STATUS_PREDICTED
+    status[keep] = NodeStatus.PREDICTED
     unresolved = keep & uncertain_left
     if p.unresolved == "outside":
         recog[unresolved] = 0.0  # h = min(-tau, kappa m_low) < 0: the budget never grows the safe set
-        status[unresolved] = STATUS_UNRESOLVED
+        status[unresolved] = NodeStatus.UNRESOLVED
     refine = rendered_mask & ~coarse
 
     # A predicted node that could be inside S at any tau >= tau_min gets a render of its own (issue 14:
     # tau never rests on unseen views); past the budget it is classified outside.
-    could_be_inside = (status == STATUS_PREDICTED) & (fov * visible * recog >= p.tau_min) & (m_low >= 0)
+    could_be_inside = (status == NodeStatus.PREDICTED) & (fov * visible * recog >= p.tau_min) & (m_low >= 0)
     final = np.flatnonzero(could_be_inside)
     budget = max(p.max_renders - int(rendered_mask.sum()), 0)
     if len(final) > budget:
         budget_hit = True
         recog[final[budget:]] = 0.0
-        status[final[budget:]] = STATUS_UNRESOLVED
+        status[final[budget:]] = NodeStatus.UNRESOLVED
         final = final[:budget]
     if len(final):
         recog[final], visible[final] = rendered(world_from_cam[final], z[final])
         rendered_mask[final] = True
-    status[rendered_mask] = STATUS_RENDERED
-    rho = np.where(status == STATUS_GATED, 0.0, recog * visible)
+    status[rendered_mask] = NodeStatus.RENDERED
+    rho = np.where(status == NodeStatus.GATED, 0.0, recog * visible)
 
     # Verify on a random subset of the nodes whose sign gating or prediction decided without a render.
     rng = np.random.default_rng(p.seed)
-    pool_pred = np.flatnonzero(status == STATUS_PREDICTED)
-    pool_gated = np.flatnonzero(status == STATUS_GATED)
+    pool_pred = np.flatnonzero(status == NodeStatus.PREDICTED)
+    pool_gated = np.flatnonzero(status == NodeStatus.GATED)
     n_pred = min(len(pool_pred), p.n_verify - min(len(pool_gated), p.n_verify // 4))
     n_gated = min(len(pool_gated), p.n_verify - n_pred)
     check = np.concatenate([rng.choice(pool_pred, size=n_pred, replace=False),
@@ -493,10 +516,13 @@ def score_support(
         unsafe = int(np.sum((h_stored >= 0) & (h_true < 0)))
     log.info("support %d: gated in %d, coarse %d, refined %d, final %d, predicted %d, unresolved %d, verified %d "
              "(sign changes %d, unsafe %d)%s", M, int(gated.sum()), int(coarse.sum()), int(refine.sum()),
-             len(final), int(np.sum(status == STATUS_PREDICTED)), int(np.sum(status == STATUS_UNRESOLVED)),
+             len(final), int(np.sum(status == NodeStatus.PREDICTED)), int(np.sum(status == NodeStatus.UNRESOLVED)),
              len(check), changes, unsafe, "; render budget reached" if budget_hit else "")
-    return SupportScores(support_idx, fov, rho, recog, m_low, status, tau, int(len(check)), changes,
-                         int(np.sum(status == STATUS_RENDERED)), unsafe, n_pred, budget_hit, upper, len(final))
+    return SupportScores(support_idx=support_idx, fov=fov, rho=rho, recog=recog, m_low=m_low, status=status,
+                         tau_gate=tau, verify_checked=int(len(check)), verify_sign_changes=changes,
+                         renders=int(np.sum(status == NodeStatus.RENDERED)), verify_unsafe_sign_changes=unsafe,
+                         verify_checked_predicted=n_pred, budget_reached=budget_hit, upper=upper,
+                         final_renders=len(final))
 
 
 @dataclass
@@ -609,3 +635,207 @@ def interpolate(grid: np.ndarray, lower: np.ndarray, step: np.ndarray, xi: np.nd
 
     axes = [lower[i] + step[i] * np.arange(grid.shape[i]) for i in range(grid.ndim)]
     return RegularGridInterpolator(axes, grid, bounds_error=False, fill_value=fill)(xi)
+
+
+# --------------------------------------------------------------------------------------- the score artifact
+
+SCORE_SCHEMA = "safeset.score"
+SCORE_SCHEMA_VERSION = 1
+SCORES_FILE, SCORE_META_FILE = "scores.npz", "score.json"
+_SUPPORT_ARRAYS = ("fov", "rho", "recog", "m_low", "status")  # [M] each, beside support_idx
+_SUPPORT_COUNTS = ("verify_checked", "verify_sign_changes", "renders", "verify_unsafe_sign_changes",
+                   "verify_checked_predicted", "final_renders")
+
+
+class ScoreArtifactError(SafesetInputError):
+    """The score stage's output folder is unreadable, incomplete or of another schema (rerun the score stage)."""
+
+
+@dataclass(kw_only=True)
+class ScoredStates:
+    """States scored directly (render + encoder at the pose itself), in grid coordinates."""
+
+    xi: np.ndarray  # [N, 6] grid coordinates (p in m, phi in rad)
+    s: np.ndarray  # [N] FOV * RECOG * visible
+    m_low: np.ndarray  # [N] low-dimensional margin
+
+
+@dataclass(kw_only=True)
+class ScoreArtifact:
+    """The score stage's output (`artifacts/score/`): node scores, directly scored states and probes, and the
+    calibration and geometry the grid stage writes into the safe set.
+
+    Stored as ``scores.npz`` (arrays) and ``score.json`` (everything else), both carrying the schema name and
+    version; :meth:`save` writes them into a folder, :meth:`load` reads them back with every field equal.
+    """
+
+    scores: SupportScores
+    """The support nodes' scores (every field)."""
+    lower: np.ndarray  # [6] coordinate of node 0 per axis
+    step: np.ndarray  # [6] node spacing per axis
+    shape: tuple[int, ...]  # the lattice's node counts per axis
+    calib: ScoredStates
+    """The calib split's demo states (they calibrate tau)."""
+    test: ScoredStates
+    """The test split's demo states (reported by the grid stage)."""
+    probe: ScoredStates
+    """Off-node probes: ``probe_split`` 0 calibrate the off-node margin, 1 measure fidelity."""
+    probe_split: np.ndarray  # [P] uint8: 0 calib, 1 test
+    train_xi: np.ndarray  # [T, 6] the train split's demo states
+    test_episode_lengths: np.ndarray  # [E] frames per test episode
+    goal_position: np.ndarray  # [3] (m, world frame)
+    goal_source: str
+    world_from_ref: np.ndarray  # [4, 4] the grid's reference frame (R_ref and the goal)
+    reference_quat_xyzw: np.ndarray  # [4] R_ref as a unit quaternion
+    eef_from_cam: np.ndarray  # [4, 4] the camera mount
+    K: np.ndarray  # [3, 3] intrinsics
+    width: int  # pixels
+    height: int  # pixels
+    fov_sigma: float
+    dt: float  # median control period of the train demos (s)
+    constraints: LowDimConstraints
+    kappa: float
+    tau: float  # calibrated threshold of S (direct h)
+    margin: float  # off-node margin
+    tau_grid: float  # tau + margin: the threshold the runtime uses on the grid
+    boundary_band: float
+    identity: dict[str, Any]  # input hashes and the encoder's identity
+    train_episodes: list[str]
+    calib_episodes: list[str]
+    test_episodes: list[str]
+    params: dict[str, Any]  # the score stage's config (JSON-able)
+
+    @property
+    def tau_gate(self) -> float:
+        """The node-level tau that gating and refinement used."""
+        return self.scores.tau_gate
+
+    def camera(self) -> dict[str, Any]:
+        """The safe set's camera attribute: K, width, height, eef_from_cam."""
+        return {"K": self.K.tolist(), "width": self.width, "height": self.height,
+                "eef_from_cam": self.eef_from_cam.tolist()}
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``scores.npz`` and ``score.json`` into ``directory`` (created); returns it.
+
+        A stage replacing its output writes into :func:`pipeline.io.atomic_folder`, so a failure keeps the old one.
+        """
+        from pipeline.io import write_json
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        sc = self.scores
+        arrays: dict[str, np.ndarray] = {
+            "schema": np.array(SCORE_SCHEMA), "schema_version": np.array(SCORE_SCHEMA_VERSION),
+            "lower": self.lower, "step": self.step, "shape": np.array(self.shape),
+            "support_idx": sc.support_idx.astype(np.int32), "fov": sc.fov, "rho": sc.rho, "recog": sc.recog,
+            "m_low": sc.m_low, "status": np.asarray(sc.status, np.uint8),
+            **{f"{name}_{k}": v for name in ("calib", "test", "probe")
+               for k, v in (("xi", getattr(self, name).xi), ("s", getattr(self, name).s),
+                            ("m", getattr(self, name).m_low))},
+            "probe_split": self.probe_split, "train_xi": self.train_xi,
+            "test_episode_lengths": self.test_episode_lengths,
+        }
+        if sc.upper is not None:
+            arrays["upper"] = sc.upper
+        np.savez_compressed(directory / SCORES_FILE, **arrays)
+        write_json(directory / SCORE_META_FILE, {
+            "schema": SCORE_SCHEMA, "schema_version": SCORE_SCHEMA_VERSION,
+            "goal_position": self.goal_position, "goal_source": self.goal_source,
+            "world_from_ref": self.world_from_ref, "reference_quat_xyzw": self.reference_quat_xyzw,
+            "eef_from_cam": self.eef_from_cam, "camera": {"K": self.K, "width": self.width, "height": self.height},
+            "fov_sigma": self.fov_sigma, "dt": self.dt, "constraints": self.constraints.to_dict(),
+            "kappa": self.kappa, "tau_gate": sc.tau_gate, "tau": self.tau, "margin": self.margin,
+            "tau_grid": self.tau_grid, "boundary_band": self.boundary_band, "identity": self.identity,
+            "train_episodes": self.train_episodes, "calib_episodes": self.calib_episodes,
+            "test_episodes": self.test_episodes, "params": self.params,
+            "support_scores": {**{k: getattr(sc, k) for k in _SUPPORT_COUNTS}, "budget_reached": sc.budget_reached},
+        })
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path) -> ScoreArtifact:
+        """Read a folder written by :meth:`save`.
+
+        Raises:
+            MissingInputError: a file is missing.
+            ScoreArtifactError: a file is unreadable, lacks a key, has a bad shape or another schema version;
+                the message names the file and key and says to rerun the score stage.
+        """
+        directory = Path(directory)
+        npz, meta_file = directory / SCORES_FILE, directory / SCORE_META_FILE
+        for f in (npz, meta_file):
+            if not f.is_file():
+                raise MissingInputError(f"{f} is missing: run the score stage (`dvc repro score`)")
+        rerun = "rerun the score stage (`dvc repro score`)"
+        try:
+            meta = json.loads(meta_file.read_text())
+        except (OSError, ValueError) as exc:
+            raise ScoreArtifactError(f"file '{meta_file}' is unreadable ({exc}): {rerun}") from exc
+        try:
+            with np.load(npz, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as exc:  # also a zip cut short
+            raise ScoreArtifactError(f"file '{npz}' is unreadable ({exc}): {rerun}") from exc
+        if not isinstance(meta, dict):
+            raise ScoreArtifactError(f"file '{meta_file}' is not a JSON object: {rerun}")
+
+        def _check_schema(f: Path, schema: Any, version: Any) -> None:
+            if schema is None:
+                raise ScoreArtifactError(f"file '{f}', key 'schema': missing (written by an older score stage): "
+                                         f"{rerun}")
+            if str(schema) != SCORE_SCHEMA:
+                raise ScoreArtifactError(f"file '{f}', key 'schema': {str(schema)!r} is not {SCORE_SCHEMA!r}")
+            if version is None or int(version) != SCORE_SCHEMA_VERSION:
+                raise ScoreArtifactError(f"file '{f}', key 'schema_version': {version} is not "
+                                         f"{SCORE_SCHEMA_VERSION}: {rerun}")
+
+        _check_schema(npz, arrays.get("schema"), arrays.get("schema_version"))
+        _check_schema(meta_file, meta.get("schema"), meta.get("schema_version"))
+
+        def a(key: str) -> np.ndarray:
+            if key not in arrays:
+                raise ScoreArtifactError(f"file '{npz}' lacks key '{key}': {rerun}")
+            return arrays[key]
+
+        def m(*keys: str) -> Any:
+            v = meta
+            for i, k in enumerate(keys):
+                if not isinstance(v, dict) or k not in v:
+                    raise ScoreArtifactError(f"file '{meta_file}' lacks key '{'.'.join(keys[:i + 1])}': {rerun}")
+                v = v[k]
+            return v
+
+        idx = a("support_idx").astype(np.int64)
+        n = len(idx)
+        for key in (*_SUPPORT_ARRAYS, *(("upper",) if "upper" in arrays else ())):
+            if a(key).shape != (n,):
+                raise ScoreArtifactError(f"file '{npz}', key '{key}': shape {a(key).shape}, expected ({n},) like "
+                                         f"support_idx: {rerun}")
+        scores = SupportScores(
+            support_idx=idx, fov=a("fov"), rho=a("rho"), recog=a("recog"), m_low=a("m_low"),
+            status=a("status").astype(np.uint8), tau_gate=float(m("tau_gate")),
+            **{k: int(m("support_scores", k)) for k in _SUPPORT_COUNTS},
+            budget_reached=bool(m("support_scores", "budget_reached")), upper=arrays.get("upper"))
+
+        def states(name: str) -> ScoredStates:
+            return ScoredStates(xi=a(f"{name}_xi"), s=a(f"{name}_s"), m_low=a(f"{name}_m"))
+
+        try:
+            constraints = LowDimConstraints(**m("constraints"))
+        except TypeError as exc:
+            raise ScoreArtifactError(f"file '{meta_file}', key 'constraints': {exc}: {rerun}") from exc
+        return cls(
+            scores=scores, lower=a("lower"), step=a("step"), shape=tuple(int(k) for k in a("shape")),
+            calib=states("calib"), test=states("test"), probe=states("probe"), probe_split=a("probe_split"),
+            train_xi=a("train_xi"), test_episode_lengths=a("test_episode_lengths"),
+            goal_position=np.asarray(m("goal_position"), float), goal_source=str(m("goal_source")),
+            world_from_ref=np.asarray(m("world_from_ref"), float),
+            reference_quat_xyzw=np.asarray(m("reference_quat_xyzw"), float),
+            eef_from_cam=np.asarray(m("eef_from_cam"), float), K=np.asarray(m("camera", "K"), float),
+            width=int(m("camera", "width")), height=int(m("camera", "height")),
+            fov_sigma=float(m("fov_sigma")), dt=float(m("dt")), constraints=constraints,
+            kappa=float(m("kappa")), tau=float(m("tau")), margin=float(m("margin")),
+            tau_grid=float(m("tau_grid")), boundary_band=float(m("boundary_band")), identity=dict(m("identity")),
+            train_episodes=list(m("train_episodes")), calib_episodes=list(m("calib_episodes")),
+            test_episodes=list(m("test_episodes")), params=dict(m("params")))

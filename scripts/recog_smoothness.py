@@ -21,7 +21,7 @@ from tqdm import tqdm
 from pipeline.candidates import xi_to_pose
 from pipeline.demo_store import read_demo_store
 from pipeline.goal import estimate_goal
-from pipeline.scoring import STATUS_RENDERED, combine_h, recog_variation
+from pipeline.scoring import NodeStatus, ScoreArtifact, combine_h, recog_variation
 from stages.common import load_params, setup_logging
 from stages.score import ScoreConfig, _set_threads, build_view_scorer, load_eef_from_cam
 
@@ -32,8 +32,8 @@ AXES = ("x", "y", "z", "phi_x", "phi_y", "phi_z")
 class ProbeConfig:
     """Probe the smoothness of RECOG on the score stage's lattice."""
 
-    scores: Path = Path("artifacts/score/scores.npz")
-    """The score stage's scores (nodes, their h and the lattice)."""
+    scores: Path = Path("artifacts/score")
+    """The score stage's output folder (nodes, their h and the lattice)."""
     nodes: int = 120
     """Rendered nodes to probe, drawn among those with |h| < band."""
     band: float = 0.1
@@ -47,16 +47,14 @@ class ProbeConfig:
 
 
 def run(cfg: ProbeConfig, score_cfg: ScoreConfig) -> dict:
-    if not cfg.scores.exists():
-        raise FileNotFoundError(f"{cfg.scores} is missing: run `dvc repro score`")
-    with np.load(cfg.scores) as z:
-        s = {k: z[k] for k in ("lower", "step", "support_idx", "fov", "recog", "m_low", "status", "tau")}
-    h = combine_h(s["fov"], s["recog"], s["m_low"], float(s["tau"]), score_cfg.scoring.kappa)
-    pool = np.flatnonzero((s["status"] == STATUS_RENDERED) & (np.abs(h) < cfg.band))
+    art = ScoreArtifact.load(cfg.scores)
+    sc = art.scores
+    h = combine_h(sc.fov, sc.recog, sc.m_low, art.tau_gate, art.kappa)  # at the tau that refinement decided on
+    pool = np.flatnonzero((sc.status == NodeStatus.RENDERED) & (np.abs(h) < cfg.band))
     if len(pool) == 0:
         raise ValueError(f"{cfg.scores}: no rendered node has |h| < {cfg.band}")
     pick = np.random.default_rng(cfg.seed).choice(pool, size=min(cfg.nodes, len(pool)), replace=False)
-    xi = s["lower"] + s["support_idx"][pick] * s["step"]
+    xi = art.lower + sc.support_idx[pick] * art.step
 
     ds = read_demo_store(score_cfg.demos)
     goal = estimate_goal(ds)
@@ -65,12 +63,12 @@ def run(cfg: ProbeConfig, score_cfg: ScoreConfig) -> dict:
     scorer, _ = build_view_scorer(score_cfg, ds.K, ds.image_size, goal.position)
     fr = np.asarray(cfg.fractions, float)
     with tqdm(total=len(xi) * (1 + 6 * len(fr)), desc="probe renders", unit="view") as bar:
-        d = recog_variation(scorer, xi, s["step"], fr, lambda x: xi_to_pose(x, goal.R_ref) @ eef_from_cam,
+        d = recog_variation(scorer, xi, art.step, fr, lambda x: xi_to_pose(x, goal.R_ref) @ eef_from_cam,
                             score_cfg.scoring.chunk_size, bar.update)
     table = {AXES[a]: {f"{f:g}": {"median": round(float(np.median(d[a, i])), 4),
                                   "q90": round(float(np.quantile(d[a, i], 0.9)), 4)}
                        for i, f in enumerate(fr)} for a in range(6)}
-    result = {"nodes": len(xi), "band": cfg.band, "step": s["step"].tolist(), "abs_recog_change": table}
+    result = {"nodes": len(xi), "band": cfg.band, "step": art.step.tolist(), "abs_recog_change": table}
     print(f"|RECOG change| (median / q90) at {len(xi)} nodes with |h| < {cfg.band}, by fraction of the step")
     print("axis   " + "".join(f"{f:>16g}" for f in fr))
     for name, row in table.items():

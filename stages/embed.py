@@ -24,7 +24,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.io import atomic_output, write_json
+from pipeline.io import atomic_folder, write_json
 from stages.common import main
 
 log = logging.getLogger("safeset.embed")
@@ -159,7 +159,8 @@ SPLIT_CODES = {"train": 0, "calib": 1, "test": 2}
 
 
 def run(cfg: EmbedConfig) -> Path:
-    """Embed, fit (train), calibrate (calib), check (test); returns the statistics file `out_dir/recog.npz`."""
+    """Embed, fit (train), calibrate (calib), check (test); returns the output folder `out_dir` (the statistics
+    are `out_dir/recog.npz`), written all at once (:func:`pipeline.io.atomic_folder`)."""
     from tqdm import tqdm
 
     from pipeline.demo_store import read_demo_store
@@ -325,28 +326,28 @@ def run(cfg: EmbedConfig) -> Path:
                    "metrics": {k: metrics[k] for k in ("rendering_gap", "auroc_1step", "auroc_2step", "auroc_far",
                                                        "shrinkage")}}
 
-    cfg.out_dir.mkdir(parents=True, exist_ok=True)
-    recog.save(cfg.out_dir / "recog.npz")
-    with atomic_output(cfg.out_dir / "embeddings.npz") as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(
-            fh, real=real_emb, real_episode=real_ep_a, real_frame=real_t_a, real_split=real_split, real_d2=d2_real,
-            split_names=np.array(list(SPLIT_CODES)), render=render_emb, render_index=sel, render_d2=d2_render,
-            far=far_emb, far_world_from_eef=far_eef, far_kind=far_kind, far_d2=d2_far,
-            step=step_emb, step_world_from_eef=step_eef_a, step_count=step_count_a, step_kind=step_kind_a,
-            step_d2=d2_step, episode_names=np.array([e.name for e in ds.episodes]))
-    _plot_hist(cfg.out_dir / "d2_hist.png", {
-        "train frames (fit)": groups["train_real"],
-        f"calib {renderer_name} renders (calibration)": d2_cal,
-        f"test {renderer_name} renders": d2_test,
-        "1 lattice step from test": groups["1step"], "2 lattice steps from test": groups["2step"],
-        "far renders": d2_far}, recog, metrics)
-    metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
-    write_json(cfg.out_dir / "metrics.json", metrics)
+    with atomic_folder(cfg.out_dir) as tmp:
+        recog.save(tmp / "recog.npz")
+        with open(tmp / "embeddings.npz", "wb") as fh:
+            np.savez_compressed(
+                fh, real=real_emb, real_episode=real_ep_a, real_frame=real_t_a, real_split=real_split,
+                real_d2=d2_real, split_names=np.array(list(SPLIT_CODES)), render=render_emb, render_index=sel,
+                render_d2=d2_render, far=far_emb, far_world_from_eef=far_eef, far_kind=far_kind, far_d2=d2_far,
+                step=step_emb, step_world_from_eef=step_eef_a, step_count=step_count_a, step_kind=step_kind_a,
+                step_d2=d2_step, episode_names=np.array([e.name for e in ds.episodes]))
+        _plot_hist(tmp / "d2_hist.png", {
+            "train frames (fit)": groups["train_real"],
+            f"calib {renderer_name} renders (calibration)": d2_cal,
+            f"test {renderer_name} renders": d2_test,
+            "1 lattice step from test": groups["1step"], "2 lattice steps from test": groups["2step"],
+            "far renders": d2_far}, recog, metrics)
+        metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
+        write_json(tmp / "metrics.json", metrics)
     log.info("RECOG: D^2 median test real %.1f, test render %.1f (gap x%.2f), 1 step %.1f, 2 steps %.1f, far %.1f; "
              "AUROC 1 step %.3f, 2 steps %.3f, far %.3f", med["test_real"], med["test_render"],
              metrics["rendering_gap"], med["1step"], med["2step"], med["far"], metrics["auroc_1step"],
              metrics["auroc_2step"], metrics["auroc_far"])
-    return cfg.out_dir / "recog.npz"
+    return cfg.out_dir
 
 
 def _plot_hist(path: Path, groups: dict[str, np.ndarray], recog, metrics: dict) -> None:
@@ -373,8 +374,7 @@ def _plot_hist(path: Path, groups: dict[str, np.ndarray], recog, metrics: dict) 
                  f"far {metrics['auroc_far']:.3f}; gap x{metrics['rendering_gap']:.2f}")
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
+    fig.savefig(path, format="png")
     plt.close(fig)
 
 

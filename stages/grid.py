@@ -26,7 +26,7 @@ import numpy as np
 from pipeline.calibration import fidelity
 from pipeline.candidates import xi_to_pose
 from pipeline.io import atomic_output, hash_path, write_json
-from pipeline.scoring import STATUS_RENDERED, SupportScores, combine_h, dense_components, dense_rho
+from pipeline.scoring import SCORES_FILE, ScoreArtifact, combine_h, dense_components, dense_rho
 from safeset.conventions import invert_pose, matrix_to_quat, so3_exp
 from safeset.schema import write_safeset
 from stages.common import main
@@ -77,22 +77,6 @@ class GridStageConfig:
         self.scores, self.out, self.report_dir = Path(self.scores), Path(self.out), Path(self.report_dir)
 
 
-def load_scores(directory: Path) -> tuple[dict, SupportScores, dict]:
-    """The score stage's arrays, the node scores as :class:`SupportScores`, and its score.json."""
-    npz, meta_file = directory / "scores.npz", directory / "score.json"
-    for f in (npz, meta_file):
-        if not f.exists():
-            raise FileNotFoundError(f"{f} is missing: run `dvc repro score`")
-    with np.load(npz) as z:
-        arrays = {k: z[k] for k in z.files}
-    meta = json.loads(meta_file.read_text())
-    status = arrays["status"]
-    scores = SupportScores(arrays["support_idx"].astype(int), arrays["fov"], arrays["rho"], arrays["recog"],
-                           arrays["m_low"], status, float(meta["tau_gate"]), verify_checked=0, verify_sign_changes=0,
-                           renders=int(np.sum(status == STATUS_RENDERED)))
-    return arrays, scores, meta
-
-
 def unseen_poses(world_from_eef: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray,
                  width: int, border_px: float) -> np.ndarray:
     """The poses [N, 4, 4] turned about the camera's y axis until the goal projects ``border_px`` beyond
@@ -116,31 +100,30 @@ def run(cfg: GridStageConfig) -> Path:
     import safeset
 
     t0 = time.perf_counter()
-    arrays, scores, meta = load_scores(cfg.scores)
-    shape = tuple(int(n) for n in arrays["shape"])
-    lower, step = arrays["lower"], arrays["step"]
-    kappa, tau, margin, tau_grid = (float(meta[k]) for k in ("kappa", "tau", "margin", "tau_grid"))
+    art = ScoreArtifact.load(cfg.scores)
+    scores, shape, lower, step = art.scores, art.shape, art.lower, art.step
+    kappa, tau, margin, tau_grid = art.kappa, art.tau, art.margin, art.tau_grid
     rho, support = dense_rho(shape, scores)
-    camera = {**meta["camera"], "eef_from_cam": meta["eef_from_cam"]}
-    ident = meta["identity"]
+    camera = art.camera()
+    ident = art.identity
     common = dict(
-        rho=rho, support=support, lower=lower, step=step, reference_quat_xyzw=meta["reference_quat_xyzw"],
-        camera=camera, goal_position=meta["goal_position"], fov_sigma=float(meta["fov_sigma"]),
-        constraints=meta["constraints"], tau=tau_grid, kappa=kappa, h_out=cfg.h_out, alpha=cfg.alpha,
-        dt=float(meta["dt"]), gamma=cfg.gamma, recovery_speed=tuple(cfg.recovery_speed),
+        rho=rho, support=support, lower=lower, step=step, reference_quat_xyzw=art.reference_quat_xyzw,
+        camera=camera, goal_position=art.goal_position, fov_sigma=art.fov_sigma,
+        constraints=art.constraints.to_dict(), tau=tau_grid, kappa=kappa, h_out=cfg.h_out, alpha=cfg.alpha,
+        dt=art.dt, gamma=cfg.gamma, recovery_speed=tuple(cfg.recovery_speed),
         components=dense_components(shape, scores), encoder_id=ident.get("encoder_id", ""),
         encoder_hash=ident.get("encoder_hash", ""),
         input_hashes={k: v for k, v in ident.items() if k.endswith("_hash") and not k.startswith("encoder")}
-        | {"scores": hash_path(cfg.scores / "scores.npz")},
-        params={"score": meta["params"], "grid": asdict(cfg)},
-        provenance={"stage": "grid", "goal_source": meta["goal_source"], "tau_direct": tau, "offnode_margin": margin,
-                    "tau_gate": float(meta["tau_gate"]), "train_episodes": meta["train_episodes"],
-                    "calib_episodes": meta["calib_episodes"], "test_episodes": meta["test_episodes"]},
+        | {"scores": hash_path(cfg.scores / SCORES_FILE)},
+        params={"score": art.params, "grid": asdict(cfg)},
+        provenance={"stage": "grid", "goal_source": art.goal_source, "tau_direct": tau, "offnode_margin": margin,
+                    "tau_gate": art.tau_gate, "train_episodes": art.train_episodes,
+                    "calib_episodes": art.calib_episodes, "test_episodes": art.test_episodes},
     )
 
     # Measured with the runtime on the written artifact; removed again when it excludes the test demos.
-    R_ref = np.asarray(meta["world_from_ref"])[:3, :3]
-    probe_test = arrays["probe_split"] == 1
+    R_ref = art.world_from_ref[:3, :3]
+    probe_test = art.probe_split == 1
 
     def h_at(ss: safeset.SafeSet, xi: np.ndarray) -> np.ndarray:
         T = xi_to_pose(xi, R_ref)
@@ -151,12 +134,12 @@ def run(cfg: GridStageConfig) -> Path:
 
     write_safeset(cfg.out, layout=cfg.layout, **common)
     ss = safeset.load(cfg.out)
-    h_test_demo = h_at(ss, arrays["test_xi"])
-    h_calib_demo = h_at(ss, arrays["calib_xi"])
-    h_probe = h_at(ss, arrays["probe_xi"])
-    h_probe_direct = direct_h(arrays["probe_s"], arrays["probe_m"])
-    test_fid = fidelity(h_probe[probe_test], h_probe_direct[probe_test], float(meta["boundary_band"]))
-    calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], float(meta["boundary_band"]))
+    h_test_demo = h_at(ss, art.test.xi)
+    h_calib_demo = h_at(ss, art.calib.xi)
+    h_probe = h_at(ss, art.probe.xi)
+    h_probe_direct = direct_h(art.probe.s, art.probe.m_low)
+    test_fid = fidelity(h_probe[probe_test], h_probe_direct[probe_test], art.boundary_band)
+    calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], art.boundary_band)
     demo_inside = float(np.mean(h_test_demo >= 0))
     if demo_inside < cfg.min_demo_inside:
         _remove(cfg.out)
@@ -167,11 +150,8 @@ def run(cfg: GridStageConfig) -> Path:
     for layout in cfg.extra_layouts:
         write_safeset(cfg.out.with_name(cfg.out.name + ".zip") if layout == "zip" else cfg.out, layout=layout, **common)
 
-    eef_from_cam = np.asarray(meta["eef_from_cam"], float)
-    K = np.asarray(meta["camera"]["K"], float)
-    test_T = xi_to_pose(arrays["test_xi"], R_ref)
-    unseen = unseen_poses(test_T, eef_from_cam, np.asarray(meta["goal_position"]), K, int(meta["camera"]["width"]),
-                          cfg.unseen_border_px)
+    test_T = xi_to_pose(art.test.xi, R_ref)
+    unseen = unseen_poses(test_T, art.eef_from_cam, art.goal_position, art.K, art.width, cfg.unseen_border_px)
     h_unseen = ss.h_batch(unseen[:, :3, 3], matrix_to_quat(unseen[:, :3, :3]))
     h_nodes = _node_h(cfg.out)
     cell = float(np.prod(step))
@@ -180,7 +160,7 @@ def run(cfg: GridStageConfig) -> Path:
     score_m = json.loads(score_metrics.read_text()) if score_metrics.exists() else {}
     with atomic_output(cfg.report_dir) as tmp:
         tmp.mkdir()
-        _plot_slices(tmp, h_nodes, lower, step, arrays["test_xi"], h_test_demo, cfg.slice_offsets_deg)
+        _plot_slices(tmp, h_nodes, lower, step, art.test.xi, h_test_demo, cfg.slice_offsets_deg)
         write_json(tmp / "metrics.json", {
             "safe_set_volume": inside_nodes * cell,
             "safe_set_volume_units": "m^3 rad^3 (nodes inside x cell volume)",
@@ -189,15 +169,15 @@ def run(cfg: GridStageConfig) -> Path:
             "grid_shape": list(shape),
             "demo_inside_fraction": demo_inside,
             "demo_inside_fraction_calib": float(np.mean(h_calib_demo >= 0)),
-            "demo_inside_direct_fraction": float(np.mean(direct_h(arrays["test_s"], arrays["test_m"]) >= 0)),
+            "demo_inside_direct_fraction": float(np.mean(direct_h(art.test.s, art.test.m_low) >= 0)),
             "unseen_outside_fraction": float(np.mean(h_unseen < 0)),
             **test_fid,
             "calib_probes": calib_fid,
-            "probe_renders": int(len(arrays["probe_xi"])),
+            "probe_renders": int(len(art.probe.xi)),
             "tau": tau,
             "offnode_margin": margin,
             "tau_grid": tau_grid,
-            "tau_gate": float(meta["tau_gate"]),
+            "tau_gate": art.tau_gate,
             "renders": scores.renders,
             "render_reduction": score_m.get("render_reduction"),
             "renders_per_s": score_m.get("renders_per_s"),

@@ -22,8 +22,9 @@ from typing import Literal
 import numpy as np
 
 from pipeline.encoders import KINDS, EncoderOptions, EncoderSpec
-from pipeline.io import atomic_output, write_json
+from pipeline.io import atomic_folder, write_json
 from pipeline.policy import BCModelConfig, BCTrainConfig
+from safeset.errors import ConfigError
 from stages.common import main
 
 log = logging.getLogger("safeset.policy")
@@ -56,21 +57,28 @@ class PolicyConfig:
 
 
 def run(cfg: PolicyConfig) -> Path:
-    """Train (or record) the policy; returns the checkpoint folder `out_dir/model`."""
+    """Train (or record) the policy; returns the output folder `out_dir` (the checkpoint is `out_dir/model`).
+
+    The whole folder is written at once (:func:`pipeline.io.atomic_folder`): a failed run keeps the old one.
+    """
     t0 = time.perf_counter()
-    model_dir = cfg.out_dir / "model"
-    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.checkpoint and Path(cfg.checkpoint).resolve().is_relative_to(cfg.out_dir.resolve()):
+        raise ConfigError(f"policy.checkpoint {cfg.checkpoint!r} lies inside policy.out_dir {str(cfg.out_dir)!r}, "
+                          "which the stage replaces: move the checkpoint or choose another out_dir")
     history: list[dict] = []
-    if cfg.checkpoint:
-        metrics = _record_checkpoint(cfg, model_dir)
-    else:
-        metrics, history = _train(cfg, model_dir)
-    _write_curves(cfg.out_dir, history)
-    metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
-    metrics["cpu_count"] = os.cpu_count()
-    metrics["load_average_1min"] = round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
-    write_json(cfg.out_dir / "metrics.json", metrics)
-    return model_dir
+    with atomic_folder(cfg.out_dir) as tmp:
+        model = tmp / "model"
+        model.mkdir()
+        if cfg.checkpoint:
+            metrics = _record_checkpoint(cfg, model)
+        else:
+            metrics, history = _train(cfg, model, cfg.out_dir / "model")
+        _write_curves(tmp, history)
+        metrics["wall_time_s"] = round(time.perf_counter() - t0, 2)
+        metrics["cpu_count"] = os.cpu_count()
+        metrics["load_average_1min"] = round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
+        write_json(tmp / "metrics.json", metrics)
+    return cfg.out_dir
 
 
 def _record_checkpoint(cfg: PolicyConfig, model_dir: Path) -> dict:
@@ -82,16 +90,15 @@ def _record_checkpoint(cfg: PolicyConfig, model_dir: Path) -> dict:
     encoders = load_encoders(spec)  # fails early, naming the file, if the checkpoint does not load
     info = {"spec": spec.to_dict(), "weights_hash": encoders[0].weights_hash,
             "cameras": [e.spec.camera for e in encoders if e.spec], "trained_here": False}
-    with atomic_output(model_dir) as tmp:
-        tmp.mkdir()
-        write_json(tmp / "encoder.json", info)
+    write_json(model_dir / "encoder.json", info)
     log.info("using %s checkpoint %s (encoder %s, %d-d feature)", spec.kind, spec.path, encoders[0].encoder_id,
              encoders[0].dim)
     return {"trained": False, "checkpoint": cfg.checkpoint, "checkpoint_kind": spec.kind,
             "encoder_id": encoders[0].encoder_id, "feature_dim": encoders[0].dim}
 
 
-def _train(cfg: PolicyConfig, model_dir: Path) -> tuple[dict, list[dict]]:
+def _train(cfg: PolicyConfig, model_dir: Path, final_dir: Path) -> tuple[dict, list[dict]]:
+    """Train into ``model_dir``; ``final_dir`` is where it ends up (the encoder pointer names it)."""
     from pipeline.demo_store import read_demo_store
     from pipeline.io import hash_path
     from pipeline.policy import frames_of, train_bc
@@ -111,12 +118,10 @@ def _train(cfg: PolicyConfig, model_dir: Path) -> tuple[dict, list[dict]]:
             "action_space": ds.extra.get("synthetic", {}).get("action_space", "as recorded")}
     policy, history = train_bc(train, val, cfg.model, cfg.train, dataset_info=info)
     train_time = time.perf_counter() - t0
-    with atomic_output(model_dir) as tmp:
-        tmp.mkdir()
-        policy.save(tmp)
-        spec = EncoderSpec(kind="policy", path=str(model_dir))
-        write_json(tmp / "encoder.json", {"spec": spec.to_dict(), "weights_hash": hash_path(tmp / "model.safetensors"),
-                                          "cameras": [""], "trained_here": True})
+    policy.save(model_dir)
+    spec = EncoderSpec(kind="policy", path=str(final_dir))
+    write_json(model_dir / "encoder.json", {"spec": spec.to_dict(), "weights_hash": hash_path(model_dir / "model.safetensors"),
+                                            "cameras": [""], "trained_here": True})
     last = history[-1] if history else {}
     e2e = [r for r in history if r["phase"] == "end_to_end"]
     # Per-dimension error on the calib frames, in the actions' own units.
@@ -147,7 +152,7 @@ def _grippers(ds, names: list[str]) -> np.ndarray:
 
 def _write_curves(out_dir: Path, history: list[dict]) -> None:
     for name, key in (("loss_train.csv", "train_loss"), ("loss_val.csv", "val_loss")):
-        with atomic_output(out_dir / name) as tmp, open(tmp, "w", newline="") as fh:
+        with open(out_dir / name, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(["step", key, "phase"])
             for row in history:

@@ -35,14 +35,15 @@ from pipeline.candidates import (
 )
 from pipeline.demo_store import read_demo_store
 from pipeline.goal import estimate_goal
-from pipeline.io import atomic_output, hash_path, write_json
+from pipeline.io import atomic_folder, hash_path, to_jsonable, write_json
 from pipeline.scoring import (
-    STATUS_GATED,
-    STATUS_PREDICTED,
-    STATUS_UNRESOLVED,
     ChunkCache,
     LowDimConfig,
+    NodeGeometry,
+    NodeStatus,
     PoseScores,
+    ScoreArtifact,
+    ScoredStates,
     ScoreParams,
     ViewScorer,
     calibrate_tau,
@@ -176,8 +177,10 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
         # The node-level tau (gating and refinement) from direct renders at the calib split's demo states.
         calib = _direct(calib_poses, eef_from_cam, goal.position, ds, constraints, scorer, cfg, cache, bar)
         tau_gate = calibrate_tau(calib.s, p.inside_fraction, p.tau_min)
-        scores = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                               constraints, tau_gate, scorer, p, cache, bar.update)
+        nodes = NodeGeometry(node_xi=lambda i: node_xi(i, axes), xi_to_cam=xi_to_cam, goal=goal.position, K=ds.K,
+                             image_size=ds.image_size, constraints=constraints)
+        scores = score_support(idx, nodes=nodes, tau_gate=tau_gate, scorer=scorer, params=p, cache=cache,
+                               progress=bar.update)
         rho, _ = dense_rho(axes.shape, scores)
 
         def terms(x: np.ndarray) -> GridTerms:
@@ -227,36 +230,30 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
                     min(res.inside_thickness), int(np.argmin(res.inside_thickness)))
     dts = np.concatenate([np.diff(ds.episode(n).timestamps) for n in ds.train])
 
-    with atomic_output(cfg.out_dir) as tmp:
-        tmp.mkdir()
-        np.savez_compressed(
-            tmp / "scores.npz", lower=lower, step=step, shape=np.array(axes.shape),
-            support_idx=scores.support_idx.astype(np.int32), fov=scores.fov, rho=scores.rho, recog=scores.recog,
-            m_low=scores.m_low, status=scores.status,
-            calib_xi=calib_xi, calib_s=calib.s, calib_m=calib.m_low,
-            test_xi=pose_to_xi(test_poses, goal.R_ref), test_s=test.s, test_m=test.m_low,
-            probe_xi=probe_xi, probe_s=probe.s, probe_m=probe.m_low, probe_split=probe_split,
-            train_xi=pose_to_xi(train_poses, goal.R_ref),
-            test_episode_lengths=np.array([ds.episode(n).length for n in ds.test]))
-        write_json(tmp / "score.json", {
-            "goal_position": goal.position, "goal_source": goal.source, "world_from_ref": goal.world_from_ref,
-            "reference_quat_xyzw": matrix_to_quat(goal.R_ref), "eef_from_cam": eef_from_cam,
-            "camera": {"K": ds.K, "width": ds.image_size[0], "height": ds.image_size[1]},
-            "fov_sigma": p.fov_sigma, "dt": float(np.median(dts)),
-            "constraints": constraints.to_dict(), "kappa": p.kappa, "tau_gate": tau_gate, "tau": cal.tau,
-            "margin": cal.margin, "tau_grid": cal.tau_grid, "boundary_band": p.boundary_band,
-            "identity": identity, "train_episodes": ds.train, "calib_episodes": ds.calib, "test_episodes": ds.test,
-            "params": asdict(cfg),
-        })
+    art = ScoreArtifact(
+        scores=scores, lower=lower, step=step, shape=tuple(axes.shape),
+        calib=ScoredStates(xi=calib_xi, s=calib.s, m_low=calib.m_low),
+        test=ScoredStates(xi=pose_to_xi(test_poses, goal.R_ref), s=test.s, m_low=test.m_low),
+        probe=ScoredStates(xi=probe_xi, s=probe.s, m_low=probe.m_low), probe_split=probe_split,
+        train_xi=pose_to_xi(train_poses, goal.R_ref),
+        test_episode_lengths=np.array([ds.episode(n).length for n in ds.test]),
+        goal_position=goal.position, goal_source=goal.source, world_from_ref=goal.world_from_ref,
+        reference_quat_xyzw=matrix_to_quat(goal.R_ref), eef_from_cam=eef_from_cam, K=np.asarray(ds.K, float),
+        width=int(ds.image_size[0]), height=int(ds.image_size[1]), fov_sigma=p.fov_sigma, dt=float(np.median(dts)),
+        constraints=constraints, kappa=p.kappa, tau=cal.tau, margin=cal.margin, tau_grid=cal.tau_grid,
+        boundary_band=p.boundary_band, identity=identity, train_episodes=list(ds.train),
+        calib_episodes=list(ds.calib), test_episodes=list(ds.test), params=to_jsonable(asdict(cfg)))
+    with atomic_folder(cfg.out_dir) as tmp:
+        art.save(tmp)
         write_json(tmp / "metrics.json", {
             "candidates": len(cands),
             "grid_nodes": axes.n_nodes,
             "support_nodes": len(idx),
             "renders": scores.renders,
             "render_reduction": round(len(idx) / max(scores.renders, 1), 2),
-            "gated_out": int(np.sum(scores.status == STATUS_GATED)),
-            "predicted": int(np.sum(scores.status == STATUS_PREDICTED)),
-            "unresolved_outside": int(np.sum(scores.status == STATUS_UNRESOLVED)),
+            "gated_out": int(np.sum(scores.status == NodeStatus.GATED)),
+            "predicted": int(np.sum(scores.status == NodeStatus.PREDICTED)),
+            "unresolved_outside": int(np.sum(scores.status == NodeStatus.UNRESOLVED)),
             "final_renders": scores.final_renders,
             "render_budget_reached": scores.budget_reached,
             **res.to_dict(),

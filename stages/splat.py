@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from pipeline.demo_store import DemoDataset, DemoError, read_demo_store
-from pipeline.io import atomic_output, write_json
+from pipeline.io import atomic_folder, write_json
 from pipeline.masks import MaskConfig, load_mask, resolve_mask
 from pipeline.splat.init import filter_points, points_from_depth, points_in_frusta, splat_from_points, voxel_dedup
 from pipeline.splat.metrics import perturb_poses, psnr, side_by_side, ssim, to_uint8
@@ -236,8 +236,7 @@ def _render_all(splat: GaussianSplat, world_from_cam: np.ndarray, K: np.ndarray,
 def _write_png(path: Path, image: np.ndarray) -> None:
     from PIL import Image
 
-    with atomic_output(path) as tmp:
-        Image.fromarray(image).save(tmp, format="PNG")
+    Image.fromarray(image).save(path, format="PNG")
 
 
 def _diff(a: torch.Tensor, b: torch.Tensor, exclude: np.ndarray | None = None) -> np.ndarray:
@@ -249,7 +248,11 @@ def _diff(a: torch.Tensor, b: torch.Tensor, exclude: np.ndarray | None = None) -
 
 
 def run(cfg: SplatConfig) -> Path:
-    """Initialise, train and evaluate the splat; write splat.ply, metrics, training curve and comparisons."""
+    """Initialise, train and evaluate the splat; write splat.ply, metrics, training curve and comparisons.
+
+    Returns the output folder `out_dir` (the splat is `out_dir/splat.ply`), written all at once
+    (:func:`pipeline.io.atomic_folder`): a failed run keeps the old one.
+    """
     threads = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -342,41 +345,45 @@ def _run(cfg: SplatConfig) -> Path:
         for j in range(min(cfg.compare_images, len(gt))):
             compares[f"novel_{j:02d}.png"] = side_by_side(gt_u8[j], to_uint8(out[j]), _diff(out[j], gt[j]))
 
-    out_dir = cfg.out_dir
-    out_dir.mkdir(parents=True, exist_ok=True)
-    save_ply(splat, out_dir / "splat.ply")
-    with atomic_output(out_dir / "compare") as tmp:
-        tmp.mkdir()
-        for name, image in compares.items():
-            _write_png(tmp / name, image)
-    with atomic_output(out_dir / "training.csv") as tmp, open(tmp, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=["iteration", "loss", "gaussians", "time_s"])
-        writer.writeheader()
-        writer.writerows(history)
-    metrics.update({
-        "gaussians": splat.num_gaussians,
-        "iterations": cfg.train.iterations,
-        "train_time_s": round(train_time, 2),
-        "wall_time_s": round(time.perf_counter() - t_start, 2),
-        "init": init_path,
-        "init_gaussians": init.num_gaussians,
-        **{f"init_{k}": v for k, v in init_info.items()},
-        "train_splits": cfg.train_splits,
-        "train_episodes": len(episodes),
-        "train_frames": len(train_frames.names),
-        "heldout_frames": len(held_frames.names),
-        "mask_source": mask_source,
-        "mask_pixels": int(exclude.sum()),
-        "eef_from_cam_source": mount_source,
-        "backend": backend,
-        "threads": torch.get_num_threads(),
-        "final_loss": round(history[-1]["loss"], 5) if history else None,
-    })
-    write_json(out_dir / "metrics.json", metrics)
+    # The whole folder at once (a failed run keeps the old one); metrics.json last, with the wall time.
+    with atomic_folder(cfg.out_dir) as out_dir:
+        _save_outputs(out_dir, splat, compares, history)
+        metrics.update({
+            "gaussians": splat.num_gaussians,
+            "iterations": cfg.train.iterations,
+            "train_time_s": round(train_time, 2),
+            "wall_time_s": round(time.perf_counter() - t_start, 2),
+            "init": init_path,
+            "init_gaussians": init.num_gaussians,
+            **{f"init_{k}": v for k, v in init_info.items()},
+            "train_splits": cfg.train_splits,
+            "train_episodes": len(episodes),
+            "train_frames": len(train_frames.names),
+            "heldout_frames": len(held_frames.names),
+            "mask_source": mask_source,
+            "mask_pixels": int(exclude.sum()),
+            "eef_from_cam_source": mount_source,
+            "backend": backend,
+            "threads": torch.get_num_threads(),
+            "final_loss": round(history[-1]["loss"], 5) if history else None,
+        })
+        write_json(out_dir / "metrics.json", metrics)
     log.info("splat: %d Gaussians, held-out frame PSNR %s dB, test episode PSNR %s dB, novel PSNR %s dB, %.0f s "
              "training", splat.num_gaussians, metrics["heldout_psnr"], metrics["test_episode_psnr"],
              metrics["novel_psnr"], train_time)
-    return out_dir / "splat.ply"
+    return cfg.out_dir
+
+
+def _save_outputs(out_dir: Path, splat: GaussianSplat, compares: dict[str, np.ndarray], history: list[dict]) -> None:
+    """splat.ply, the comparison images and the training curve into ``out_dir``."""
+    save_ply(splat, out_dir / "splat.ply")
+    (out_dir / "compare").mkdir()
+    for name, image in compares.items():
+        _write_png(out_dir / "compare" / name, image)
+    with open(out_dir / "training.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=["iteration", "loss", "gaussians", "time_s"])
+        writer.writeheader()
+        writer.writerows(history)
 
 
 if __name__ == "__main__":

@@ -136,4 +136,4 @@ def test_embed_uses_the_splat_when_it_exists(small_pipeline, tmp_path: Path) -> 
     out = run(dataclasses.replace(cfg, splat=tmp_path / "splat.ply", out_dir=tmp_path / "embed", render_stride=5,
                                   n_perturbed=10, n_step_views=10))
     metrics = json.loads((tmp_path / "embed" / "metrics.json").read_text())
-    assert metrics["renderer"] == "splat" and out.is_file()
+    assert metrics["renderer"] == "splat" and out == tmp_path / "embed" and (out / "recog.npz").is_file()

@@ -93,7 +93,9 @@ def test_policy_stage(tiny_synthetic, tmp_path: Path) -> None:
     write_demo_store(dataclasses.replace(ds, train=names[:1], calib=names[1:2], test=names[2:]), store)
     cfg = PolicyConfig(demos=store, out_dir=tmp_path / "policy", model=SMALL,
                        train=BCTrainConfig(steps=2, batch_size=4, head_steps=4, log_every=1))
-    model_dir = run(cfg)
+    out = run(cfg)
+    assert out == cfg.out_dir
+    model_dir = out / "model"
     for f in ("config.json", "model.safetensors", "encoder.json"):
         assert (model_dir / f).is_file()
     metrics = json.loads((tmp_path / "policy" / "metrics.json").read_text())
@@ -108,6 +110,6 @@ def test_policy_stage(tiny_synthetic, tmp_path: Path) -> None:
     # Pointing the stage at an existing checkpoint records it instead of training.
     cfg2 = PolicyConfig(demos=store, out_dir=tmp_path / "external", checkpoint=str(model_dir),
                         checkpoint_kind="policy")
-    pointer2 = json.loads((run(cfg2) / "encoder.json").read_text())
+    pointer2 = json.loads((run(cfg2) / "model" / "encoder.json").read_text())
     assert not pointer2["trained_here"] and pointer2["weights_hash"] == pointer["weights_hash"]
     assert not json.loads((tmp_path / "external" / "metrics.json").read_text())["trained"]

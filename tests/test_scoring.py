@@ -18,11 +18,9 @@ from pipeline.candidates import (
 from pipeline.demo_store import assign_seeded_splits
 from pipeline.goal import average_quaternion, estimate_goal, grasp_index
 from pipeline.scoring import (
-    STATUS_GATED,
-    STATUS_PREDICTED,
-    STATUS_RENDERED,
-    STATUS_UNRESOLVED,
     ChunkCache,
+    NodeGeometry,
+    NodeStatus,
     ScoreParams,
     calibrate_tau,
     combine_h,
@@ -157,20 +155,22 @@ def test_score_support_gating_and_grid(split_synthetic, tmp_path) -> None:
         calls.append(len(poses))
         return scorer(poses)
 
-    scores = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                           constraints, tau_gate, counting, params, ChunkCache(tmp_path / "c", "id"))
+    nodes = NodeGeometry(node_xi=lambda i: node_xi(i, axes), xi_to_cam=xi_to_cam, goal=goal.position, K=ds.K,
+                         image_size=ds.image_size, constraints=constraints)
+    scores = score_support(idx, nodes=nodes, tau_gate=tau_gate, scorer=counting, params=params,
+                           cache=ChunkCache(tmp_path / "c", "id"))
     assert scores.verify_sign_changes == 0 and scores.verify_checked > 0
     # Gating skips every node whose h-upper-bound is negative; refinement renders only part of the rest.
     # (The 5x target is checked on the embedded default, whose support is larger than this tiny one.)
-    assert np.sum(scores.status == STATUS_GATED) > 0 and np.sum(scores.status == STATUS_PREDICTED) > 0
-    assert scores.renders < np.sum(scores.status != STATUS_GATED) < len(idx)
-    assert set(np.unique(scores.status)) <= {STATUS_GATED, STATUS_PREDICTED, STATUS_RENDERED}
-    rendered = scores.status == STATUS_RENDERED
+    assert np.sum(scores.status == NodeStatus.GATED) > 0 and np.sum(scores.status == NodeStatus.PREDICTED) > 0
+    assert scores.renders < np.sum(scores.status != NodeStatus.GATED) < len(idx)
+    assert set(np.unique(scores.status)) <= {NodeStatus.GATED, NodeStatus.PREDICTED, NodeStatus.RENDERED}
+    rendered = scores.status == NodeStatus.RENDERED
     T, Tc = xi_to_cam(node_xi(idx[rendered], axes))
     np.testing.assert_allclose(scores.rho[rendered], scorer(Tc)[0], atol=1e-12)  # no occlusion here
     # Never-rendered nodes carry no recognizability, and no unrendered node is inside at any tau >= tau_min.
-    np.testing.assert_array_equal(scores.rho[scores.status == STATUS_GATED], 0.0)
-    unseen = scores.status != STATUS_RENDERED
+    np.testing.assert_array_equal(scores.rho[scores.status == NodeStatus.GATED], 0.0)
+    unseen = scores.status != NodeStatus.RENDERED
     assert np.all(scores.h(params.kappa, params.tau_min)[unseen] < 0)
     h_nodes = scores.h(params.kappa)
     assert np.any(h_nodes >= 0) and np.any(h_nodes < 0)
@@ -181,8 +181,7 @@ def test_score_support_gating_and_grid(split_synthetic, tmp_path) -> None:
     # A rerun with the same cache renders nothing new (resumable).
     n_calls = len(calls)
     cache = ChunkCache(tmp_path / "c", "id")
-    again = score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                          constraints, tau_gate, counting, params, cache)
+    again = score_support(idx, nodes=nodes, tau_gate=tau_gate, scorer=counting, params=params, cache=cache)
     assert len(calls) == n_calls and cache.hits > 0
     np.testing.assert_array_equal(again.rho, scores.rho)
 
@@ -194,7 +193,7 @@ def test_gated_nodes_never_enter_s_at_a_lower_tau(split_synthetic) -> None:
     goal, scorer = _analytic_world(ds, params)
     score = _score_small_grid(ds, goal)
     hi = score(scorer, params, tau_gate=0.9)
-    gated = hi.status == STATUS_GATED
+    gated = hi.status == NodeStatus.GATED
     # Gated at tau 0.9, but FOV and m_low would put them inside at tau 0.35 with the old placeholder RECOG 1.
     flips = gated & (combine_h(hi.fov, 1.0, hi.m_low, 0.35, params.kappa) >= 0)
     assert flips.any()
@@ -226,8 +225,10 @@ def _score_small_grid(ds, goal):
     def run(scorer, params, tau_gate=None):
         if tau_gate is None:
             tau_gate = _tau_gate(ds, goal, constraints, scorer, params)
-        return score_support(idx, xi_to_cam, lambda i: node_xi(i, axes), goal.position, ds.K, ds.image_size,
-                             constraints, tau_gate, scorer, params, ChunkCache(None, "id"))
+        nodes = NodeGeometry(node_xi=lambda i: node_xi(i, axes), xi_to_cam=xi_to_cam, goal=goal.position, K=ds.K,
+                             image_size=ds.image_size, constraints=constraints)
+        return score_support(idx, nodes=nodes, tau_gate=tau_gate, scorer=scorer, params=params,
+                             cache=ChunkCache(None, "id"))
 
     return run
 
@@ -243,16 +244,16 @@ def test_render_budget_is_respected(split_synthetic, tmp_path) -> None:
         return score(scorer, replace(params, **kw))
 
     scores = run()
-    assert scores.renders <= 150 and np.sum(scores.status == STATUS_PREDICTED) > 0
+    assert scores.renders <= 150 and np.sum(scores.status == NodeStatus.PREDICTED) > 0
     assert scores.budget_reached
     # Nodes refinement could not settle within the budget are classified outside (conservative).
-    left = scores.status == STATUS_UNRESOLVED
+    left = scores.status == NodeStatus.UNRESOLVED
     assert left.any() and np.all(scores.h(params.kappa)[left] < 0)
     # Kept as predictions instead, a node that could be inside S would need a render the budget has not
     # got: it is still classified outside, so no unrendered node is ever inside at any tau >= tau_min.
     predicted = run(unresolved="predict")
     assert predicted.renders <= 150
-    unseen = predicted.status != STATUS_RENDERED
+    unseen = predicted.status != NodeStatus.RENDERED
     assert np.all(predicted.h(params.kappa, params.tau_min)[unseen] < 0)
     # Against the ground truth (every gated-in node rendered), the budgeted grid loses inside nodes
     # and adds none.
@@ -288,7 +289,7 @@ def test_verification_counts_unsafe_sign_changes(split_synthetic, tmp_path) -> N
     # No unrendered node is ever stored inside S, so verification can find no unsafe change, whatever the
     # truth: here the verification renders say RECOG = 1 everywhere.
     lied = run(last_call_recog_one=len(calls))
-    assert np.sum(lied.h(params.kappa)[lied.status != STATUS_RENDERED] >= 0) == 0
+    assert np.sum(lied.h(params.kappa)[lied.status != NodeStatus.RENDERED] >= 0) == 0
     assert lied.verify_unsafe_sign_changes == 0
 
 

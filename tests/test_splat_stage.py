@@ -58,7 +58,8 @@ def test_small_default_meets_quality_targets(small_store: Path, tmp_path: Path) 
     assert (tmp_path / "splat" / "training.csv").read_text().startswith("iteration,loss,gaussians,time_s")
 
     # The written PLY renders what the stage scored: re-measure the held-out PSNR through the public API.
-    renderer = SplatRenderer.from_ply(str(out), backend="cpu")
+    assert out == cfg.out_dir
+    renderer = SplatRenderer.from_ply(str(out / "splat.ply"), backend="cpu")
     assert renderer.splat.num_gaussians == metrics["gaussians"]
     assert renderer.splat.camera_centers.shape[0] == metrics["train_frames"]
     ds = read_demo_store(small_store)
