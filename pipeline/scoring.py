@@ -24,6 +24,7 @@ import enum
 import hashlib
 import json
 import logging
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -775,7 +776,7 @@ class ScoreArtifact:
         try:
             with np.load(npz, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError) as exc:  # also a zip cut short
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # also a zip cut short
             raise ScoreArtifactError(f"file '{npz}' is unreadable ({exc}): {rerun}") from exc
         if not isinstance(meta, dict):
             raise ScoreArtifactError(f"file '{meta_file}' is not a JSON object: {rerun}")
@@ -785,7 +786,7 @@ class ScoreArtifact:
                 raise ScoreArtifactError(f"file '{f}', key 'schema': missing (written by an older score stage): "
                                          f"{rerun}")
             if str(schema) != SCORE_SCHEMA:
-                raise ScoreArtifactError(f"file '{f}', key 'schema': {str(schema)!r} is not {SCORE_SCHEMA!r}")
+                raise ScoreArtifactError(f"file '{f}', key 'schema': {str(schema)!r} is not {SCORE_SCHEMA!r}: {rerun}")
             if version is None or int(version) != SCORE_SCHEMA_VERSION:
                 raise ScoreArtifactError(f"file '{f}', key 'schema_version': {version} is not "
                                          f"{SCORE_SCHEMA_VERSION}: {rerun}")

@@ -231,3 +231,23 @@ def test_score_and_grid_rerun_from_scratch_are_identical(built) -> None:
     for name in ("rho", "h", "sdist", "support"):
         np.testing.assert_array_equal(zarr.open_group(str(tmp / "safeset.zarr"), mode="r")[name][...],
                                       zarr.open_group(str(tmp / "safeset3.zarr"), mode="r")[name][...], err_msg=name)
+
+
+def test_score_stage_writes_a_loadable_artifact(built) -> None:
+    """The score stage's folder loads as a ScoreArtifact whose node scores match its metrics (nothing zeroed)."""
+    from pipeline.scoring import NodeStatus, ScoreArtifact
+
+    tmp, _ = built
+    art = ScoreArtifact.load(tmp / "score")
+    sm = json.loads((tmp / "score" / "metrics.json").read_text())
+    sc = art.scores
+    assert (sc.renders, sc.final_renders, sc.budget_reached) == (sm["renders"], sm["final_renders"],
+                                                                 sm["render_budget_reached"])
+    assert (sc.verify_checked, sc.verify_checked_predicted, sc.verify_sign_changes,
+            sc.verify_unsafe_sign_changes) == (sm["verify_checked"], sm["verify_checked_predicted"],
+                                               sm["verify_sign_changes"], sm["verify_unsafe_sign_changes"])
+    assert sc.verify_checked > 0 and sc.upper is not None and sc.upper.shape == sc.fov.shape
+    assert int(np.sum(sc.status == NodeStatus.GATED)) == sm["gated_out"]
+    assert round(art.tau_grid, 4) == sm["tau_grid"] and round(art.tau_gate, 4) == sm["tau_gate"]
+    assert 0 < len(art.probe.xi) <= sm["probe_renders"]  # the last round's probes (earlier rounds also count)
+    assert art.shape == tuple(np.load(tmp / "score" / "scores.npz")["shape"])
