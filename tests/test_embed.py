@@ -38,7 +38,7 @@ def small_pipeline(tmp_path_factory):
                             train=BCTrainConfig(steps=20, batch_size=16, head_steps=20, log_every=10)))
     cfg = EmbedConfig(demos=root / "demos.zarr", policy=root / "policy" / "model", splat=root / "no_splat.ply",
                       alignment=root / "none.json", out_dir=root / "embed", n_perturbed=60, n_step_views=40)
-    return cfg, run_embed(cfg)
+    return cfg, run_embed(cfg) / "recog.npz"
 
 
 @pytest.mark.slow

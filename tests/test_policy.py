@@ -113,3 +113,28 @@ def test_policy_stage(tiny_synthetic, tmp_path: Path) -> None:
     pointer2 = json.loads((run(cfg2) / "model" / "encoder.json").read_text())
     assert not pointer2["trained_here"] and pointer2["weights_hash"] == pointer["weights_hash"]
     assert not json.loads((tmp_path / "external" / "metrics.json").read_text())["trained"]
+
+
+def test_policy_stage_keeps_its_old_folder_when_it_fails(tmp_path: Path) -> None:
+    """The stage writes its whole folder at once: a checkpoint that does not load leaves the old output as it was."""
+    from stages.policy import PolicyConfig, run
+
+    out = tmp_path / "policy"
+    (out / "model").mkdir(parents=True)
+    (out / "metrics.json").write_text('{"old": true}')
+    (out / "model" / "encoder.json").write_text("{}")
+    with pytest.raises(Exception, match="nope"):
+        run(PolicyConfig(demos=tmp_path / "demos.zarr", out_dir=out, checkpoint=str(tmp_path / "nope.pt"),
+                         checkpoint_kind="torchscript"))
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == ["metrics.json", "model", "model/encoder.json"]
+    assert (out / "metrics.json").read_text() == '{"old": true}'
+    assert [p.name for p in tmp_path.iterdir()] == ["policy"]  # no temporary folder left
+
+
+def test_policy_checkpoint_inside_out_dir_is_refused(tmp_path: Path) -> None:
+    from safeset.errors import ConfigError
+    from stages.policy import PolicyConfig, run
+
+    with pytest.raises(ConfigError, match="inside policy.out_dir"):
+        run(PolicyConfig(demos=tmp_path / "demos.zarr", out_dir=tmp_path / "policy",
+                         checkpoint=str(tmp_path / "policy" / "model"), checkpoint_kind="policy"))
