@@ -731,12 +731,11 @@ class ScoreArtifact:
             "lower": self.lower, "step": self.step, "shape": np.array(self.shape),
             "support_idx": sc.support_idx.astype(np.int32), "fov": sc.fov, "rho": sc.rho, "recog": sc.recog,
             "m_low": sc.m_low, "status": np.asarray(sc.status, np.uint8),
-            **{f"{name}_{k}": v for name in ("calib", "test", "probe")
-               for k, v in (("xi", getattr(self, name).xi), ("s", getattr(self, name).s),
-                            ("m", getattr(self, name).m_low))},
-            "probe_split": self.probe_split, "train_xi": self.train_xi,
-            "test_episode_lengths": self.test_episode_lengths,
         }
+        for name, st in (("calib", self.calib), ("test", self.test), ("probe", self.probe)):
+            arrays |= {f"{name}_xi": st.xi, f"{name}_s": st.s, f"{name}_m": st.m_low}
+        arrays |= {"probe_split": self.probe_split, "train_xi": self.train_xi,
+                   "test_episode_lengths": self.test_episode_lengths}
         if sc.upper is not None:
             arrays["upper"] = sc.upper
         np.savez_compressed(directory / SCORES_FILE, **arrays)
@@ -787,7 +786,7 @@ class ScoreArtifact:
                                          f"{rerun}")
             if str(schema) != SCORE_SCHEMA:
                 raise ScoreArtifactError(f"file '{f}', key 'schema': {str(schema)!r} is not {SCORE_SCHEMA!r}: {rerun}")
-            if version is None or int(version) != SCORE_SCHEMA_VERSION:
+            if str(version) != str(SCORE_SCHEMA_VERSION):  # a 0-d array in the npz, an int in the JSON
                 raise ScoreArtifactError(f"file '{f}', key 'schema_version': {version} is not "
                                          f"{SCORE_SCHEMA_VERSION}: {rerun}")
 
