@@ -40,7 +40,7 @@ def small_pipeline(tmp_path_factory):
                             train=BCTrainConfig(steps=20, batch_size=16, head_steps=20, log_every=10)))
     cfg = EmbedConfig(demos=root / "demos.zarr", policy=root / "policy" / "model", splat=root / "no_splat.ply",
                       alignment=root / "none.json", out_dir=root / "embed", n_perturbed=60, n_step_views=40)
-    return cfg, run_embed(cfg)
+    return cfg, run_embed(cfg) / "recog.npz"
 
 
 @pytest.mark.slow
@@ -138,4 +138,4 @@ def test_embed_uses_the_splat_when_it_exists(small_pipeline, tmp_path: Path) -> 
     out = run(dataclasses.replace(cfg, splat=tmp_path / "splat.ply", out_dir=tmp_path / "embed", render_stride=5,
                                   n_perturbed=10, n_step_views=10))
     metrics = json.loads((tmp_path / "embed" / "metrics.json").read_text())
-    assert metrics["renderer"] == "splat" and out.is_file()
+    assert metrics["renderer"] == "splat" and out == tmp_path / "embed" and (out / "recog.npz").is_file()
