@@ -151,5 +151,5 @@ def test_params_file_errors_are_config_errors(tmp_path: Path) -> None:
 
 
 def test_a_missing_stage_input_is_a_missing_input_error(tmp_path: Path) -> None:
-    with pytest.raises(MissingInputError, match=r"scores.npz is missing: run `dvc repro score`"):
+    with pytest.raises(MissingInputError, match=r"scores.npz is missing: run the score stage \(`dvc repro score`\)"):
         grid_run(GridStageConfig(scores=tmp_path / "none", out=tmp_path / "s.zarr", report_dir=tmp_path / "g"))
