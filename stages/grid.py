@@ -131,7 +131,7 @@ def run(cfg: GridStageConfig) -> Path:
                         "calib_episodes": art.calib_episodes, "test_episodes": art.test_episodes}),
     )
 
-    # Measured with the runtime on the written artifact; removed again when it excludes the test demos.
+    # Measured with the runtime on the written artifact; it replaces `out` only if it keeps the test demos.
     R_ref = art.world_from_ref[:3, :3]
     probe_test = art.probe_split == 1
 
@@ -142,8 +142,11 @@ def run(cfg: GridStageConfig) -> Path:
     def direct_h(s: np.ndarray, m: np.ndarray) -> np.ndarray:
         return combine_h(s, 1.0, m, tau, kappa)
 
-    write_safeset(cfg.out, storage=StorageOptions(layout=cfg.layout), **common)
-    ss = safeset.load(cfg.out)
+    # Written beside `out` and measured there: only an artifact that passes the gate replaces the old one.
+    candidate = cfg.out.with_name(f".candidate-{cfg.out.name}")  # same suffix: the loader reads the layout from it
+    _remove(candidate)
+    write_safeset(candidate, storage=StorageOptions(layout=cfg.layout), **common)
+    ss = safeset.load(candidate)
     h_test_demo = h_at(ss, art.test.xi)
     h_calib_demo = h_at(ss, art.calib.xi)
     h_probe = h_at(ss, art.probe.xi)
@@ -152,19 +155,16 @@ def run(cfg: GridStageConfig) -> Path:
     calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], art.boundary_band)
     demo_inside = float(np.mean(h_test_demo >= 0))
     if demo_inside < cfg.min_demo_inside:
-        _remove(cfg.out)
+        del ss
+        _remove(candidate)
         raise SafesetInputError(f"only {100 * demo_inside:.1f}% of the test demo states are inside the shipped "
                                 f"safe set (grid.min_demo_inside {100 * cfg.min_demo_inside:.0f}%; calib split "
                                 f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test "
                                 "demos are not like the calib demos, or the lattice is too coarse (score.lattice)")
-    for layout in cfg.extra_layouts:
-        write_safeset(cfg.out.with_name(cfg.out.name + ".zip") if layout == "zip" else cfg.out,
-                      storage=StorageOptions(layout=layout), **common)
-
     test_T = xi_to_pose(art.test.xi, R_ref)
     unseen = unseen_poses(test_T, art.eef_from_cam, art.goal_position, art.K, art.width, cfg.unseen_border_px)
     h_unseen = ss.h_batch(unseen[:, :3, 3], matrix_to_quat(unseen[:, :3, :3]))
-    h_nodes = _node_h(cfg.out)
+    h_nodes = _node_h(candidate)
     cell = float(np.prod(step))
     inside_nodes = int(np.sum(h_nodes >= 0))
     score_metrics = cfg.scores / "metrics.json"
@@ -193,10 +193,15 @@ def run(cfg: GridStageConfig) -> Path:
             "render_reduction": score_m.get("render_reduction"),
             "renders_per_s": score_m.get("renders_per_s"),
             "score_wall_time_s": score_m.get("wall_time_s"),
-            "artifact_bytes": sum(f.stat().st_size for f in cfg.out.rglob("*") if f.is_file())
-            if cfg.out.is_dir() else cfg.out.stat().st_size,
+            "artifact_bytes": sum(f.stat().st_size for f in candidate.rglob("*") if f.is_file())
+            if candidate.is_dir() else candidate.stat().st_size,
             "wall_time_s": round(time.perf_counter() - t0, 2),
         })
+    del ss
+    _replace(candidate, cfg.out)
+    for layout in cfg.extra_layouts:
+        write_safeset(cfg.out.with_name(cfg.out.name + ".zip") if layout == "zip" else cfg.out,
+                      storage=StorageOptions(layout=layout), **common)
     log.info("tau %.4f + margin %.4f; test split: %.1f%% of demo states inside; off-node false inside %s of %d "
              "probes inside, boundary sign agreement %s (%d probes)", tau, margin, 100 * demo_inside,
              _pct(test_fid["offnode_false_inside_rate"]), test_fid["offnode_inside_probes"],
@@ -214,6 +219,22 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
+def _replace(candidate: Path, out: Path) -> None:
+    """Move the measured artifact ``candidate`` (either layout) to ``out``, replacing the old one."""
+    import os
+
+    if out.is_dir() and not out.is_symlink():
+        old = out.with_name(f".{out.name}.old")
+        _remove(old)
+        os.replace(out, old)  # aside first: a directory cannot be renamed over a non-empty one
+        os.replace(candidate, out)
+        _remove(old)
+    else:
+        if out.is_symlink():
+            out.unlink()
+        os.replace(candidate, out)
+
+
 def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{100 * x:.1f}%"
 
@@ -222,6 +243,12 @@ def _node_h(path: Path) -> np.ndarray:
     """The artifact's node h [n0..n5] (written by write_safeset from the same terms the runtime evaluates)."""
     import zarr
 
+    if path.is_file():  # the zip layout
+        store = zarr.storage.ZipStore(path, mode="r")
+        try:
+            return np.asarray(zarr.open_group(store, mode="r")["h"][...])
+        finally:
+            store.close()
     return np.asarray(zarr.open_group(str(path), mode="r")["h"][...])
 
 

@@ -251,3 +251,32 @@ def test_score_stage_writes_a_loadable_artifact(built) -> None:
     assert round(art.tau_grid, 4) == sm["tau_grid"] and round(art.tau_gate, 4) == sm["tau_gate"]
     assert 0 < len(art.probe.xi) <= sm["probe_renders"]  # the last round's probes (earlier rounds also count)
     assert art.shape == tuple(np.load(tmp / "score" / "scores.npz")["shape"])
+
+
+@pytest.mark.parametrize("layout", ["directory", "zip"])
+def test_grid_gate_failure_keeps_the_previous_artifact(built, tmp_path, layout) -> None:
+    """A grid run whose artifact excludes the test demos stops and leaves the previous good artifact as it was."""
+    import dataclasses
+    import shutil
+
+    from pipeline.scoring import ScoreArtifact, ScoredStates
+    from safeset.errors import SafesetInputError
+
+    tmp, _ = built
+    good = tmp_path / ("safeset.zarr" if layout == "directory" else "safeset.zip")
+    grid.run(grid.GridStageConfig(scores=tmp / "score", out=good, report_dir=tmp_path / "grid", layout=layout,
+                                  extra_layouts=[]))
+    before = {p.relative_to(good): p.read_bytes() for p in good.rglob("*") if p.is_file()} if good.is_dir() \
+        else good.read_bytes()
+    art = ScoreArtifact.load(tmp / "score")
+    far = ScoredStates(xi=art.test.xi + 10.0, s=art.test.s, m_low=art.test.m_low)  # test states off the grid
+    shutil.copytree(tmp / "score", tmp_path / "score_bad")
+    dataclasses.replace(art, test=far).save(tmp_path / "score_bad")
+    with pytest.raises(SafesetInputError, match="test demo states are inside"):
+        grid.run(grid.GridStageConfig(scores=tmp_path / "score_bad", out=good, report_dir=tmp_path / "grid",
+                                      layout=layout, extra_layouts=[]))
+    after = {p.relative_to(good): p.read_bytes() for p in good.rglob("*") if p.is_file()} if good.is_dir() \
+        else good.read_bytes()
+    assert after == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["grid", "score_bad", good.name])
+    assert safeset.load(good).attrs["tau"] > 0
