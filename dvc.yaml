@@ -102,6 +102,7 @@ stages:
       - pipeline/alignment.py
       - safeset
       - artifacts/demos.zarr
+      - ${sfm.mask.path}
     params:
       - sfm
     outs:
@@ -131,6 +132,7 @@ stages:
       - artifacts/sfm/points.ply
       - artifacts/sfm/alignment.json
       - artifacts/sfm/mask.png
+      - ${splat.mask.path}
     params:
       - splat
     outs:

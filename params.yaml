@@ -202,7 +202,7 @@ sfm:
   min_frame_motion_deg: 0.5
   mask:
     source: auto
-    path: ''
+    path: inputs/none
     threshold: 4.0
     dilate_px: 1
   features:
@@ -409,7 +409,7 @@ splat:
   mask_from_sfm: true
   mask:
     source: auto
-    path: ''
+    path: inputs/none
     threshold: 4.0
     dilate_px: 1
   background:

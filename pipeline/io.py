@@ -16,7 +16,19 @@ import numpy as np
 
 from safeset._atomic import atomic_output
 
-__all__ = ["atomic_folder", "atomic_output", "hash_path", "to_jsonable", "write_json"]
+__all__ = ["NO_INPUT", "atomic_folder", "atomic_output", "hash_path", "outside_input", "to_jsonable", "write_json"]
+
+NO_INPUT = Path("inputs/none")
+"""Tracked placeholder a path param names for "no outside input": dvc.yaml templates such params into deps
+(DVC hashes the file or folder they name), and DVC cannot depend on an empty path."""
+
+
+def outside_input(value: str | Path) -> Path | None:
+    """The outside file or folder a path param (``demos.path``, ``policy.checkpoint``, ``<stage>.mask.path``)
+    names; None when it names none (empty, or the placeholder :data:`NO_INPUT`)."""
+    if not str(value) or Path(value) == NO_INPUT:
+        return None
+    return Path(value)
 
 
 @contextlib.contextmanager

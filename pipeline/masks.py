@@ -17,6 +17,7 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage
 
+from pipeline.io import NO_INPUT, outside_input
 from safeset.errors import ConfigError
 
 __all__ = ["MaskConfig", "colmap_mask_image", "iou", "load_mask", "resolve_mask", "save_mask", "static_mask"]
@@ -28,8 +29,9 @@ class MaskConfig:
 
     source: Literal["auto", "file", "none"] = "auto"
     """`auto`: detect pixels whose colour barely changes across the stream; `file`: read `path`; `none`: no mask."""
-    path: str = ""
-    """`file`: a PNG of the image size, non-zero (white) = static."""
+    path: str = str(NO_INPUT)
+    """`file`: a PNG of the image size, non-zero (white) = static. The placeholder `inputs/none` (or empty) names
+    no file: dvc.yaml depends on this path, so a changed mask file reruns the stage."""
     threshold: float = 4.0
     """`auto`: a pixel is static when its colour's standard deviation over the stream is below this many grey
     levels (0-255)."""
@@ -39,8 +41,8 @@ class MaskConfig:
     def __post_init__(self) -> None:
         if self.source not in ("auto", "file", "none"):
             raise ConfigError(f"mask.source must be 'auto', 'file' or 'none', got {self.source!r}")
-        if self.source == "file" and not self.path:
-            raise ConfigError("mask.source='file' needs mask.path")
+        if self.source == "file" and outside_input(self.path) is None:
+            raise ConfigError(f"mask.source='file' needs mask.path (a PNG file), got {self.path!r}")
         if self.threshold <= 0 or self.dilate_px < 0:
             raise ConfigError(f"mask.threshold must be > 0 and dilate_px >= 0, got {self.threshold}, {self.dilate_px}")
 

@@ -18,13 +18,12 @@ from typing import Any, TypeVar
 
 import yaml
 
+from pipeline.io import NO_INPUT as NO_INPUT  # re-exported: stages import the placeholder from here
+from pipeline.io import outside_input as outside_input
 from safeset.errors import ConfigError, SafesetInputError
 
 C = TypeVar("C")
 PARAMS_FILE = Path("params.yaml")
-NO_INPUT = Path("inputs/none")
-"""Tracked placeholder a path param names for "no outside input": dvc.yaml templates such params into deps
-(DVC hashes the file or folder they name), and DVC cannot depend on an empty path."""
 DEBUG_FLAG = "--debug"
 DEBUG_ENV = "SAFESET_DEBUG"
 DEBUG_HELP = (f"{DEBUG_FLAG} (or {DEBUG_ENV}=1): show the traceback of a bad-input error instead of one line")
@@ -69,14 +68,6 @@ def _dataclass_in(tp: Any) -> type | None:
             if dataclasses.is_dataclass(arg):
                 return arg  # type: ignore[return-value]
     return None
-
-
-def outside_input(value: str | Path) -> Path | None:
-    """The outside file or folder a path param (``demos.path``, ``policy.checkpoint``) names; None when it
-    names none (empty, or the placeholder :data:`NO_INPUT`)."""
-    if not str(value) or Path(value) == NO_INPUT:
-        return None
-    return Path(value)
 
 
 def load_params(cls: type[C], stage: str, params_file: str | Path = PARAMS_FILE) -> C:

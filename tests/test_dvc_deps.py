@@ -166,7 +166,12 @@ def test_every_dep_exists_or_is_an_upstream_output() -> None:
 
 # -- outside inputs -------------------------------------------------------------------------------------------
 
-OUTSIDE_INPUTS = {"demos": "demos.path", "policy": "policy.checkpoint"}  # stage: the param naming its input
+OUTSIDE_INPUTS = {  # stage: the param naming its outside input
+    "demos": "demos.path",
+    "policy": "policy.checkpoint",
+    "sfm": "sfm.mask.path",
+    "splat": "splat.mask.path",
+}
 
 
 @pytest.mark.parametrize("name", list(OUTSIDE_INPUTS))
@@ -190,6 +195,17 @@ def test_default_outside_input_is_the_tracked_placeholder(name: str) -> None:
     assert outside_input("data/demos.hdf5") == Path("data/demos.hdf5")
     tracked = subprocess.run(["git", "ls-files", "--error-unmatch", str(NO_INPUT)], cwd=ROOT, capture_output=True)
     assert tracked.returncode == 0, f"{NO_INPUT} is not tracked in git"
+
+
+def test_placeholder_lives_in_pipeline_and_stages_re_export_it() -> None:
+    """One constant for pipeline/ (the mask config) and stages/, and pipeline/ never imports stages/."""
+    import pipeline.io
+    import stages.common
+
+    assert stages.common.NO_INPUT is pipeline.io.NO_INPUT
+    assert stages.common.outside_input is pipeline.io.outside_input
+    imported = {n for f in (ROOT / "pipeline").rglob("*.py") for n in _imported_names(f, ROOT)}
+    assert not [n for n in imported if n.split(".")[0] == "stages"], "pipeline/ imports stages/"
 
 
 def test_resolve_template_reads_params() -> None:

@@ -317,3 +317,19 @@ def test_mask_from_file_round_trip(tmp_path: Path) -> None:
         load_mask(tmp_path / "m.png", (20, 12))
     with pytest.raises(ConfigError, match="mask.path"):
         MaskConfig(source="file")
+
+
+def test_mask_path_placeholder_names_no_file() -> None:
+    """`inputs/none` (the default, a dvc.yaml dep) means no mask file: `file` needs a real path, others ignore it."""
+    from pipeline.io import NO_INPUT
+
+    assert MaskConfig().path == str(NO_INPUT)
+    for path in (str(NO_INPUT), "inputs/none/", "./inputs/none", ""):
+        with pytest.raises(ConfigError, match="mask.path"):
+            MaskConfig(source="file", path=path)
+    images = np.random.default_rng(0).integers(0, 256, (4, 12, 16, 3), dtype=np.uint8)
+    images[:, 8:, :4] = 7  # a static corner (the gripper)
+    auto = resolve_mask(MaskConfig(), images, (16, 12))
+    assert auto[8:, :4].all() and not auto[:6].any()
+    np.testing.assert_array_equal(auto, resolve_mask(MaskConfig(path=""), images, (16, 12)))
+    assert not resolve_mask(MaskConfig(source="none"), images, (16, 12)).any()
