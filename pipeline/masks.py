@@ -42,7 +42,7 @@ class MaskConfig:
         if self.source not in ("auto", "file", "none"):
             raise ConfigError(f"mask.source must be 'auto', 'file' or 'none', got {self.source!r}")
         if self.source == "file" and outside_input(self.path) is None:
-            raise ConfigError(f"mask.source='file' needs mask.path (a PNG file), got {self.path!r}")
+            raise ConfigError("mask.source='file' needs mask.path")
         if self.threshold <= 0 or self.dilate_px < 0:
             raise ConfigError(f"mask.threshold must be > 0 and dilate_px >= 0, got {self.threshold}, {self.dilate_px}")
 
