@@ -28,6 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from pipeline.encoders.nets import ImagePreprocess, VisualEncoder, resnet_trunk
+from pipeline.encoders.safe_load import CheckpointError, load_checkpoint, load_json
 from safeset.errors import ConfigError, MissingInputError
 
 STATE_PARTS = {"position": 3, "rotation": 6, "gripper": None}
@@ -195,26 +196,29 @@ class BCPolicy:
 
     @classmethod
     def load(cls, directory: str | Path) -> BCPolicy:
-        """Read a checkpoint folder written by :meth:`save` (safetensors: no code runs)."""
-        from safetensors.torch import load_file
+        """Read a checkpoint folder written by :meth:`save` (safetensors: no code runs).
 
+        Raises:
+            MissingInputError: the folder lacks config.json or model.safetensors.
+            CheckpointError: a file is unreadable, of another format or newer, or its weights do not match.
+        """
         directory = Path(directory)
         cfg_file, weights = directory / "config.json", directory / "model.safetensors"
         for f in (cfg_file, weights):
             if not f.is_file():
                 raise MissingInputError(f"BC policy folder '{directory}' has no {f.name}")
-        config = json.loads(cfg_file.read_text())
+        config = load_json(cfg_file)
         if config.get("format") != FORMAT:
-            raise ValueError(f"file '{cfg_file}': format {config.get('format')!r} is not {FORMAT!r}")
+            raise CheckpointError(f"file '{cfg_file}': format {config.get('format')!r} is not {FORMAT!r}")
         if int(config.get("format_version", 0)) > FORMAT_VERSION:
-            raise ValueError(f"file '{cfg_file}': format_version {config['format_version']} is newer than "
-                             f"this code's {FORMAT_VERSION}")
+            raise CheckpointError(f"file '{cfg_file}': format_version {config['format_version']} is newer than "
+                                  f"this code's {FORMAT_VERSION}")
         model = BCModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["model"].items()})
         net = BCNet(model, tuple(config["image_hw"]), int(config["state_dim"]), int(config["action_dim"]))
-        sd = load_file(str(weights))
+        sd = load_checkpoint(weights)
         missing, unexpected = set(net.state_dict()) - set(sd), set(sd) - set(net.state_dict())
         if missing or unexpected:
-            raise ValueError(f"file '{weights}': missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
+            raise CheckpointError(f"file '{weights}': missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
         net.load_state_dict(sd, strict=True)
         return cls(net, config)
 

@@ -21,19 +21,27 @@ the statistics come from the ``train`` split and every reported number from the 
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-from safeset.errors import MissingInputError
+from safeset.errors import MissingInputError, SafesetInputError
 
 SCHEMA = "safeset.recog"
 SCHEMA_VERSION = 1
 METHODS = ("loglogistic", "chi2", "paper")
 SCORE_FLOOR = float(np.finfo(np.float32).tiny)  # > 0 and exactly representable in float32
 _MIN_LOG_SCALE = 1e-3
+_KEYS = ("schema_version", "mean", "precision", "shrinkage", "n_fit", "calibration_method", "calibration_params",
+         "encoder", "extra")
+
+
+class RecogFileError(SafesetInputError):
+    """A RECOG statistics file that is not one, is newer than this code, is inconsistent, or belongs to other
+    encoder weights; the message names the file (and key) or the encoder."""
 
 
 @dataclass
@@ -181,8 +189,8 @@ class Recog:
 
         enc = load_encoder(EncoderSpec.from_dict(self.encoder["spec"]))
         if enc.weights_hash != self.encoder["weights_hash"]:
-            raise ValueError(f"encoder '{enc.encoder_id}': weights hash {enc.weights_hash[:12]} differs from the "
-                             f"one the RECOG statistics were computed with ({self.encoder['weights_hash'][:12]})")
+            raise RecogFileError(f"encoder '{enc.encoder_id}': weights hash {enc.weights_hash[:12]} differs from the "
+                                 f"one the RECOG statistics were computed with ({self.encoder['weights_hash'][:12]})")
         return RenderedViewEncoder(enc, self) if renders else enc
 
     def score_views(self, renders: np.ndarray, encoder: Any = None, batch_size: int = 64) -> np.ndarray:
@@ -215,20 +223,38 @@ class Recog:
 
 
 def load_recog(path: str | Path) -> Recog:
-    """Read the statistics file written by :meth:`Recog.save` (``artifacts/embed/recog.npz``)."""
+    """Read the statistics file written by :meth:`Recog.save` (``artifacts/embed/recog.npz``).
+
+    Raises:
+        MissingInputError: the file does not exist.
+        RecogFileError: it is not a RECOG statistics file, is newer than this code or is inconsistent.
+    """
     path = Path(path)
     if not path.is_file():
         raise MissingInputError(f"RECOG statistics file '{path}' does not exist")
-    with np.load(path, allow_pickle=False) as z:
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # not an .npz, or one cut short
+        raise RecogFileError(f"file '{path}': not a readable .npz file ({exc})") from exc
+    if not isinstance(npz, np.lib.npyio.NpzFile):  # a single .npy array
+        raise RecogFileError(f"file '{path}': not a {SCHEMA} file (an .npy array, not an .npz archive)")
+    with npz as z:
         if "schema" not in z or str(z["schema"]) != SCHEMA:
-            raise ValueError(f"file '{path}': not a {SCHEMA} file")
+            raise RecogFileError(f"file '{path}': not a {SCHEMA} file")
+        missing = [k for k in _KEYS if k not in z]
+        if missing:
+            raise RecogFileError(f"file '{path}': key(s) {missing} are missing")
         if int(z["schema_version"]) > SCHEMA_VERSION:
-            raise ValueError(f"file '{path}': schema_version {int(z['schema_version'])} is newer than {SCHEMA_VERSION}")
+            raise RecogFileError(f"file '{path}': schema_version {int(z['schema_version'])} is newer than "
+                                 f"{SCHEMA_VERSION}")
         stats = GaussianStats(mean=z["mean"].astype(np.float64), precision=z["precision"].astype(np.float64),
                               shrinkage=float(z["shrinkage"]), n=int(z["n_fit"]))
         if stats.precision.shape != (stats.mean.shape[0],) * 2:
-            raise ValueError(f"file '{path}', key 'precision': shape {stats.precision.shape} does not match "
-                             f"mean {stats.mean.shape}")
+            raise RecogFileError(f"file '{path}', key 'precision': shape {stats.precision.shape} does not match "
+                                 f"mean {stats.mean.shape}")
+        if str(z["calibration_method"]) not in METHODS:
+            raise RecogFileError(f"file '{path}', key 'calibration_method': {str(z['calibration_method'])!r} is not "
+                                 f"one of {list(METHODS)}")
         cal = Calibration(str(z["calibration_method"]), json.loads(str(z["calibration_params"])))
         mask = z["static_mask"].astype(bool) if "static_mask" in z else None
         fill = z["static_fill"].astype(np.uint8) if "static_fill" in z else None

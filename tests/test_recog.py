@@ -12,6 +12,7 @@ from pipeline.recog import (
     Calibration,
     GaussianStats,
     Recog,
+    RecogFileError,
     auroc,
     calibrate,
     fit_gaussian,
@@ -140,7 +141,7 @@ def test_save_load_roundtrip(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"\[B, 8\]"):
         back.d2(np.zeros((2, 3)))
     (tmp_path / "bad.npz").write_bytes(b"junk")
-    with pytest.raises(Exception, match="bad.npz|pickle|zip|File"):
+    with pytest.raises(RecogFileError, match="bad.npz"):
         load_recog(tmp_path / "bad.npz")
 
 

@@ -19,11 +19,11 @@ from torch import nn
 
 from pipeline.encoders.formats import READERS, EncoderParts
 from pipeline.encoders.nets import TAPS, ImagePreprocess, SpatialSoftmax, VisualEncoder, resnet_trunk
-from pipeline.encoders.safe_load import PickleRefusedError, load_checkpoint
+from pipeline.encoders.safe_load import CheckpointError, PickleRefusedError, load_checkpoint
 from pipeline.io import hash_path
 from safeset.errors import ConfigError, MissingInputError
 
-__all__ = ["KINDS", "TAPS", "Encoder", "EncoderOptions", "EncoderSpec", "ImagePreprocess", "PickleRefusedError", "SpatialSoftmax",
+__all__ = ["KINDS", "TAPS", "CheckpointError", "Encoder", "EncoderOptions", "EncoderSpec", "ImagePreprocess", "PickleRefusedError", "SpatialSoftmax",
            "VisualEncoder", "load_checkpoint", "load_encoder", "load_encoders", "resnet_trunk"]
 
 KINDS = tuple(READERS)
@@ -92,10 +92,10 @@ class EncoderSpec(EncoderOptions):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EncoderSpec:
-        """Inverse of :meth:`to_dict`; unknown keys raise ValueError naming them."""
+        """Inverse of :meth:`to_dict`; unknown keys raise ConfigError naming them."""
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
-            raise ValueError(f"unknown encoder spec key(s) {sorted(unknown)}")
+            raise ConfigError(f"unknown encoder spec key(s) {sorted(unknown)}")
         tup = {"input_size", "crop_size", "mean", "std"}
         return cls(**{k: tuple(v) if (k in tup and v is not None) else v for k, v in d.items()})
 
@@ -183,8 +183,8 @@ def load_encoders(spec: EncoderSpec) -> list[Encoder]:
         if isinstance(p.net, VisualEncoder):
             net: nn.Module = _Tapped(p.net, spec.tap)
         elif spec.tap != "feature":
-            raise ValueError(f"encoder {spec.kind} '{path}': tap {spec.tap!r} needs a known architecture; a "
-                             "TorchScript module only offers its output (tap: feature)")
+            raise ConfigError(f"encoder {spec.kind} '{path}': tap {spec.tap!r} needs a known architecture; a "
+                              "TorchScript module only offers its output (tap: feature)")
         else:
             net = p.net
         cam = f"[{p.camera}]" if p.camera else ""
@@ -199,7 +199,7 @@ def load_encoder(spec: EncoderSpec) -> Encoder:
     encoders = load_encoders(spec)
     if len(encoders) > 1:
         cams = [e.spec.camera for e in encoders if e.spec]
-        raise ValueError(f"encoder {spec.kind} '{spec.path}' has one encoder per camera {cams}: set camera "
-                         "(or use load_encoders for all of them)")
+        raise ConfigError(f"encoder {spec.kind} '{spec.path}' has one encoder per camera {cams}: set camera "
+                          "(or use load_encoders for all of them)")
     return encoders[0]
 

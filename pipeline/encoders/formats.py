@@ -25,8 +25,8 @@ import torch
 from torch import Tensor, nn
 
 from pipeline.encoders.nets import ImagePreprocess, VisualEncoder, resnet_trunk
-from pipeline.encoders.safe_load import load_checkpoint
-from safeset.errors import MissingInputError
+from pipeline.encoders.safe_load import CheckpointError, load_checkpoint, load_json
+from safeset.errors import ConfigError, MissingInputError
 
 log = logging.getLogger("safeset.encoders")
 
@@ -51,8 +51,8 @@ class EncoderParts:
 def infer_resnet(sd: dict[str, Tensor], where: str) -> tuple[str, str]:
     """(arch, norm) of a ResNet trunk state dict keyed like ``nn.Sequential(children()[:-2])`` (0..7)."""
     if "0.weight" not in sd or sd["0.weight"].ndim != 4:
-        raise ValueError(f"{where}: no ResNet conv1 weight ('0.weight') in the backbone keys "
-                         f"(got e.g. {sorted(sd)[:5]})")
+        raise CheckpointError(f"{where}: no ResNet conv1 weight ('0.weight') in the backbone keys "
+                              f"(got e.g. {sorted(sd)[:5]})")
     blocks = []
     for layer in range(4, 8):
         idx = {int(m.group(1)) for k in sd if (m := re.match(rf"{layer}\.(\d+)\.", k))}
@@ -60,7 +60,7 @@ def infer_resnet(sd: dict[str, Tensor], where: str) -> tuple[str, str]:
     kind = "bottleneck" if "4.0.conv3.weight" in sd else "basic"
     arch = _RESNETS.get((kind, tuple(blocks)))
     if arch is None:
-        raise ValueError(f"{where}: backbone is not a torchvision ResNet ({kind} blocks per layer {blocks})")
+        raise CheckpointError(f"{where}: backbone is not a torchvision ResNet ({kind} blocks per layer {blocks})")
     norm = "batch" if "1.running_mean" in sd else "group"
     return arch, norm
 
@@ -76,19 +76,19 @@ def _load_strict(net: nn.Module, sd: dict[str, Tensor], where: str) -> None:
             sd = {**sd, key: own[key]}
     missing, unexpected = set(own) - set(sd), set(sd) - set(own)
     if missing or unexpected:
-        raise ValueError(f"{where}: weights do not match the encoder: missing {sorted(missing)[:6]}, "
-                         f"unexpected {sorted(unexpected)[:6]}")
+        raise CheckpointError(f"{where}: weights do not match the encoder: missing {sorted(missing)[:6]}, "
+                              f"unexpected {sorted(unexpected)[:6]}")
     for k, v in sd.items():
         if tuple(own[k].shape) != tuple(v.shape):
-            raise ValueError(f"{where}: key '{k}' has shape {tuple(v.shape)}, the encoder expects "
-                             f"{tuple(own[k].shape)}")
+            raise CheckpointError(f"{where}: key '{k}' has shape {tuple(v.shape)}, the encoder expects "
+                                  f"{tuple(own[k].shape)}")
     net.load_state_dict(sd, strict=True)
 
 
 def _channels(v: Any, where: str) -> list[float]:
     t = torch.as_tensor(v, dtype=torch.float64).flatten()
     if t.numel() not in (1, 3):
-        raise ValueError(f"{where}: expected per-channel (3) or scalar image statistics, got {t.numel()} values")
+        raise CheckpointError(f"{where}: expected per-channel (3) or scalar image statistics, got {t.numel()} values")
     return t.tolist()
 
 
@@ -109,7 +109,7 @@ def _select(cameras: list[str], wanted: str, where: str) -> list[str]:
     if not wanted:
         return cameras
     if wanted not in cameras:
-        raise ValueError(f"{where}: camera {wanted!r} not found; the policy's cameras are {cameras}")
+        raise ConfigError(f"{where}: camera {wanted!r} not found; the policy's cameras are {cameras}")
     return [wanted]
 
 
@@ -122,13 +122,13 @@ def read_lerobot(path: Path, spec: Any) -> list[EncoderParts]:
     for f in (cfg_file, weights):
         if not f.is_file():
             raise MissingInputError(f"LeRobot policy folder '{path}' has no {f.name}")
-    cfg = json.loads(cfg_file.read_text())
+    cfg = load_json(cfg_file)
     if cfg.get("type") != "diffusion":
-        raise ValueError(f"file '{cfg_file}': policy type {cfg.get('type')!r} is not supported; only LeRobot "
-                         "'diffusion' policies have the DiffusionRgbEncoder this reader maps")
+        raise CheckpointError(f"file '{cfg_file}': policy type {cfg.get('type')!r} is not supported; only LeRobot "
+                              "'diffusion' policies have the DiffusionRgbEncoder this reader maps")
     images = [k for k, ft in cfg.get("input_features", {}).items() if ft.get("type") == "VISUAL"]
     if not images:
-        raise ValueError(f"file '{cfg_file}': input_features has no VISUAL feature")
+        raise CheckpointError(f"file '{cfg_file}': input_features has no VISUAL feature")
     sd = load_checkpoint(weights)
     stats = _lerobot_image_stats(path, sd)
     mode = cfg.get("normalization_mapping", {}).get("VISUAL", "IDENTITY")
@@ -140,7 +140,7 @@ def read_lerobot(path: Path, spec: Any) -> list[EncoderParts]:
         where = f"file '{weights}', key '{prefix}*'"
         arch, norm = infer_resnet(_strip(enc_sd, "backbone."), where)
         if arch != cfg.get("vision_backbone", arch):
-            raise ValueError(f"{where}: weights are a {arch} but config.json says {cfg.get('vision_backbone')}")
+            raise CheckpointError(f"{where}: weights are a {arch} but config.json says {cfg.get('vision_backbone')}")
         shape = cfg["input_features"][cam]["shape"]
         crop, resize = cfg.get("crop_shape"), cfg.get("resize_shape")
         net_hw = crop or resize or shape[1:]
@@ -195,7 +195,7 @@ def _lerobot_affine(mode: str, st: dict[str, Tensor] | None, cam: str, where: Pa
         lo = _channels(st["min"], f"file '{where}', {cam}.min")
         hi = _channels(st["max"], f"file '{where}', {cam}.max")
         return [(a + b) / 2 for a, b in zip(lo, hi, strict=True)], [max(b - a, eps) / 2 for a, b in zip(lo, hi, strict=True)]
-    raise ValueError(f"file '{where}': VISUAL normalisation {mode!r} is not supported (MEAN_STD, MIN_MAX, IDENTITY)")
+    raise CheckpointError(f"file '{where}': VISUAL normalisation {mode!r} is not supported (MEAN_STD, MIN_MAX, IDENTITY)")
 
 
 # ------------------------------------------------------------------------------------ robomimic VisualCore
@@ -206,7 +206,7 @@ def _visual_core(sd: dict[str, Tensor], prefix: str, input_hw: Any, where: str) 
     core = _strip(sd, prefix)
     backbone = _strip(core, "backbone.nets.")
     if "0.conv.weight" in backbone:
-        raise ValueError(f"{where}: CoordConv backbones (input_coord_conv) are not supported")
+        raise CheckpointError(f"{where}: CoordConv backbones (input_coord_conv) are not supported")
     arch, norm = infer_resnet(backbone, where)
     mapped = {f"backbone.{k}": v for k, v in backbone.items()}
     num_kp, temperature = None, 1.0
@@ -214,7 +214,7 @@ def _visual_core(sd: dict[str, Tensor], prefix: str, input_hw: Any, where: str) 
         num_kp = int(core["pool.nets.weight"].shape[0])
         mapped["pool.nets.weight"], mapped["pool.nets.bias"] = core["pool.nets.weight"], core["pool.nets.bias"]
     elif not any(k.startswith("pool.") for k in core):
-        raise ValueError(f"{where}: VisualCore without a SpatialSoftmax pool is not supported")
+        raise CheckpointError(f"{where}: VisualCore without a SpatialSoftmax pool is not supported")
     if "pool.temperature" in core:
         temperature = float(core["pool.temperature"].flatten()[0])
     linears = sorted(int(m.group(1)) for k, v in core.items()
@@ -243,16 +243,16 @@ def read_diffusion_policy(path: Path, spec: Any) -> list[EncoderParts]:
     """Cheng Chi's diffusion_policy ``.ckpt`` (hybrid image policy): the obs encoder of each rgb key."""
     payload = load_checkpoint(path, allow_pickle=spec.allow_pickle)
     if not isinstance(payload, dict) or "state_dicts" not in payload:
-        raise ValueError(f"file '{path}': not a diffusion_policy workspace checkpoint (no 'state_dicts')")
+        raise CheckpointError(f"file '{path}': not a diffusion_policy workspace checkpoint (no 'state_dicts')")
     sds = payload["state_dicts"]
     name = "ema_model" if (spec.use_ema and "ema_model" in sds) else "model"
     if name not in sds:
-        raise ValueError(f"file '{path}': state_dicts has no 'model' (keys {sorted(sds)})")
+        raise CheckpointError(f"file '{path}': state_dicts has no 'model' (keys {sorted(sds)})")
     sd = sds[name]
     keys = _rgb_keys(sd, r"obs_encoder\.obs_nets\.")
     if not keys:
-        raise ValueError(f"file '{path}', key 'state_dicts.{name}': no robomimic obs encoder "
-                         "('obs_encoder.obs_nets.<key>.backbone'); only the hybrid image policy is supported")
+        raise CheckpointError(f"file '{path}', key 'state_dicts.{name}': no robomimic obs encoder "
+                              "('obs_encoder.obs_nets.<key>.backbone'); only the hybrid image policy is supported")
     cfg = payload.get("cfg")
     shape_meta = _cfg_get(cfg, "policy.shape_meta") or _cfg_get(cfg, "shape_meta") or {}
     crop = _cfg_get(cfg, "policy.crop_shape")
@@ -263,7 +263,7 @@ def read_diffusion_policy(path: Path, spec: Any) -> list[EncoderParts]:
         shape = ((shape_meta.get("obs") or {}).get(cam) or {}).get("shape")
         input_hw = spec.input_size or (shape[1:] if shape else None)
         if input_hw is None:
-            raise ValueError(f"file '{path}': no shape_meta for {cam!r} in the checkpoint's cfg; set input_size")
+            raise CheckpointError(f"file '{path}': no shape_meta for {cam!r} in the checkpoint's cfg; set input_size")
         crop_hw = spec.crop_size or crop
         where = f"file '{path}', key 'state_dicts.{name}.{keys[cam]}*'"
         net = _visual_core(sd, keys[cam], crop_hw or input_hw, where)
@@ -304,11 +304,11 @@ def read_robomimic(path: Path, spec: Any) -> list[EncoderParts]:
     """A robomimic ``.pth`` checkpoint: the ``VisualCore`` of each rgb observation."""
     ckpt = load_checkpoint(path, allow_pickle=spec.allow_pickle)
     if not isinstance(ckpt, dict) or "model" not in ckpt:
-        raise ValueError(f"file '{path}': not a robomimic checkpoint (no 'model' key)")
+        raise CheckpointError(f"file '{path}': not a robomimic checkpoint (no 'model' key)")
     sd = ckpt["model"]
     keys = _rgb_keys(sd, r"(?:.*\.)?nets\.obs\.obs_nets\.") or _rgb_keys(sd, r".*obs_nets\.")
     if not keys:
-        raise ValueError(f"file '{path}', key 'model': no VisualCore ('...obs_nets.<key>.backbone.nets.*')")
+        raise CheckpointError(f"file '{path}', key 'model': no VisualCore ('...obs_nets.<key>.backbone.nets.*')")
     config = ckpt.get("config")
     config = json.loads(config) if isinstance(config, str) else (config or {})
     rgb_cfg = ((config.get("observation") or {}).get("encoder") or {}).get("rgb") or {}
@@ -319,7 +319,7 @@ def read_robomimic(path: Path, spec: Any) -> list[EncoderParts]:
         shape = shapes.get(cam)
         input_hw = spec.input_size or (list(shape)[1:] if shape is not None else None)
         if input_hw is None:
-            raise ValueError(f"file '{path}': no shape_metadata for {cam!r}; set input_size")
+            raise CheckpointError(f"file '{path}': no shape_metadata for {cam!r}; set input_size")
         crop_hw = spec.crop_size or crop
         net = _visual_core(sd, keys[cam], crop_hw or input_hw, f"file '{path}', key 'model.{keys[cam]}*'")
         norm = (ckpt.get("obs_normalization_stats") or {}).get(cam)
@@ -351,7 +351,7 @@ def read_torchvision(path: Path, spec: Any) -> list[EncoderParts]:
     if isinstance(sd, dict) and isinstance(sd.get("state_dict"), dict):
         sd = sd["state_dict"]
     if not isinstance(sd, dict) or not all(isinstance(v, Tensor) for v in sd.values()):
-        raise ValueError(f"file '{path}': expected a state dict of tensors")
+        raise CheckpointError(f"file '{path}': expected a state dict of tensors")
     sd = {k.removeprefix("module."): v for k, v in sd.items()}
     rename = {"conv1.": "0.", "bn1.": "1.", "layer1.": "4.", "layer2.": "5.", "layer3.": "6.", "layer4.": "7."}
     trunk = {}
@@ -363,7 +363,7 @@ def read_torchvision(path: Path, spec: Any) -> list[EncoderParts]:
                 trunk[new + k[len(old):]] = v
                 break
         else:
-            raise ValueError(f"file '{path}': key '{k}' is not part of a torchvision ResNet")
+            raise CheckpointError(f"file '{path}': key '{k}' is not part of a torchvision ResNet")
     arch, norm = infer_resnet(trunk, f"file '{path}'")
     net = VisualEncoder(resnet_trunk(arch, norm), spec.input_size or (224, 224), use_pool=False)
     _load_strict(net, {f"backbone.{k}": v for k, v in trunk.items()}, f"file '{path}'")
@@ -378,7 +378,7 @@ def read_torchscript(path: Path, spec: Any) -> list[EncoderParts]:
     try:
         module = torch.jit.load(str(path), map_location="cpu")
     except RuntimeError as exc:
-        raise ValueError(f"file '{path}': not a TorchScript archive ({str(exc).splitlines()[0]})") from exc
+        raise CheckpointError(f"file '{path}': not a TorchScript archive ({str(exc).splitlines()[0]})") from exc
     pre = _preprocess(spec, mean=IMAGENET_MEAN, std=IMAGENET_STD)
     return [EncoderParts(module, pre, spec.camera, path)]
 

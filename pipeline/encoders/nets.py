@@ -19,6 +19,8 @@ from torch import Tensor, nn
 from torchvision.transforms import InterpolationMode
 from torchvision.transforms import functional as TF
 
+from safeset.errors import ConfigError
+
 TAPS = ("feature", "pooled")
 
 
@@ -35,7 +37,7 @@ def resnet_trunk(arch: str = "resnet18", norm: str = "group") -> nn.Sequential:
         nothing is downloaded.
     """
     if not arch.startswith("resnet") or not hasattr(torchvision.models, arch):
-        raise ValueError(f"backbone must be a torchvision ResNet name such as 'resnet18', got {arch!r}")
+        raise ConfigError(f"backbone must be a torchvision ResNet name such as 'resnet18', got {arch!r}")
     if norm not in ("group", "batch"):
         raise ValueError(f"norm must be 'group' or 'batch', got {norm!r}")
     model = getattr(torchvision.models, arch)(weights=None)

@@ -7,6 +7,7 @@ an explicit ``allow_pickle=True`` and a logged warning.
 
 from __future__ import annotations
 
+import json
 import logging
 import pickle
 from pathlib import Path
@@ -19,8 +20,21 @@ from safeset.errors import MissingInputError, SafesetInputError
 log = logging.getLogger("safeset.encoders")
 
 
-class PickleRefusedError(SafesetInputError):
+class CheckpointError(SafesetInputError):
+    """A checkpoint file or folder that is not what its format says (unreadable, wrong keys, shapes or
+    settings); the message names the file and, where one is at fault, the key."""
+
+
+class PickleRefusedError(CheckpointError):
     """A checkpoint needs full unpickling (it may run code) and ``allow_pickle`` was not given."""
+
+
+def load_json(path: Path) -> Any:
+    """The contents of a checkpoint's JSON file (``config.json``); :class:`CheckpointError` if it is not JSON."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"file '{path}': not a JSON file ({exc})") from exc
 
 
 def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
@@ -34,7 +48,7 @@ def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
     Raises:
         MissingInputError (a FileNotFoundError): the file does not exist.
         PickleRefusedError: the file needs pickle and ``allow_pickle`` is False.
-        SafesetInputError: the file is not a readable checkpoint.
+        CheckpointError: the file is not a readable checkpoint.
     """
     path = Path(path)
     if not path.is_file():
@@ -45,7 +59,7 @@ def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
         try:
             return load_file(str(path), device="cpu")
         except Exception as exc:  # safetensors raises its own error types
-            raise SafesetInputError(f"file '{path}': not a readable safetensors file ({exc})") from exc
+            raise CheckpointError(f"file '{path}': not a readable safetensors file ({exc})") from exc
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -56,7 +70,7 @@ def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
                 "unpickling can run arbitrary code: set allow_pickle: true for this encoder only if you "
                 "trust the file") from None
     except (RuntimeError, EOFError, OSError) as exc:
-        raise SafesetInputError(f"file '{path}': not a readable torch checkpoint ({exc})") from exc
+        raise CheckpointError(f"file '{path}': not a readable torch checkpoint ({exc})") from exc
     log.warning("loading '%s' with full pickle (allow_pickle=true): this can run code stored in the file", path)
     try:
         import dill  # diffusion_policy saves with pickle_module=dill
@@ -67,5 +81,5 @@ def load_checkpoint(path: str | Path, *, allow_pickle: bool = False) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=False, pickle_module=pickle_module)
     except ModuleNotFoundError as exc:
-        raise SafesetInputError(f"file '{path}': unpickling needs the Python module '{exc.name}' "
+        raise CheckpointError(f"file '{path}': unpickling needs the Python module '{exc.name}' "
                                 f"(for diffusion_policy checkpoints: pip install omegaconf dill)") from exc
