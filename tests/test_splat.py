@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.splat import GaussianSplat, SplatRenderer, load_ply, render, save_ply
+from pipeline.splat import GaussianSplat, SplatFileError, SplatRenderer, load_ply, render, save_ply
 from pipeline.splat.rasterize import ALPHA_MAX, ALPHA_MIN, EPS2D, SH_C0, SH_C1, T_MIN, rasterize
 from safeset.conventions import look_at
 
@@ -169,7 +169,10 @@ def test_load_ply_rejects_non_splat(tmp_path) -> None:
     bad = tmp_path / "points.ply"
     bad.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\n"
                     b"property float y\nproperty float z\nend_header\n" + np.zeros(3, "<f4").tobytes())
-    with pytest.raises(ValueError, match="not a 3DGS PLY"):
+    with pytest.raises(SplatFileError, match="points.ply' is not a 3DGS PLY"):
+        load_ply(bad)
+    bad.write_bytes(bad.read_bytes()[:-4])
+    with pytest.raises(SplatFileError, match="points.ply' is cut short"):
         load_ply(bad)
     with pytest.raises(FileNotFoundError, match="missing.ply"):
         load_ply(tmp_path / "missing.ply")

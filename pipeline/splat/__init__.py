@@ -8,8 +8,8 @@ Public API (what the embed and score stages use)::
     images = renderer.render_uint8(world_from_cam)                   # uint8 [B, H, W, 3], training K/size
 """
 
-from pipeline.splat.model import GaussianSplat, load_ply, save_ply
+from pipeline.splat.model import GaussianSplat, SplatFileError, load_ply, save_ply
 from pipeline.splat.render import SplatConfidence, SplatRender, SplatRenderer, cuda_available, render
 
-__all__ = ["GaussianSplat", "SplatConfidence", "SplatRender", "SplatRenderer", "cuda_available", "load_ply",
-           "render", "save_ply"]
+__all__ = ["GaussianSplat", "SplatConfidence", "SplatFileError", "SplatRender", "SplatRenderer", "cuda_available",
+           "load_ply", "render", "save_ply"]

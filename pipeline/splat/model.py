@@ -25,10 +25,14 @@ from torch import Tensor
 
 from pipeline.io import atomic_output, to_jsonable
 from pipeline.splat.rasterize import SH_C0
-from safeset.errors import MissingInputError
+from safeset.errors import MissingInputError, SafesetInputError
 
 PLY_FRAME = "robot_base"
 _META_PREFIX = "comment safeset "
+
+
+class SplatFileError(SafesetInputError):
+    """A splat file that is not a (supported) 3DGS PLY; the message names the file."""
 
 
 @dataclass
@@ -141,10 +145,10 @@ def load_ply(path: str | Path) -> GaussianSplat:
     raw = path.read_bytes()
     end = raw.find(b"end_header\n")
     if not raw.startswith(b"ply") or end < 0:
-        raise ValueError(f"'{path}' is not a PLY file (no 'ply' magic or 'end_header')")
+        raise SplatFileError(f"'{path}' is not a PLY file (no 'ply' magic or 'end_header')")
     lines = raw[:end].decode("ascii", errors="replace").splitlines()
     if "format binary_little_endian 1.0" not in lines:
-        raise ValueError(f"'{path}': only binary_little_endian PLY is supported")
+        raise SplatFileError(f"'{path}': only binary_little_endian PLY is supported")
     props: list[str] = []
     n = None
     meta: dict[str, Any] = {}
@@ -161,15 +165,19 @@ def load_ply(path: str | Path) -> GaussianSplat:
             if in_vertex:
                 n = int(count)
             elif n is None:
-                raise ValueError(f"'{path}': element '{name}' before 'vertex' is not supported")
+                raise SplatFileError(f"'{path}': element '{name}' before 'vertex' is not supported")
         elif line.startswith("property ") and in_vertex:
             parts = line.split()
             if parts[1] != "float":
-                raise ValueError(f"'{path}': vertex property '{parts[-1]}' is {parts[1]}, expected float")
+                raise SplatFileError(f"'{path}': vertex property '{parts[-1]}' is {parts[1]}, expected float")
             props.append(parts[2])
     if n is None:
-        raise ValueError(f"'{path}': no vertex element")
-    body = np.frombuffer(raw, dtype="<f4", count=n * len(props), offset=end + len("end_header\n"))
+        raise SplatFileError(f"'{path}': no vertex element")
+    offset = end + len("end_header\n")
+    if len(raw) - offset < 4 * n * len(props):
+        raise SplatFileError(f"'{path}' is cut short: {n} vertices of {len(props)} floats need "
+                             f"{4 * n * len(props)} bytes after the header, the file has {len(raw) - offset}")
+    body = np.frombuffer(raw, dtype="<f4", count=n * len(props), offset=offset)
     table = body.reshape(n, len(props))
     col = {p: i for i, p in enumerate(props)}
     n_rest = len([p for p in props if p.startswith("f_rest_")])
@@ -177,7 +185,7 @@ def load_ply(path: str | Path) -> GaussianSplat:
     required = ply_property_names(math.isqrt(k) - 1)
     missing = [p for p in required if p not in col]
     if missing or math.isqrt(k) ** 2 != k:
-        raise ValueError(f"'{path}' is not a 3DGS PLY: missing properties {missing[:8]}")
+        raise SplatFileError(f"'{path}' is not a 3DGS PLY: missing properties {missing[:8]}")
 
     def get(names: list[str]) -> Tensor:
         return torch.from_numpy(np.ascontiguousarray(table[:, [col[p] for p in names]], dtype=np.float32))
