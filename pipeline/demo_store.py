@@ -92,7 +92,7 @@ class DemoDataset:
     def split(self, name: str) -> list[str]:
         """The episode names of split ``name`` (one of ``SPLITS``)."""
         if name not in SPLITS:
-            raise KeyError(f"no split named '{name}' (splits: {list(SPLITS)})")
+            raise DemoError(f"no split named '{name}' (splits: {list(SPLITS)})")
         return list(getattr(self, name))
 
     def split_of(self, episode: str) -> str:
@@ -100,13 +100,14 @@ class DemoDataset:
         for name in SPLITS:
             if episode in getattr(self, name):
                 return name
-        raise KeyError(f"episode '{episode}' is in no split")
+        raise DemoError(f"episode '{episode}' is in no split")
 
     def episode(self, name: str) -> Episode:
+        """The episode named ``name`` (:class:`DemoError` if there is none)."""
         for e in self.episodes:
             if e.name == name:
                 return e
-        raise KeyError(f"no episode named '{name}'")
+        raise DemoError(f"no episode named '{name}'")
 
 
 def validate_episode(ep: Episode, image_size: tuple[int, int] | None = None,
@@ -284,9 +285,16 @@ def read_demo_store(path: str | Path, load_images: bool = True) -> DemoDataset:
     for split in SPLITS:
         if not isinstance(attrs.get(split), list):
             raise DemoError("missing split list in the root attributes", file=path, key=split)
+    for key in ("episodes", "camera", "eef_from_cam", "source", "world_from_goal"):
+        if key not in attrs:
+            raise DemoError("missing in the root attributes", file=path, key=key)
     episodes = []
     for name in attrs["episodes"]:
-        g = root[f"episodes/{name}"]
+        try:
+            g = root[f"episodes/{name}"]
+        except KeyError:
+            raise DemoError("the root attributes list the episode but its group is missing", file=path,
+                            episode=name, key=f"episodes/{name}") from None
         arrays = {}
         for key in _EPISODE_ARRAYS:
             if key not in g:
