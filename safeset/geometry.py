@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safeset import _kernels as _k
+from safeset.errors import ConfigError
 
 CONSTRAINT_KEYS = ("d_min", "d_max", "z_min", "theta_max_deg", "table_scale", "near_goal")
 
@@ -37,28 +38,28 @@ def constraints_dict(constraints: Mapping[str, Any] | Any) -> dict[str, float]:
     (distance over which the approach-axis margin fades out, m, > 0).
 
     Raises:
-        ValueError: naming a missing or non-finite value, or a scale that is not > 0.
+        ConfigError: naming a missing or non-finite value, or a scale that is not > 0.
     """
     out = {}
     for key in CONSTRAINT_KEYS:
         if isinstance(constraints, Mapping):
             if key not in constraints:
-                raise ValueError(f"constraints lack {key!r} (need {', '.join(CONSTRAINT_KEYS)})")
+                raise ConfigError(f"constraints lack {key!r} (need {', '.join(CONSTRAINT_KEYS)})")
             value = constraints[key]
         elif hasattr(constraints, key):
             value = getattr(constraints, key)
         else:
-            raise ValueError(f"constraints lack {key!r} (need {', '.join(CONSTRAINT_KEYS)})")
+            raise ConfigError(f"constraints lack {key!r} (need {', '.join(CONSTRAINT_KEYS)})")
         try:
             v = float(value)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"constraints[{key!r}] must be a number, got {value!r}") from exc
+            raise ConfigError(f"constraints[{key!r}] must be a number, got {value!r}") from exc
         if not np.isfinite(v):
-            raise ValueError(f"constraints[{key!r}] must be finite, got {value!r}")
+            raise ConfigError(f"constraints[{key!r}] must be finite, got {value!r}")
         out[key] = v
     for key in ("table_scale", "near_goal"):
         if out[key] <= 0:
-            raise ValueError(f"constraints[{key!r}] must be > 0, got {out[key]}")
+            raise ConfigError(f"constraints[{key!r}] must be > 0, got {out[key]}")
     return out
 
 

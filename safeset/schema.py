@@ -58,7 +58,7 @@ from numpy.typing import ArrayLike, NDArray
 from safeset import geometry
 from safeset._atomic import atomic_output
 from safeset.conventions import QUAT_NORM_TOL, conventions_dict, is_rigid, make_pose, quat_to_matrix, so3_exp
-from safeset.errors import SafesetInputError
+from safeset.errors import ConfigError, SafesetInputError
 
 SCHEMA = "safeset.safeset"
 SCHEMA_VERSION = 2
@@ -111,14 +111,14 @@ class GridAxes:
 
     def __post_init__(self) -> None:
         if not (len(self.lower) == len(self.step) == len(self.shape) == NDIM):
-            raise ValueError(f"axes need {NDIM} entries each, got lower={self.lower}, step={self.step}, "
-                             f"shape={self.shape}")
+            raise ConfigError(f"axes need {NDIM} entries each, got lower={self.lower}, step={self.step}, "
+                              f"shape={self.shape}")
         if not all(math.isfinite(x) for x in self.lower):
-            raise ValueError(f"axes.lower must be finite, got {self.lower}")
+            raise ConfigError(f"axes.lower must be finite, got {self.lower}")
         if not all(math.isfinite(s) and s > 0 for s in self.step):
-            raise ValueError(f"axes.step must be finite and > 0, got {self.step}")
+            raise ConfigError(f"axes.step must be finite and > 0, got {self.step}")
         if not all(int(n) == n and n >= 2 for n in self.shape):
-            raise ValueError(f"axes.shape must be integers >= 2 (a cell needs two nodes), got {self.shape}")
+            raise ConfigError(f"axes.shape must be integers >= 2 (a cell needs two nodes), got {self.shape}")
 
     @classmethod
     def create(cls, lower: ArrayLike, step: ArrayLike, shape: ArrayLike) -> GridAxes:
@@ -231,7 +231,7 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, Path):
         return str(x)
     if isinstance(x, float) and not math.isfinite(x):
-        raise ValueError(f"attribute value {x} is not finite (JSON cannot store it)")
+        raise ConfigError(f"attribute value {x} is not finite (JSON cannot store it)")
     return x
 
 
@@ -239,9 +239,9 @@ def _finite_scalar(name: str, value: Any) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a number, got {value!r}") from exc
+        raise ConfigError(f"{name} must be a number, got {value!r}") from exc
     if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+        raise ConfigError(f"{name} must be finite, got {value!r}")
     return v
 
 
@@ -320,27 +320,27 @@ class Camera:
     def from_dict(cls, d: Mapping[str, Any]) -> Camera:
         """From a mapping with K, width, height, eef_from_cam (the artifact's ``camera`` attribute)."""
         if not isinstance(d, Mapping):
-            raise ValueError(f"camera must be a mapping with K, width, height, eef_from_cam, got {type(d).__name__}")
+            raise ConfigError(f"camera must be a mapping with K, width, height, eef_from_cam, got {type(d).__name__}")
         for key in ("K", "width", "height", "eef_from_cam"):
             if key not in d:
-                raise ValueError(f"camera lacks {key!r} (need K, width, height, eef_from_cam)")
+                raise ConfigError(f"camera lacks {key!r} (need K, width, height, eef_from_cam)")
         return cls(K=d["K"], width=d["width"], height=d["height"], eef_from_cam=d["eef_from_cam"])
 
     def to_dict(self) -> dict[str, Any]:
         """The validated ``camera`` attribute: K and eef_from_cam as nested lists, width and height as ints.
 
         Raises:
-            ValueError: naming the bad field.
+            ConfigError: naming the bad field.
         """
         K = np.asarray(self.K, dtype=np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-            raise ValueError(f"camera K must be a finite 3x3 matrix, got {self.K!r}")
+            raise ConfigError(f"camera K must be a finite 3x3 matrix, got {self.K!r}")
         width, height = self.width, self.height
         if not all(isinstance(x, (int, np.integer)) and x > 0 for x in (width, height)):
-            raise ValueError(f"camera width and height must be positive integers, got {width!r}, {height!r}")
+            raise ConfigError(f"camera width and height must be positive integers, got {width!r}, {height!r}")
         ec = np.asarray(self.eef_from_cam, dtype=np.float64)
         if ec.shape != (4, 4) or not is_rigid(ec):
-            raise ValueError(f"camera eef_from_cam must be a rigid 4x4 pose, got {self.eef_from_cam!r}")
+            raise ConfigError(f"camera eef_from_cam must be a rigid 4x4 pose, got {self.eef_from_cam!r}")
         return {"K": K.tolist(), "width": int(width), "height": int(height), "eef_from_cam": ec.tolist()}
 
 
@@ -476,89 +476,90 @@ def write_safeset(
         ``path``.
 
     Raises:
-        ValueError: naming the bad field; also when no node is inside S (an empty safe set is not an
+        ConfigError: naming the bad field; also when no node is inside S (an empty safe set is not an
             artifact).
+        ValueError: ``camera`` is not a :class:`Camera` (a programming error).
     """
     path = Path(path)
     layout = storage.layout
     if layout not in ("directory", "zip"):
-        raise ValueError(f"layout must be 'directory' or 'zip', got {layout!r}")
+        raise ConfigError(f"layout must be 'directory' or 'zip', got {layout!r}")
     dtype = np.dtype(storage.dtype)
     if dtype not in (np.float32, np.float64):
-        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+        raise ConfigError(f"dtype must be float32 or float64, got {dtype}")
     support_arr = np.asarray(grid.support)
     if support_arr.ndim != NDIM or support_arr.dtype != np.bool_:
-        raise ValueError(f"support must be a {NDIM}-D bool array, got {support_arr.dtype} {support_arr.shape}")
+        raise ConfigError(f"support must be a {NDIM}-D bool array, got {support_arr.dtype} {support_arr.shape}")
     shape = tuple(int(n) for n in support_arr.shape)
     axes = GridAxes.create(grid.lower, grid.step, shape)
     rho_arr = np.array(grid.rho, dtype=np.float64)  # a copy: masked below
     if rho_arr.shape != shape:
-        raise ValueError(f"rho must have shape {shape} (the support's), got {rho_arr.shape}")
+        raise ConfigError(f"rho must have shape {shape} (the support's), got {rho_arr.shape}")
     rho_arr[~support_arr] = 0.0
     if not np.all(np.isfinite(rho_arr)):
         bad = tuple(int(i) for i in np.argwhere(~np.isfinite(rho_arr))[0])
-        raise ValueError(f"rho is not finite at node {bad}")
+        raise ConfigError(f"rho is not finite at node {bad}")
     if rho_arr.min() < 0.0 or rho_arr.max() > 1.0:
-        raise ValueError(f"rho must be in [0, 1], got [{rho_arr.min()}, {rho_arr.max()}]")
+        raise ConfigError(f"rho must be in [0, 1], got [{rho_arr.min()}, {rho_arr.max()}]")
     rho_arr = rho_arr.astype(dtype).astype(np.float64)  # h at the nodes from the values the runtime reads
     q = np.asarray(grid.reference_quat_xyzw, dtype=np.float64).ravel()
     if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1) > QUAT_NORM_TOL:
-        raise ValueError(f"reference_quat_xyzw must be a finite unit quaternion (x, y, z, w), got {q.tolist()}")
+        raise ConfigError(f"reference_quat_xyzw must be a finite unit quaternion (x, y, z, w), got {q.tolist()}")
     q = q / np.linalg.norm(q)
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a Camera, got {type(camera).__name__}")
     cam = camera.to_dict()
     goal = np.asarray(scoring.goal_position, dtype=np.float64).ravel()
     if goal.shape != (3,) or not np.all(np.isfinite(goal)):
-        raise ValueError(f"goal_position must be 3 finite numbers, got {scoring.goal_position!r}")
+        raise ConfigError(f"goal_position must be 3 finite numbers, got {scoring.goal_position!r}")
     fov_sigma = _finite_scalar("fov_sigma", scoring.fov_sigma)
     if fov_sigma <= 0:
-        raise ValueError(f"fov_sigma must be > 0, got {fov_sigma}")
+        raise ConfigError(f"fov_sigma must be > 0, got {fov_sigma}")
     cons = geometry.constraints_dict(scoring.constraints)
     tau, kappa = _finite_scalar("tau", scoring.tau), _finite_scalar("kappa", scoring.kappa)
     h_out = _finite_scalar("h_out", scoring.h_out)
     alpha, dt = _finite_scalar("alpha", filtering.alpha), _finite_scalar("dt", filtering.dt)
     if kappa <= 0:
-        raise ValueError(f"kappa must be > 0, got {kappa}")
+        raise ConfigError(f"kappa must be > 0, got {kappa}")
     if h_out >= 0:
-        raise ValueError(f"h_out must be < 0 (outside the safe set), got {h_out}")
+        raise ConfigError(f"h_out must be < 0 (outside the safe set), got {h_out}")
     if not (h_out < -tau and h_out <= -kappa):
-        raise ValueError(f"h_out={h_out} must be < -tau={-tau} and <= -kappa={-kappa}: outside is the lowest value")
+        raise ConfigError(f"h_out={h_out} must be < -tau={-tau} and <= -kappa={-kappa}: outside is the lowest value")
     if alpha <= 0:
-        raise ValueError(f"alpha must be > 0, got {alpha}")
+        raise ConfigError(f"alpha must be > 0, got {alpha}")
     if dt <= 0:
-        raise ValueError(f"dt must be > 0, got {dt}")
+        raise ConfigError(f"dt must be > 0, got {dt}")
     gamma = min(1.0, alpha * dt) if filtering.gamma is None else _finite_scalar("gamma", filtering.gamma)
     if not 0 < gamma <= 1:
-        raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        raise ConfigError(f"gamma must be in (0, 1], got {gamma}")
     st = np.asarray(axes.step)
     rot_scale = (float(np.mean(st[:3]) / np.mean(st[3:])) if filtering.rot_scale is None
                  else _finite_scalar("rot_scale", filtering.rot_scale))
     if rot_scale <= 0:
-        raise ValueError(f"rot_scale must be > 0, got {rot_scale}")
+        raise ConfigError(f"rot_scale must be > 0, got {rot_scale}")
     rs = tuple(_finite_scalar("recovery_speed", v) for v in np.ravel(filtering.recovery_speed))
     if len(rs) != 2 or min(rs) <= 0:
-        raise ValueError(f"recovery_speed must be two numbers > 0 (m/s, rad/s), got {filtering.recovery_speed!r}")
+        raise ConfigError(f"recovery_speed must be two numbers > 0 (m/s, rad/s), got {filtering.recovery_speed!r}")
     comps: dict[str, np.ndarray] = {}
     for name, comp in (grid.components or {}).items():
         if not (isinstance(name, str) and name.isidentifier()) or name in REQUIRED_ARRAYS:
-            raise ValueError(f"component name {name!r} must be an identifier other than {REQUIRED_ARRAYS}")
+            raise ConfigError(f"component name {name!r} must be an identifier other than {REQUIRED_ARRAYS}")
         c = np.asarray(comp, dtype=np.float64)
         if c.shape != shape:
-            raise ValueError(f"component {name} must have shape {shape}, got {c.shape}")
+            raise ConfigError(f"component {name} must have shape {shape}, got {c.shape}")
         if not np.all(np.isfinite(c)):
-            raise ValueError(f"component {name} contains NaN or inf")
+            raise ConfigError(f"component {name} contains NaN or inf")
         comps[name] = c
     chunks = default_chunks(shape) if storage.chunks is None else tuple(int(c) for c in storage.chunks)
     if len(chunks) != NDIM or any(c < 1 for c in chunks):
-        raise ValueError(f"chunks must be {NDIM} positive integers, got {chunks}")
+        raise ConfigError(f"chunks must be {NDIM} positive integers, got {chunks}")
 
     h_node, _ = node_h(axes, rho_arr, support_arr, reference_quat_xyzw=q, camera=cam, goal_position=goal,
                        fov_sigma=fov_sigma, constraints=cons, tau=tau, kappa=kappa, h_out=h_out)
     inside = h_node >= 0
     if not inside.any():
-        raise ValueError(f"no node is inside the safe set (max h = {float(h_node.max()):.4g} at tau={tau}): "
-                         "an empty safe set is not an artifact")
+        raise ConfigError(f"no node is inside the safe set (max h = {float(h_node.max()):.4g} at tau={tau}): "
+                          "an empty safe set is not an artifact")
     sdist = signed_distance(inside, np.concatenate([st[:3], st[3:] * rot_scale]))
 
     arrays: dict[str, tuple[np.ndarray, tuple[int, ...], Any]] = {
@@ -836,7 +837,7 @@ def _validate_attrs(attrs: dict[str, Any], path: Path) -> GridAxes:
             raise ArtifactError("attribute is missing", path=path, key=key)
     try:
         axes = GridAxes.from_dict(attrs["axes"])
-    except (KeyError, TypeError, ValueError) as exc:
+    except (ConfigError, KeyError, TypeError, ValueError) as exc:
         raise ArtifactError(f"bad grid axes: {exc}", path=path, key="axes") from exc
     v = {key: _number(attrs, key, path) for key in ("tau", "kappa", "h_out", "alpha", "dt", "gamma", "rot_scale",
                                                        "fov_sigma")}
@@ -853,7 +854,7 @@ def _validate_attrs(attrs: dict[str, Any], path: Path) -> GridAxes:
     try:
         Camera.from_dict(attrs["camera"]).to_dict()
         geometry.constraints_dict(attrs["constraints"])
-    except ValueError as exc:
+    except (ConfigError, ValueError) as exc:  # numpy raises ValueError for a ragged K
         raise ArtifactError(str(exc), path=path, key="camera" if "camera" in str(exc) else "constraints") from exc
     goal = np.asarray(attrs["goal_position"], dtype=np.float64)
     if goal.shape != (3,) or not np.all(np.isfinite(goal)):

@@ -7,6 +7,7 @@ import pytest
 
 from safeset import geometry
 from safeset.conventions import invert_pose, look_at, make_pose, so3_exp
+from safeset.errors import ConfigError
 
 GOAL = np.array([0.5, 0.02, 0.05])
 K = np.array([[80.0, 0.0, 42.0], [0.0, 78.0, 40.0], [0.0, 0.0, 1.0]])
@@ -166,11 +167,11 @@ def test_each_margin_is_exercised_by_the_gradient_test() -> None:
     ({"d_min": float("nan")}, "d_min"),
 ])
 def test_bad_constraints(change: dict, message: str) -> None:
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ConfigError, match=message):
         geometry.low_dim_margin(_eef_poses(2, 0), GOAL, {**CONSTRAINTS, **change})
     c = dict(CONSTRAINTS)
     del c["z_min"]
-    with pytest.raises(ValueError, match="z_min"):
+    with pytest.raises(ConfigError, match="z_min"):
         geometry.low_dim_margin(_eef_poses(2, 0), GOAL, c)
 
 

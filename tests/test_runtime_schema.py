@@ -13,6 +13,7 @@ import zarr
 
 import safeset
 from safeset.conventions import conventions_dict
+from safeset.errors import ConfigError
 from safeset.schema import (
     SCHEMA,
     SCHEMA_VERSION,
@@ -329,7 +330,7 @@ S = (3, 3, 3, 2, 2, 2)
 def test_writer_validates(tmp_path: Path, change: dict, message: str) -> None:
     kwargs = _kwargs()
     kwargs.update(change)
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ConfigError, match=message):
         write_safeset(tmp_path / "x.zarr", **write_options(**kwargs))
     assert not (tmp_path / "x.zarr").exists()
 
