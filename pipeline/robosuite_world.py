@@ -122,7 +122,7 @@ class RobosuiteWorld:
         self._grip_lo, self._grip_hi = self._joint_range(self._grip_qpos)
         self._cam = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_CAMERA, cfg.camera)
         if self._cam < 0:
-            raise ValueError(f"robosuite.camera {cfg.camera!r} is not a camera of {cfg.env_name}")
+            raise ConfigError(f"robosuite.camera {cfg.camera!r} is not a camera of {cfg.env_name}")
         self._home_q = np.asarray(robot.init_qpos, float)
         self._set_q(self._home_q)
         self._home_R = self._eef()[:3, :3]

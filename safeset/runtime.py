@@ -74,6 +74,7 @@ from numpy.typing import ArrayLike, NDArray
 from safeset import _kernels as _k
 from safeset import qp as _qp
 from safeset.conventions import QUAT_NORM_TOL, normalize_quat, quat_to_matrix
+from safeset.errors import ConfigError
 from safeset.schema import GridAxes, open_artifact
 
 
@@ -271,7 +272,7 @@ class SafeSet:
         if backend == "auto":
             backend = os.environ.get(BACKEND_ENV, "auto")  # type: ignore[assignment]
             if backend not in ("auto", "numpy", "numba"):
-                raise ValueError(f"{BACKEND_ENV} must be 'numpy' or 'numba', got {backend!r}")
+                raise ConfigError(f"{BACKEND_ENV} must be 'numpy' or 'numba', got {backend!r}")
         if backend not in ("auto", "numpy", "numba"):
             raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
         self._nb, self.backend = None, "numpy"

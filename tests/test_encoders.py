@@ -12,9 +12,9 @@ import pytest
 torch = pytest.importorskip("torch")
 from torch import nn  # noqa: E402
 
-from pipeline.encoders import EncoderSpec, PickleRefusedError, load_encoder, load_encoders  # noqa: E402
+from pipeline.encoders import CheckpointError, EncoderSpec, PickleRefusedError, load_encoder, load_encoders  # noqa: E402
 from pipeline.encoders.nets import resnet_trunk  # noqa: E402
-from safeset.errors import ConfigError, SafesetInputError  # noqa: E402
+from safeset.errors import ConfigError  # noqa: E402
 
 # Our embedding vs the policy's internal feature: float32 round-off of the same operations.
 PARITY_ATOL = 1e-5
@@ -96,7 +96,7 @@ def test_lerobot_parity(tmp_path: Path, shape, kw) -> None:
 
 def test_lerobot_missing_camera_is_named(tmp_path: Path) -> None:
     _, _, folder = _lerobot_policy(tmp_path, (3, 64, 64), crop_shape=(56, 56))
-    with pytest.raises(ValueError, match="observation.image"):
+    with pytest.raises(ConfigError, match="observation.image"):
         load_encoder(EncoderSpec(kind="lerobot", path=str(folder), camera="observation.images.top"))
 
 
@@ -272,7 +272,7 @@ def test_torchscript_module(tmp_path: Path) -> None:
     with torch.no_grad():
         ref = net(x[:, :, 4:28, 4:28]).numpy()
     np.testing.assert_allclose(enc.embed(images), ref, atol=PARITY_ATOL)
-    with pytest.raises(ValueError, match="tap"):
+    with pytest.raises(ConfigError, match="tap"):
         load_encoders(EncoderSpec(kind="torchscript", path=str(path), tap="pooled"))
 
 
@@ -283,10 +283,10 @@ def test_bad_inputs_are_named(tmp_path: Path) -> None:
         load_encoder(EncoderSpec(kind="torchvision", path=str(tmp_path / "nothing.pth")))
     junk = tmp_path / "junk.pth"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(SafesetInputError, match="junk.pth"):
+    with pytest.raises(CheckpointError, match="junk.pth"):
         load_encoder(EncoderSpec(kind="torchvision", path=str(junk)))
     torch.save({"foo.weight": torch.zeros(3)}, tmp_path / "other.pth")
-    with pytest.raises(ValueError, match="foo.weight"):
+    with pytest.raises(CheckpointError, match="other.pth.: key .foo.weight"):
         load_encoder(EncoderSpec(kind="torchvision", path=str(tmp_path / "other.pth")))
     path = tmp_path / "r18.pth"
     import torchvision
