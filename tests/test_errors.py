@@ -7,13 +7,19 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
+import zarr
 
 import safeset
 from pipeline.calibration import CalibrationError
-from pipeline.demo_store import DemoError
+from pipeline.demo_store import SCHEMA as DEMO_SCHEMA
+from pipeline.demo_store import SCHEMA_VERSION as DEMO_SCHEMA_VERSION
+from pipeline.demo_store import DemoDataset, DemoError, read_demo_store
+from pipeline.recog import RecogFileError, load_recog
+from safeset import geometry
 from safeset.errors import ConfigError, MissingInputError, SafesetInputError
-from safeset.schema import ArtifactError, ArtifactNotFoundError
+from safeset.schema import ArtifactError, ArtifactNotFoundError, GridAxes
 from stages import common
 from stages.grid import GridStageConfig
 from stages.grid import run as grid_run
@@ -44,15 +50,18 @@ def _no_params_no_debug(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None
 
 
 def test_every_bad_input_error_is_a_safeset_input_error() -> None:
-    for cls in (ConfigError, MissingInputError, DemoError, CalibrationError, ArtifactError, ArtifactNotFoundError):
+    for cls in (ConfigError, MissingInputError, DemoError, CalibrationError, ArtifactError, ArtifactNotFoundError,
+                RecogFileError):
         assert issubclass(cls, SafesetInputError), cls
         assert not issubclass(cls, ValueError), cls  # a numpy or parsing ValueError is a bug, not bad input
     assert issubclass(MissingInputError, FileNotFoundError) and issubclass(ArtifactNotFoundError, FileNotFoundError)
     assert safeset.SafesetInputError is SafesetInputError and "SafesetInputError" in safeset.__all__
     pytest.importorskip("torch")
-    from pipeline.encoders.safe_load import PickleRefusedError
+    from pipeline.encoders.safe_load import CheckpointError, PickleRefusedError
+    from pipeline.splat import SplatFileError
 
-    assert issubclass(PickleRefusedError, SafesetInputError) and not issubclass(PickleRefusedError, ValueError)
+    for cls in (CheckpointError, PickleRefusedError, SplatFileError):
+        assert issubclass(cls, SafesetInputError) and not issubclass(cls, ValueError), cls
 
 
 def test_main_prints_bad_input_as_one_line_and_exits_1(caplog: pytest.LogCaptureFixture) -> None:
@@ -153,3 +162,102 @@ def test_params_file_errors_are_config_errors(tmp_path: Path) -> None:
 def test_a_missing_stage_input_is_a_missing_input_error(tmp_path: Path) -> None:
     with pytest.raises(MissingInputError, match=r"scores.npz is missing: run the score stage \(`dvc repro score`\)"):
         grid_run(GridStageConfig(scores=tmp_path / "none", out=tmp_path / "s.zarr", report_dir=tmp_path / "g"))
+
+
+# --------------------------------------------------------------------- each family of bad input, from a real one
+
+
+def test_a_bad_checkpoint_is_a_checkpoint_error_naming_the_file(tmp_path: Path) -> None:
+    torch = pytest.importorskip("torch")
+    from pipeline.encoders import EncoderSpec, load_encoder
+    from pipeline.encoders.safe_load import CheckpointError
+    from pipeline.policy import BCPolicy
+
+    folder = tmp_path / "model"
+    folder.mkdir()
+    (folder / "config.json").write_text('{"format": "something.else"}')
+    (folder / "model.safetensors").write_bytes(b"")
+    with pytest.raises(CheckpointError, match=r"config.json': format 'something.else' is not"):
+        BCPolicy.load(folder)
+    (folder / "config.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match=r"config.json': not a JSON file"):
+        BCPolicy.load(folder)
+    torch.save({"conv1.weight": torch.zeros(64, 3, 7, 7), "head.weight": torch.zeros(3)}, tmp_path / "net.pth")
+    with pytest.raises(CheckpointError, match=r"net.pth': key 'head.weight' is not part of a torchvision ResNet"):
+        load_encoder(EncoderSpec(kind="torchvision", path=str(tmp_path / "net.pth")))
+    torch.save({"config": {}}, tmp_path / "rm.pth")
+    with pytest.raises(CheckpointError, match=r"rm.pth': not a robomimic checkpoint \(no 'model' key\)"):
+        load_encoder(EncoderSpec(kind="robomimic", path=str(tmp_path / "rm.pth")))
+
+
+def test_bad_encoder_settings_are_config_errors_naming_the_key() -> None:
+    pytest.importorskip("torch")
+    from pipeline.encoders import EncoderSpec
+    from pipeline.encoders.nets import resnet_trunk
+
+    with pytest.raises(ConfigError, match=r"unknown encoder spec key\(s\) \['kindd'\]"):
+        EncoderSpec.from_dict({"kindd": "policy"})
+    with pytest.raises(ConfigError, match="'resnet19'"):
+        resnet_trunk("resnet19", "group")  # policy.model.backbone
+
+
+def test_a_bad_recog_file_is_a_recog_file_error_naming_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "recog.npz"
+    np.savez(path, schema=np.array("something.else"))
+    with pytest.raises(RecogFileError, match=r"recog.npz': not a safeset.recog file"):
+        load_recog(path)
+    np.savez(path, schema=np.array("safeset.recog"), schema_version=np.array(1))
+    with pytest.raises(RecogFileError, match=r"recog.npz': key\(s\) \['mean', .*\] are missing"):
+        load_recog(path)
+    path.write_bytes(b"PK\x03\x04 cut short")
+    with pytest.raises(RecogFileError, match=r"recog.npz': not a readable .npz file"):
+        load_recog(path)
+
+
+def test_a_bad_splat_file_is_a_splat_file_error_naming_the_file(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from pipeline.splat import SplatFileError, load_ply
+
+    path = tmp_path / "splat.ply"
+    path.write_bytes(b"not a ply")
+    with pytest.raises(SplatFileError, match=r"splat.ply' is not a PLY file"):
+        load_ply(path)
+    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n0\n")
+    with pytest.raises(SplatFileError, match=r"splat.ply': only binary_little_endian PLY is supported"):
+        load_ply(path)
+
+
+def test_demo_lookups_and_a_broken_store_are_demo_errors_naming_the_key(tmp_path: Path) -> None:
+    ds = DemoDataset(episodes=[], K=np.eye(3), image_size=(4, 4), camera_name="cam", eef_from_cam=None, train=[],
+                     calib=[], test=[], source={})
+    with pytest.raises(DemoError, match=r"no split named 'heldout' \(splits: \['train', 'calib', 'test'\]\)"):
+        ds.split("heldout")
+    with pytest.raises(DemoError, match="no episode named 'demo_9'"):
+        ds.episode("demo_9")
+    with pytest.raises(DemoError, match="episode 'demo_9' is in no split"):
+        ds.split_of("demo_9")
+    root = zarr.open_group(str(tmp_path / "demos.zarr"), mode="w")
+    root.attrs.update({"schema": DEMO_SCHEMA, "schema_version": DEMO_SCHEMA_VERSION, "train": [], "calib": [],
+                       "test": []})
+    with pytest.raises(DemoError, match=r"demos.zarr', key 'episodes': missing in the root attributes"):
+        read_demo_store(tmp_path / "demos.zarr")
+    root.attrs.update({"episodes": ["demo_0"], "camera": {}, "eef_from_cam": None, "source": {},
+                       "world_from_goal": None})
+    with pytest.raises(DemoError, match=r"demos.zarr', episode 'demo_0', key 'episodes/demo_0'"):
+        read_demo_store(tmp_path / "demos.zarr")
+
+
+def test_bad_safe_set_settings_are_config_errors_naming_the_field(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    from tests.safeset_factory import write_scene
+
+    with pytest.raises(ConfigError, match="axes.step must be finite and > 0"):
+        GridAxes(lower=(0.0,) * 6, step=(0.1,) * 5 + (0.0,), shape=(2,) * 6)
+    with pytest.raises(ConfigError, match="constraints lack 'z_min'"):
+        geometry.constraints_dict({"d_min": 0.0, "d_max": 1.0})
+    with pytest.raises(ConfigError, match="kappa must be > 0, got -1.0"):
+        write_scene(tmp_path / "bad.zarr", kappa=-1.0)
+    path = write_scene(tmp_path / "s.zarr")
+    monkeypatch.setenv("SAFESET_BACKEND", "cuda")
+    with pytest.raises(ConfigError, match="SAFESET_BACKEND must be 'numpy' or 'numba', got 'cuda'"):
+        safeset.load(path)
