@@ -18,7 +18,11 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.io import NO_INPUT, outside_input
-from safeset.errors import ConfigError
+from safeset.errors import ConfigError, SafesetInputError
+
+
+class MaskError(SafesetInputError):
+    """A mask file that does not fit the images, or demo images a static mask cannot be made from."""
 
 __all__ = ["MaskConfig", "colmap_mask_image", "iou", "load_mask", "resolve_mask", "save_mask", "static_mask"]
 
@@ -119,7 +123,7 @@ def static_mask(
         mask = ndimage.binary_dilation(mask, structure=_disk(dilate_px))
     frac = float(mask.mean())
     if frac > max_static_frac:
-        raise ValueError(f"{frac:.0%} of the image is static (threshold {threshold} grey levels over {len(idx)} "
+        raise MaskError(f"{frac:.0%} of the image is static (threshold {threshold} grey levels over {len(idx)} "
                          f"frames): does the camera move? Lower the threshold or give a mask file")
     return mask
 
@@ -163,5 +167,5 @@ def load_mask(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarr
         raise FileNotFoundError(f"mask file '{path}' does not exist")
     img = np.asarray(Image.open(path).convert("L"))
     if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
-        raise ValueError(f"mask file '{path}' is {img.shape[1]}x{img.shape[0]}, the images are {size[0]}x{size[1]}")
+        raise MaskError(f"mask file '{path}' is {img.shape[1]}x{img.shape[0]}, the images are {size[0]}x{size[1]}")
     return img > 0

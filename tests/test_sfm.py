@@ -13,7 +13,7 @@ import pytest
 from pipeline.alignment import Alignment
 from pipeline.demo_store import DemoDataset, write_demo_store
 from pipeline.io import to_jsonable
-from pipeline.masks import MaskConfig, iou, load_mask, resolve_mask, save_mask, static_mask
+from pipeline.masks import MaskConfig, MaskError, iou, load_mask, resolve_mask, save_mask, static_mask
 from pipeline.sfm import (
     MATCHERS,
     MODES,
@@ -106,7 +106,7 @@ def test_static_mask_matches_gripper_labels(sfm_demos: DemoDataset) -> None:
 
 def test_static_mask_bad_input() -> None:
     frozen = np.full((5, 8, 8, 3), 100, np.uint8)
-    with pytest.raises(ValueError, match="static"):
+    with pytest.raises(MaskError, match="static"):
         static_mask(frozen)
     with pytest.raises(ValueError, match=r"\[N, H, W, 3\]"):
         static_mask(np.zeros((5, 8, 8), np.uint8))
@@ -313,7 +313,7 @@ def test_mask_from_file_round_trip(tmp_path: Path) -> None:
                        np.uint8), (16, 12))
     np.testing.assert_array_equal(got, mask)
     assert not resolve_mask(MaskConfig(source="none"), np.zeros((2, 12, 16, 3), np.uint8), (16, 12)).any()
-    with pytest.raises(ValueError, match="16x12.*20x12"):
+    with pytest.raises(MaskError, match="16x12.*20x12"):
         load_mask(tmp_path / "m.png", (20, 12))
     with pytest.raises(ConfigError, match="mask.path"):
         MaskConfig(source="file")
