@@ -142,63 +142,60 @@ def run(cfg: GridStageConfig) -> Path:
     def direct_h(s: np.ndarray, m: np.ndarray) -> np.ndarray:
         return combine_h(s, 1.0, m, tau, kappa)
 
-    # Written beside `out` and measured there: only an artifact that passes the gate replaces the old one.
-    candidate = cfg.out.with_name(f".candidate-{cfg.out.name}")  # same suffix: the loader reads the layout from it
-    _remove(candidate)
-    write_safeset(candidate, storage=StorageOptions(layout=cfg.layout), **common)
-    ss = safeset.load(candidate)
-    h_test_demo = h_at(ss, art.test.xi)
-    h_calib_demo = h_at(ss, art.calib.xi)
-    h_probe = h_at(ss, art.probe.xi)
-    h_probe_direct = direct_h(art.probe.s, art.probe.m_low)
-    test_fid = fidelity(h_probe[probe_test], h_probe_direct[probe_test], art.boundary_band)
-    calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], art.boundary_band)
-    demo_inside = float(np.mean(h_test_demo >= 0))
-    if demo_inside < cfg.min_demo_inside:
+    # Written beside `out` and measured there (pipeline.io.atomic_output): only an artifact that passes the
+    # test-coverage gate replaces the old one; a failed run leaves the previous artifact as it was.
+    with atomic_output(cfg.out) as candidate:
+        write_safeset(candidate, storage=StorageOptions(layout=cfg.layout), **common)
+        ss = safeset.load(candidate)
+        h_test_demo = h_at(ss, art.test.xi)
+        h_calib_demo = h_at(ss, art.calib.xi)
+        h_probe = h_at(ss, art.probe.xi)
+        h_probe_direct = direct_h(art.probe.s, art.probe.m_low)
+        test_fid = fidelity(h_probe[probe_test], h_probe_direct[probe_test], art.boundary_band)
+        calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], art.boundary_band)
+        demo_inside = float(np.mean(h_test_demo >= 0))
+        if demo_inside < cfg.min_demo_inside:
+            raise SafesetInputError(f"only {100 * demo_inside:.1f}% of the test demo states are inside the shipped "
+                                    f"safe set (grid.min_demo_inside {100 * cfg.min_demo_inside:.0f}%; calib split "
+                                    f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test "
+                                    "demos are not like the calib demos, or the lattice is too coarse (score.lattice)")
+        test_T = xi_to_pose(art.test.xi, R_ref)
+        unseen = unseen_poses(test_T, art.eef_from_cam, art.goal_position, art.K, art.width, cfg.unseen_border_px)
+        h_unseen = ss.h_batch(unseen[:, :3, 3], matrix_to_quat(unseen[:, :3, :3]))
+        h_nodes = _node_h(candidate)
+        cell = float(np.prod(step))
+        inside_nodes = int(np.sum(h_nodes >= 0))
+        score_metrics = cfg.scores / "metrics.json"
+        score_m = json.loads(score_metrics.read_text()) if score_metrics.exists() else {}
+        with atomic_output(cfg.report_dir) as tmp:
+            tmp.mkdir()
+            _plot_slices(tmp, h_nodes, lower, step, art.test.xi, h_test_demo, cfg.slice_offsets_deg)
+            write_json(tmp / "metrics.json", {
+                "safe_set_volume": inside_nodes * cell,
+                "safe_set_volume_units": "m^3 rad^3 (nodes inside x cell volume)",
+                "inside_nodes": inside_nodes,
+                "support_nodes": int(support.sum()),
+                "grid_shape": list(shape),
+                "demo_inside_fraction": demo_inside,
+                "demo_inside_fraction_calib": float(np.mean(h_calib_demo >= 0)),
+                "demo_inside_direct_fraction": float(np.mean(direct_h(art.test.s, art.test.m_low) >= 0)),
+                "unseen_outside_fraction": float(np.mean(h_unseen < 0)),
+                **test_fid,
+                "calib_probes": calib_fid,
+                "probe_renders": int(len(art.probe.xi)),
+                "tau": tau,
+                "offnode_margin": margin,
+                "tau_grid": tau_grid,
+                "tau_gate": art.tau_gate,
+                "renders": scores.renders,
+                "render_reduction": score_m.get("render_reduction"),
+                "renders_per_s": score_m.get("renders_per_s"),
+                "score_wall_time_s": score_m.get("wall_time_s"),
+                "artifact_bytes": sum(f.stat().st_size for f in candidate.rglob("*") if f.is_file())
+                if candidate.is_dir() else candidate.stat().st_size,
+                "wall_time_s": round(time.perf_counter() - t0, 2),
+            })
         del ss
-        _remove(candidate)
-        raise SafesetInputError(f"only {100 * demo_inside:.1f}% of the test demo states are inside the shipped "
-                                f"safe set (grid.min_demo_inside {100 * cfg.min_demo_inside:.0f}%; calib split "
-                                f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test "
-                                "demos are not like the calib demos, or the lattice is too coarse (score.lattice)")
-    test_T = xi_to_pose(art.test.xi, R_ref)
-    unseen = unseen_poses(test_T, art.eef_from_cam, art.goal_position, art.K, art.width, cfg.unseen_border_px)
-    h_unseen = ss.h_batch(unseen[:, :3, 3], matrix_to_quat(unseen[:, :3, :3]))
-    h_nodes = _node_h(candidate)
-    cell = float(np.prod(step))
-    inside_nodes = int(np.sum(h_nodes >= 0))
-    score_metrics = cfg.scores / "metrics.json"
-    score_m = json.loads(score_metrics.read_text()) if score_metrics.exists() else {}
-    with atomic_output(cfg.report_dir) as tmp:
-        tmp.mkdir()
-        _plot_slices(tmp, h_nodes, lower, step, art.test.xi, h_test_demo, cfg.slice_offsets_deg)
-        write_json(tmp / "metrics.json", {
-            "safe_set_volume": inside_nodes * cell,
-            "safe_set_volume_units": "m^3 rad^3 (nodes inside x cell volume)",
-            "inside_nodes": inside_nodes,
-            "support_nodes": int(support.sum()),
-            "grid_shape": list(shape),
-            "demo_inside_fraction": demo_inside,
-            "demo_inside_fraction_calib": float(np.mean(h_calib_demo >= 0)),
-            "demo_inside_direct_fraction": float(np.mean(direct_h(art.test.s, art.test.m_low) >= 0)),
-            "unseen_outside_fraction": float(np.mean(h_unseen < 0)),
-            **test_fid,
-            "calib_probes": calib_fid,
-            "probe_renders": int(len(art.probe.xi)),
-            "tau": tau,
-            "offnode_margin": margin,
-            "tau_grid": tau_grid,
-            "tau_gate": art.tau_gate,
-            "renders": scores.renders,
-            "render_reduction": score_m.get("render_reduction"),
-            "renders_per_s": score_m.get("renders_per_s"),
-            "score_wall_time_s": score_m.get("wall_time_s"),
-            "artifact_bytes": sum(f.stat().st_size for f in candidate.rglob("*") if f.is_file())
-            if candidate.is_dir() else candidate.stat().st_size,
-            "wall_time_s": round(time.perf_counter() - t0, 2),
-        })
-    del ss
-    _replace(candidate, cfg.out)
     for layout in cfg.extra_layouts:
         write_safeset(cfg.out.with_name(cfg.out.name + ".zip") if layout == "zip" else cfg.out,
                       storage=StorageOptions(layout=layout), **common)
@@ -207,32 +204,6 @@ def run(cfg: GridStageConfig) -> Path:
              _pct(test_fid["offnode_false_inside_rate"]), test_fid["offnode_inside_probes"],
              _pct(test_fid["boundary_sign_agreement"]), test_fid["boundary_probes"])
     return cfg.out
-
-
-def _remove(path: Path) -> None:
-    """Delete an artifact of either layout (a zarr directory or a zip file)."""
-    import shutil
-
-    if path.is_dir():
-        shutil.rmtree(path)
-    else:
-        path.unlink(missing_ok=True)
-
-
-def _replace(candidate: Path, out: Path) -> None:
-    """Move the measured artifact ``candidate`` (either layout) to ``out``, replacing the old one."""
-    import os
-
-    if out.is_dir() and not out.is_symlink():
-        old = out.with_name(f".{out.name}.old")
-        _remove(old)
-        os.replace(out, old)  # aside first: a directory cannot be renamed over a non-empty one
-        os.replace(candidate, out)
-        _remove(old)
-    else:
-        if out.is_symlink():
-            out.unlink()
-        os.replace(candidate, out)
 
 
 def _pct(x: float | None) -> str:
