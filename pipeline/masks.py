@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from scipy import ndimage
@@ -24,14 +24,18 @@ from safeset.errors import ConfigError, SafesetInputError
 class MaskError(SafesetInputError):
     """A mask file that does not fit the images, or demo images a static mask cannot be made from."""
 
-__all__ = ["MaskConfig", "colmap_mask_image", "iou", "load_mask", "resolve_mask", "save_mask", "static_mask"]
+__all__ = ["MASK_SOURCES", "MaskConfig", "MaskError", "MaskSource", "colmap_mask_image", "iou", "load_mask", "resolve_mask", "save_mask", "static_mask"]
+
+
+MaskSource = Literal["auto", "file", "none"]
+MASK_SOURCES: tuple[str, ...] = get_args(MaskSource)
 
 
 @dataclass
 class MaskConfig:
     """Which pixels are static (the gripper in an eye-in-hand view) and must not drive features or losses."""
 
-    source: Literal["auto", "file", "none"] = "auto"
+    source: MaskSource = "auto"
     """`auto`: detect pixels whose colour barely changes across the stream; `file`: read `path`; `none`: no mask."""
     path: str = str(NO_INPUT)
     """`file`: a PNG of the image size, non-zero (white) = static. The placeholder `inputs/none` (or empty) names
@@ -43,8 +47,8 @@ class MaskConfig:
     """Grow the mask by this many pixels (descriptors straddling the gripper's edge are excluded too)."""
 
     def __post_init__(self) -> None:
-        if self.source not in ("auto", "file", "none"):
-            raise ConfigError(f"mask.source must be 'auto', 'file' or 'none', got {self.source!r}")
+        if self.source not in MASK_SOURCES:
+            raise ConfigError(f"mask.source must be one of {list(MASK_SOURCES)}, got {self.source!r}")
         if self.source == "file" and outside_input(self.path) is None:
             raise ConfigError("mask.source='file' needs mask.path")
         if self.threshold <= 0 or self.dilate_px < 0:

@@ -25,13 +25,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from safeset.errors import ConfigError
 
-CALIB_FRAMES = ("world", "demos")
+CalibFrames = Literal["world", "demos"]
+CALIB_FRAMES: tuple[str, ...] = get_args(CalibFrames)
 
 
 @dataclass
@@ -40,7 +41,7 @@ class MonitorConfig:
 
     false_alarm_rate: float = 0.05
     """Per-frame false-alarm rate a of the split-conformal threshold on the calib split's frames."""
-    calib_frames: str = "world"
+    calib_frames: CalibFrames = "world"
     """Which frames of the calib split calibrate it: "world" (the calib episodes' poses seen by the evaluation
     world's camera, the camera the monitor watches at run time; tabletop backend only) or "demos" (the
     frames the demos recorded; the embedded default renders those with anti-aliasing, the world without)."""

@@ -24,7 +24,7 @@ import json
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol, get_args
 
 import numpy as np
 
@@ -32,7 +32,8 @@ from safeset.errors import MissingInputError, SafesetInputError
 
 SCHEMA = "safeset.recog"
 SCHEMA_VERSION = 1
-METHODS = ("loglogistic", "chi2", "paper")
+Method = Literal["loglogistic", "chi2", "paper"]
+METHODS: tuple[str, ...] = get_args(Method)
 SCORE_FLOOR = float(np.finfo(np.float32).tiny)  # > 0 and exactly representable in float32
 _MIN_LOG_SCALE = 1e-3
 _KEYS = ("schema_version", "mean", "precision", "shrinkage", "n_fit", "calibration_method", "calibration_params",
@@ -89,7 +90,7 @@ def mahalanobis_sq(emb: np.ndarray, mean: np.ndarray, precision: np.ndarray) -> 
 class Calibration:
     """A monotone decreasing map D^2 -> (0, 1]."""
 
-    method: str
+    method: Method
     params: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -28,7 +28,7 @@ import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -37,6 +37,7 @@ from safeset.conventions import invert_pose
 from safeset.errors import ConfigError, MissingInputError, SafesetInputError
 
 log = logging.getLogger("safeset.scoring")
+Unresolved = Literal["outside", "predict"]  # what the render budget does with nodes still uncertain
 
 # A view scorer maps camera poses [B, 4, 4] to (RECOG [B] in [0, 1], depth at the goal pixel [B]).
 ViewScorer = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -278,7 +279,7 @@ class ScoreParams:
     """Render budget of the grid (cover + refinement + the final renders of predicted nodes that could be
     inside); past it the nodes nearest the zero level set are rendered first and what is left follows
     ``unresolved`` (reported)."""
-    unresolved: Literal["outside", "predict"] = "outside"
+    unresolved: Unresolved = "outside"
     """Nodes still uncertain when the budget runs out: "outside" (conservative: rho 0, so h < 0) or
     "predict" (keep the rho predicted from rendered neighbours for refinement's bookkeeping; a predicted
     node that could be inside S is still never shipped as inside unrendered)."""
@@ -313,8 +314,9 @@ class ScoreParams:
             raise ConfigError(f"scoring.fov_sigma and kappa must be > 0, got {self.fov_sigma}, {self.kappa}")
         if self.chunk_size < 1 or self.coarse_radius < 0:
             raise ConfigError("scoring.chunk_size must be >= 1 and coarse_radius >= 0")
-        if self.unresolved not in ("outside", "predict"):
-            raise ConfigError(f"scoring.unresolved must be 'outside' or 'predict', got {self.unresolved!r}")
+        if self.unresolved not in get_args(Unresolved):
+            raise ConfigError(f"scoring.unresolved must be one of {list(get_args(Unresolved))}, got "
+                              f"{self.unresolved!r}")
         if self.n_probes < 0 or not 0.0 < self.false_inside_target < 1.0 or self.max_margin < 0:
             raise ConfigError("scoring.n_probes must be >= 0, false_inside_target in (0, 1) and max_margin >= 0")
 

@@ -19,7 +19,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -35,15 +35,17 @@ from stages.common import NO_INPUT, main, outside_input
 
 log = logging.getLogger("safeset.demos")
 
-SOURCES = ("synthetic", "robomimic", "lerobot", "mcap")
-SPLIT_METHODS = ("auto", "source", "seeded")
+Source = Literal["synthetic", "robomimic", "lerobot", "mcap"]
+SplitMethod = Literal["auto", "source", "seeded"]
+SOURCES: tuple[str, ...] = get_args(Source)
+SPLIT_METHODS: tuple[str, ...] = get_args(SplitMethod)
 
 
 @dataclass
 class SplitConfig:
     """How episodes are assigned to the train, calib and test splits."""
 
-    method: Literal["auto", "source", "seeded"] = "auto"
+    method: SplitMethod = "auto"
     """`source`: the source's own split keys (robomimic masks, LeRobot splits), an error when it has none;
     `seeded`: a seeded draw with the fractions below, ignoring any source split; `auto`: the source's keys
     when it has them, else the seeded draw (the synthetic and MCAP sources never have them)."""
@@ -69,7 +71,7 @@ class SplitConfig:
 class DemosConfig:
     """Read demonstrations into `artifacts/demos.zarr`."""
 
-    source: Literal["synthetic", "robomimic", "lerobot", "mcap"] = "synthetic"
+    source: Source = "synthetic"
     """Where the demos come from: the embedded synthetic tabletop, a robomimic HDF5 file, a LeRobot dataset
     folder, or a ROS 2 MCAP file (or folder of them, one episode each)."""
     path: str = str(NO_INPUT)

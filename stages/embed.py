@@ -26,6 +26,7 @@ import numpy as np
 
 from pipeline.alignment import resolve_eef_from_cam
 from pipeline.io import atomic_folder, write_json
+from pipeline.recog import METHODS, Method
 from safeset.errors import ConfigError, MissingInputError, SafesetInputError
 from stages.common import main
 
@@ -51,7 +52,7 @@ class EmbedConfig:
     (the paper's choice)."""
     renderer: Literal["auto", "splat", "ground_truth"] = "auto"
     """auto: the splat if it exists, else the synthetic scene's ground truth (synthetic demos only)."""
-    method: Literal["loglogistic", "chi2", "paper"] = "loglogistic"
+    method: Method = "loglogistic"
     """D^2 -> RECOG map: log-logistic survival anchored at `anchor_quantile`, a scaled chi-square p-value,
     or the paper's exp(-D^2/2) (underflows for 64-d and larger embeddings; kept for comparison)."""
     anchor_quantile: float = 0.95
@@ -107,8 +108,8 @@ class EmbedConfig:
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ConfigError(f"embed.{name} must be (low, high) with 0 < low <= high, got {(lo, hi)}")
-        if self.method not in ("loglogistic", "chi2", "paper"):
-            raise ConfigError(f"embed.method must be loglogistic, chi2 or paper, got {self.method!r}")
+        if self.method not in METHODS:
+            raise ConfigError(f"embed.method must be one of {list(METHODS)}, got {self.method!r}")
 
 
 def load_encoder_for(cfg: EmbedConfig):

@@ -88,7 +88,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 from tqdm import tqdm
@@ -112,8 +112,10 @@ SAFE_MODES = ("safe", "safe_monitor")
 MONITOR_MODES = ("monitor", "safe_monitor")
 # Paired comparisons (baseline, treatment) reported when both modes ran.
 PAIRS = (("raw", "safe"), ("raw", "monitor"), ("raw", "safe_monitor"), ("monitor", "safe"))
-BACKENDS = ("tabletop", "robosuite")
-SEED_SETS = {"tune": 1_000_000, "report": 2_000_000}  # the first start seed of each set
+WorldBackend = Literal["tabletop", "robosuite"]
+SeedSet = Literal["tune", "report"]
+BACKENDS: tuple[str, ...] = get_args(WorldBackend)
+SEED_SETS: dict[str, int] = dict(zip(get_args(SeedSet), (1_000_000, 2_000_000), strict=True))  # first start seed of each
 MAX_ROLLOUTS = 1_000_000  # keeps the seed sets disjoint
 GRIPPER_OPEN = 0.08  # the gripper state every rollout starts with (m), as the synthetic demos do
 WILSON_Z = 1.959963984540054  # the standard normal's 97.5 % quantile
@@ -139,7 +141,7 @@ class EvaluateConfig:
     """Torch CPU threads for rendering and encoding (0 = torch's default); one is fastest on a shared CPU."""
     out_dir: Path = Path("artifacts/eval")
     """Where metrics.json, table.md, rollouts.json and the rollout plots go."""
-    backend: str = "tabletop"
+    backend: WorldBackend = "tabletop"
     """The world: "tabletop" (the embedded synthetic scene) or "robosuite" (Lift; needs the sim extra)."""
     robosuite: RobosuiteConfig = field(default_factory=RobosuiteConfig)
     """The robosuite backend's environment, camera and start states (used only with backend robosuite)."""
@@ -149,7 +151,7 @@ class EvaluateConfig:
     """Modes to run on the same seeds, from raw, monitor, safe, safe_monitor."""
     rollouts: int = 50
     """Rollouts per condition and mode (the cell size n), one start seed each."""
-    seed_set: str = "report"
+    seed_set: SeedSet = "report"
     """Start seeds: "report" (the reported numbers) or "tune" (a disjoint range for choosing parameters)."""
     batched: bool = True
     """Step all episodes of a condition together (tabletop); false: the one-at-a-time reference loop."""

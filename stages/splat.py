@@ -16,7 +16,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -37,7 +37,12 @@ from stages.common import main
 
 log = logging.getLogger("safeset.splat")
 
-INIT_PATHS = ("auto", "sfm", "depth", "random")
+Init = Literal["auto", "sfm", "depth", "random"]
+Backend = Literal["auto", "cpu", "cuda"]
+TrainSplits = Literal["train", "train+calib"]
+INIT_PATHS: tuple[str, ...] = get_args(Init)
+BACKENDS: tuple[str, ...] = get_args(Backend)
+TRAIN_SPLITS: tuple[str, ...] = get_args(TrainSplits)
 
 
 @dataclass
@@ -50,7 +55,7 @@ class SplatConfig:
     """The sfm stage's outputs: points.ply (robot frame), alignment.json (eef_from_cam), mask.png."""
     out_dir: Path = Path("artifacts/splat")
     """Where splat.ply, metrics.json, training.csv and compare/ go."""
-    init: Literal["auto", "sfm", "depth", "random"] = "auto"
+    init: Init = "auto"
     """Initial Gaussians: `sfm` points, back-projected dataset `depth`, `random` in the camera frusta, or
     `auto` (sfm when it has at least `min_sfm_points`, else depth when the dataset has it, else random)."""
     min_sfm_points: int = 500
@@ -71,7 +76,7 @@ class SplatConfig:
     """Spherical-harmonic degree of the colours (0 = view-independent; 1 for scenes with specularities)."""
     heldout_every: int = 8
     """Every k-th frame of each training episode is held out from training and scored (0 = none)."""
-    train_splits: Literal["train", "train+calib"] = "train"
+    train_splits: TrainSplits = "train"
     """Episodes to train on: the `train` split, or `train+calib` (then the RECOG calibration renders at calib
     poses are in-sample views of the splat). The `test` split is never trained on."""
     mask_from_sfm: bool = True
@@ -80,7 +85,7 @@ class SplatConfig:
     """Gripper mask excluded from the loss when no sfm mask is used (auto-detected static pixels, a file, or none)."""
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """RGB in [0, 1] behind the Gaussians (the synthetic renderer's misses are black)."""
-    backend: Literal["auto", "cpu", "cuda"] = "auto"
+    backend: Backend = "auto"
     """Rasterizer for training and evaluation: `cuda` (gsplat), `cpu` (pure PyTorch) or `auto`."""
     threads: int = 1
     """Torch CPU threads (0 = torch's default). One thread is as fast for 128 px images and far faster when
@@ -105,12 +110,12 @@ class SplatConfig:
     def __post_init__(self) -> None:
         if self.init not in INIT_PATHS:
             raise ConfigError(f"splat.init must be one of {list(INIT_PATHS)}, got {self.init!r}")
-        if self.backend not in ("auto", "cpu", "cuda"):
-            raise ConfigError(f"splat.backend must be 'auto', 'cpu' or 'cuda', got {self.backend!r}")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"splat.backend must be one of {list(BACKENDS)}, got {self.backend!r}")
         if self.sh_degree not in (0, 1):
             raise ConfigError(f"splat.sh_degree must be 0 or 1, got {self.sh_degree}")
-        if self.train_splits not in ("train", "train+calib"):
-            raise ConfigError(f"splat.train_splits must be 'train' or 'train+calib', got {self.train_splits!r}")
+        if self.train_splits not in TRAIN_SPLITS:
+            raise ConfigError(f"splat.train_splits must be one of {list(TRAIN_SPLITS)}, got {self.train_splits!r}")
         if self.heldout_every == 1 or self.heldout_every < 0:
             raise ConfigError(f"splat.heldout_every must be 0 (none) or >= 2, got {self.heldout_every}")
         for name in ("init_max_points", "init_frame_stride", "init_pixel_stride"):
