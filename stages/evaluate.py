@@ -74,7 +74,7 @@ success tolerances) and records h(x_t) at each. Metrics per condition and mode (
 
 ``metrics.json`` also holds per condition ``paired`` (the McNemar comparisons), ``monitor`` (its
 threshold and calibration), ``seeds`` and the ``invariance`` block (issue 14: the clean safe rollouts).
-``rollouts.json`` keeps every rollout's seed, per-state h, counted mask, filter status, monitor D^2 and
+``rollouts.json`` keeps every rollout's seed, per-state h and eef position (``path``, for `python -m pipeline.inspect`), counted mask, filter status, monitor D^2 and
 stops, so that each number above can be recomputed.
 """
 
@@ -952,7 +952,7 @@ def _tag(r: dict, ep: Episode) -> dict:
 def _record(r: dict) -> dict:
     """The rollouts.json entry of a rollout."""
     return {k: r[k] for k in ("seed", "success", "push_step", "push", "h", "counted", "status", "intervened", "d2",
-                              "alarm", "stopped")}
+                              "alarm", "stopped", "path")}
 
 
 def _cell(m: dict, test: dict | None) -> str:
