@@ -229,6 +229,9 @@ class Inspector:
         self.renderer: Any = None
         self.rendered: np.ndarray | None = None  # [H, W, 3] uint8, the last rendered view
         self.server.scene.set_up_direction("+z")
+        g = self.ss.goal_position
+        self.server.initial_camera.position = tuple(g + np.array([-0.45, -0.45, 0.4]))
+        self.server.initial_camera.look_at = tuple(g + np.array([0.0, 0.0, 0.08]))
         self._add_splat()
         self._add_demos()
         self._add_goal()
@@ -490,9 +493,9 @@ def serve(cfg: InspectConfig) -> None:
 
 
 if __name__ == "__main__":
-    from stages.common import setup_logging
-
     import tyro
+
+    from stages.common import setup_logging
 
     setup_logging()
     serve(tyro.cli(InspectConfig, description=__doc__.splitlines()[0]))

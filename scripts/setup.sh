@@ -8,12 +8,14 @@ venv="${SAFESET_VENV:-.venv}"
 python="${PYTHON:-python3.11}"
 command -v "$python" >/dev/null || python=python3
 
-# open3d needs libusb and libgomp; they are the only system libraries the pipeline needs.
-if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || ! ldconfig -p 2>/dev/null | grep -q libgomp.so.1; then
+# open3d needs libusb and libgomp (the only system libraries the pipeline needs); the inspector's headless
+# browser test needs chromium.
+if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || ! ldconfig -p 2>/dev/null | grep -q libgomp.so.1 \
+    || ! command -v chromium >/dev/null; then
   sudo_cmd=""
   [ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
   $sudo_cmd apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libusb-1.0-0 libgomp1 >/dev/null
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libusb-1.0-0 libgomp1 chromium >/dev/null
 fi
 
 if [ "${1:-}" = "--fresh" ]; then
