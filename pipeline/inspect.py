@@ -493,9 +493,9 @@ def serve(cfg: InspectConfig) -> None:
 
 
 if __name__ == "__main__":
+    import sys
+
     import tyro
 
-    from stages.common import setup_logging
-
-    setup_logging()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     serve(tyro.cli(InspectConfig, description=__doc__.splitlines()[0]))
