@@ -74,8 +74,9 @@ success tolerances) and records h(x_t) at each. Metrics per condition and mode (
 
 ``metrics.json`` also holds per condition ``paired`` (the McNemar comparisons), ``monitor`` (its
 threshold and calibration), ``seeds`` and the ``invariance`` block (issue 14: the clean safe rollouts).
-``rollouts.json`` keeps every rollout's seed, per-state h and eef position (``path``, for `python -m pipeline.inspect`), counted mask, filter status, monitor D^2 and
-stops, so that each number above can be recomputed.
+``rollouts.json`` keeps every rollout's seed, per-state h and eef position (``path``, played back by
+``python -m pipeline.inspect``), counted mask, filter status, monitor D^2 and stops, so that each number above
+can be recomputed.
 """
 
 from __future__ import annotations
