@@ -9,13 +9,16 @@ python="${PYTHON:-python3.11}"
 command -v "$python" >/dev/null || python=python3
 
 # open3d needs libusb and libgomp (the only system libraries the pipeline needs); the inspector's headless
-# browser test needs chromium.
-if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || ! ldconfig -p 2>/dev/null | grep -q libgomp.so.1 \
-    || ! command -v chromium >/dev/null; then
-  sudo_cmd=""
-  [ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
+# browser test needs chromium (best effort: without it that one test skips and says why).
+sudo_cmd=""
+[ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
+if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || ! ldconfig -p 2>/dev/null | grep -q libgomp.so.1; then
   $sudo_cmd apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libusb-1.0-0 libgomp1 chromium >/dev/null
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libusb-1.0-0 libgomp1 >/dev/null
+fi
+if ! command -v chromium >/dev/null; then
+  { $sudo_cmd apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq chromium >/dev/null; } \
+    || echo "safeset: warning: could not install chromium; tests/test_inspect.py's browser test will skip" >&2
 fi
 
 if [ "${1:-}" = "--fresh" ]; then
