@@ -31,7 +31,7 @@ import numpy as np
 import safeset
 from safeset import _kernels as _k
 from safeset import geometry
-from safeset.conventions import make_pose, matrix_to_quat, quat_to_matrix, so3_exp, xyzw_to_wxyz
+from safeset.conventions import make_pose, matrix_to_quat, quat_to_matrix, so3_exp, wxyz_to_xyzw, xyzw_to_wxyz
 
 log = logging.getLogger(__name__)
 
@@ -105,7 +105,7 @@ def components(ss: safeset.SafeSet, pos: np.ndarray, quat_xyzw: np.ndarray) -> C
         rho = np.asarray(_k.interp(ss._t, _k.RHO, base, *f, m, [None] * _k.NWORK, False)[0], np.float64)
     rho = np.where(on_grid, np.broadcast_to(rho, (len(p),)), 0.0)
     on_sup = on_grid & (np.asarray(ss._t[_k.SUPPORT, near], np.float64) > 0.5)
-    E = np.stack([make_pose(quat_to_matrix(qq), pp) for pp, qq in zip(p, q, strict=True)])
+    E = make_pose(quat_to_matrix(q), p)
     cam = ss.camera
     C = E @ np.asarray(cam["eef_from_cam"], np.float64)
     fov = geometry.fov(C, ss.goal_position, np.asarray(cam["K"], np.float64), float(cam["width"]),
@@ -155,22 +155,11 @@ def splat_arrays(splat: Any, max_gaussians: int) -> dict[str, np.ndarray]:
     op = splat.opacities.detach().cpu().numpy().astype(np.float32)
     keep = np.argsort(-op)[:max_gaussians]
     means = splat.means.detach().cpu().numpy()[keep].astype(np.float32)
-    wxyz = splat.quats.detach().cpu().numpy()[keep].astype(np.float64)
-    wxyz /= np.linalg.norm(wxyz, axis=1, keepdims=True)
-    xyzw = np.concatenate([wxyz[:, 1:], wxyz[:, :1]], axis=1)
-    R = np.stack([quat_to_matrix(q) for q in xyzw]) if len(xyzw) < 5000 else _quats_to_matrices(xyzw)
+    R = quat_to_matrix(wxyz_to_xyzw(splat.quats.detach().cpu().numpy()[keep]))  # normalizes
     s2 = np.exp(2.0 * splat.log_scales.detach().cpu().numpy()[keep].astype(np.float64))
     cov = np.einsum("nij,nj,nkj->nik", R, s2, R).astype(np.float32)
     rgb = np.clip(0.5 + SH_C0 * splat.sh.detach().cpu().numpy()[keep, 0, :], 0.0, 1.0).astype(np.float32)
     return {"centers": means, "covariances": cov, "rgbs": rgb, "opacities": op[keep, None]}
-
-
-def _quats_to_matrices(q: np.ndarray) -> np.ndarray:  # [N, 4] unit xyzw -> [N, 3, 3]
-    x, y, z, w = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], axis=1)
 
 
 def _wxyz(quat_xyzw: np.ndarray) -> tuple[float, float, float, float]:
@@ -178,8 +167,7 @@ def _wxyz(quat_xyzw: np.ndarray) -> tuple[float, float, float, float]:
 
 
 def _xyzw(wxyz: Any) -> np.ndarray:
-    w, x, y, z = (float(v) for v in wxyz)
-    q = np.array([x, y, z, w])
+    q = wxyz_to_xyzw(np.asarray(wxyz, np.float64))
     return q / np.linalg.norm(q)
 
 
