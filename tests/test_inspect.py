@@ -20,7 +20,7 @@ pytest.importorskip("viser", reason="the inspector needs viser: pip install -e '
 
 import safeset  # noqa: E402
 from safeset.conventions import matrix_to_quat, so3_exp  # noqa: E402
-from tests.test_stage_score_grid import CANDIDATES, LATTICE, SCORING, analytic_scorer  # noqa: E402
+from tests.test_stage_score_grid import build_small_pipeline  # noqa: E402
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 H_TOL = 1e-12  # the readout is SafeSet.h itself
@@ -39,21 +39,11 @@ def _free_port() -> int:
 def built(tmp_path_factory):
     import torch
 
-    from pipeline.demo_store import read_demo_store
-    from pipeline.sources.synthetic import SyntheticConfig
     from pipeline.splat import GaussianSplat, save_ply
     from pipeline.splat.model import rgb_to_sh0
-    from stages import demos, grid, score
 
     tmp = tmp_path_factory.mktemp("inspect")
-    syn = SyntheticConfig(n_demos=8, frames=12, width=32, height=32, supersample=1)
-    demos.run(demos.DemosConfig(synthetic=syn, out=tmp / "demos.zarr", report_dir=tmp / "demos"))
-    ds = read_demo_store(tmp / "demos.zarr")
-    scfg = score.ScoreConfig(demos=tmp / "demos.zarr", alignment=tmp / "none.json", out_dir=tmp / "score",
-                             cache_dir=tmp / "cache", candidates=CANDIDATES, lattice=LATTICE, scoring=SCORING)
-    score.run(scfg, scorer=analytic_scorer(ds.world_from_goal[:3, 3]), identity={"encoder_id": "analytic"})
-    grid.run(grid.GridStageConfig(scores=tmp / "score", out=tmp / "safeset.zarr", report_dir=tmp / "grid",
-                                  extra_layouts=[]))
+    ds = build_small_pipeline(tmp, extra_layouts=[])
     # A tiny splat: a red blob at the goal on a grey table of Gaussians.
     rng = np.random.default_rng(0)
     g = ds.world_from_goal[:3, 3]

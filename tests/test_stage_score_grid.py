@@ -28,9 +28,8 @@ def analytic_scorer(goal):
     return scorer
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("pipe")
+def build_small_pipeline(tmp, extra_layouts: list[str]):
+    """demos -> score (analytic scorer) -> grid in ``tmp``; returns the demo store."""
     syn = SyntheticConfig(n_demos=8, frames=12, width=32, height=32, supersample=1)
     demos.run(demos.DemosConfig(synthetic=syn, out=tmp / "demos.zarr", report_dir=tmp / "demos"))
     from pipeline.demo_store import read_demo_store
@@ -40,10 +39,15 @@ def built(tmp_path_factory):
                              cache_dir=tmp / "cache", candidates=CANDIDATES, lattice=LATTICE,
                              scoring=SCORING)
     score.run(scfg, scorer=analytic_scorer(ds.world_from_goal[:3, 3]), identity={"encoder_id": "analytic"})
-    gcfg = grid.GridStageConfig(scores=tmp / "score", out=tmp / "safeset.zarr", report_dir=tmp / "grid",
-                                extra_layouts=["zip"])
-    grid.run(gcfg)
-    return tmp, ds
+    grid.run(grid.GridStageConfig(scores=tmp / "score", out=tmp / "safeset.zarr", report_dir=tmp / "grid",
+                                  extra_layouts=extra_layouts))
+    return ds
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("pipe")
+    return tmp, build_small_pipeline(tmp, extra_layouts=["zip"])
 
 
 def test_artifact_and_metrics(built) -> None:
