@@ -1,0 +1,127 @@
+"""Where a stage's independent work runs: in this process (``local``) or on a Ray cluster (``ray``).
+
+DVC runs one stage on one machine and has no parallelism inside a stage. The two heavy stages fan their
+independent units out through this module: ``score`` its chunks of views (the content-addressed chunk cache
+stays the unit of work and of resume), ``evaluate`` its rollout cells. Both backends compute each unit with
+the same code on the same inputs, so a ``ray`` run and a ``local`` run give bit-identical outputs.
+
+Ray is an optional dependency (the ``ray`` extra), imported only when a stage asks for it.
+:func:`ray_session` connects to the cluster at ``RayOptions.address`` (empty: start a local one on this
+machine with ``num_cpus``), or reuses the one this process is already connected to, and shuts down only
+what it started.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import socket
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any, Literal, get_args
+
+from safeset.errors import ConfigError, SafesetInputError
+
+__all__ = ["BACKENDS", "ExecBackend", "RayOptions", "import_ray", "ray_session"]
+
+ExecBackend = Literal["local", "ray"]
+BACKENDS: tuple[str, ...] = get_args(ExecBackend)
+
+log = logging.getLogger("safeset.parallel")
+
+
+@dataclass
+class RayOptions:
+    """How a stage uses Ray (``<stage>.backend: ray``)."""
+
+    address: str = ""
+    """Ray cluster to connect to (``host:port`` or ``ray://host:10001``); empty = start a local cluster."""
+    num_cpus: int = 0
+    """CPUs of the local cluster started when ``address`` is empty (0 = every core of this machine)."""
+    workers: int = 2
+    """Worker actors; each loads the stage's models once and takes units of work in turn."""
+    cpus_per_worker: float = 1.0
+    """Ray CPUs reserved per worker actor."""
+    gpus_per_worker: float = -1.0
+    """Ray GPUs per worker actor: -1 = one when the cluster has a GPU, else none; 0 = CPU only."""
+    max_retries: int = 3
+    """Times a unit whose worker died is retried on another worker (finished units are never redone)."""
+
+    def __post_init__(self) -> None:
+        if self.num_cpus < 0:
+            raise ConfigError(f"ray.num_cpus must be >= 0, got {self.num_cpus}")
+        if self.workers < 1:
+            raise ConfigError(f"ray.workers must be >= 1, got {self.workers}")
+        if self.cpus_per_worker <= 0:
+            raise ConfigError(f"ray.cpus_per_worker must be > 0, got {self.cpus_per_worker}")
+        if self.gpus_per_worker < 0 and self.gpus_per_worker != -1:
+            raise ConfigError(f"ray.gpus_per_worker must be -1 (auto) or >= 0, got {self.gpus_per_worker}")
+        if self.max_retries < 0:
+            raise ConfigError(f"ray.max_retries must be >= 0, got {self.max_retries}")
+
+    def worker_gpus(self, ray: Any) -> float:
+        """GPUs to request per worker actor on the connected cluster."""
+        if self.gpus_per_worker >= 0:
+            return float(self.gpus_per_worker)
+        return 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
+
+
+def _check_reachable(address: str, where: str, timeout_s: float = 5.0) -> None:
+    """One clear error, in seconds rather than Ray's minute of retries, when nothing listens at ``address``."""
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if address == "auto":
+        return
+    if not host or not port.isdigit():
+        raise ConfigError(f"{where}.address={address!r} is not host:port (or ray://host:port)")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except OSError as e:
+        raise ConfigError(f"{where}.address={address!r}: no Ray cluster answers there ({e}). Start one "
+                          f"(`ray start --head`) and give its address, or leave {where}.address empty to start "
+                          "a local cluster on this machine") from e
+
+
+def import_ray() -> Any:
+    """The ``ray`` module, or one clear error saying how to install it."""
+    try:
+        import ray
+    except ImportError as e:
+        raise SafesetInputError("backend 'ray' needs Ray: pip install 'safeset[ray]' (or pip install ray), "
+                                "or set the stage's backend to 'local'") from e
+    return ray
+
+
+@contextlib.contextmanager
+def ray_session(options: RayOptions, where: str) -> Iterator[Any]:
+    """Yield the ``ray`` module connected to the cluster ``options`` name (``where``: the params key, for
+    errors, e.g. ``score.ray``). Reuses an existing connection of this process; shuts down only a cluster
+    or connection it made itself."""
+    ray = import_ray()
+    if ray.is_initialized():
+        yield ray
+        return
+    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+    if options.address:
+        _check_reachable(options.address, where)
+        # Workers on other machines import the project's packages from the driver's copy.
+        import pipeline
+        import safeset
+        import stages
+
+        env = {"py_modules": [os.path.dirname(m.__file__) for m in (pipeline, safeset, stages)]}
+        try:
+            ray.init(address=options.address, runtime_env=env, **kwargs)
+        except (ConnectionError, TimeoutError, RuntimeError, ValueError) as e:
+            raise ConfigError(f"{where}.address={options.address!r}: {e}. Give the address of a running Ray "
+                              f"cluster, or leave {where}.address empty to start a local one") from e
+        log.info("connected to the Ray cluster at %s (%s)", options.address, ray.cluster_resources())
+    else:
+        ray.init(num_cpus=options.num_cpus or os.cpu_count(), **kwargs)
+        log.info("started a local Ray cluster (%s)", ray.cluster_resources())
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
