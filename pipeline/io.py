@@ -5,9 +5,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -36,62 +33,12 @@ def atomic_folder(path: str | Path) -> Iterator[Path]:
     """Yield an empty temporary folder beside ``path``; on success, fsync it and rename it over ``path``.
 
     A stage writes its whole output folder into the yielded one. If the block raises, the temporary folder is
-    removed and the old ``path`` (if any) is left as it was; readers never see a half-written folder. The
-    swap is two renames on the same file system (the old folder aside, the new one in), so only a crash
-    between them can leave ``path`` absent, with the old folder kept as ``.<name>.tmp-*/<name>.old``.
+    removed and the old ``path`` (if any) is left as it was; readers never see a half-written folder
+    (:func:`safeset._atomic.atomic_output` with ``durable=True``, for a folder).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp_root = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    tmp = tmp_root / path.name
-    tmp.mkdir()
-    try:
+    with atomic_output(path, durable=True) as tmp:
+        tmp.mkdir()
         yield tmp
-        _fsync_tree(tmp)
-        old = None
-        if path.exists() or path.is_symlink():
-            old = tmp_root / (path.name + ".old")
-            os.replace(path, old)
-        try:
-            os.replace(tmp, path)
-        except BaseException:
-            if old is not None:
-                os.replace(old, path)
-            raise
-        _fsync(path.parent)
-        if old is not None:
-            if old.is_dir() and not old.is_symlink():
-                shutil.rmtree(old)
-            else:
-                old.unlink()
-    finally:
-        shutil.rmtree(tmp_root, ignore_errors=True)
-
-
-def _fsync(path: Path) -> None:
-    """Flush a file's or a folder's entries to disk (folders only where the OS allows opening them)."""
-    flags = os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if path.is_dir() else 0)
-    try:
-        fd = os.open(path, flags)
-    except OSError:  # e.g. folders on Windows
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_tree(root: Path) -> None:
-    """fsync every file under ``root``, then every folder (deepest first) and ``root`` itself."""
-    dirs = [root]
-    for dirpath, dirnames, filenames in os.walk(root):
-        for name in filenames:
-            f = Path(dirpath) / name
-            if not f.is_symlink():
-                _fsync(f)
-        dirs.extend(Path(dirpath) / d for d in dirnames)
-    for d in reversed(dirs):
-        _fsync(d)
 
 
 def write_json(path: str | Path, obj: Any) -> Path:
