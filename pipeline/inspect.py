@@ -29,9 +29,8 @@ from typing import Any
 import numpy as np
 
 import safeset
-from safeset import _kernels as _k
-from safeset import geometry
 from safeset.conventions import make_pose, matrix_to_quat, quat_to_matrix, so3_exp, wxyz_to_xyzw, xyzw_to_wxyz
+from safeset.runtime import HComponents
 
 log = logging.getLogger(__name__)
 
@@ -76,43 +75,11 @@ class InspectConfig:
 # Pure functions on arrays
 
 
-@dataclass(kw_only=True)
-class Components:
-    """The terms of h at N poses: h = min(fov * rho - tau, kappa * m_low) on the grid and the support."""
-
-    h: np.ndarray  # [N] as SafeSet.h_batch
-    fov: np.ndarray  # [N]
-    rho: np.ndarray  # [N] interpolated RECOG x visible (0 off the grid)
-    m_low: np.ndarray  # [N]
-    on_grid: np.ndarray  # [N] bool
-    on_support: np.ndarray  # [N] bool
-    recog_active: np.ndarray  # [N] bool: fov * rho - tau <= kappa * m_low
-
-
-def components(ss: safeset.SafeSet, pos: np.ndarray, quat_xyzw: np.ndarray) -> Components:
-    """h and its terms at poses pos [N, 3], quat_xyzw [N, 4] (the runtime's own arithmetic for rho)."""
-    p = np.atleast_2d(np.asarray(pos, dtype=np.float64))
+def components(ss: safeset.SafeSet, pos: np.ndarray, quat_xyzw: np.ndarray) -> HComponents:
+    """h and its terms at poses pos [N, 3], quat_xyzw [N, 4] (unit or not): the runtime's own arithmetic."""
     q = np.atleast_2d(np.asarray(quat_xyzw, dtype=np.float64))
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    h = ss.h_batch(p, q)
-    xi = ss.xi_batch(p, q)
-    m = ss._ml  # the model as the reference kernels read it
-    with np.errstate(all="ignore"):
-        on_grid, base, near, *f = _k.cell(*(xi[:, i] for i in range(6)), m)
-        on_grid = np.broadcast_to(np.asarray(on_grid, bool), (len(p),))
-        base = np.where(on_grid, base, 0).astype(np.int64)
-        near = np.where(on_grid, near, 0).astype(np.int64)
-        rho = np.asarray(_k.interp(ss._t, _k.RHO, base, *f, m, [None] * _k.NWORK, False)[0], np.float64)
-    rho = np.where(on_grid, np.broadcast_to(rho, (len(p),)), 0.0)
-    on_sup = on_grid & (np.asarray(ss._t[_k.SUPPORT, near], np.float64) > 0.5)
-    E = make_pose(quat_to_matrix(q), p)
-    cam = ss.camera
-    C = E @ np.asarray(cam["eef_from_cam"], np.float64)
-    fov = geometry.fov(C, ss.goal_position, np.asarray(cam["K"], np.float64), float(cam["width"]),
-                       float(cam["height"]), ss.fov_sigma)[0]
-    ml = geometry.low_dim_margin(E, ss.goal_position, ss.constraints)
-    return Components(h=h, fov=fov, rho=rho, m_low=ml, on_grid=on_grid, on_support=on_sup,
-                      recog_active=fov * rho - ss.tau <= ss.kappa * ml)
+    return ss.components_batch(np.atleast_2d(np.asarray(pos, dtype=np.float64)),
+                               q / np.linalg.norm(q, axis=1, keepdims=True))
 
 
 def level_set_points(ss: safeset.SafeSet, phi: np.ndarray, refine: int = 2) -> tuple[np.ndarray, np.ndarray]:

@@ -90,6 +90,20 @@ class FilterStatus(enum.StrEnum):
     INFEASIBLE = "infeasible"  # h >= 0 but nothing in the box is certified: the stop action clipped to the box
 
 
+@dataclass(frozen=True, kw_only=True)
+class HComponents:
+    """The terms of h at N poses (:meth:`SafeSet.components_batch`): h = min(fov * rho - tau, kappa * m_low)
+    on the grid's support, h_out elsewhere."""
+
+    h: NDArray[np.float64]  # [N] as SafeSet.h_batch
+    fov: NDArray[np.float64]  # [N] FOV at the pose (closed form)
+    rho: NDArray[np.float64]  # [N] interpolated RECOG x visible (0 off the grid)
+    m_low: NDArray[np.float64]  # [N] low-dimensional margin at the pose (closed form)
+    on_grid: NDArray[np.bool_]  # [N]
+    on_support: NDArray[np.bool_]  # [N] the nearest node is a support node
+    recog_active: NDArray[np.bool_]  # [N] the RECOG term is the min: fov * rho - tau <= kappa * m_low
+
+
 # Indexed by the kernels' status codes (safeset._kernels.OK ... INFEASIBLE).
 STATUSES: tuple[FilterStatus, ...] = tuple(FilterStatus)
 ActionModel = Literal["twist", "delta_pose"]
@@ -629,6 +643,32 @@ class SafeSet:
     def grad_batch(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> NDArray[np.float64]:
         """Gradients [N, 6] in twist coordinates at poses (pos [N, 3], quat_xyzw [N, 4])."""
         return self.h_and_grad_batch(pos, quat_xyzw)[1]
+
+    def components_batch(self, pos: ArrayLike, quat_xyzw: ArrayLike) -> HComponents:
+        """h and its terms at poses (pos [N, 3], quat_xyzw [N, 4]), for inspection and reports: rho by the
+        reference kernels' own interpolation, FOV and m_low in closed form (:mod:`safeset.geometry`)."""
+        from safeset import geometry
+        from safeset.conventions import make_pose
+
+        p, q = self._poses(pos, quat_xyzw)
+        h = self.h_batch(p, q)
+        xi = self.xi_batch(p, q)
+        with np.errstate(all="ignore"):
+            on_grid, base, near, *f = _k.cell(*(xi[:, i] for i in range(6)), self._ml)
+            on_grid = np.broadcast_to(np.asarray(on_grid, bool), (len(p),))
+            base = np.where(on_grid, base, 0).astype(np.int64)
+            near = np.where(on_grid, near, 0).astype(np.int64)
+            rho = np.asarray(_k.interp(self._t, _k.RHO, base, *f, self._ml, [None] * _k.NWORK, False)[0], np.float64)
+        rho = np.where(on_grid, np.broadcast_to(rho, (len(p),)), 0.0)
+        on_support = on_grid & (np.asarray(self._t[_k.SUPPORT, near], np.float64) > 0.5)
+        E = make_pose(quat_to_matrix(q), p)
+        cam = self.camera
+        C = E @ np.asarray(cam["eef_from_cam"], np.float64)
+        fov = geometry.fov(C, self.goal_position, np.asarray(cam["K"], np.float64), float(cam["width"]),
+                           float(cam["height"]), self.fov_sigma)[0]
+        m_low = geometry.low_dim_margin(E, self.goal_position, self.constraints)
+        return HComponents(h=h, fov=fov, rho=rho, m_low=m_low, on_grid=np.array(on_grid), on_support=on_support,
+                           recog_active=fov * rho - self.tau <= self.kappa * m_low)
 
 
 # ----------------------------------------------------------------------------------------------------------

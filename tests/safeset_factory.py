@@ -116,13 +116,12 @@ class Scene:
         R = so3_exp(np.asarray(self.reference_rotvec)) @ so3_exp(xi[..., 3:])
         return xi[..., :3].copy(), matrix_to_quat(R)
 
-    def h_direct(self, xi: np.ndarray, dtype: str = "float32") -> np.ndarray:
-        """h [N] at grid coordinates xi [N, 6] inside the grid and on the support, scored from the scene
-        (geometry at the pose, rho as stored in ``dtype`` by an explicit loop over the 64 cell corners); nan
-        off the support."""
+    def rho_direct(self, xi: np.ndarray, dtype: str = "float32") -> tuple[np.ndarray, np.ndarray]:
+        """(rho [N] as stored in ``dtype`` and interpolated by an explicit loop over the 64 cell corners,
+        on-support [N] bool of the nearest node) at grid coordinates xi [N, 6] inside the grid."""
         xi = np.atleast_2d(np.asarray(xi, dtype=float))
-        rho = np.where(self.support(), self.rho_field(), 0.0).astype(dtype).astype(float)
         sup = self.support()
+        rho = np.where(sup, self.rho_field(), 0.0).astype(dtype).astype(float)
         g = (xi - np.asarray(self.lower)) / np.asarray(self.step)
         i = np.clip(np.floor(g), 0, np.asarray(self.shape) - 2).astype(int)
         f = np.clip(g - i, 0, 1)
@@ -131,7 +130,13 @@ class Scene:
             b = np.array(bits)
             w = np.prod(np.where(b, f, 1 - f), axis=1)
             r += w * rho[tuple((i + b).T)]
-        near = sup[tuple((i + (f >= 0.5)).T)]
+        return r, sup[tuple((i + (f >= 0.5)).T)]
+
+    def h_direct(self, xi: np.ndarray, dtype: str = "float32") -> np.ndarray:
+        """h [N] at grid coordinates xi [N, 6] inside the grid and on the support, scored from the scene
+        (geometry at the pose, rho by :meth:`rho_direct`); nan off the support."""
+        xi = np.atleast_2d(np.asarray(xi, dtype=float))
+        r, near = self.rho_direct(xi, dtype)
         pos, quat = self.pose(xi)
         from safeset.conventions import pose_from_pos_quat
 

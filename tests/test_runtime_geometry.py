@@ -180,3 +180,29 @@ def test_shapes_are_checked() -> None:
         geometry.fov(np.eye(4), GOAL, K, W, H, SIGMA)
     with pytest.raises(ValueError, match="K must be"):
         geometry.fov(np.eye(4)[None], GOAL, np.eye(2), W, H, SIGMA)
+
+
+def test_components_are_the_terms_of_h(tmp_path) -> None:
+    """SafeSet.components_batch: rho as an explicit 64-corner interpolation of the stored field, and
+    min(fov * rho - tau, kappa * m_low) = h on the support (h_out off it), in both runtime backends."""
+    import safeset
+    from tests.safeset_factory import Scene, write_scene
+
+    scene = Scene(seed=2, holes=6)
+    path = write_scene(tmp_path / "safeset.zarr", scene)
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(scene.lower), np.asarray(scene.lower) + np.asarray(scene.step) * (np.asarray(scene.shape) - 1)
+    xi = rng.uniform(lo, hi, (400, 6))
+    pos, quat = scene.pose(xi)
+    rho_ref, near_ref = scene.rho_direct(xi)
+    for backend in ("numpy", "numba"):
+        ss = safeset.load(path, backend=backend)
+        c = ss.components_batch(pos, quat)
+        assert c.on_grid.all()
+        np.testing.assert_array_equal(c.on_support, near_ref)
+        np.testing.assert_allclose(c.rho, rho_ref, atol=1e-6)
+        terms = np.minimum(c.fov * c.rho - ss.tau, ss.kappa * c.m_low)
+        np.testing.assert_allclose(c.h[c.on_support], terms[c.on_support], atol=1e-6)
+        np.testing.assert_array_equal(c.h[~c.on_support], scene.h_out)
+        np.testing.assert_array_equal(c.recog_active, c.fov * c.rho - ss.tau <= ss.kappa * c.m_low)
+        assert 0 < c.on_support.sum() < len(xi) and 0 < c.recog_active[c.on_support].sum() < c.on_support.sum()
