@@ -27,7 +27,7 @@ from tests.safeset_factory import Scene, write_scene  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 SCENE = Scene()
 START = np.array([0.5, 0.0, 0.3])  # h = 0.24 in SCENE at the reference orientation
-DRIFT = [0.08, 0.0, 0.06, 0.0, 0.0, 0.0, 0.5]  # the policy's mean action: a twist out of S, then the gripper
+DRIFT = [0.04, 0.06, -0.1, 0.0, 0.0, 0.0, 0.5]  # the policy's mean action: a twist down and out of S; gripper
 DT = 0.05
 STEPS = 40
 CERTIFIED = {FilterStatus.OK, FilterStatus.INTERVENED, FilterStatus.BACKOFF}
@@ -93,7 +93,7 @@ def test_policy_through_wrapper_stays_in_safe_set(ss: SafeSet, act) -> None:
         a = _raw_action(act, _obs(pos, quat))[0]
         pos, quat = ss.successor(pos, quat, a[:6], dt=DT)
         h_raw.append(ss.h(pos, quat))
-    assert min(h_raw) < 0, "the raw policy should leave S in this setup"
+    assert min(h_raw[:STEPS // 2]) < 0, "the raw policy should leave S in this setup (at step 8)"
 
     # Through the wrapper it does not: every step's h >= 0, with the statuses recorded.
     safe = SafePolicy(policy, ss, action=ActionOptions(dt=DT), preprocessor=pre, postprocessor=post)
