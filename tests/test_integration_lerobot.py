@@ -159,15 +159,14 @@ def test_faults_stop_recover_raise(ss: SafeSet, act, caplog: pytest.LogCaptureFi
     ref = ss.filter(off, SCENE.reference_quat_xyzw, _raw_action(act, obs)[0, :6], dt=DT)
     assert ref.status == FilterStatus.OUTSIDE and np.linalg.norm(ref.u) > 0
 
-    stop = SafePolicy(policy, ss, action=ActionOptions(dt=DT), preprocessor=pre, postprocessor=post)
+    stop = SafePolicy(policy, ss, action=ActionOptions(dt=DT, on_fault="stop"), preprocessor=pre, postprocessor=post)
     with caplog.at_level(logging.WARNING, logger="safeset.integrations.lerobot"):
         out = stop.select_action(obs).double().numpy()
     assert stop.last_result.status == FilterStatus.OUTSIDE and stop.last_result.h == ss.h_out
     np.testing.assert_array_equal(out[0, :6], 0.0)
     assert "outside" in caplog.text
 
-    recover = SafePolicy(policy, ss, action=ActionOptions(dt=DT, on_fault="recover"), preprocessor=pre,
-                         postprocessor=post)
+    recover = SafePolicy(policy, ss, action=ActionOptions(dt=DT), preprocessor=pre, postprocessor=post)  # default
     np.testing.assert_allclose(recover.select_action(obs).double().numpy()[0, :6], ref.u, atol=F32_TOL)
 
     strict = SafePolicy(policy, ss, action=ActionOptions(dt=DT, on_fault="raise"), preprocessor=pre,

@@ -30,10 +30,11 @@ Statuses are surfaced, never swallowed: every filter result is kept (``SafePolic
 logger, and ``on_fault`` decides what is sent when the filter reports a fault (``outside``, ``no_gradient``,
 ``infeasible``: the pose is off the safe set's grid or support, or no certified action exists):
 
-- ``"stop"`` (default): the stop action (zero twist / zero delta / the current pose as the target). The robot
-  holds still where the safe set has no certificate and an operator takes over; nothing moves on a guess.
-- ``"recover"``: the filter's own action (for ``outside``, a bounded-speed motion back toward the grid or the
-  support; for the others the stop action already).
+- ``"recover"`` (default): the filter's own action, as :meth:`safeset.SafeSet.filter` returns it (for
+  ``outside``, a bounded-speed motion back toward the grid or the support; for the others the stop action
+  already), so the wrapped policy behaves exactly as the runtime filter does.
+- ``"stop"``: the stop action (zero twist / zero delta / the current pose as the target) on every fault: the
+  robot holds still where the safe set has no certificate and an operator takes over.
 - ``"raise"``: raise :class:`SafeSetViolation` (after recording the results), for loops that must abort.
 
 ``ok``, ``intervened``, ``backoff`` (certified one step ahead) and ``recovering`` (h < 0 on the support, the
@@ -186,9 +187,9 @@ class ActionOptions:
     """Control period (s), > 0; None: the artifact's."""
     u_max: float | tuple[float, ...] | None = None
     """Optional symmetric box |u_i| <= u_max_i on the filtered action, in the filter's (physical) units."""
-    on_fault: OnFault = "stop"
-    """On "outside" / "no_gradient" / "infeasible": "stop" (send the stop action), "recover" (send the
-    filter's action), or "raise" (SafeSetViolation)."""
+    on_fault: OnFault = "recover"
+    """On "outside" / "no_gradient" / "infeasible": "recover" (send the filter's action, its way back), "stop"
+    (send the stop action), or "raise" (SafeSetViolation)."""
     log_interventions: bool = False
     """Also log "intervened", "backoff" and "recovering" (INFO); faults are always logged (WARNING)."""
 
@@ -374,7 +375,7 @@ class SafeSetFilterStep(RobotActionProcessorStep):
     """For "twist" / "delta_pose": "world" or "eef" ("world" for "target_pose")."""
     u_max: float | list[float] | None = None
     """Optional symmetric box on the filtered twist / delta, physical units."""
-    on_fault: str = "stop"
+    on_fault: str = "recover"
     """"stop", "recover" or "raise" (see :class:`ActionOptions`)."""
     backend: str = "auto"
     """The runtime backend: "auto", "numpy" or "numba"."""
