@@ -224,6 +224,7 @@ stages:
       - pipeline/synthetic.py
       - pipeline/policy.py
       - pipeline/monitor.py
+      - pipeline/parallel.py
       - pipeline/scoring.py
       - pipeline/calibration.py
       - pipeline/candidates.py

@@ -358,6 +358,14 @@ evaluate:
   batched: true
   batch_size: 32
   render_ahead: true
+  executor: local
+  ray:
+    address: ''
+    num_cpus: 0
+    workers: 2
+    cpus_per_worker: 1.0
+    gpus_per_worker: -1.0
+    max_retries: 3
   world:
     horizon: 50
     v_max: 0.25

@@ -96,6 +96,8 @@ from tqdm import tqdm
 
 from pipeline.io import atomic_output, write_json
 from pipeline.monitor import Monitor, MonitorConfig
+from pipeline.parallel import BACKENDS as EXECUTORS
+from pipeline.parallel import ExecBackend, RayOptions, ray_session
 from pipeline.robosuite_world import RobosuiteConfig
 from pipeline.world import World, WorldConfig, kinematic_step, push_pose
 from safeset.conventions import matrix_to_quat
@@ -160,6 +162,11 @@ class EvaluateConfig:
     """Frames per batched render and policy forward."""
     render_ahead: bool = True
     """Batched: render the next frames in a second thread (a second core) while the policy runs on these."""
+    executor: ExecBackend = "local"
+    """Where the rollouts run: "local" (this process) or "ray" (worker actors, see ``ray``); the same metrics."""
+    ray: RayOptions = field(default_factory=RayOptions)
+    """Executor ray: the cluster (empty address: a local one) and its workers; each builds the policy, safe set,
+    monitor and world once and runs whole conditions (batched) or single episodes (one at a time)."""
     world: WorldConfig = field(default_factory=WorldConfig)
     """Kinematics, limits and success tolerances."""
     alpha: float | None = None
@@ -212,6 +219,9 @@ class EvaluateConfig:
             raise ConfigError(f"evaluate.batch_size must be >= 1, got {self.batch_size}")
         if self.backend not in BACKENDS:
             raise ConfigError(f"evaluate.backend must be one of {list(BACKENDS)}, got {self.backend!r}")
+        if self.executor not in EXECUTORS:
+            raise ConfigError(f"evaluate.executor must be one of {list(EXECUTORS)}, got {self.executor!r} (the world "
+                              "is evaluate.backend)")
         if not self.h_tol >= 0:
             raise ConfigError(f"evaluate.h_tol must be >= 0, got {self.h_tol}")
         if self.recovery_steps < 0:
@@ -851,6 +861,183 @@ def make_monitor(cfg: EvaluateConfig, ds: Any, backend: Backend, policy: Any, ow
 # ------------------------------------------------------------------------------------------------------ run
 
 
+@dataclass(frozen=True)
+class Unit:
+    """One independent piece of the rollouts, run whole by one worker: a condition (batched: every mode and seed of
+    it steps together, as the local loop runs it, so the batched forwards and their rounding are the same) or,
+    one at a time, one episode (``mode`` and ``seed`` set)."""
+
+    cond: str
+    mode: str | None = None
+    seed: int | None = None
+
+    def __str__(self) -> str:
+        return f"condition {self.cond}" if self.mode is None else f"{self.cond}/{self.mode}/seed {self.seed}"
+
+
+def rollout_units(cfg: EvaluateConfig, batched: bool) -> list[Unit]:
+    """The units of a run in the order of its results: conditions (batched), else episodes by condition, mode, seed."""
+    if batched:
+        return [Unit(cond) for cond in cfg.conditions]
+    return [Unit(cond, mode, s) for cond in cfg.conditions for mode in cfg.modes for s in cfg.seeds]
+
+
+class Rollouts:
+    """The world backend, the agent (policy and monitor) and the safe set of a run, built once; :meth:`run`
+    computes one :class:`Unit`, with the same code in this process (executor local) and on each Ray worker.
+
+    ``policy``, ``monitor`` and ``safe_set`` replace the checkpoint, the monitor and the artifact (see :func:`run`).
+    """
+
+    def __init__(self, cfg: EvaluateConfig, policy: Any = None, monitor: Monitor | None = None,
+                 safe_set: Any = None) -> None:
+        import safeset
+
+        self.cfg = cfg
+        self.ss = safeset.load(cfg.safeset) if safe_set is None else safe_set
+        monitored = any(m in MONITOR_MODES for m in cfg.modes)
+        ds = None
+        if cfg.backend == "tabletop" or (monitored and monitor is None):
+            from pipeline.demo_store import read_demo_store
+
+            ds = read_demo_store(cfg.demos)
+        self.backend = _tabletop_backend(cfg, ds) if cfg.backend == "tabletop" else _robosuite_backend(cfg, ds)
+        own_policy = policy is None
+        if policy is None:
+            from pipeline.policy import BCPolicy
+            from stages.score import _set_threads
+
+            _set_threads(cfg.threads)
+            policy = BCPolicy.load(cfg.policy)
+        if monitored and monitor is None:
+            monitor = make_monitor(cfg, ds, self.backend, policy, own_policy)
+        self.monitor = monitor
+        self.agent = Agent(policy, monitor, shared=monitor is not None and monitor.embed is None)
+        self.batched = cfg.batched and self.backend.batchable
+        if cfg.batched and not self.batched:
+            log.info("backend %s runs one episode at a time (one simulator)", cfg.backend)
+
+    def info(self) -> dict[str, Any]:
+        """What the driver reports beside the rollouts: the world's period, the loop, the monitor."""
+        return {"dt": self.backend.dt, "batched": self.batched,
+                "monitor": self.monitor.info() if self.monitor is not None else None}
+
+    def units(self) -> list[Unit]:
+        return rollout_units(self.cfg, self.batched)
+
+    def run(self, unit: Unit, on_done: Callable[[], None] | None = None) -> tuple[list[dict], np.ndarray]:
+        """(the unit's rollouts, a condition's by mode then seed, the last episode's grasp pose [4, 4])."""
+        cfg, backend, ss = self.cfg, self.backend, self.ss
+        if unit.mode is None:
+            eps = [backend.episode(unit.cond, s) for s in cfg.seeds]
+            jobs = [(mode, ep) for mode in cfg.modes for ep in eps]
+            res = rollout_batch([ep for _, ep in jobs], [m for m, _ in jobs], self.agent, ss, cfg.alpha,
+                                cfg.recovery_steps, cfg.h_tol, cfg.batch_size, cfg.render_ahead, on_done=on_done)
+            for r, (_, ep) in zip(res, jobs, strict=True):
+                _tag(r, ep)
+            return res, eps[-1].world.grasp
+        ep = backend.episode(unit.cond, unit.seed)  # right before its rollout: robosuite's one simulator
+        r = rollout(ep.world, self.agent, ss, ep.start, unit.mode, cfg.alpha, ep.push, cfg.recovery_steps, cfg.h_tol)
+        if on_done is not None:
+            on_done()
+        return [_tag(r, ep)], ep.world.grasp
+
+
+class _RolloutWorker:
+    """A Ray worker actor (executor ray): builds :class:`Rollouts` once, on its first call, then runs units."""
+
+    def __init__(self, cfg: EvaluateConfig, overrides: dict[str, Any]) -> None:
+        self.cfg, self.overrides = cfg, overrides
+        self.rollouts: Rollouts | None = None
+
+    def info(self) -> dict[str, Any]:
+        if self.rollouts is None:
+            self.rollouts = Rollouts(self.cfg, **self.overrides)
+        return self.rollouts.info()
+
+    def run(self, unit: Unit) -> tuple[list[dict], np.ndarray]:
+        self.info()
+        assert self.rollouts is not None
+        return self.rollouts.run(unit)
+
+
+# The artifact paths a worker reads: absolute, so that it finds them whatever its working directory.
+WORKER_PATHS = ("demos", "safeset", "policy", "recog", "splat")
+
+
+def _put_overrides(ray: Any, overrides: dict[str, Any]) -> Any:
+    """The run() overrides in Ray's object store, or a ConfigError naming the one that does not pickle."""
+    import pickle
+
+    for name, obj in overrides.items():
+        try:
+            ray.cloudpickle.dumps(obj)
+        except (TypeError, AttributeError, pickle.PicklingError) as e:
+            raise ConfigError(f"evaluate.executor 'ray' sends run()'s {name}= to every worker by pickle, and this "
+                              f"{type(obj).__name__} does not pickle ({e}): pass a picklable one (module-level "
+                              "classes and functions; no lambdas, local closures, open files or locks), or use "
+                              "evaluate.executor 'local'") from e
+    return ray.put(overrides)
+
+
+def ray_rollouts(cfg: EvaluateConfig, overrides: dict[str, Any]) -> tuple[dict[str, Any], list[Unit], list]:
+    """Executor ray: the run's units on ``cfg.ray.workers`` worker actors; (the workers' :meth:`Rollouts.info`,
+    the units, their results in unit order), as :class:`Rollouts` computes them in this process.
+
+    Each worker holds one unit at a time. A unit whose worker dies is rerun on a new worker, at most
+    ``ray.max_retries`` times; the units already finished are kept, not redone.
+    """
+    opts = cfg.ray
+    remote_cfg = replace(cfg, **{k: getattr(cfg, k).absolute() for k in WORKER_PATHS})
+    with ray_session(opts, "evaluate.ray") as ray:
+        payload = _put_overrides(ray, overrides)
+        # The policy runs on the CPU: auto (-1) asks for no GPU; a positive value only places workers on GPU nodes.
+        actor = ray.remote(num_cpus=opts.cpus_per_worker, num_gpus=max(opts.gpus_per_worker, 0.0),
+                           max_restarts=0)(_RolloutWorker)
+        episodes = len(cfg.conditions) * len(cfg.modes) * cfg.rollouts  # the most units a run has
+        workers = [actor.remote(remote_cfg, payload) for _ in range(min(opts.workers, episodes))]
+        try:
+            info = ray.get([w.info.remote() for w in workers])[0]  # a bad input raises here, as itself
+            units = rollout_units(cfg, info["batched"])
+            for w in workers[len(units):]:
+                ray.kill(w)
+            del workers[len(units):]
+            log.info("evaluate: %d units (%s) on %d Ray workers", len(units),
+                     "conditions" if info["batched"] else "episodes", len(workers))
+            results: list[Any] = [None] * len(units)
+            tries = [0] * len(units)
+            todo = list(range(len(units)))
+            idle = list(workers)
+            running: dict[Any, tuple[Any, int]] = {}
+            with tqdm(total=episodes, desc="rollouts") as bar:
+                while todo or running:
+                    while idle and todo:
+                        w, k = idle.pop(0), todo.pop(0)
+                        running[w.run.remote(units[k])] = (w, k)
+                    (ref,), _ = ray.wait(list(running), num_returns=1)
+                    w, k = running.pop(ref)
+                    try:
+                        results[k] = ray.get(ref)
+                    except ray.exceptions.RayActorError as e:
+                        tries[k] += 1
+                        if tries[k] > opts.max_retries:
+                            raise RuntimeError(f"evaluate.ray: {units[k]} lost its worker {tries[k]} times (evaluate."
+                                               f"ray.max_retries = {opts.max_retries}); last: {e}") from e
+                        log.warning("evaluate.ray: the worker running %s died; rerunning it on a new worker (retry "
+                                    "%d of %d)", units[k], tries[k], opts.max_retries)
+                        todo.insert(0, k)
+                        workers.remove(w)
+                        w = actor.remote(remote_cfg, payload)
+                        workers.append(w)
+                    else:
+                        bar.update(len(results[k][0]))
+                    idle.append(w)
+        finally:
+            for w in workers:
+                ray.kill(w)
+    return info, units, results
+
+
 def run(cfg: EvaluateConfig, policy: Any = None, scorer: Any = None, monitor: Monitor | None = None,
         safe_set: Any = None) -> Path:
     """Run every condition in every mode; write metrics, the Markdown table, per-rollout records and plots.
@@ -860,60 +1047,35 @@ def run(cfg: EvaluateConfig, policy: Any = None, scorer: Any = None, monitor: Mo
     encoder view scorer of the invariance check; ``monitor`` replaces the monitor built from the embed
     stage's statistics (with an ``embed`` function of its own); ``safe_set`` replaces the artifact at
     ``cfg.safeset`` (anything with the runtime's ``h``, ``h_batch``, ``filter`` and ``axes``).
+
+    With ``executor: ray`` the rollouts run on Ray workers (:func:`ray_rollouts`): ``policy``, ``monitor`` and
+    ``safe_set`` travel to every worker by pickle, so they must pickle (module-level classes and functions,
+    importable by the workers; a ConfigError names one that does not); ``scorer`` stays in this process. The
+    summaries, tests, invariance check, table, plots and rollouts.json are computed here in either case.
     """
     import safeset
 
     t0 = time.perf_counter()
-    ss = safeset.load(cfg.safeset) if safe_set is None else safe_set
-    monitored = any(m in MONITOR_MODES for m in cfg.modes)
-    ds = None
-    if cfg.backend == "tabletop" or (monitored and monitor is None):
-        from pipeline.demo_store import read_demo_store
-
-        ds = read_demo_store(cfg.demos)
-    backend = _tabletop_backend(cfg, ds) if cfg.backend == "tabletop" else _robosuite_backend(cfg, ds)
-    own_policy = policy is None
-    if policy is None:
-        from pipeline.policy import BCPolicy
-        from stages.score import _set_threads
-
-        _set_threads(cfg.threads)
-        policy = BCPolicy.load(cfg.policy)
-    if monitored and monitor is None:
-        monitor = make_monitor(cfg, ds, backend, policy, own_policy)
-    agent = Agent(policy, monitor, shared=monitor is not None and monitor.embed is None)
-    batched = cfg.batched and backend.batchable
-    if cfg.batched and not batched:
-        log.info("backend %s runs one episode at a time (one simulator)", cfg.backend)
-
     seeds = cfg.seeds
+    if cfg.executor == "ray":
+        ss = safeset.load(cfg.safeset) if safe_set is None else safe_set
+        setup, units, results = ray_rollouts(cfg, {"policy": policy, "monitor": monitor, "safe_set": safe_set})
+    else:
+        rollouts = Rollouts(cfg, policy, monitor, safe_set)
+        ss, setup, units = rollouts.ss, rollouts.info(), rollouts.units()
+        with tqdm(total=len(cfg.conditions) * len(cfg.modes) * len(seeds), desc="rollouts") as bar:
+            results = [rollouts.run(u, on_done=lambda: bar.update(1)) for u in units]
     runs: dict[str, dict[str, list[dict]]] = {}
-    grasp = np.eye(4)
-    with tqdm(total=len(cfg.conditions) * len(cfg.modes) * len(seeds), desc="rollouts") as bar:
-        for cond in cfg.conditions:
-            if batched:
-                eps = [backend.episode(cond, s) for s in seeds]
-                jobs = [(mode, ep) for mode in cfg.modes for ep in eps]
-                res = rollout_batch([ep for _, ep in jobs], [m for m, _ in jobs], agent, ss, cfg.alpha,
-                                    cfg.recovery_steps, cfg.h_tol, cfg.batch_size, cfg.render_ahead,
-                                    on_done=lambda: bar.update(1))
-                for r, (_, ep) in zip(res, jobs, strict=True):
-                    _tag(r, ep)
-                runs[cond] = {m: res[k * len(eps):(k + 1) * len(eps)] for k, m in enumerate(cfg.modes)}
-                grasp = eps[-1].world.grasp
-            else:
-                runs[cond] = {}
-                for mode in cfg.modes:
-                    runs[cond][mode] = []
-                    for s in seeds:
-                        ep = backend.episode(cond, s)  # right before its rollout: robosuite's one simulator
-                        r = rollout(ep.world, agent, ss, ep.start, mode, cfg.alpha, ep.push, cfg.recovery_steps,
-                                    cfg.h_tol)
-                        runs[cond][mode].append(_tag(r, ep))
-                        grasp = ep.world.grasp
-                        bar.update(1)
+    for unit, (res, _) in zip(units, results, strict=True):
+        by_mode = runs.setdefault(unit.cond, {})
+        if unit.mode is None:  # a condition: its rollouts by mode, then seed
+            by_mode.update({m: res[k * len(seeds):(k + 1) * len(seeds)] for k, m in enumerate(cfg.modes)})
+        else:
+            by_mode.setdefault(unit.mode, []).extend(res)
+    grasp = results[-1][1] if results else np.eye(4)
+    batched, monitor_info = setup["batched"], setup["monitor"]
 
-    dt = backend.dt
+    dt = setup["dt"]
     metrics: dict[str, Any] = {
         cond: {**{m: summarize(rs, dt, cfg.recovery_steps, cfg.h_tol) for m, rs in by_mode.items()},
                "paired": paired(by_mode)} for cond, by_mode in runs.items()}
@@ -927,7 +1089,7 @@ def run(cfg: EvaluateConfig, policy: Any = None, scorer: Any = None, monitor: Mo
                  inv["direct_states"])
     info = {"seeds": {"seed_set": cfg.seed_set, "first": seeds[0], "last": seeds[-1], "rollouts_per_cell": len(seeds),
                       "tune_first": SEED_SETS["tune"], "report_first": SEED_SETS["report"]},
-            "monitor": monitor.info() if monitor is not None else None, "batched": batched}
+            "monitor": monitor_info, "batched": batched}
     table = markdown_table(metrics, info)
     records = {cond: {m: [_record(r) for r in rs] for m, rs in by_mode.items()} for cond, by_mode in runs.items()}
     with atomic_output(cfg.out_dir) as tmp:
