@@ -14,6 +14,13 @@ schema-v2 test artifact and a monitor fitted to the policy's features of the dem
     python benchmarks/bench_evaluate.py --rollouts 2 --conditions clean
     python benchmarks/bench_evaluate.py --cell 50             # also time one full batched cell (estimate)
     python benchmarks/bench_evaluate.py --policy DIR --recog recog.npz   # a trained policy (and its statistics)
+
+``--executors`` instead times the whole stage (:func:`stages.evaluate.run`, invariance check off) with
+``executor: local`` and then ``executor: ray`` on ``--workers`` worker actors, on the pipeline's artifacts in
+``--artifacts`` (read only; outputs go to a temporary folder), and checks that the two write the same metrics
+(but the wall time) and rollouts:
+
+    python benchmarks/bench_evaluate.py --executors --conditions clean ood1 --modes raw safe --rollouts 10
 """
 
 from __future__ import annotations
@@ -117,6 +124,54 @@ def _setup(args):
     return cfg, backend, ss, policy, monitor, what
 
 
+def compare_executors(args) -> None:
+    """The stage with executor local, then ray (the cluster started first and timed apart), on the artifacts."""
+    import json
+    import logging
+    from dataclasses import replace
+
+    import ray
+
+    from pipeline.parallel import RayOptions
+    from stages import evaluate
+
+    logging.basicConfig(format="%(message)s")
+    logging.getLogger("safeset.evaluate").setLevel(logging.INFO)  # the workers' start-up time
+    art = Path(args.artifacts)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_evaluate_executors_"))
+    cfg = evaluate.EvaluateConfig(demos=art / "demos.zarr", safeset=art / "safeset.zarr", policy=art / "policy/model",
+                                  recog=art / "embed/recog.npz", splat=art / "splat/splat.ply",
+                                  conditions=tuple(args.conditions), modes=tuple(args.modes), rollouts=args.rollouts,
+                                  direct_states=0, threads=args.threads, batch_size=args.batch_size,
+                                  render_ahead=not args.no_render_ahead)
+    cfg.world.horizon = args.horizon
+    print(f"inputs: {art}; {len(cfg.conditions)} condition(s) x {len(cfg.modes)} modes x {cfg.rollouts} seeds, "
+          f"horizon {cfg.world.horizon}, {args.threads} torch thread(s) per process, batched {cfg.batched}")
+    outputs, times = {}, {}
+    t = time.perf_counter()
+    ray.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False)
+    t_cluster = time.perf_counter() - t
+    for name, c in (("local", cfg), ("ray", replace(cfg, executor="ray", ray=RayOptions(workers=args.workers)))):
+        c = replace(c, out_dir=tmp / name)
+        t = time.perf_counter()
+        evaluate.run(c)
+        times[name] = time.perf_counter() - t
+        metrics = json.loads((c.out_dir / "metrics.json").read_text())
+        metrics.pop("wall_time_s")
+        outputs[name] = (metrics, json.loads((c.out_dir / "rollouts.json").read_text()))
+    ray.shutdown()
+    print(f"local:              {times['local']:7.1f} s")
+    print(f"ray, {args.workers} worker(s):   {times['ray']:7.1f} s  (+ {t_cluster:.1f} s to start the local cluster)")
+    print(f"speedup: {times['local'] / times['ray']:.2f}x ({times['local'] / (times['ray'] + t_cluster):.2f}x with the "
+          "cluster start)")
+    same = outputs["local"] == outputs["ray"]
+    print(f"identical metrics.json (but wall_time_s) and rollouts.json: {'yes' if same else 'NO'}")
+    for cond in cfg.conditions:
+        print("  " + cond + ": " + ", ".join(f"{m} {outputs['ray'][0][cond][m]['successes']}/"
+                                             f"{outputs['ray'][0][cond][m]['n']}" for m in cfg.modes))
+    print(f"outputs: {tmp}")
+
+
 def evaluate_default(name: str):
     from stages.evaluate import EvaluateConfig
 
@@ -134,7 +189,14 @@ def main() -> None:
     ap.add_argument("--policy", default="", help="a BC policy folder (default: random weights) without artifacts")
     ap.add_argument("--recog", default="", help="the embed stage's recog.npz of that policy's feature tap")
     ap.add_argument("--cell", type=int, default=0, help="also time one batched clean cell of this many seeds")
+    ap.add_argument("--executors", action="store_true", help="time the stage with executor local vs ray instead")
+    ap.add_argument("--modes", nargs="+", default=list(evaluate_default("modes")), help="--executors: the modes")
+    ap.add_argument("--workers", type=int, default=2, help="--executors: Ray worker actors (and cluster CPUs)")
+    ap.add_argument("--artifacts", default="artifacts", help="--executors: the pipeline's artifacts folder")
     args = ap.parse_args()
+    if args.executors:
+        compare_executors(args)
+        return
 
     from stages import evaluate
 

@@ -995,6 +995,7 @@ def ray_rollouts(cfg: EvaluateConfig, overrides: dict[str, Any]) -> tuple[dict[s
         actor = ray.remote(num_cpus=opts.cpus_per_worker, num_gpus=max(opts.gpus_per_worker, 0.0),
                            max_restarts=0)(_RolloutWorker)
         episodes = len(cfg.conditions) * len(cfg.modes) * cfg.rollouts  # the most units a run has
+        t0 = time.perf_counter()
         workers = [actor.remote(remote_cfg, payload) for _ in range(min(opts.workers, episodes))]
         try:
             info = ray.get([w.info.remote() for w in workers])[0]  # a bad input raises here, as itself
@@ -1002,8 +1003,8 @@ def ray_rollouts(cfg: EvaluateConfig, overrides: dict[str, Any]) -> tuple[dict[s
             for w in workers[len(units):]:
                 ray.kill(w)
             del workers[len(units):]
-            log.info("evaluate: %d units (%s) on %d Ray workers", len(units),
-                     "conditions" if info["batched"] else "episodes", len(workers))
+            log.info("evaluate: %d units (%s) on %d Ray workers (ready in %.1f s)", len(units),
+                     "conditions" if info["batched"] else "episodes", len(workers), time.perf_counter() - t0)
             results: list[Any] = [None] * len(units)
             tries = [0] * len(units)
             todo = list(range(len(units)))
