@@ -46,6 +46,17 @@ the one-at-a-time loop (:func:`rollout`, ``batched: false``, and the robosuite b
 same seeds: bit for bit with a deterministic per-frame policy (``tests/test_evaluate.py``), and up to the
 float rounding of a batched network forward otherwise (``benchmarks/bench_evaluate.py`` measures both).
 
+**Executors** (``executor``): ``local`` runs the rollouts in this process; ``ray`` fans them out to
+``ray.workers`` Ray worker actors (a local cluster, or the one at ``ray.address``), each of which builds the
+policy, safe set, monitor and world once and then runs units in turn: a whole condition in the batched loop
+(every mode and seed of it steps together, exactly as the local loop runs it, so the batched forwards and
+their float rounding are the same), one (condition, mode, seed) episode in the one-at-a-time loop. The results
+come back in the local order and everything after them (summaries, paired tests, invariance check, table,
+plots, rollouts.json) is computed here, so both executors write the same files (``tests/test_evaluate_ray.py``);
+a unit whose worker dies is rerun on a new worker (``ray.max_retries``), finished units are kept. Batched, at
+most ``len(conditions)`` workers have work. On a remote cluster the workers read the artifacts at the driver's
+absolute paths (a shared file system).
+
 A rollout visits the states x_0 .. x_T (T <= horizon actions; it stops at the first state that meets the
 success tolerances) and records h(x_t) at each. Metrics per condition and mode (``metrics.json``):
 
@@ -166,7 +177,8 @@ class EvaluateConfig:
     """Where the rollouts run: "local" (this process) or "ray" (worker actors, see ``ray``); the same metrics."""
     ray: RayOptions = field(default_factory=RayOptions)
     """Executor ray: the cluster (empty address: a local one) and its workers; each builds the policy, safe set,
-    monitor and world once and runs whole conditions (batched) or single episodes (one at a time)."""
+    monitor and world once and runs whole conditions (batched) or single episodes (one at a time). The policy
+    runs on the CPU: gpus_per_worker -1 (auto) asks for no GPU here."""
     world: WorldConfig = field(default_factory=WorldConfig)
     """Kinematics, limits and success tolerances."""
     alpha: float | None = None

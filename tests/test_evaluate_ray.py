@@ -146,3 +146,13 @@ def test_override_that_does_not_pickle_is_named(ray_cluster, setup) -> None:
 def test_rejects_unknown_executor() -> None:
     with pytest.raises(ConfigError, match="evaluate.executor"):
         evaluate.EvaluateConfig(executor="dask")
+
+
+def test_bad_input_on_a_worker_is_raised_as_itself(ray_cluster, setup) -> None:
+    """A ConfigError found while a worker builds its world (OOD starts overlapping the demos') reaches the caller
+    as a ConfigError naming the key, not as a bare Ray error."""
+    tmp, cfg, grasp, parts, _ = setup
+    c = replace(cfg, executor="ray", ood_start_distance=(0.05, 0.48), out_dir=tmp / "bad_ood")
+    with pytest.raises(ConfigError, match="ood_start_distance"):
+        evaluate.run(c, policy=BatchedDriftingGoToGrasp(grasp), **parts)
+    assert not c.out_dir.exists()
