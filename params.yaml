@@ -189,6 +189,8 @@ embed:
   batch_size: 64
   seed: 0
   threads: 1
+  min_auroc_far: 0.75
+  max_rendering_gap: 3.0
 
 sfm:
   demos: artifacts/demos.zarr
@@ -425,6 +427,9 @@ splat:
   novel_seed: 0
   compare_images: 6
   seed: 0
+  min_heldout_psnr: 20.0
+  min_heldout_ssim: 0.6
+  min_test_episode_psnr: 18.0
   train:
     iterations: 1000
     batch_views: 1

@@ -10,7 +10,8 @@ score stage's `lattice_pos_step` / `lattice_rot_step_deg`) and at far poses (>= 
 every demo pose). Renders come from the splat
 (`artifacts/splat/splat.ply`) when it exists, else (synthetic demos only) from the ground-truth scene.
 Writes `artifacts/embed/recog.npz` (see `pipeline.recog.load_recog`), `embeddings.npz`, `metrics.json`
-and `d2_hist.png`.
+and `d2_hist.png`. A quality gate (the rendering gap and `auroc_far`) fails the stage, writing nothing, rather
+than calibrating RECOG on renders the encoder does not recognise or on an encoder that does not separate views.
 """
 
 from __future__ import annotations
@@ -86,6 +87,12 @@ class EmbedConfig:
     """Seed of the perturbations."""
     threads: int = 1
     """torch CPU threads (0: torch's default); one is fastest when other processes share the cores."""
+    min_auroc_far: float = 0.75
+    """Quality gate: fail, writing nothing, when `auroc_far` (test renders vs far views; 0.5 = chance) is below
+    this (0 = off)."""
+    max_rendering_gap: float = 3.0
+    """Quality gate: fail when `rendering_gap` (median D^2 of the test renders / of the real test frames at the
+    same poses) is above this (0 = off)."""
 
     def __post_init__(self) -> None:
         for name in ("demos", "policy", "splat", "alignment", "out_dir"):
@@ -110,6 +117,42 @@ class EmbedConfig:
                 raise ConfigError(f"embed.{name} must be (low, high) with 0 < low <= high, got {(lo, hi)}")
         if self.method not in METHODS:
             raise ConfigError(f"embed.method must be one of {list(METHODS)}, got {self.method!r}")
+        if not 0.0 <= self.min_auroc_far <= 1.0:
+            raise ConfigError(f"embed.min_auroc_far must be in [0, 1] (0 = off), got {self.min_auroc_far}")
+        if self.max_rendering_gap < 0:
+            raise ConfigError(f"embed.max_rendering_gap must be >= 0 (0 = off), got {self.max_rendering_gap}")
+
+
+class EmbedQualityError(SafesetInputError):
+    """The renders or the encoder are not good enough to calibrate RECOG on; the message says what to try."""
+
+
+def quality_gate(metrics: dict, cfg: EmbedConfig) -> None:
+    """Raise :class:`EmbedQualityError` with the measured numbers when ``metrics`` (the stage's metrics.json
+    content) fails a gate of ``cfg``; a threshold of 0 turns its check off."""
+    failed, tries = [], []
+    med, renderer = metrics["d2_median"], metrics["renderer"]
+    gap = metrics["rendering_gap"]
+    if cfg.max_rendering_gap > 0 and gap > cfg.max_rendering_gap:
+        failed.append(f"rendering gap x{gap:g} > embed.max_rendering_gap = {cfg.max_rendering_gap:g} (median D^2 "
+                      f"{med['test_render']:g} of the test {renderer} renders against {med['test_real']:g} of the "
+                      "real test frames at the same poses: the encoder does not recognise the renders)")
+        tries.append("a better splat (artifacts/splat/metrics.json: test_episode_psnr, heldout_psnr; more "
+                     "splat.train.iterations, a better SfM init, a gripper mask), the right camera mount "
+                     "(eef_from_cam), embed.composite_static=true when the gripper is in view")
+    auc = metrics["auroc_far"]
+    if cfg.min_auroc_far > 0 and auc is not None and auc < cfg.min_auroc_far:
+        failed.append(f"auroc_far {auc:g} < embed.min_auroc_far = {cfg.min_auroc_far:g} (0.5 = chance; median D^2 "
+                      f"{med['test_render']:g} of the test renders vs {med['far']:g} of views >= "
+                      f"{cfg.perturb_rotation_deg[0]:g} deg / {cfg.perturb_translation_m[0]:g} m from every demo "
+                      "pose: RECOG does not tell demo views from far ones, so the safe set would not end near "
+                      "the demos)")
+        tries.append("more and more varied demos, a policy encoder trained longer (policy.train), embed.tap=pooled, "
+                     "and a better splat if the renders are poor")
+    if failed:
+        raise EmbedQualityError(f"quality gate: {'; '.join(failed)}. Try: {'; '.join(tries)}. Nothing was written "
+                                "(the previous output is kept); set the gate to 0 to write these statistics for "
+                                "inspection")
 
 
 def load_encoder_for(cfg: EmbedConfig):
@@ -318,6 +361,7 @@ def run(cfg: EmbedConfig) -> Path:
                    "metrics": {k: metrics[k] for k in ("rendering_gap", "auroc_1step", "auroc_2step", "auroc_far",
                                                        "shrinkage")}}
 
+    quality_gate(metrics, cfg)  # before anything is written: a failing run keeps the previous output
     with atomic_folder(cfg.out_dir) as tmp:
         recog.save(tmp / "recog.npz")
         with open(tmp / "embeddings.npz", "wb") as fh:

@@ -7,6 +7,8 @@ writes `artifacts/splat/splat.ply` (a
 standard 3DGS PLY in the robot frame, training cameras in its header), `metrics.json`, the training
 curve and side-by-side real-vs-render images. For the embedded synthetic default it also renders
 *novel* poses (±10 cm, ±15° off the demo paths) with the ground-truth ray caster and reports their PSNR.
+A quality gate (held-out frame PSNR and SSIM, test-episode PSNR) fails the stage, writing nothing, rather than
+passing a splat that does not reproduce the demo frames to the embed and score stages.
 """
 
 from __future__ import annotations
@@ -104,6 +106,15 @@ class SplatConfig:
     """Side-by-side images written per kind (held-out, novel)."""
     seed: int = 0
     """Seed of the initialisation subsampling."""
+    min_heldout_psnr: float = 20.0
+    """Quality gate: fail, writing nothing, when the held-out frames' PSNR (dB) is below this (0 = off; not
+    checked when heldout_every = 0)."""
+    min_heldout_ssim: float = 0.6
+    """Quality gate: fail when the held-out frames' SSIM is below this (0 = off; not checked when
+    heldout_every = 0)."""
+    min_test_episode_psnr: float = 18.0
+    """Quality gate: fail when the PSNR (dB) of the test episodes (never trained on: the poses embed reports
+    at) is below this (0 = off)."""
     train: TrainConfig = field(default_factory=TrainConfig)
     """Optimisation options."""
 
@@ -127,7 +138,47 @@ class SplatConfig:
             raise ConfigError(f"splat.background must be 3 values in [0, 1], got {self.background}")
         if self.threads < 0:
             raise ConfigError(f"splat.threads must be >= 0, got {self.threads}")
+        for name in ("min_heldout_psnr", "min_test_episode_psnr"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"splat.{name} must be >= 0 dB (0 = off), got {getattr(self, name)}")
+        if not 0.0 <= self.min_heldout_ssim <= 1.0:
+            raise ConfigError(f"splat.min_heldout_ssim must be in [0, 1] (0 = off), got {self.min_heldout_ssim}")
         self.demos, self.sfm_dir, self.out_dir = Path(self.demos), Path(self.sfm_dir), Path(self.out_dir)
+
+
+class SplatQualityError(SafesetInputError):
+    """The trained splat does not reproduce the demo frames well enough to pass on; the message says what to try."""
+
+
+def quality_gate(metrics: dict[str, Any], cfg: SplatConfig) -> None:
+    """Raise :class:`SplatQualityError` with the measured numbers when the splat is below the config's gates.
+
+    ``metrics`` is the stage's metrics.json content (``heldout_psnr`` / ``heldout_ssim`` are None when
+    heldout_every = 0: then only the test episodes are checked). A threshold of 0 turns its check off.
+    """
+    checks = [("held-out frame PSNR", metrics.get("heldout_psnr"), "min_heldout_psnr", " dB"),
+              ("held-out frame SSIM", metrics.get("heldout_ssim"), "min_heldout_ssim", ""),
+              ("test-episode PSNR", metrics.get("test_episode_psnr"), "min_test_episode_psnr", " dB")]
+    failed = [f"{what} {value:g}{unit} < splat.{name} = {getattr(cfg, name):g}{unit}"
+              for what, value, name, unit in checks
+              if value is not None and getattr(cfg, name) > 0 and value < getattr(cfg, name)]
+    if not failed:
+        return
+    heldout_ok = not any(f.startswith("held-out") for f in failed) and metrics.get("heldout_psnr") is not None
+    hint = ("the held-out frames of the training episodes fit but whole unseen episodes do not (the splat only "
+            "learned the training paths): more and more varied demos, or train_splits=train+calib; "
+            if heldout_ok else "")
+    raise SplatQualityError(
+        f"quality gate: {'; '.join(failed)} (held-out SSIM {metrics.get('heldout_ssim')}, test-episode PSNR "
+        f"{metrics.get('test_episode_psnr')} dB, SSIM {metrics.get('test_episode_ssim')}; {metrics.get('gaussians')} "
+        f"Gaussians after {metrics.get('iterations')} iterations from init '{metrics.get('init')}', camera mount "
+        f"from {metrics.get('eef_from_cam_source')}). Renders this far from the frames make RECOG compare the "
+        f"encoder's view with garbage. Try: {hint}more splat.train.iterations; a better initialisation (init=sfm "
+        "with a good sfm stage: check artifacts/sfm/metrics.json registration_rate and alignment_rmse_m; "
+        "init=depth when the demos have depth); check the camera mount eef_from_cam (a wrong one blurs every "
+        "view); a gripper mask (sfm mask.png or splat.mask) so the moving fingers are not fitted; higher-resolution "
+        "demo images. Nothing was written (the previous output is kept); set the gate to 0 to write this splat "
+        "and its compare/ images for inspection")
 
 
 @dataclass
@@ -338,28 +389,30 @@ def _run(cfg: SplatConfig) -> Path:
         for j in range(min(cfg.compare_images, len(gt))):
             compares[f"novel_{j:02d}.png"] = side_by_side(gt_u8[j], to_uint8(out[j]), _diff(out[j], gt[j]))
 
+    metrics.update({
+        "gaussians": splat.num_gaussians,
+        "iterations": cfg.train.iterations,
+        "train_time_s": round(train_time, 2),
+        "wall_time_s": round(time.perf_counter() - t_start, 2),
+        "init": init_path,
+        "init_gaussians": init.num_gaussians,
+        **{f"init_{k}": v for k, v in init_info.items()},
+        "train_splits": cfg.train_splits,
+        "train_episodes": len(episodes),
+        "train_frames": len(train_frames.names),
+        "heldout_frames": len(held_frames.names),
+        "mask_source": mask_source,
+        "mask_pixels": int(exclude.sum()),
+        "eef_from_cam_source": mount_source,
+        "backend": backend,
+        "threads": torch.get_num_threads(),
+        "final_loss": round(history[-1]["loss"], 5) if history else None,
+    })
+    quality_gate(metrics, cfg)  # before anything is written: a failing splat keeps the previous output
     # The whole folder at once (a failed run keeps the old one); metrics.json last, with the wall time.
     with atomic_folder(cfg.out_dir) as out_dir:
         _save_outputs(out_dir, splat, compares, history)
-        metrics.update({
-            "gaussians": splat.num_gaussians,
-            "iterations": cfg.train.iterations,
-            "train_time_s": round(train_time, 2),
-            "wall_time_s": round(time.perf_counter() - t_start, 2),
-            "init": init_path,
-            "init_gaussians": init.num_gaussians,
-            **{f"init_{k}": v for k, v in init_info.items()},
-            "train_splits": cfg.train_splits,
-            "train_episodes": len(episodes),
-            "train_frames": len(train_frames.names),
-            "heldout_frames": len(held_frames.names),
-            "mask_source": mask_source,
-            "mask_pixels": int(exclude.sum()),
-            "eef_from_cam_source": mount_source,
-            "backend": backend,
-            "threads": torch.get_num_threads(),
-            "final_loss": round(history[-1]["loss"], 5) if history else None,
-        })
+        metrics["wall_time_s"] = round(time.perf_counter() - t_start, 2)
         write_json(out_dir / "metrics.json", metrics)
     log.info("splat: %d Gaussians, held-out frame PSNR %s dB, test episode PSNR %s dB, novel PSNR %s dB, %.0f s "
              "training", splat.num_gaussians, metrics["heldout_psnr"], metrics["test_episode_psnr"],

@@ -77,7 +77,10 @@ def test_small_default_meets_quality_targets(small_store: Path, tmp_path: Path) 
 
 
 def _tiny_cfg(store: Path, tmp_path: Path, **kw) -> SplatConfig:
+    """12 iterations: enough to exercise the paths, far too few to pass the quality gate (off unless given)."""
     kw.setdefault("train", TrainConfig(iterations=12, densify_start=5, densify_every=5))
+    for gate in ("min_heldout_psnr", "min_heldout_ssim", "min_test_episode_psnr"):
+        kw.setdefault(gate, 0.0)
     return SplatConfig(demos=store, sfm_dir=tmp_path / "sfm", out_dir=tmp_path / "splat", heldout_every=4,
                        init_max_points=1500, novel_views=2, compare_images=1, **kw)
 
