@@ -59,6 +59,10 @@ def test_embed_outputs_and_auroc(small_pipeline) -> None:
     assert (metrics["renders_calib"], metrics["renders_test"]) == (40, 40)
     assert metrics["step_views_1"] == metrics["step_views_2"] == 40
     assert metrics["auroc_far"] >= AUROC_MIN, metrics
+    # The ground-truth renders pass the default quality gates (they ran: the stage wrote its outputs).
+    from stages.embed import EmbedConfig
+
+    assert metrics["rendering_gap"] <= EmbedConfig.max_rendering_gap and metrics["auroc_far"] >= cfg.min_auroc_far
     assert metrics["auroc_1step"] >= AUROC_1STEP_MIN, metrics
     assert 0.0 <= metrics["auroc_2step"] <= 1.0 and metrics["recog_test_render_median"] > 0.5, metrics
     assert (cfg.out_dir / "d2_hist.png").stat().st_size > 0
@@ -121,9 +125,10 @@ def test_embed_refuses_a_store_without_three_splits(tmp_path: Path, tiny_synthet
 def test_embed_uses_the_splat_when_it_exists(small_pipeline, tmp_path: Path) -> None:
     splat_mod = pytest.importorskip("pipeline.splat")
     import dataclasses
+    import shutil
 
     from pipeline.demo_store import read_demo_store
-    from stages.embed import run
+    from stages.embed import EmbedConfig, EmbedQualityError, run
 
     cfg, _ = small_pipeline
     ds = read_demo_store(cfg.demos, load_images=False)
@@ -135,7 +140,15 @@ def test_embed_uses_the_splat_when_it_exists(small_pipeline, tmp_path: Path) -> 
                                     log_scales=torch.full((n, 3), -4.0), logit_opacities=torch.full((n,), 2.0),
                                     sh=sh, meta={"K": np.asarray(ds.K).tolist(), "width": 64, "height": 64})
     splat_mod.save_ply(splat, tmp_path / "splat.ply")
-    out = run(dataclasses.replace(cfg, splat=tmp_path / "splat.ply", out_dir=tmp_path / "embed", render_stride=5,
-                                  n_perturbed=10, n_step_views=10))
+    # Such a splat is garbage to the encoder: the quality gate stops the stage and the previous output stays.
+    shutil.copytree(cfg.out_dir, tmp_path / "embed")
+    before = {p.name: p.read_bytes() for p in (tmp_path / "embed").iterdir()}
+    garbage = dataclasses.replace(cfg, splat=tmp_path / "splat.ply", out_dir=tmp_path / "embed", render_stride=5,
+                                  n_perturbed=10, n_step_views=10)
+    with pytest.raises(EmbedQualityError, match=r"rendering gap x[0-9.]+ > embed.max_rendering_gap = 3 \(median D\^2"):
+        run(garbage)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "embed").iterdir()} == before
+    out = run(dataclasses.replace(garbage, max_rendering_gap=0.0, min_auroc_far=0.0))  # the gates off
     metrics = json.loads((tmp_path / "embed" / "metrics.json").read_text())
     assert metrics["renderer"] == "splat" and out == tmp_path / "embed" and (out / "recog.npz").is_file()
+    assert metrics["rendering_gap"] > EmbedConfig.max_rendering_gap, metrics
