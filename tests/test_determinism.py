@@ -32,6 +32,8 @@ SCENE = SyntheticConfig(n_demos=4, frames=16, width=96, height=96, supersample=2
 SEQUENTIAL = MatchingOptions(exhaustive_max_images=20)
 TIMINGS = {"wall_time_s", "train_time_s", "time_s"}
 TINY_TRAIN = TrainConfig(iterations=30, densify_start=10, densify_every=10)
+# 30 iterations: the same splat twice, not a good one.
+NO_QUALITY_GATE = {"min_heldout_psnr": 0.0, "min_heldout_ssim": 0.0, "min_test_episode_psnr": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +45,8 @@ def store(tmp_path_factory) -> Path:
 def _build(store: Path, root: Path) -> Path:
     sfm_dir = run_sfm(SfmConfig(demos=store, out_dir=root / "sfm", matching=SEQUENTIAL))
     run_splat(SplatConfig(demos=store, sfm_dir=sfm_dir, out_dir=root / "splat", init="sfm", backend="cpu",
-                          heldout_every=4, init_max_points=1500, novel_views=2, compare_images=1, train=TINY_TRAIN))
+                          heldout_every=4, init_max_points=1500, novel_views=2, compare_images=1, train=TINY_TRAIN,
+                          **NO_QUALITY_GATE))
     return root
 
 

@@ -20,11 +20,12 @@ TINY = {
     "policy": {"model": {"resize": [64, 64], "crop": [56, 56], "num_keypoints": 8, "feature_dim": 16,
                          "hidden": [32]},
                "train": {"steps": 2, "batch_size": 4, "head_steps": 2, "log_every": 1}},
-    "embed": {"n_perturbed": 10},
+    "embed": {"n_perturbed": 10, "min_auroc_far": 0.0, "max_rendering_gap": 0.0},
     # 32 px frames: upscale 4x for SIFT; far-away first frames see too little texture to observe points.
     "sfm": {"features": {"upscale": 4}, "min_registration_rate": 0.5},
     # A few steps on 14 frames of 32 px: plumbing (init, train, PLY, metrics, plots), not quality.
-    "splat": {"init_max_points": 2000, "novel_views": 2, "compare_images": 2,
+    "splat": {"init_max_points": 2000, "novel_views": 2, "compare_images": 2, "min_heldout_psnr": 0.0,
+              "min_heldout_ssim": 0.0, "min_test_episode_psnr": 0.0,
               "train": {"iterations": 30, "densify_start": 10, "densify_every": 10}},
     # A coarse lattice and few candidates: a few hundred support nodes, tens of renders.
     "score": {"candidates": {"demo_stride": 4, "sphere_deltas_deg": [-20.0, 20.0], "n_rpy": 1},
@@ -32,7 +33,8 @@ TINY = {
               "scoring": {"n_verify": 10, "chunk_size": 32, "max_refine_rounds": 2, "n_probes": 40,
                           "inside_fraction": 0.5, "false_inside_target": 0.9, "tau_min": 0.001}},
     # Plumbing, not quality: a 2-step policy's encoder and a 30-iteration splat cannot meet the trust gates of
-    # the default (tau off its clamp, 95 % of calib states inside with 2 % false inside, 80 % of test states).
+    # the default (splat PSNR/SSIM, embed rendering gap and AUROC, tau off its clamp, 95 % of calib states
+    # inside with 2 % false inside, 80 % of test states), so the gates are off above and here.
     "grid": {"min_demo_inside": 0.0},
     "evaluate": {"rollouts": 2, "world": {"horizon": 4}, "novel_objects": 1, "direct_states": 4},
 }

@@ -77,7 +77,8 @@ def test_training_runs_on_cuda(tiny_synthetic, tmp_path) -> None:
     ds = assign_seeded_splits(ds)
     store = write_demo_store(ds, tmp_path / "demos.zarr")
     run(SplatConfig(demos=store, sfm_dir=tmp_path / "sfm", out_dir=tmp_path / "splat", backend="cuda", threads=0,
-                    heldout_every=4, novel_views=4, train=TrainConfig(iterations=200)))
+                    heldout_every=4, novel_views=4, train=TrainConfig(iterations=200),
+                    min_heldout_ssim=0.0, min_test_episode_psnr=0.0))  # 1 training episode: unseen ones are poor
     import json
 
     metrics = json.loads((tmp_path / "splat" / "metrics.json").read_text())
