@@ -133,20 +133,22 @@ def test_embed_uses_the_splat_when_it_exists(small_pipeline, tmp_path: Path) -> 
     cfg, _ = small_pipeline
     ds = read_demo_store(cfg.demos, load_images=False)
     g = torch.Generator().manual_seed(0)
-    n = 1500  # a textured "table" of random Gaussians: enough to exercise the path, not to look right
+    n = 20  # a few random Gaussians: the renders are mostly background (as from a failed fit or a wrong mount)
     means = torch.rand(n, 3, generator=g) * torch.tensor([0.8, 0.8, 0.05]) + torch.tensor([0.2, -0.4, 0.0])
     sh = torch.cat([torch.rand(n, 1, 3, generator=g), torch.zeros(n, 3, 3)], dim=1)
     splat = splat_mod.GaussianSplat(means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(n, 1),
                                     log_scales=torch.full((n, 3), -4.0), logit_opacities=torch.full((n,), 2.0),
                                     sh=sh, meta={"K": np.asarray(ds.K).tolist(), "width": 64, "height": 64})
     splat_mod.save_ply(splat, tmp_path / "splat.ply")
-    # Such a splat is garbage to the encoder: the quality gate stops the stage and the previous output stays.
+    # Such a splat is garbage to the encoder (measured: gap x21.6, auroc_far 0.40): the quality gate stops the
+    # stage with both numbers and the previous output stays.
     shutil.copytree(cfg.out_dir, tmp_path / "embed")
     before = {p.name: p.read_bytes() for p in (tmp_path / "embed").iterdir()}
     garbage = dataclasses.replace(cfg, splat=tmp_path / "splat.ply", out_dir=tmp_path / "embed", render_stride=5,
                                   n_perturbed=10, n_step_views=10)
-    with pytest.raises(EmbedQualityError, match=r"rendering gap x[0-9.]+ > embed.max_rendering_gap = 3 \(median D\^2"):
+    with pytest.raises(EmbedQualityError, match=r"rendering gap x[0-9.]+ > embed.max_rendering_gap = 3 \(median D\^2") as err:
         run(garbage)
+    assert "< embed.min_auroc_far = 0.75" in str(err.value)
     assert {p.name: p.read_bytes() for p in (tmp_path / "embed").iterdir()} == before
     out = run(dataclasses.replace(garbage, max_rendering_gap=0.0, min_auroc_far=0.0))  # the gates off
     metrics = json.loads((tmp_path / "embed" / "metrics.json").read_text())
