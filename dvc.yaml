@@ -166,6 +166,7 @@ stages:
       - pipeline/synthetic.py
       - pipeline/demo_store.py
       - pipeline/io.py
+      - pipeline/parallel.py
       - pipeline/alignment.py
       - pipeline/sim3.py
       - safeset
@@ -236,6 +237,7 @@ stages:
       - pipeline/sources/common.py
       - pipeline/sources/synthetic.py
       - pipeline/io.py
+      - pipeline/parallel.py
       - pipeline/alignment.py
       - pipeline/sim3.py
       - safeset

@@ -297,6 +297,14 @@ score:
     false_inside_target: 0.02
     boundary_band: 0.05
     max_margin: 0.3
+  backend: local
+  ray:
+    address: ''
+    num_cpus: 0
+    workers: 2
+    cpus_per_worker: 1.0
+    gpus_per_worker: -1.0
+    max_retries: 3
 
 grid:
   scores: artifacts/score

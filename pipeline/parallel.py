@@ -8,7 +8,8 @@ the same code on the same inputs, so a ``ray`` run and a ``local`` run give bit-
 Ray is an optional dependency (the ``ray`` extra), imported only when a stage asks for it.
 :func:`ray_session` connects to the cluster at ``RayOptions.address`` (empty: start a local one on this
 machine with ``num_cpus``), or reuses the one this process is already connected to, and shuts down only
-what it started.
+what it started. :class:`ActorPool` runs units of work on worker actors that load their models once; a unit
+whose worker died is retried on a fresh worker, and units already finished are never redone.
 """
 
 from __future__ import annotations
@@ -17,13 +18,14 @@ import contextlib
 import logging
 import os
 import socket
-from collections.abc import Iterator
+from collections import deque
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, get_args
 
 from safeset.errors import ConfigError, SafesetInputError
 
-__all__ = ["BACKENDS", "ExecBackend", "RayOptions", "import_ray", "ray_session"]
+__all__ = ["BACKENDS", "ActorPool", "ExecBackend", "RayOptions", "WorkerLostError", "import_ray", "ray_session"]
 
 ExecBackend = Literal["local", "ray"]
 BACKENDS: tuple[str, ...] = get_args(ExecBackend)
@@ -106,12 +108,10 @@ def ray_session(options: RayOptions, where: str) -> Iterator[Any]:
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
     if options.address:
         _check_reachable(options.address, where)
-        # Workers on other machines import the project's packages from the driver's copy.
-        import pipeline
-        import safeset
-        import stages
-
-        env = {"py_modules": [os.path.dirname(m.__file__) for m in (pipeline, safeset, stages)]}
+        # Workers on other machines import the project's packages from the driver's copy (stages/ by path:
+        # pipeline/ never imports stages/).
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = {"py_modules": [os.path.join(root, m) for m in ("pipeline", "safeset", "stages")]}
         try:
             ray.init(address=options.address, runtime_env=env, **kwargs)
         except (ConnectionError, TimeoutError, RuntimeError, ValueError) as e:
@@ -125,3 +125,80 @@ def ray_session(options: RayOptions, where: str) -> Iterator[Any]:
         yield ray
     finally:
         ray.shutdown()
+
+
+class WorkerLostError(RuntimeError):
+    """A unit of work lost its worker more often than ``ray.max_retries`` allows."""
+
+
+class ActorPool:
+    """Worker actors of one class, each built once, that take units of work one at a time.
+
+    A unit whose actor died (its process was killed, its node lost) is resubmitted to a fresh actor, at most
+    ``options.max_retries`` times, then :class:`WorkerLostError`; an exception the unit itself raises is
+    re-raised as is (it would fail again). One unit in flight per actor, so a death costs only its own unit.
+
+    Example::
+
+        with ray_session(opts, "score.ray") as ray, ActorPool(ray, Worker, (spec,), opts, "score.ray") as pool:
+            for i, result in pool.map("score", items):  # in the order units finish
+                ...
+    """
+
+    def __init__(self, ray: Any, cls: type, args: tuple, options: RayOptions, where: str) -> None:
+        """Args:
+            ray: the connected ``ray`` module (:func:`ray_session`).
+            cls: a plain, importable class; each actor is ``cls(*args)``.
+            args: its constructor's arguments (picklable).
+            options: workers, their CPUs and GPUs, and max_retries.
+            where: the params key of ``options``, for errors (``score.ray``).
+        """
+        self.ray, self.options, self.where, self.args = ray, options, where, args
+        self.remote_cls = ray.remote(cls).options(num_cpus=options.cpus_per_worker,
+                                                  num_gpus=options.worker_gpus(ray), max_restarts=0)
+        self.actors = [self.remote_cls.remote(*args) for _ in range(options.workers)]
+        log.info("%d %s workers (%s CPU, %s GPU each)", options.workers, cls.__name__, options.cpus_per_worker,
+                 options.worker_gpus(ray))
+
+    def map(self, method: str, items: Sequence[Any], what: str = "unit") -> Iterator[tuple[int, Any]]:
+        """``(i, actor.method(items[i]))`` for every item, in the order they finish (``what`` names an item in
+        errors)."""
+        ray = self.ray
+        pending = deque(range(len(items)))
+        lost = [0] * len(items)
+        idle = list(range(len(self.actors)))
+        in_flight: dict[Any, tuple[int, int]] = {}  # ref -> (item, actor slot)
+        while pending or in_flight:
+            while pending and idle:
+                slot, i = idle.pop(), pending.popleft()
+                in_flight[getattr(self.actors[slot], method).remote(items[i])] = (i, slot)
+            [ref], _ = ray.wait(list(in_flight), num_returns=1)
+            i, slot = in_flight.pop(ref)
+            try:
+                result = ray.get(ref)
+            except ray.exceptions.RayActorError as e:
+                lost[i] += 1
+                if lost[i] > self.options.max_retries:
+                    raise WorkerLostError(
+                        f"{what} {i} lost its Ray worker {lost[i]} times ({self.where}.max_retries="
+                        f"{self.options.max_retries}); the last error: {e}") from e
+                log.warning("%s %d lost its Ray worker (%s): retrying it on a fresh one (%d of %d)", what, i,
+                            type(e).__name__, lost[i], self.options.max_retries)
+                self.ray.kill(self.actors[slot])
+                self.actors[slot] = self.remote_cls.remote(*self.args)
+                pending.appendleft(i)
+                idle.append(slot)
+                continue
+            idle.append(slot)
+            yield i, result
+
+    def close(self) -> None:
+        for a in self.actors:
+            self.ray.kill(a)
+        self.actors = []
+
+    def __enter__(self) -> ActorPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

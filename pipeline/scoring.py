@@ -20,12 +20,13 @@ inside but truly outside (unsafe).
 
 from __future__ import annotations
 
+import abc
 import enum
 import hashlib
 import json
 import logging
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -41,6 +42,16 @@ Unresolved = Literal["outside", "predict"]  # what the render budget does with n
 
 # A view scorer maps camera poses [B, 4, 4] to (RECOG [B] in [0, 1], depth at the goal pixel [B]).
 ViewScorer = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+class ViewPool(abc.ABC):
+    """Scores chunks of camera poses outside this process, several at once (the ``ray`` backend:
+    :class:`pipeline.views.RayViewPool`). Pass one wherever a :data:`ViewScorer` goes."""
+
+    @abc.abstractmethod
+    def map_chunks(self, chunks: list[np.ndarray]  # each [B, 4, 4]
+                   ) -> Iterator[tuple[int, tuple[np.ndarray, np.ndarray]]]:
+        """``(i, (RECOG [B], goal-pixel depth [B]))`` of ``chunks[i]``, for every chunk, in the order they finish."""
 
 
 def project_goal(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -176,9 +187,15 @@ class ChunkCache:
         tmp.replace(final)
 
 
-def score_views(scorer: ViewScorer, world_from_cam: np.ndarray, chunk: int, cache: ChunkCache,
+def score_views(scorer: ViewScorer | ViewPool, world_from_cam: np.ndarray, chunk: int, cache: ChunkCache,
                 progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """RECOG [N] and goal-pixel depth [N] of camera poses [N, 4, 4], in cached chunks."""
+    """RECOG [N] and goal-pixel depth [N] of camera poses [N, 4, 4], in cached chunks.
+
+    A chunk (``chunk`` consecutive poses) is the unit of work and of resumption, whichever backend scores it:
+    a :class:`ViewPool` gets the same chunks the in-process ``scorer`` would, so both give the same bits.
+    """
+    if isinstance(scorer, ViewPool):
+        return _score_views_pool(scorer, world_from_cam, chunk, cache, progress)
     recog = np.empty(len(world_from_cam))
     depth = np.empty(len(world_from_cam))
     for s in range(0, len(world_from_cam), chunk):
@@ -187,6 +204,33 @@ def score_views(scorer: ViewScorer, world_from_cam: np.ndarray, chunk: int, cach
         if got is None:
             got = scorer(poses)
             cache.put(poses, *got)
+        recog[s:s + len(poses)], depth[s:s + len(poses)] = got
+        if progress:
+            progress(len(poses))
+    return recog, depth
+
+
+def _score_views_pool(pool: ViewPool, world_from_cam: np.ndarray, chunk: int, cache: ChunkCache,
+                      progress: Callable[[int], None] | None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`score_views` on a pool: cached chunks are read here, the missing ones all go out at once, and
+    each is cached as it arrives (a killed run keeps every chunk that finished)."""
+    recog = np.empty(len(world_from_cam))
+    depth = np.empty(len(world_from_cam))
+    starts = range(0, len(world_from_cam), chunk)
+    missing = []
+    for s in starts:
+        poses = world_from_cam[s:s + chunk]
+        got = cache.get(poses)
+        if got is None:
+            missing.append(s)
+            continue
+        recog[s:s + len(poses)], depth[s:s + len(poses)] = got
+        if progress:
+            progress(len(poses))
+    chunks = [world_from_cam[s:s + chunk] for s in missing]
+    for i, got in pool.map_chunks(chunks):
+        s, poses = missing[i], chunks[i]
+        cache.put(poses, *got)
         recog[s:s + len(poses)], depth[s:s + len(poses)] = got
         if progress:
             progress(len(poses))
@@ -284,7 +328,8 @@ class ScoreParams:
     "predict" (keep the rho predicted from rendered neighbours for refinement's bookkeeping; a predicted
     node that could be inside S is still never shipped as inside unrendered)."""
     chunk_size: int = 64
-    """Views rendered and embedded per batch; also the unit of resumption."""
+    """Views rendered and embedded per batch: the unit of work (one task on a ``ray`` worker) and of resumption
+    (one cache file); the same chunks on either backend give the same scores."""
     n_verify: int = 200
     """Unrendered nodes rendered afterwards to check that gating and prediction changed no sign of h:
     three quarters drawn from the predicted nodes, the rest from the gated ones."""
@@ -392,8 +437,8 @@ class NodeGeometry:
 
 
 def score_poses(world_from_eef: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray,
-                image_size: tuple[int, int], constraints: LowDimConstraints, scorer: ViewScorer, params: ScoreParams,
-                cache: ChunkCache, progress: Callable[[int], None] | None = None) -> PoseScores:
+                image_size: tuple[int, int], constraints: LowDimConstraints, scorer: ViewScorer | ViewPool,
+                params: ScoreParams, cache: ChunkCache, progress: Callable[[int], None] | None = None) -> PoseScores:
     """Score poses [N, 4, 4] directly: closed-form FOV and m_low, a render for RECOG and occlusion."""
     W, H = image_size
     world_from_cam = world_from_eef @ eef_from_cam
@@ -408,7 +453,7 @@ def score_support(
     *,
     nodes: NodeGeometry,
     tau_gate: float,
-    scorer: ViewScorer,
+    scorer: ViewScorer | ViewPool,
     params: ScoreParams,
     cache: ChunkCache,
     progress: Callable[[int], None] | None = None,

@@ -4,16 +4,22 @@ A renderer is anything with ``render(world_from_cam [B, 4, 4], K, W, H)`` return
 ``rgb`` ([B, H, W, 3], uint8 or float in [0, 1], numpy or torch) and ``depth`` ([B, H, W]): the splat
 (`pipeline.splat.SplatRenderer`, what the pipeline uses) and the ground-truth ray caster
 (`pipeline.synthetic.TabletopScene`, for checks) both are.
+
+The ``ray`` backend of the score stage (:class:`RayViewPool`) builds the view scorer once per worker
+process, from a :class:`ViewScorerSpec` (file paths and camera, small and picklable), and sends it chunks of
+camera poses.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
-from pipeline.scoring import ViewScorer, project_goal
+from pipeline.parallel import ActorPool, RayOptions
+from pipeline.scoring import ViewPool, ViewScorer, project_goal
 
 
 class Renderer(Protocol):
@@ -69,3 +75,66 @@ def make_view_scorer(renderer: Renderer, embed: Callable[[np.ndarray], np.ndarra
         return np.asarray(recog(embed(rgb)), np.float64), depth_at(depth, uv)
 
     return scorer
+
+
+@dataclass(frozen=True)
+class ViewScorerSpec:
+    """What a worker process needs to build the score stage's splat + encoder view scorer itself."""
+
+    splat: str
+    """The splat's .ply."""
+    recog: str
+    """The embed stage's RECOG statistics (they name the frozen encoder)."""
+    K: np.ndarray  # [3, 3]
+    width: int
+    height: int
+    goal: np.ndarray  # [3]
+    threads: int = 1
+    """Torch CPU threads (0 = torch's default); the same as the local run's, for the same bits."""
+
+    def build(self) -> ViewScorer:
+        """Load the splat renderer (CUDA where there is one, as locally), the encoder and RECOG."""
+        from pipeline.recog import load_recog
+        from pipeline.splat import SplatRenderer
+
+        if self.threads > 0:
+            import torch
+
+            torch.set_num_threads(self.threads)
+        recog = load_recog(self.recog)
+        encoder = recog.load_encoder()
+        renderer = SplatRenderer.from_ply(self.splat)
+        return make_view_scorer(renderer, encoder.embed, recog.score, self.K, self.width, self.height, self.goal)
+
+
+class ViewWorker:
+    """A Ray actor's state: one view scorer, built once, scoring chunks of camera poses."""
+
+    def __init__(self, scorer: ViewScorerSpec | ViewScorer) -> None:
+        self.scorer = scorer.build() if isinstance(scorer, ViewScorerSpec) else scorer
+
+    def score(self, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # [B, 4, 4]
+        return self.scorer(world_from_cam)
+
+
+class RayViewPool(ViewPool):
+    """Chunks of views scored on Ray worker actors (``score.backend: ray``).
+
+    Each worker builds its view scorer once: from a :class:`ViewScorerSpec`, or a given picklable
+    :data:`ViewScorer` (tests' analytic scorers) that is shipped to it as is.
+    """
+
+    def __init__(self, ray: Any, scorer: ViewScorerSpec | ViewScorer, options: RayOptions, where: str) -> None:
+        self.pool = ActorPool(ray, ViewWorker, (scorer,), options, where)
+
+    def map_chunks(self, chunks: list[np.ndarray]) -> Iterator[tuple[int, tuple[np.ndarray, np.ndarray]]]:
+        return self.pool.map("score", chunks, what="chunk")
+
+    def close(self) -> None:
+        self.pool.close()
+
+    def __enter__(self) -> RayViewPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -7,7 +7,8 @@ calibrate tau and the off-node margin against the h the runtime evaluates (:mod:
 and the test split's states and probes are scored for the grid stage's report. Renders only where the
 sign of h is not already known (gating), refines near the zero level set, and verifies on a random
 subset that this changed no sign. Resumable: finished chunks of views are cached under `cache_dir` and
-reused by a restarted run.
+reused by a restarted run. `backend: ray` scores the chunks of views on Ray worker actors (a local cluster,
+or the one at `ray.address`), with the same results as `local`.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,9 +36,10 @@ from pipeline.candidates import (
     support_mask,
     xi_to_pose,
 )
-from pipeline.demo_store import read_demo_store
-from pipeline.goal import estimate_goal
+from pipeline.demo_store import DemoDataset, read_demo_store
+from pipeline.goal import Goal, estimate_goal
 from pipeline.io import atomic_folder, hash_path, to_jsonable, write_json
+from pipeline.parallel import BACKENDS, ExecBackend, RayOptions, ray_session
 from pipeline.scoring import (
     ChunkCache,
     LowDimConfig,
@@ -46,6 +49,7 @@ from pipeline.scoring import (
     ScoreArtifact,
     ScoredStates,
     ScoreParams,
+    ViewPool,
     ViewScorer,
     calibrate_tau,
     dense_rho,
@@ -55,7 +59,7 @@ from pipeline.scoring import (
     score_support,
 )
 from safeset.conventions import matrix_to_quat
-from safeset.errors import MissingInputError
+from safeset.errors import ConfigError, MissingInputError
 from stages.common import main
 
 log = logging.getLogger("safeset.score")
@@ -87,10 +91,22 @@ class ScoreConfig:
     """Low-dimensional constraints."""
     scoring: ScoreParams = field(default_factory=ScoreParams)
     """FOV, h, tau calibration, gating and refinement."""
+    backend: ExecBackend = "local"
+    """Where chunks of views (scoring.chunk_size each) are rendered and embedded: "local" (this process) or
+    "ray" (worker actors that load the splat and the encoder once); both give the same scores."""
+    ray: RayOptions = field(default_factory=RayOptions)
+    """The Ray cluster and its workers, for backend "ray"."""
 
     def __post_init__(self) -> None:
         for name in ("demos", "alignment", "splat", "recog", "out_dir", "cache_dir"):
             setattr(self, name, Path(getattr(self, name)))
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"score.backend must be one of {list(BACKENDS)}, got {self.backend!r}")
+
+
+# Where the views are scored, not what is computed: kept out of the artifact's params, so a ray run and a
+# local run ship the same bytes.
+EXECUTION_KEYS = ("backend", "ray")
 
 
 def _set_threads(n: int) -> None:
@@ -112,13 +128,30 @@ def build_view_scorer(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], go
     recog = load_recog(cfg.recog)
     encoder = recog.load_encoder()
     renderer = SplatRenderer.from_ply(str(cfg.splat))
-    ident = {"encoder_id": encoder.encoder_id, "encoder_hash": encoder.weights_hash,
-             "splat_hash": hash_path(cfg.splat), "recog_hash": hash_path(cfg.recog)}
-    return make_view_scorer(renderer, encoder.embed, recog.score, K, size[0], size[1], goal), ident
+    return make_view_scorer(renderer, encoder.embed, recog.score, K, size[0], size[1], goal), _identity(cfg, encoder)
+
+
+def view_scorer_spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray) -> tuple[Any, dict]:
+    """What each Ray worker builds :func:`build_view_scorer`'s scorer from, and the same identity (the encoder's
+    weights are checked here, before any worker starts)."""
+    from pipeline.recog import load_recog
+    from pipeline.views import ViewScorerSpec
+
+    if not cfg.splat.exists():
+        raise MissingInputError(f"{cfg.splat} is missing: run `dvc repro splat`")
+    encoder = load_recog(cfg.recog).load_encoder()
+    spec = ViewScorerSpec(splat=str(cfg.splat), recog=str(cfg.recog), K=np.asarray(K, float), width=int(size[0]),
+                          height=int(size[1]), goal=np.asarray(goal, float), threads=cfg.threads)
+    return spec, _identity(cfg, encoder)
+
+
+def _identity(cfg: ScoreConfig, encoder: Any) -> dict:
+    return {"encoder_id": encoder.encoder_id, "encoder_hash": encoder.weights_hash,
+            "splat_hash": hash_path(cfg.splat), "recog_hash": hash_path(cfg.recog)}
 
 
 def _direct(poses: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, ds: Any, constraints: Any,
-            scorer: ViewScorer, cfg: ScoreConfig, cache: ChunkCache, bar: Any) -> PoseScores:
+            scorer: ViewScorer | ViewPool, cfg: ScoreConfig, cache: ChunkCache, bar: Any) -> PoseScores:
     return score_poses(poses, eef_from_cam, goal, ds.K, ds.image_size, constraints, scorer, cfg.scoring, cache,
                        bar.update)
 
@@ -127,16 +160,34 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
     """Score the support of the grid spanned by candidates around the training demos, then calibrate tau and
     the off-node margin on the calib split (and probes) against the h the runtime evaluates.
 
-    ``scorer`` replaces the splat + encoder view scorer (tests pass an analytic or ground-truth one).
+    ``scorer`` replaces the splat + encoder view scorer (tests pass an analytic or ground-truth one); with
+    backend "ray" it is pickled (cloudpickle: closures over arrays are fine) and shipped to every worker.
     """
     t0 = time.perf_counter()
-    p = cfg.scoring
     ds = read_demo_store(cfg.demos)
     eef_from_cam = resolve_eef_from_cam(cfg.alignment, ds.eef_from_cam, demos=cfg.demos).eef_from_cam
     goal = estimate_goal(ds, list(ds.train))
-    if scorer is None:
-        _set_threads(cfg.threads)
-        scorer, identity = build_view_scorer(cfg, ds.K, ds.image_size, goal.position)
+    with ExitStack() as stack:
+        views: ViewScorer | ViewPool
+        if cfg.backend == "ray":
+            from pipeline.views import RayViewPool
+
+            work: Any = scorer
+            if scorer is None:
+                work, identity = view_scorer_spec(cfg, ds.K, ds.image_size, goal.position)
+            ray = stack.enter_context(ray_session(cfg.ray, "score.ray"))
+            views = stack.enter_context(RayViewPool(ray, work, cfg.ray, "score.ray"))
+        elif scorer is None:
+            _set_threads(cfg.threads)
+            views, identity = build_view_scorer(cfg, ds.K, ds.image_size, goal.position)
+        else:
+            views = scorer
+        return _score(cfg, ds, eef_from_cam, goal, views, identity, t0)
+
+
+def _score(cfg: ScoreConfig, ds: DemoDataset, eef_from_cam: np.ndarray, goal: Goal, scorer: ViewScorer | ViewPool,
+           identity: dict | None, t0: float) -> Path:
+    p = cfg.scoring
     identity = dict(identity or {})
     identity["demos_hash"] = ds.source.get("content_hash", "")
 
@@ -233,7 +284,8 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
         width=int(ds.image_size[0]), height=int(ds.image_size[1]), fov_sigma=p.fov_sigma, dt=float(np.median(dts)),
         constraints=constraints, kappa=p.kappa, tau=cal.tau, margin=cal.margin, tau_grid=cal.tau_grid,
         boundary_band=p.boundary_band, identity=identity, train_episodes=list(ds.train),
-        calib_episodes=list(ds.calib), test_episodes=list(ds.test), params=to_jsonable(asdict(cfg)))
+        calib_episodes=list(ds.calib), test_episodes=list(ds.test),
+        params=to_jsonable({k: v for k, v in asdict(cfg).items() if k not in EXECUTION_KEYS}))
     with atomic_folder(cfg.out_dir) as tmp:
         art.save(tmp)
         write_json(tmp / "metrics.json", {
