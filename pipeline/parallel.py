@@ -103,6 +103,8 @@ def ray_session(options: RayOptions, where: str) -> Iterator[Any]:
     or connection it made itself."""
     ray = import_ray()
     if ray.is_initialized():
+        if options.address:  # a bad address is a config error even where this process is connected already
+            _check_reachable(options.address, where)
         yield ray
         return
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
