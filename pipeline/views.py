@@ -91,12 +91,23 @@ class ViewScorerSpec:
     goal: np.ndarray  # [3]
     threads: int = 1
     """Torch CPU threads (0 = torch's default); the same as the local run's, for the same bits."""
+    workdir: str = ""
+    """The driver's working directory: relative paths (those above, the encoder path inside the RECOG file)
+    are read from there; the workers must see the same files (this machine, or a shared filesystem)."""
 
     def build(self) -> ViewScorer:
         """Load the splat renderer (CUDA where there is one, as locally), the encoder and RECOG."""
+        import os
+
         from pipeline.recog import load_recog
         from pipeline.splat import SplatRenderer
+        from safeset.errors import MissingInputError
 
+        if self.workdir:
+            if not os.path.isdir(self.workdir):
+                raise MissingInputError(f"a Ray worker on {os.uname().nodename} does not see {self.workdir}: the "
+                                        "score stage's inputs must be on a filesystem its workers share")
+            os.chdir(self.workdir)  # (a worker process runs this actor only)
         if self.threads > 0:
             import torch
 

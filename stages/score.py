@@ -141,7 +141,8 @@ def view_scorer_spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goa
         raise MissingInputError(f"{cfg.splat} is missing: run `dvc repro splat`")
     encoder = load_recog(cfg.recog).load_encoder()
     spec = ViewScorerSpec(splat=str(cfg.splat), recog=str(cfg.recog), K=np.asarray(K, float), width=int(size[0]),
-                          height=int(size[1]), goal=np.asarray(goal, float), threads=cfg.threads)
+                          height=int(size[1]), goal=np.asarray(goal, float), threads=cfg.threads,
+                          workdir=str(Path.cwd()))
     return spec, _identity(cfg, encoder)
 
 
