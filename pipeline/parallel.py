@@ -25,7 +25,8 @@ from typing import Any, Literal, get_args
 
 from safeset.errors import ConfigError, SafesetInputError
 
-__all__ = ["BACKENDS", "ActorPool", "ExecBackend", "RayOptions", "WorkerLostError", "import_ray", "ray_session"]
+__all__ = ["BACKENDS", "ActorPool", "ExecBackend", "RayOptions", "WorkerLostError", "WorkerStartError", "import_ray",
+           "ray_session"]
 
 ExecBackend = Literal["local", "ray"]
 BACKENDS: tuple[str, ...] = get_args(ExecBackend)
@@ -133,12 +134,17 @@ class WorkerLostError(RuntimeError):
     """A unit of work lost its worker more often than ``ray.max_retries`` allows."""
 
 
+class WorkerStartError(RuntimeError):
+    """A worker actor's constructor raised (a missing input, a bad checkpoint): not retried."""
+
+
 class ActorPool:
     """Worker actors of one class, each built once, that take units of work one at a time.
 
     A unit whose actor died (its process was killed, its node lost) is resubmitted to a fresh actor, at most
     ``options.max_retries`` times, then :class:`WorkerLostError`; an exception the unit itself raises is
-    re-raised as is (it would fail again). One unit in flight per actor, so a death costs only its own unit.
+    re-raised as is (it would fail again), and so is a constructor's (:class:`WorkerStartError`). One unit in
+    flight per actor, so a death costs only its own unit.
 
     Example::
 
@@ -179,6 +185,8 @@ class ActorPool:
             try:
                 result = ray.get(ref)
             except ray.exceptions.RayActorError as e:
+                if e.actor_init_failed:  # its constructor raised: another worker would fail the same way
+                    raise WorkerStartError(f"{self.where}: a Ray worker could not start: {e}") from e
                 lost[i] += 1
                 if lost[i] > self.options.max_retries:
                     raise WorkerLostError(

@@ -237,3 +237,14 @@ def test_real_splat_and_encoder_on_ray_workers(tmp_path, cluster) -> None:
     np.testing.assert_array_equal(remote[1], local[1])
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 4  # 64 views in chunks of 16
     assert np.all((local[0] > 0) & (local[0] <= 1)) and np.ptp(local[0]) > 0 and np.isfinite(local[1]).any()
+
+
+def test_a_worker_that_cannot_start_is_one_clear_error(tmp_path, cluster) -> None:
+    from pipeline.parallel import WorkerStartError
+    from pipeline.scoring import ChunkCache, score_views
+    from pipeline.views import RayViewPool, ViewScorerSpec
+
+    spec = ViewScorerSpec(str(tmp_path / "missing.ply"), str(tmp_path / "missing.npz"), np.eye(3), 8, 8, np.zeros(3))
+    with RayViewPool(ray, spec, dataclasses.replace(RAY, workers=1), "score.ray") as pool, \
+            pytest.raises(WorkerStartError, match=r"score\.ray: a Ray worker could not start.*missing\.npz"):
+        score_views(pool, np.tile(np.eye(4), (3, 1, 1)), 2, ChunkCache(None, ""))
