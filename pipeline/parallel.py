@@ -186,7 +186,8 @@ class ActorPool:
                 result = ray.get(ref)
             except ray.exceptions.RayActorError as e:
                 if e.actor_init_failed:  # its constructor raised: another worker would fail the same way
-                    raise WorkerStartError(f"{self.where}: a Ray worker could not start: {e}") from e
+                    cause = str(e).strip().splitlines()[-1]  # the constructor's exception, last in the traceback
+                    raise WorkerStartError(f"{self.where}: a Ray worker could not start: {cause}\n{e}") from e
                 lost[i] += 1
                 if lost[i] > self.options.max_retries:
                     raise WorkerLostError(

@@ -246,5 +246,5 @@ def test_a_worker_that_cannot_start_is_one_clear_error(tmp_path, cluster) -> Non
 
     spec = ViewScorerSpec(str(tmp_path / "missing.ply"), str(tmp_path / "missing.npz"), np.eye(3), 8, 8, np.zeros(3))
     with RayViewPool(ray, spec, dataclasses.replace(RAY, workers=1), "score.ray") as pool, \
-            pytest.raises(WorkerStartError, match=r"score\.ray: a Ray worker could not start.*missing\.npz"):
+            pytest.raises(WorkerStartError, match=r"score\.ray: a Ray worker could not start: .*MissingInputError.*missing\.npz' does not exist\n"):
         score_views(pool, np.tile(np.eye(4), (3, 1, 1)), 2, ChunkCache(None, ""))
