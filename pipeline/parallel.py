@@ -47,7 +47,8 @@ class RayOptions:
     cpus_per_worker: float = 1.0
     """Ray CPUs reserved per worker actor."""
     gpus_per_worker: float = -1.0
-    """Ray GPUs per worker actor: -1 = one when the cluster has a GPU, else none; 0 = CPU only."""
+    """Ray GPUs per worker actor: -1 = the cluster's GPUs shared out (at most one each; none without GPUs);
+    0 = CPU only."""
     max_retries: int = 3
     """Times a unit whose worker died is retried on another worker (finished units are never redone)."""
 
@@ -67,7 +68,7 @@ class RayOptions:
         """GPUs to request per worker actor on the connected cluster."""
         if self.gpus_per_worker >= 0:
             return float(self.gpus_per_worker)
-        return 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
+        return min(1.0, float(ray.cluster_resources().get("GPU", 0)) / self.workers)
 
 
 def _check_reachable(address: str, where: str, timeout_s: float = 5.0) -> None:
@@ -162,6 +163,11 @@ class ActorPool:
             where: the params key of ``options``, for errors (``score.ray``).
         """
         self.ray, self.options, self.where, self.args = ray, options, where, args
+        have = ray.cluster_resources()
+        for res, each in (("CPU", options.cpus_per_worker), ("GPU", options.worker_gpus(ray))):
+            if options.workers * each > have.get(res, 0) + 1e-9:  # the rest would wait forever
+                raise ConfigError(f"{where}.workers={options.workers} x {each} {res} each needs more than the "
+                                  f"cluster's {have.get(res, 0):g} {res}s: fewer workers, or less per worker")
         self.remote_cls = ray.remote(cls).options(num_cpus=options.cpus_per_worker,
                                                   num_gpus=options.worker_gpus(ray), max_restarts=0)
         self.actors = [self.remote_cls.remote(*args) for _ in range(options.workers)]

@@ -248,3 +248,10 @@ def test_a_worker_that_cannot_start_is_one_clear_error(tmp_path, cluster) -> Non
     with RayViewPool(ray, spec, dataclasses.replace(RAY, workers=1), "score.ray") as pool, \
             pytest.raises(WorkerStartError, match=r"score\.ray: a Ray worker could not start: .*MissingInputError.*missing\.npz' does not exist\n"):
         score_views(pool, np.tile(np.eye(4), (3, 1, 1)), 2, ChunkCache(None, ""))
+
+
+def test_more_workers_than_the_cluster_holds_is_a_config_error(store, cluster) -> None:
+    tmp, goal = store
+    with pytest.raises(ConfigError, match=r"score\.ray\.workers=3 x 1\.0 CPU each"):
+        score.run(_cfg(tmp, "big", backend="ray", ray=dataclasses.replace(RAY, workers=3)),
+                  scorer=analytic_scorer(goal), identity={"encoder_id": "analytic"})
