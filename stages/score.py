@@ -19,7 +19,7 @@ import time
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
@@ -61,6 +61,9 @@ from pipeline.scoring import (
 from safeset.conventions import matrix_to_quat
 from safeset.errors import ConfigError, MissingInputError
 from stages.common import main
+
+if TYPE_CHECKING:
+    from pipeline.views import ViewScorerSpec
 
 log = logging.getLogger("safeset.score")
 
@@ -131,7 +134,8 @@ def build_view_scorer(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], go
     return make_view_scorer(renderer, encoder.embed, recog.score, K, size[0], size[1], goal), _identity(cfg, encoder)
 
 
-def view_scorer_spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray) -> tuple[Any, dict]:
+def view_scorer_spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray
+                     ) -> tuple[ViewScorerSpec, dict]:
     """What each Ray worker builds :func:`build_view_scorer`'s scorer from, and the same identity (the encoder's
     weights are checked here, before any worker starts)."""
     from pipeline.recog import load_recog

@@ -229,8 +229,13 @@ def test_real_splat_and_encoder_on_ray_workers(tmp_path, cluster) -> None:
 
     scene = tiny_scene(tmp_path / "scene")
     poses = scene.pop("poses")
-    spec = ViewScorerSpec(**scene, threads=1)
-    local = score_views(spec.build(), poses, 16, ChunkCache(None, ""))
+    cfg = score.ScoreConfig(splat=Path(scene["splat"]), recog=Path(scene["recog"]), backend="ray")
+    size = (scene["width"], scene["height"])
+    spec, ident = score.view_scorer_spec(cfg, scene["K"], size, scene["goal"])
+    assert spec == dataclasses.replace(ViewScorerSpec(**scene, threads=1), workdir=str(Path.cwd()))
+    scorer, local_ident = score.build_view_scorer(cfg, scene["K"], size, scene["goal"])
+    assert ident == local_ident  # the same cache keys and provenance on either backend
+    local = score_views(scorer, poses, 16, ChunkCache(None, ""))
     with RayViewPool(ray, spec, dataclasses.replace(RAY, workers=1), "score.ray") as pool:
         remote = score_views(pool, poses, 16, ChunkCache(tmp_path / "cache", "real"))
     np.testing.assert_array_equal(remote[0], local[0])
