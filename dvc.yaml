@@ -238,7 +238,6 @@ stages:
       - pipeline/sources/common.py
       - pipeline/sources/synthetic.py
       - pipeline/io.py
-      - pipeline/parallel.py
       - pipeline/alignment.py
       - pipeline/sim3.py
       - safeset

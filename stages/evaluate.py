@@ -108,7 +108,7 @@ from tqdm import tqdm
 from pipeline.io import atomic_output, write_json
 from pipeline.monitor import Monitor, MonitorConfig
 from pipeline.parallel import BACKENDS as EXECUTORS
-from pipeline.parallel import ExecBackend, RayOptions, ray_session
+from pipeline.parallel import ActorPool, ExecBackend, RayOptions, ray_session
 from pipeline.robosuite_world import RobosuiteConfig
 from pipeline.world import World, WorldConfig, kinematic_step, push_pose
 from safeset.conventions import matrix_to_quat
@@ -1001,53 +1001,22 @@ def ray_rollouts(cfg: EvaluateConfig, overrides: dict[str, Any]) -> tuple[dict[s
     """
     opts = cfg.ray
     remote_cfg = replace(cfg, **{k: getattr(cfg, k).absolute() for k in WORKER_PATHS})
+    episodes = len(cfg.conditions) * len(cfg.modes) * cfg.rollouts  # the most units a run has
+    # The policy runs on the CPU: auto (-1) asks for no GPU; a positive value only places workers on GPU nodes.
+    pool_opts = replace(opts, workers=min(opts.workers, episodes), gpus_per_worker=max(opts.gpus_per_worker, 0.0))
     with ray_session(opts, "evaluate.ray") as ray:
         payload = _put_overrides(ray, overrides)
-        # The policy runs on the CPU: auto (-1) asks for no GPU; a positive value only places workers on GPU nodes.
-        actor = ray.remote(num_cpus=opts.cpus_per_worker, num_gpus=max(opts.gpus_per_worker, 0.0),
-                           max_restarts=0)(_RolloutWorker)
-        episodes = len(cfg.conditions) * len(cfg.modes) * cfg.rollouts  # the most units a run has
         t0 = time.perf_counter()
-        workers = [actor.remote(remote_cfg, payload) for _ in range(min(opts.workers, episodes))]
-        try:
-            info = ray.get([w.info.remote() for w in workers])[0]  # a bad input raises here, as itself
+        with ActorPool(ray, _RolloutWorker, (remote_cfg, payload), pool_opts, "evaluate.ray") as pool:
+            info = ray.get(pool.actors[0].info.remote())  # a bad input raises here, as itself
             units = rollout_units(cfg, info["batched"])
-            for w in workers[len(units):]:
-                ray.kill(w)
-            del workers[len(units):]
             log.info("evaluate: %d units (%s) on %d Ray workers (ready in %.1f s)", len(units),
-                     "conditions" if info["batched"] else "episodes", len(workers), time.perf_counter() - t0)
+                     "conditions" if info["batched"] else "episodes", len(pool.actors), time.perf_counter() - t0)
             results: list[Any] = [None] * len(units)
-            tries = [0] * len(units)
-            todo = list(range(len(units)))
-            idle = list(workers)
-            running: dict[Any, tuple[Any, int]] = {}
             with tqdm(total=episodes, desc="rollouts") as bar:
-                while todo or running:
-                    while idle and todo:
-                        w, k = idle.pop(0), todo.pop(0)
-                        running[w.run.remote(units[k])] = (w, k)
-                    (ref,), _ = ray.wait(list(running), num_returns=1)
-                    w, k = running.pop(ref)
-                    try:
-                        results[k] = ray.get(ref)
-                    except ray.exceptions.RayActorError as e:
-                        tries[k] += 1
-                        if tries[k] > opts.max_retries:
-                            raise RuntimeError(f"evaluate.ray: {units[k]} lost its worker {tries[k]} times (evaluate."
-                                               f"ray.max_retries = {opts.max_retries}); last: {e}") from e
-                        log.warning("evaluate.ray: the worker running %s died; rerunning it on a new worker (retry "
-                                    "%d of %d)", units[k], tries[k], opts.max_retries)
-                        todo.insert(0, k)
-                        workers.remove(w)
-                        w = actor.remote(remote_cfg, payload)
-                        workers.append(w)
-                    else:
-                        bar.update(len(results[k][0]))
-                    idle.append(w)
-        finally:
-            for w in workers:
-                ray.kill(w)
+                for k, res in pool.map("run", units, what="rollout unit"):
+                    results[k] = res
+                    bar.update(len(res[0]))
     return info, units, results
 
 

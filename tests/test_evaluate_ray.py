@@ -125,11 +125,11 @@ def test_killed_worker_is_retried(ray_cluster, setup, caplog) -> None:
     tmp, cfg, grasp, parts, local = setup
     marker = tmp / "killed"
     c = replace(cfg, batched=False, executor="ray", out_dir=tmp / "ray_killed")
-    with caplog.at_level(logging.WARNING, logger="safeset.evaluate"):
+    with caplog.at_level(logging.WARNING, logger="safeset.parallel"):
         got = _outputs(evaluate.run(c, policy=KillOnce(grasp, str(marker)), **parts))
     assert marker.exists()  # a worker did die
-    reruns = [r.getMessage() for r in caplog.records if "rerunning it on a new worker" in r.getMessage()]
-    assert len(reruns) == 1 and "(retry 1 of 2)" in reruns[0], reruns
+    reruns = [r.getMessage() for r in caplog.records if "retrying it on a fresh one" in r.getMessage()]
+    assert len(reruns) == 1 and "(1 of 2)" in reruns[0], reruns
     assert got == local["sequential"]
 
 
