@@ -180,9 +180,6 @@ stages:
     outs:
       - artifacts/score/scores.npz
       - artifacts/score/score.json
-      - artifacts/score_cache:
-          persist: true
-          cache: false
     metrics:
       - artifacts/score/metrics.json:
           cache: false

@@ -85,7 +85,9 @@ class ScoreConfig:
     out_dir: Path = Path("artifacts/score")
     """Where scores.npz, score.json and metrics.json go."""
     cache_dir: Path = Path("artifacts/score_cache")
-    """Finished chunks of views, so a killed run restarts where it stopped."""
+    """Finished chunks of views, so a killed run restarts where it stopped. Content-addressed (the inputs'
+    hashes and the chunk's poses name each file), so one folder can serve several workspaces: give an absolute
+    path to share it between DVC experiments. A cache, not a DVC output."""
     candidates: CandidateConfig = field(default_factory=CandidateConfig)
     """Candidate sampling around the demo poses."""
     lattice: LatticeConfig = field(default_factory=LatticeConfig)

@@ -107,9 +107,6 @@ stages:
     params: [score]
     outs:
       - artifacts/scenes/${item.seed}/score
-      - artifacts/scenes/${item.seed}/score_cache:
-          persist: true
-          cache: false
   grid:
     matrix:
       seed: [1, 2]
