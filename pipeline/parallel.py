@@ -36,7 +36,7 @@ log = logging.getLogger("safeset.parallel")
 
 @dataclass
 class RayOptions:
-    """How a stage uses Ray (``<stage>.backend: ray``)."""
+    """How a stage uses Ray (``score.backend: ray``, ``evaluate.executor: ray``)."""
 
     address: str = ""
     """Ray cluster to connect to (``host:port`` or ``ray://host:10001``); empty = start a local cluster."""
@@ -48,7 +48,7 @@ class RayOptions:
     """Ray CPUs reserved per worker actor."""
     gpus_per_worker: float = -1.0
     """Ray GPUs per worker actor: -1 = the cluster's GPUs shared out (at most one each; none without GPUs);
-    0 = CPU only."""
+    0 = CPU only. evaluate runs its policy on the CPU and treats -1 as 0."""
     max_retries: int = 3
     """Times a unit whose worker died is retried on another worker (finished units are never redone)."""
 
