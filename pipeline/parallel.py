@@ -123,7 +123,9 @@ def ray_session(options: RayOptions, where: str) -> Iterator[Any]:
                               f"cluster, or leave {where}.address empty to start a local one") from e
         log.info("connected to the Ray cluster at %s (%s)", options.address, ray.cluster_resources())
     else:
-        ray.init(num_cpus=options.num_cpus or os.cpu_count(), **kwargs)
+        # "local": always a new cluster of this process's own, even where `ray start` runs one on this machine
+        # (RAY_ADDRESS or its address file would otherwise make ray.init connect to that one and refuse num_cpus).
+        ray.init(address="local", num_cpus=options.num_cpus or os.cpu_count(), **kwargs)
         log.info("started a local Ray cluster (%s)", ray.cluster_resources())
     try:
         yield ray

@@ -97,6 +97,10 @@ class ViewScorerSpec:
 
     def build(self) -> ViewScorer:
         """Load the splat renderer (CUDA where there is one, as locally), the encoder and RECOG."""
+        return self.load()[0]
+
+    def load(self) -> tuple[ViewScorer, Any]:
+        """:meth:`build`'s scorer and the frozen encoder it embeds with (whose identity names the views)."""
         import os
 
         from pipeline.recog import load_recog
@@ -115,7 +119,8 @@ class ViewScorerSpec:
         recog = load_recog(self.recog)
         encoder = recog.load_encoder()
         renderer = SplatRenderer.from_ply(self.splat)
-        return make_view_scorer(renderer, encoder.embed, recog.score, self.K, self.width, self.height, self.goal)
+        scorer = make_view_scorer(renderer, encoder.embed, recog.score, self.K, self.width, self.height, self.goal)
+        return scorer, encoder
 
 
 class ViewWorker:

@@ -123,17 +123,10 @@ def _set_threads(n: int) -> None:
 
 def build_view_scorer(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray
                       ) -> tuple[ViewScorer, dict]:
-    """Splat renderer + frozen encoder + calibrated RECOG, and their identities for provenance."""
-    from pipeline.recog import load_recog
-    from pipeline.splat import SplatRenderer
-    from pipeline.views import make_view_scorer
-
-    if not cfg.splat.exists():
-        raise MissingInputError(f"{cfg.splat} is missing: run `dvc repro splat`")
-    recog = load_recog(cfg.recog)
-    encoder = recog.load_encoder()
-    renderer = SplatRenderer.from_ply(str(cfg.splat))
-    return make_view_scorer(renderer, encoder.embed, recog.score, K, size[0], size[1], goal), _identity(cfg, encoder)
+    """Splat renderer + frozen encoder + calibrated RECOG, and their identities for provenance: the scorer
+    that :func:`view_scorer_spec`'s spec builds on each Ray worker, built here."""
+    scorer, encoder = _spec(cfg, K, size, goal).load()
+    return scorer, _identity(cfg, encoder)
 
 
 def view_scorer_spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray
@@ -141,15 +134,19 @@ def view_scorer_spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goa
     """What each Ray worker builds :func:`build_view_scorer`'s scorer from, and the same identity (the encoder's
     weights are checked here, before any worker starts)."""
     from pipeline.recog import load_recog
+
+    spec = _spec(cfg, K, size, goal)
+    return spec, _identity(cfg, load_recog(cfg.recog).load_encoder())
+
+
+def _spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray) -> ViewScorerSpec:
     from pipeline.views import ViewScorerSpec
 
     if not cfg.splat.exists():
         raise MissingInputError(f"{cfg.splat} is missing: run `dvc repro splat`")
-    encoder = load_recog(cfg.recog).load_encoder()
-    spec = ViewScorerSpec(splat=str(cfg.splat), recog=str(cfg.recog), K=np.asarray(K, float), width=int(size[0]),
+    return ViewScorerSpec(splat=str(cfg.splat), recog=str(cfg.recog), K=np.asarray(K, float), width=int(size[0]),
                           height=int(size[1]), goal=np.asarray(goal, float), threads=cfg.threads,
                           workdir=str(Path.cwd()))
-    return spec, _identity(cfg, encoder)
 
 
 def _identity(cfg: ScoreConfig, encoder: Any) -> dict:

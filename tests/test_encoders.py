@@ -100,6 +100,74 @@ def test_lerobot_missing_camera_is_named(tmp_path: Path) -> None:
         load_encoder(EncoderSpec(kind="lerobot", path=str(folder), camera="observation.images.top"))
 
 
+def _act_policy(tmp_path: Path, shape: tuple[int, int, int]):
+    pytest.importorskip("lerobot")
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.act.processor_act import make_act_pre_post_processors
+
+    torch.manual_seed(0)
+    cfg = ACTConfig(
+        input_features={"observation.images.wrist": PolicyFeature(type=FeatureType.VISUAL, shape=shape),
+                        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(4,))},
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(3,))},
+        chunk_size=4, n_action_steps=4, dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1,
+        n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None, device="cpu", push_to_hub=False)
+    policy = ACTPolicy(cfg)
+    stats = {"observation.images.wrist": {"mean": torch.tensor([0.45, 0.5, 0.55]).view(3, 1, 1),
+                                          "std": torch.tensor([0.2, 0.25, 0.3]).view(3, 1, 1)},
+             "observation.state": {"mean": torch.zeros(4), "std": torch.ones(4)},
+             "action": {"mean": torch.zeros(3), "std": torch.ones(3)}}
+    pre, _ = make_act_pre_post_processors(cfg, stats)
+    folder = tmp_path / "act_policy"
+    policy.save_pretrained(folder)
+    pre.save_pretrained(folder)
+    return policy.eval(), pre, folder
+
+
+def test_lerobot_act_parity(tmp_path: Path) -> None:
+    """ACT: the mean image token and the pooled layer4 map, as captured while ACT selects an action."""
+    policy, pre, folder = _act_policy(tmp_path, (3, 64, 64))
+    images = _images(2, 64, 64)
+    tokens, fmaps = [], []
+    h1 = policy.model.encoder_img_feat_input_proj.register_forward_hook(
+        lambda m, i, o: tokens.append(o.detach().mean(dim=(-2, -1))))
+    h2 = policy.model.backbone.register_forward_hook(
+        lambda m, i, o: fmaps.append(o["feature_map"].detach().mean(dim=(-2, -1))))
+    for img in images:
+        policy.reset()
+        obs = {"observation.images.wrist": torch.from_numpy(img).permute(2, 0, 1).float() / 255.0,
+               "observation.state": torch.zeros(4)}
+        policy.select_action(pre(obs))
+    h1.remove()
+    h2.remove()
+    enc = load_encoder(EncoderSpec(kind="lerobot", path=str(folder)))
+    ours = enc.embed(images)
+    assert ours.shape == (2, 32) and enc.dim == 32
+    np.testing.assert_allclose(ours, torch.cat(tokens).numpy(), atol=PARITY_ATOL)
+    pooled = load_encoder(EncoderSpec(kind="lerobot", path=str(folder), tap="pooled"))
+    np.testing.assert_allclose(pooled.embed(images), torch.cat(fmaps).numpy(), atol=PARITY_ATOL)
+    assert enc.encoder_id == "lerobot:act_policy[observation.images.wrist]:feature"
+
+
+def test_lerobot_folder_errors_are_named(tmp_path: Path) -> None:
+    _, _, folder = _lerobot_policy(tmp_path, (3, 64, 64), crop_shape=(56, 56))
+    with pytest.raises(ConfigError, match="crop_size does not apply"):
+        load_encoder(EncoderSpec(kind="lerobot", path=str(folder), crop_size=(48, 48)))
+    cfg = json.loads((folder / "config.json").read_text())
+    (folder / "config.json").write_text(json.dumps({**cfg, "pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1"}))
+    with pytest.raises(CheckpointError, match="nothing is downloaded"):
+        load_encoder(EncoderSpec(kind="lerobot", path=str(folder)))
+    (folder / "config.json").write_text(json.dumps({**cfg, "type": "pi0"}))
+    with pytest.raises(CheckpointError, match="'pi0' is not supported"):
+        load_encoder(EncoderSpec(kind="lerobot", path=str(folder)))
+    (folder / "config.json").write_text(json.dumps(cfg))
+    (folder / "policy_preprocessor.json").unlink()
+    with pytest.raises(FileNotFoundError, match="policy_preprocessor.json"):
+        load_encoder(EncoderSpec(kind="lerobot", path=str(folder)))
+
+
 # -------------------------------------------------------------------------- robomimic-style VisualCore
 
 

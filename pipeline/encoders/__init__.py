@@ -61,7 +61,7 @@ class EncoderSpec(EncoderOptions):
     """Which frozen encoder to load and how to feed it."""
 
     kind: Literal["policy", "lerobot", "diffusion_policy", "robomimic", "torchvision", "torchscript"] = "policy"
-    """Checkpoint format: our `policy` stage's folder, a LeRobot DiffusionPolicy folder, Cheng Chi's
+    """Checkpoint format: our `policy` stage's folder, a LeRobot `diffusion` or `act` policy folder, Cheng Chi's
     diffusion_policy `.ckpt`, a robomimic `.pth`, a torchvision ResNet state dict, or a TorchScript module."""
     path: str = "artifacts/policy/model"
     """The checkpoint file or folder."""
@@ -180,8 +180,10 @@ def load_encoders(spec: EncoderSpec) -> list[Encoder]:
     parts: list[EncoderParts] = READERS[spec.kind](path, spec)
     encoders = []
     for p in parts:
-        if isinstance(p.net, VisualEncoder):
-            net: nn.Module = _Tapped(p.net, spec.tap)
+        if p.tapped:
+            net: nn.Module = p.net
+        elif isinstance(p.net, VisualEncoder):
+            net = _Tapped(p.net, spec.tap)
         elif spec.tap != "feature":
             raise ConfigError(f"encoder {spec.kind} '{path}': tap {spec.tap!r} needs a known architecture; a "
                               "TorchScript module only offers its output (tap: feature)")

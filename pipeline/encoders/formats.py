@@ -1,9 +1,9 @@
 """Readers of policy checkpoints: each returns the image encoder(s) and the preprocessing the policy applies.
 
 Formats:
-    - ``lerobot``: a LeRobot DiffusionPolicy folder (``config.json`` + ``model.safetensors``, with the
-      0.4.x processor files ``policy_preprocessor*.json/.safetensors`` or the legacy ``normalize_inputs``
-      buffers): ``policy.diffusion.rgb_encoder`` (one per camera with separate encoders).
+    - ``lerobot``: a LeRobot ``diffusion`` or ``act`` policy folder (``config.json``, ``model.safetensors``
+      and the processor files ``policy_preprocessor*.json/.safetensors``), loaded and run by lerobot itself
+      (:mod:`pipeline.encoders.lerobot`).
     - ``diffusion_policy``: Cheng Chi's ``.ckpt`` of the hybrid image policy (a pickle: needs
       ``allow_pickle``): the robomimic ``VisualCore`` of each rgb key in ``obs_encoder.obs_nets``.
     - ``robomimic``: a robomimic ``.pth`` (``model``, ``config``, ``shape_metadata``): its ``VisualCore`` s.
@@ -25,7 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from pipeline.encoders.nets import ImagePreprocess, VisualEncoder, resnet_trunk
-from pipeline.encoders.safe_load import CheckpointError, load_checkpoint, load_json
+from pipeline.encoders.safe_load import CheckpointError, load_checkpoint
 from safeset.errors import ConfigError, MissingInputError
 
 log = logging.getLogger("safeset.encoders")
@@ -46,6 +46,7 @@ class EncoderParts:
     preprocess: ImagePreprocess
     camera: str  # the policy's name for this camera ("" when it has one unnamed input)
     weights_file: Path  # the file whose sha256 identifies the weights
+    tapped: bool = False  # the reader already applied spec.tap (net returns that feature)
 
 
 def infer_resnet(sd: dict[str, Tensor], where: str) -> tuple[str, str]:
@@ -117,85 +118,10 @@ def _select(cameras: list[str], wanted: str, where: str) -> list[str]:
 
 
 def read_lerobot(path: Path, spec: Any) -> list[EncoderParts]:
-    """A LeRobot DiffusionPolicy folder: one :class:`EncoderParts` per camera (``spec.camera`` picks one)."""
-    cfg_file, weights = path / "config.json", path / "model.safetensors"
-    for f in (cfg_file, weights):
-        if not f.is_file():
-            raise MissingInputError(f"LeRobot policy folder '{path}' has no {f.name}")
-    cfg = load_json(cfg_file)
-    if cfg.get("type") != "diffusion":
-        raise CheckpointError(f"file '{cfg_file}': policy type {cfg.get('type')!r} is not supported; only LeRobot "
-                              "'diffusion' policies have the DiffusionRgbEncoder this reader maps")
-    images = [k for k, ft in cfg.get("input_features", {}).items() if ft.get("type") == "VISUAL"]
-    if not images:
-        raise CheckpointError(f"file '{cfg_file}': input_features has no VISUAL feature")
-    sd = load_checkpoint(weights)
-    stats = _lerobot_image_stats(path, sd)
-    mode = cfg.get("normalization_mapping", {}).get("VISUAL", "IDENTITY")
-    separate = bool(cfg.get("use_separate_rgb_encoder_per_camera", False))
-    parts = []
-    for cam in _select(images, spec.camera, f"file '{cfg_file}'"):
-        prefix = f"diffusion.rgb_encoder.{images.index(cam)}." if separate else "diffusion.rgb_encoder."
-        enc_sd = _strip(sd, prefix)
-        where = f"file '{weights}', key '{prefix}*'"
-        arch, norm = infer_resnet(_strip(enc_sd, "backbone."), where)
-        if arch != cfg.get("vision_backbone", arch):
-            raise CheckpointError(f"{where}: weights are a {arch} but config.json says {cfg.get('vision_backbone')}")
-        shape = cfg["input_features"][cam]["shape"]
-        crop, resize = cfg.get("crop_shape"), cfg.get("resize_shape")
-        net_hw = crop or resize or shape[1:]
-        num_kp = int(enc_sd["pool.nets.weight"].shape[0]) if "pool.nets.weight" in enc_sd else None
-        net = VisualEncoder(resnet_trunk(arch, norm), net_hw, num_kp=num_kp,
-                            feature_dim=int(enc_sd["out.weight"].shape[0]), out_relu=True)
-        _load_strict(net, enc_sd, where)
-        # Legacy buffers are named after the feature with '.' replaced by '_'.
-        st = stats.get(cam) or stats.get(cam.replace(".", "_"))
-        mean, std = _lerobot_affine(mode, st, cam, cfg_file)
-        pre = _preprocess(spec, input_hw=shape[1:], resize_hw=resize, crop_hw=crop, mean=mean, std=std)
-        parts.append(EncoderParts(net, pre, cam, weights))
-    return parts
+    """A LeRobot policy folder, through lerobot itself (:mod:`pipeline.encoders.lerobot`)."""
+    from pipeline.encoders.lerobot import read_lerobot as through_lerobot
 
-
-def _lerobot_image_stats(path: Path, sd: dict[str, Tensor]) -> dict[str, dict[str, Tensor]]:
-    """Image statistics from the 0.4.x processor (``policy_preprocessor.json``) or the legacy buffers."""
-    stats: dict[str, dict[str, Tensor]] = {}
-    proc = path / "policy_preprocessor.json"
-    if proc.is_file():
-        from safetensors.torch import load_file
-
-        for step in json.loads(proc.read_text()).get("steps", []):
-            is_norm = step.get("registry_name") == "normalizer_processor" or "Normalizer" in str(step.get("class"))
-            if is_norm and step.get("state_file"):
-                state_file = path / step["state_file"]
-                if not state_file.is_file():
-                    raise MissingInputError(f"file '{proc}' names the state file '{state_file}', which is missing")
-                for flat, t in load_file(str(state_file)).items():
-                    key, stat = flat.rsplit(".", 1)
-                    stats.setdefault(key, {})[stat] = t
-        return stats
-    # LeRobot < 0.3 kept the statistics as buffers of the policy itself.
-    for flat, t in sd.items():
-        if m := re.match(r"normalize_inputs\.buffer_(.+)\.(mean|std|min|max)$", flat):
-            stats.setdefault(m.group(1), {})[m.group(2)] = t
-    return stats
-
-
-def _lerobot_affine(mode: str, st: dict[str, Tensor] | None, cam: str, where: Path
-                    ) -> tuple[list[float], list[float]]:
-    """(mean, std) so that ``(x - mean) / std`` equals LeRobot's normalisation of the image."""
-    if st is None or mode == "IDENTITY":
-        if mode != "IDENTITY":
-            log.info("%s: no statistics for %s: the policy leaves it unnormalised, so do we", where, cam)
-        return [0.0] * 3, [1.0] * 3
-    eps = 1e-8  # NormalizerProcessorStep's default
-    if mode == "MEAN_STD":
-        mean = _channels(st["mean"], f"file '{where}', {cam}.mean")
-        return mean, [s + eps for s in _channels(st["std"], f"file '{where}', {cam}.std")]
-    if mode == "MIN_MAX":
-        lo = _channels(st["min"], f"file '{where}', {cam}.min")
-        hi = _channels(st["max"], f"file '{where}', {cam}.max")
-        return [(a + b) / 2 for a, b in zip(lo, hi, strict=True)], [max(b - a, eps) / 2 for a, b in zip(lo, hi, strict=True)]
-    raise CheckpointError(f"file '{where}': VISUAL normalisation {mode!r} is not supported (MEAN_STD, MIN_MAX, IDENTITY)")
+    return through_lerobot(path, spec)
 
 
 # ------------------------------------------------------------------------------------ robomimic VisualCore
