@@ -31,6 +31,7 @@ stages:
       - stages/common.py
       - pipeline/__init__.py
       - pipeline/policy.py
+      - pipeline/lerobot_policy.py
       - pipeline/encoders
       - pipeline/demo_store.py
       - pipeline/io.py
@@ -221,6 +222,7 @@ stages:
       - pipeline/robosuite_world.py
       - pipeline/synthetic.py
       - pipeline/policy.py
+      - pipeline/lerobot_policy.py
       - pipeline/monitor.py
       - pipeline/parallel.py
       - pipeline/scoring.py

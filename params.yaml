@@ -133,6 +133,18 @@ policy:
     mean: null
     std: null
     flip_vertical: false
+  state_layout:
+    position_indices:
+    - 0
+    - 1
+    - 2
+    orientation_indices:
+    - 3
+    - 4
+    - 5
+    - 6
+    orientation_format: quat_xyzw
+    gripper_indices: []
   model:
     resize:
     - 96

@@ -92,6 +92,7 @@ can be recomputed.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -375,6 +376,11 @@ class Agent:
             raise ValueError("Agent: the monitor needs an embed function unless it shares the policy's forward")
         self.policy, self.monitor, self.shared = policy, monitor, shared
 
+    def reset(self) -> None:
+        """A new episode: a policy with its own history and action queue (LeRobot's) clears them."""
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
+
     def __call__(self, images: np.ndarray, world_from_eef: np.ndarray, gripper: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray | None]:
         """(actions [B, A] float64, monitor D^2 [B] or None) for images [B, H, W, 3] uint8, poses [B, 4, 4]
@@ -482,6 +488,7 @@ def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, a
     the counted mask, success and its step.
     """
     world.reset(start)
+    agent.reset()
     gripper = np.array([GRIPPER_OPEN])
     rec = _Record()
     u_max = world.cfg.u_max
@@ -809,6 +816,26 @@ def _direct_scorer(cfg: EvaluateConfig, ss: Any) -> Any:
 
 
 
+def load_policy(policy_dir: Path) -> Any:
+    """The policy the policy stage certified, as its ``model/runner.json`` says to run it: the trained BC
+    policy, or a LeRobot checkpoint through lerobot (action chunking as the policy defines it)."""
+    from pipeline.policy import BCPolicy
+
+    runner_file = Path(policy_dir) / "runner.json"
+    if not runner_file.is_file():
+        raise MissingInputError(f"{runner_file} is missing: run `dvc repro policy`")
+    runner = json.loads(runner_file.read_text())
+    if runner.get("kind") == "bc":
+        return BCPolicy.load(policy_dir)
+    if runner.get("kind") == "lerobot":
+        from pipeline.lerobot_policy import LeRobotPolicy, StateLayout
+
+        return LeRobotPolicy.load(runner["path"], StateLayout(**runner["state_layout"]), runner.get("camera", ""),
+                                  bool(runner.get("flip_vertical", False)))
+    raise ConfigError(f"{runner_file}: the certified checkpoint ({runner.get('kind')}) cannot be run by evaluate "
+                      "(it runs the BC policy and LeRobot policies); pass the policy to stages.evaluate.run(policy=)")
+
+
 # ------------------------------------------------------------------------------------------------- monitor
 
 
@@ -916,18 +943,19 @@ class Rollouts:
         self.backend = _tabletop_backend(cfg, ds) if cfg.backend == "tabletop" else _robosuite_backend(cfg, ds)
         own_policy = policy is None
         if policy is None:
-            from pipeline.policy import BCPolicy
             from stages.score import _set_threads
 
             _set_threads(cfg.threads)
-            policy = BCPolicy.load(cfg.policy)
+            policy = load_policy(cfg.policy)
         if monitored and monitor is None:
             monitor = make_monitor(cfg, ds, self.backend, policy, own_policy)
         self.monitor = monitor
         self.agent = Agent(policy, monitor, shared=monitor is not None and monitor.embed is None)
-        self.batched = cfg.batched and self.backend.batchable
+        stateful = bool(getattr(policy, "stateful", False))
+        self.batched = cfg.batched and self.backend.batchable and not stateful
         if cfg.batched and not self.batched:
-            log.info("backend %s runs one episode at a time (one simulator)", cfg.backend)
+            log.info("one episode at a time: %s", "the policy keeps its own observation history and action "
+                     "queue" if stateful else f"backend {cfg.backend} has one simulator")
 
     def info(self) -> dict[str, Any]:
         """What the driver reports beside the rollouts: the world's period, the loop, the monitor."""

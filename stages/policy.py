@@ -5,8 +5,10 @@ With `checkpoint` none (`inputs/none`, the embedded default) it trains a small b
 predicting the demos' eef velocity actions) and writes it to `artifacts/policy/model/`
 (`config.json`, `model.safetensors`). With a checkpoint it checks that its encoder loads and records
 it instead. Either way `artifacts/policy/model/encoder.json` names the encoder the `embed` stage
-freezes (kind, path, options, weights hash). Also writes `metrics.json` and the loss curves
-`loss_train.csv`, `loss_val.csv`.
+freezes (kind, path, options, weights hash), and `model/runner.json` how the evaluate stage runs the
+certified policy: the trained BC policy, a LeRobot checkpoint through lerobot (its observation.state laid
+out by `state_layout`), or none (other formats are certified through their encoder only). Also writes
+`metrics.json` and the loss curves `loss_train.csv`, `loss_val.csv`.
 """
 
 from __future__ import annotations
@@ -23,11 +25,14 @@ import numpy as np
 
 from pipeline.encoders import KINDS, EncoderOptions, EncoderSpec
 from pipeline.io import atomic_folder, write_json
+from pipeline.lerobot_policy import StateLayout
 from pipeline.policy import BCModelConfig, BCTrainConfig
 from safeset.errors import ConfigError
 from stages.common import NO_INPUT, main, outside_input
 
 log = logging.getLogger("safeset.policy")
+
+RUNNER_FILE = "runner.json"  # model/runner.json: how evaluate runs the certified policy (bc, lerobot, or none)
 
 
 @dataclass
@@ -46,6 +51,9 @@ class PolicyConfig:
     """Format of `checkpoint` (see pipeline/encoders/formats.py)."""
     checkpoint_options: EncoderOptions = field(default_factory=EncoderOptions)
     """How to read `checkpoint`'s encoder: camera, pickle opt-in, EMA, preprocessing overrides."""
+    state_layout: StateLayout = field(default_factory=StateLayout)
+    """A LeRobot `checkpoint`: where the eef pose and gripper go in its `observation.state` (the layout of the
+    dataset it was trained on, as in `demos.lerobot`), so that evaluate can run it."""
     model: BCModelConfig = field(default_factory=BCModelConfig)
     """Architecture of the trained BC policy."""
     train: BCTrainConfig = field(default_factory=BCTrainConfig)
@@ -92,6 +100,19 @@ def _record_checkpoint(cfg: PolicyConfig, model_dir: Path) -> dict:
     info = {"spec": spec.to_dict(), "weights_hash": encoders[0].weights_hash,
             "cameras": [e.spec.camera for e in encoders if e.spec], "trained_here": False}
     write_json(model_dir / "encoder.json", info)
+    runner: dict = {"kind": None}
+    if spec.kind == "lerobot":
+        from pipeline.lerobot_policy import LeRobotPolicy
+
+        # Fails now, naming the feature, if evaluate could not run it (cameras, state entries, processors).
+        LeRobotPolicy.load(cfg.checkpoint, cfg.state_layout, spec.camera, spec.flip_vertical)
+        runner = {"kind": "lerobot", "path": cfg.checkpoint, "camera": spec.camera,
+                  "flip_vertical": spec.flip_vertical, "state_layout": asdict(cfg.state_layout)}
+    else:
+        log.warning("a %s checkpoint is certified through its encoder, but evaluate cannot run it (it runs the "
+                    "BC policy and LeRobot policies): give evaluate the policy to run (stages.evaluate.run(policy=))",
+                    spec.kind)
+    write_json(model_dir / RUNNER_FILE, runner)
     log.info("using %s checkpoint %s (encoder %s, %d-d feature)", spec.kind, spec.path, encoders[0].encoder_id,
              encoders[0].dim)
     return {"trained": False, "checkpoint": cfg.checkpoint, "checkpoint_kind": spec.kind,
@@ -123,6 +144,7 @@ def _train(cfg: PolicyConfig, model_dir: Path, final_dir: Path) -> tuple[dict, l
     spec = EncoderSpec(kind="policy", path=str(final_dir))
     write_json(model_dir / "encoder.json", {"spec": spec.to_dict(), "weights_hash": hash_path(model_dir / "model.safetensors"),
                                             "cameras": [""], "trained_here": True})
+    write_json(model_dir / RUNNER_FILE, {"kind": "bc"})
     last = history[-1] if history else {}
     e2e = [r for r in history if r["phase"] == "end_to_end"]
     # Per-dimension error on the calib frames, in the actions' own units.

@@ -113,3 +113,28 @@ def test_dvc_repro_tiny(repo_copy: Path) -> None:
     # A second repro finds everything up to date.
     again = _dvc(["repro"], repo_copy)
     assert again.returncode == 0 and "didn't change" in (again.stdout + again.stderr).lower()
+
+
+@pytest.mark.slow
+def test_dvc_repro_with_an_outside_lerobot_checkpoint(repo_copy: Path) -> None:
+    """A LeRobot user's own ACT policy: certified through its encoder and run by evaluate through lerobot."""
+    pytest.importorskip("lerobot")
+    from tests.test_lerobot_policy import make_act_folder
+
+    make_act_folder(repo_copy / "inputs" / "act_policy")  # 32 px wrist camera, eef position + quaternion
+    params = yaml.safe_load((repo_copy / "params.yaml").read_text())
+    params["policy"]["checkpoint"] = "inputs/act_policy"
+    params["policy"]["checkpoint_kind"] = "lerobot"
+    (repo_copy / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    res = _dvc(["repro"], repo_copy)
+    assert res.returncode == 0, res.stdout + res.stderr
+    model = repo_copy / "artifacts" / "policy" / "model"
+    assert json.loads((model / "runner.json").read_text())["kind"] == "lerobot"
+    assert not json.loads((repo_copy / "artifacts" / "policy" / "metrics.json").read_text())["trained"]
+    embed = json.loads((repo_copy / "artifacts" / "embed" / "metrics.json").read_text())
+    assert embed["encoder_id"] == "lerobot:act_policy[observation.images.wrist]:feature" and embed["dimension"] == 32
+    ev = json.loads((repo_copy / "artifacts" / "eval" / "metrics.json").read_text())
+    assert set(ev) >= {"clean", "cluttered", "ood1", "ood2", "ood3"}
+    rollouts = json.loads((repo_copy / "artifacts" / "eval" / "rollouts.json").read_text())["rollouts"]
+    safe = rollouts["clean"]["safe"]
+    assert len(safe) == 2 and all(len(r["status"]) > 0 for r in safe)
