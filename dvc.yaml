@@ -32,6 +32,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/policy.py
       - pipeline/lerobot_policy.py
+      - pipeline/lerobot_train.py
       - pipeline/encoders
       - pipeline/demo_store.py
       - pipeline/io.py

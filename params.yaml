@@ -122,6 +122,7 @@ demos:
 policy:
   demos: artifacts/demos.zarr
   out_dir: artifacts/policy
+  kind: bc
   checkpoint: inputs/none
   checkpoint_kind: lerobot
   checkpoint_options:
@@ -145,6 +146,30 @@ policy:
     - 6
     orientation_format: quat_xyzw
     gripper_indices: []
+  lerobot:
+    model:
+      n_obs_steps: 2
+      horizon: 16
+      n_action_steps: 8
+      resize:
+      - 96
+      - 96
+      crop:
+      - 84
+      - 84
+      down_dims:
+      - 64
+      - 128
+      - 256
+      num_inference_steps: 10
+      dim_model: 128
+      spatial_softmax_num_keypoints: 32
+    train:
+      steps: 2000
+      batch_size: 32
+      val_every: 250
+      seed: 0
+      threads: 0
   model:
     resize:
     - 96

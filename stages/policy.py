@@ -17,7 +17,7 @@ import csv
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -26,6 +26,7 @@ import numpy as np
 from pipeline.encoders import KINDS, EncoderOptions, EncoderSpec
 from pipeline.io import atomic_folder, write_json
 from pipeline.lerobot_policy import StateLayout
+from pipeline.lerobot_train import LeRobotPolicyOptions
 from pipeline.policy import BCModelConfig, BCTrainConfig
 from safeset.errors import ConfigError
 from stages.common import NO_INPUT, main, outside_input
@@ -43,9 +44,12 @@ class PolicyConfig:
     """The demo store."""
     out_dir: Path = Path("artifacts/policy")
     """Where model/ (checkpoint + encoder.json), metrics.json and the loss curves go."""
+    kind: Literal["bc", "diffusion", "act"] = "bc"
+    """What to train when there is no `checkpoint`: the small BC policy (`model`, `train`), or a LeRobot
+    Diffusion Policy / ACT with lerobot's own classes, processors and optimizers (`lerobot`)."""
     checkpoint: str = str(NO_INPUT)
-    """A trained policy to use instead of training one (file or folder); `inputs/none` (or empty): train the BC
-    policy. dvc.yaml hashes the file or folder it names."""
+    """A trained policy to use instead of training one (file or folder); `inputs/none` (or empty): train the
+    `kind` policy. dvc.yaml hashes the file or folder it names."""
     checkpoint_kind: Literal["lerobot", "diffusion_policy", "robomimic", "torchvision", "torchscript",
                              "policy"] = "lerobot"
     """Format of `checkpoint` (see pipeline/encoders/formats.py)."""
@@ -54,6 +58,8 @@ class PolicyConfig:
     state_layout: StateLayout = field(default_factory=StateLayout)
     """A LeRobot `checkpoint`: where the eef pose and gripper go in its `observation.state` (the layout of the
     dataset it was trained on, as in `demos.lerobot`), so that evaluate can run it."""
+    lerobot: LeRobotPolicyOptions = field(default_factory=LeRobotPolicyOptions)
+    """Architecture and optimisation of a trained LeRobot policy (`kind` diffusion or act)."""
     model: BCModelConfig = field(default_factory=BCModelConfig)
     """Architecture of the trained BC policy."""
     train: BCTrainConfig = field(default_factory=BCTrainConfig)
@@ -61,6 +67,8 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         self.demos, self.out_dir = Path(self.demos), Path(self.out_dir)
+        if self.kind not in ("bc", "diffusion", "act"):
+            raise ConfigError(f"policy.kind must be one of bc, diffusion, act, got {self.kind!r}")
         if self.checkpoint_kind not in KINDS:
             raise ConfigError(f"policy.checkpoint_kind must be one of {list(KINDS)}, got {self.checkpoint_kind!r}")
 
@@ -80,6 +88,8 @@ def run(cfg: PolicyConfig) -> Path:
         model.mkdir()
         if outside_input(cfg.checkpoint) is not None:
             metrics = _record_checkpoint(cfg, model)
+        elif cfg.kind != "bc":
+            metrics, history = _train_lerobot(cfg, model, cfg.out_dir / "model", tmp / "lerobot_datasets")
         else:
             metrics, history = _train(cfg, model, cfg.out_dir / "model")
         _write_curves(tmp, history)
@@ -91,7 +101,6 @@ def run(cfg: PolicyConfig) -> Path:
 
 
 def _record_checkpoint(cfg: PolicyConfig, model_dir: Path) -> dict:
-    from dataclasses import asdict
 
     from pipeline.encoders import load_encoders
 
@@ -162,6 +171,27 @@ def _train(cfg: PolicyConfig, model_dir: Path, final_dir: Path) -> tuple[dict, l
     }
     log.info("trained in %.1f s: train loss %s, calib loss %s", train_time, metrics["final_train_loss"],
              metrics["final_val_loss"])
+    return metrics, history
+
+
+def _train_lerobot(cfg: PolicyConfig, model_dir: Path, final_dir: Path, work_dir: Path) -> tuple[dict, list[dict]]:
+    """Train a LeRobot policy of ``cfg.kind`` into ``model_dir`` (it ends up in ``final_dir``)."""
+    from pipeline.demo_store import read_demo_store
+    from pipeline.io import hash_path
+    from pipeline.lerobot_train import state_layout, train_lerobot
+
+    ds = read_demo_store(cfg.demos)
+    metrics, history = train_lerobot(
+        cfg.kind, ds, model_dir, work_dir, cfg.lerobot,
+        on_log=lambda r: log.info("step %d: train loss %.4f, calib loss %.4f", r["step"], r["train_loss"], r["val_loss"]))
+    spec = EncoderSpec(kind="lerobot", path=str(final_dir))
+    write_json(model_dir / "encoder.json", {"spec": spec.to_dict(), "weights_hash": hash_path(model_dir / "model.safetensors"),
+                                            "cameras": ["observation.images.wrist"], "trained_here": True})
+    n_grip = ds.episode(ds.train[0]).gripper.reshape(ds.episode(ds.train[0]).length, -1).shape[1]
+    write_json(model_dir / RUNNER_FILE, {"kind": "lerobot", "path": str(final_dir), "camera": "",
+                                         "flip_vertical": False, "state_layout": asdict(state_layout(n_grip))})
+    log.info("trained a LeRobot %s policy in %.1f s (%.2f steps/s): train loss %s, calib loss %s", cfg.kind,
+             metrics["train_time_s"], metrics["steps_per_s"], metrics["final_train_loss"], metrics["final_val_loss"])
     return metrics, history
 
 
