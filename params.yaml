@@ -165,8 +165,8 @@ policy:
       dim_model: 128
       spatial_softmax_num_keypoints: 32
     train:
-      steps: 2000
-      batch_size: 32
+      steps: 1500
+      batch_size: 16
       val_every: 250
       seed: 0
       threads: 0

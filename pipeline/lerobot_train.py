@@ -70,9 +70,9 @@ class LeRobotModelConfig:
 class LeRobotTrainConfig:
     """Optimisation: lerobot's optimizer and scheduler presets for the kind, for this many steps."""
 
-    steps: int = 2000
-    """Gradient steps."""
-    batch_size: int = 32
+    steps: int = 1500
+    """Gradient steps (the CPU default: about 20 min for Diffusion Policy on 2 cores)."""
+    batch_size: int = 16
     """Samples per step."""
     val_every: int = 250
     """Steps between validation losses on the calib episodes."""
