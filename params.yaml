@@ -103,6 +103,7 @@ demos:
     calib_split: val
     test_split: test
     tolerance_s: null
+    reader: auto
   mcap:
     image_topic: /camera/color/image_raw
     camera_info_topic: /camera/color/camera_info

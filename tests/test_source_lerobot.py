@@ -400,3 +400,69 @@ def test_config_validation():
         LerobotConfig(orientation_format="axis_angle")
     with pytest.raises(ConfigError, match="position_indices"):
         LerobotConfig(position_indices=[0, 1])
+
+
+# ------------------------------------------------------------ the same files through lerobot and our reader
+
+
+def _write_with_lerobot(root, truths, mode: str, vcodec: str = "libsvtav1") -> None:
+    """The truths as a v3.0 dataset written by lerobot's own writer (AV1 is its default video codec)."""
+    lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+    H, W = truths[0].images.shape[1:3]
+    feats = {LEROBOT_IMAGE_KEY: {"dtype": mode, "shape": (H, W, 3), "names": ["height", "width", "channels"]},
+             "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
+             "action": {"dtype": "float32", "shape": (7,), "names": None}}
+    ds = lerobot_dataset.LeRobotDataset.create(repo_id="t/t", fps=10, features=feats, root=root,
+                                               use_videos=mode == "video", vcodec=vcodec)
+    for tr in truths:
+        state = np.concatenate([tr.pos, tr.quat, tr.gripper[:, :1]], axis=1).astype(np.float32)
+        for t in range(len(state)):
+            ds.add_frame({LEROBOT_IMAGE_KEY: tr.images[t], "observation.state": state[t],
+                          "action": tr.actions[t].astype(np.float32), "task": "reach"})
+        ds.save_episode()
+    ds.finalize()
+
+
+@pytest.mark.parametrize("mode,vcodec", [("image", ""), ("video", "libsvtav1"), ("video", "h264")])
+def test_lerobot_written_files_read_the_same_both_ways(tmp_path, mode, vcodec):
+    from tests.source_writers import make_truth
+
+    truths = [make_truth(f"episode_{i:06d}", L, 24, 32, seed=200 + i, fps=10, n_gripper=1)
+              for i, L in enumerate((6, 5, 7))]
+    root = tmp_path / "ds"
+    _write_with_lerobot(root, truths, mode, vcodec or "libsvtav1")
+    if mode == "video":
+        with av.open(str(next((root / "videos").rglob("*.mp4")))) as c:
+            codec = c.streams.video[0].codec_context.name
+            assert codec in {"libsvtav1": ("av1", "libdav1d", "libaom-av1"), "h264": ("h264",)}[vcodec], codec
+    ours = read_lerobot(root, cfg(reader="own"), CAMERA)
+    theirs = read_lerobot(root, cfg(reader="lerobot"), CAMERA)
+    assert ours.extra["lerobot"]["reader"] == "own" and theirs.extra["lerobot"]["reader"] == "lerobot"
+    assert [e.name for e in ours.episodes] == [e.name for e in theirs.episodes] == [t.name for t in truths]
+    for a, b, tr in zip(ours.episodes, theirs.episodes, truths, strict=True):
+        np.testing.assert_array_equal(a.images, b.images)  # the same decoder (PyAV) behind both
+        if mode == "image":
+            assert_images_close(a.images, tr.images, exact=True)
+        else:  # lerobot encodes lossily (yuv420p): each decoded frame is nearest to its own true frame
+            d = ((a.images[:, None].astype(float) - tr.images[None].astype(float)) ** 2).mean(axis=(2, 3, 4))
+            np.testing.assert_array_equal(d.argmin(axis=1), np.arange(len(tr.images)))
+        for key in ("world_from_eef", "gripper", "actions", "timestamps"):
+            np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+        np.testing.assert_allclose(a.world_from_eef[:, :3, 3], tr.pos, atol=POSE_ATOL)
+
+
+def test_reader_lerobot_refuses_v2(tmp_path):
+    root = tmp_path / "ds"
+    write_lerobot(root, version="v2.1")
+    with pytest.raises(DemoError, match="reads v3.0 only"):
+        read_lerobot(root, cfg(reader="lerobot"), CAMERA)
+    assert read_lerobot(root, cfg(), CAMERA).extra["lerobot"]["reader"] == "own"  # auto: our reader for v2.x
+
+
+def test_without_lerobot_auto_reads_v3_itself(tmp_path, monkeypatch):
+    root = tmp_path / "ds"
+    write_lerobot(root, version="v3.0")
+    monkeypatch.setitem(__import__("sys").modules, "lerobot.datasets.lerobot_dataset", None)  # import fails
+    assert read_lerobot(root, cfg(), CAMERA).extra["lerobot"]["reader"] == "own"
+    with pytest.raises(ConfigError, match="needs lerobot"):
+        read_lerobot(root, cfg(reader="lerobot"), CAMERA)

@@ -1,8 +1,12 @@
 """Read a local LeRobot dataset folder (format v2.0/v2.1 or v3.0) into a :class:`DemoDataset`.
 
-We read the files ourselves with pyarrow (parquet) and PyAV (mp4) rather than through the ``lerobot``
-package: lerobot 0.4.x reads only v3.0 datasets and pulls in torch, while this stage needs both
-versions and no deep-learning stack.
+v3.0 folders are read through lerobot itself where it is installed (``reader: auto``, or ``lerobot``):
+``LeRobotDataset`` loads the metadata and the parquet rows, and lerobot's own ``decode_video_frames`` (PyAV
+backend: torchcodec needs FFmpeg's libraries) decodes each episode's frames, AV1 (lerobot's default) or
+H.264. v2.x folders, and every folder on installs without lerobot (``reader: own``), are read by our own
+reader with pyarrow (parquet) and PyAV (mp4): lerobot 0.4.x reads only v3.0 and pulls in torch.
+Either way our checks of the metadata run first, and both give the same episodes
+(``tests/test_source_lerobot.py`` reads the same lerobot-written files both ways).
 
 Layout read, v2.0 / v2.1::
 
@@ -58,6 +62,7 @@ from safeset.conventions import make_pose, normalize_quat, quat_to_matrix, so3_e
 from safeset.errors import ConfigError
 
 ORIENTATION_FORMATS = ("quat_xyzw", "quat_wxyz", "axis_angle")
+READERS = ("auto", "lerobot", "own")
 _V2 = ("v2.0", "v2.1")
 _V3 = ("v3.0",)
 _ARROW_ERRORS = (pa.ArrowException, OSError, ValueError)
@@ -92,6 +97,9 @@ class LerobotConfig:
     train split is every episode in neither (LeRobot's own "train" split usually spans them all)."""
     tolerance_s: float | None = None
     """How far a video frame may lie from a row's timestamp; None: half a frame period (0.5 / fps)."""
+    reader: str = "auto"
+    """"auto": v3.0 through lerobot's `LeRobotDataset` when lerobot is installed, else our own reader (always
+    for v2.x); "lerobot": through lerobot (v3.0 only; an error if it is missing); "own": our own reader."""
 
     def __post_init__(self) -> None:
         if self.orientation_format not in ORIENTATION_FORMATS:
@@ -110,6 +118,8 @@ class LerobotConfig:
             raise ConfigError("lerobot.state_key must not be empty")
         if self.tolerance_s is not None and not self.tolerance_s > 0:
             raise ConfigError(f"lerobot.tolerance_s must be positive, got {self.tolerance_s}")
+        if self.reader not in READERS:
+            raise ConfigError(f"lerobot.reader must be one of {READERS}, got {self.reader!r}")
 
 
 @dataclass
@@ -172,14 +182,18 @@ def read_lerobot(path: Path, cfg: LerobotConfig, camera: CameraConfig) -> DemoDa
 
     tol = cfg.tolerance_s if cfg.tolerance_s is not None else 0.5 / float(fps)
     expected_hw = _expected_hw(features[image_key])
-    tables: dict[str, pa.Table] = {}
+    reader = _reader(cfg.reader, version, info_path)
     episodes = []
-    for ref in refs:
-        if ref.data_file not in tables:
-            tables.clear()  # v3.0 episodes are sorted by file: keep only the current one in memory
-            tables[ref.data_file] = _read_table(root / ref.data_file)
-        episodes.append(_read_episode(root, ref, tables[ref.data_file], cfg, image_key, image_dtype, float(fps),
-                                      tol, expected_hw, version))
+    if reader == "lerobot":
+        episodes = _read_through_lerobot(root, refs, cfg, image_key, image_dtype, tol, expected_hw)
+    else:
+        tables: dict[str, pa.Table] = {}
+        for ref in refs:
+            if ref.data_file not in tables:
+                tables.clear()  # v3.0 episodes are sorted by file: keep only the current one in memory
+                tables[ref.data_file] = _read_table(root / ref.data_file)
+            episodes.append(_read_episode(root, ref, tables[ref.data_file], cfg, image_key, image_dtype,
+                                          float(fps), tol, expected_hw, version))
     order = np.argsort([ref.index for ref in refs], kind="stable")  # files were read grouped; report by index
     refs, episodes = [refs[i] for i in order], [episodes[i] for i in order]
 
@@ -197,6 +211,7 @@ def read_lerobot(path: Path, cfg: LerobotConfig, camera: CameraConfig) -> DemoDa
         source={"kind": "lerobot", "path": str(root), "content_hash": hash_path(root)},
         extra={"lerobot": {
             "codebase_version": version,
+            "reader": reader,
             "fps": fps,
             "robot_type": info.get("robot_type"),
             "image_key": image_key,
@@ -416,6 +431,119 @@ def _column(table: pa.Table, key: str, file: Path, episode: str) -> np.ndarray:
     return arr
 
 
+def _reader(wanted: str, version: str, info_path: Path) -> str:
+    """"lerobot" or "own" for ``wanted`` (LerobotConfig.reader) and the dataset's codebase version."""
+    if wanted == "own" or (wanted == "auto" and version not in _V3):
+        return "own"
+    if version not in _V3:
+        raise DemoError(f"lerobot.reader 'lerobot' reads v3.0 only (lerobot 0.4.x), this is {version}: use 'auto' "
+                        "or 'own'", file=info_path, key="codebase_version")
+    try:
+        import lerobot.datasets.lerobot_dataset  # noqa: F401
+    except ImportError as exc:
+        if wanted == "lerobot":
+            raise ConfigError("lerobot.reader 'lerobot' needs lerobot (pip install 'safeset[lerobot]')") from exc
+        return "own"
+    return "lerobot"
+
+
+def _read_through_lerobot(root: Path, refs: list[_EpisodeRef], cfg: LerobotConfig, image_key: str,
+                          image_dtype: str, tol: float, expected_hw: tuple[int, int] | None) -> list[Episode]:
+    """Every episode of a v3.0 folder through lerobot: ``LeRobotDataset`` rows, lerobot's video decoding."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    # Our checks first, for what we can name: lerobot would try to download a missing file from the hub.
+    for data_file in sorted({ref.data_file for ref in refs}):
+        path = root / data_file
+        if not path.is_file():
+            raise DemoError("missing parquet file", file=path)
+        try:
+            pq.read_metadata(path)  # the footer only
+        except _ARROW_ERRORS as exc:
+            raise DemoError(f"not a readable parquet file ({type(exc).__name__}: {exc})", file=path) from exc
+    for ref in refs:
+        if ref.length == 0:
+            raise DemoError("episode has length 0", file=root / ref.data_file, episode=ref.name, key="length")
+        if ref.video_file is not None and not (root / ref.video_file).is_file():
+            raise DemoError("missing video file", file=root / ref.video_file, episode=ref.name, key=image_key)
+    if not (root / "meta" / "tasks.parquet").is_file():
+        raise DemoError("missing meta/tasks.parquet (lerobot needs it; lerobot.reader 'own' does not)",
+                        file=root / "meta" / "tasks.parquet")
+    try:
+        lds = LeRobotDataset(f"local/{root.name}", root=root, video_backend="pyav", tolerance_s=tol,
+                             download_videos=False)
+    except Exception as exc:  # lerobot raises many kinds (datasets, pyarrow, json, its own checks)
+        raise DemoError(f"lerobot cannot open the dataset ({type(exc).__name__}: {exc}); lerobot.reader 'own' "
+                        "reads it without lerobot", file=root) from exc
+    rows_all = lds.hf_dataset.with_format("numpy")  # the raw columns (the torch transform decodes nothing here)
+    episodes_meta = lds.meta.episodes
+    out = []
+    for ref in refs:
+        name, data_path = ref.name, root / ref.data_file
+        lo, hi = int(episodes_meta["dataset_from_index"][ref.index]), int(episodes_meta["dataset_to_index"][ref.index])
+        rows = rows_all.select(range(lo, hi))
+        if len(rows) != ref.length or len(rows) == 0:
+            raise DemoError(f"lerobot gives {len(rows)} rows but the episode metadata says length {ref.length}",
+                            file=data_path, episode=name, key="length")
+        order = np.argsort(np.asarray(rows["frame_index"]), kind="stable")
+
+        def col(key: str, rows: Any = rows, order: np.ndarray = order, name: str = name,
+                data_path: Path = data_path) -> np.ndarray:
+            if key not in rows.column_names:
+                raise DemoError(f"column not in the data file (columns: {rows.column_names})", file=data_path,
+                                episode=name, key=key)
+            arr = np.asarray(rows[key], np.float64)[order]
+            return arr[:, None] if arr.ndim == 1 else arr
+
+        state = col(cfg.state_key)
+        actions = col(cfg.action_key) if cfg.action_key else np.zeros((len(rows), 0))
+        ts = col("timestamp")[:, 0]
+        if image_dtype == "video":
+            video = root / lds.meta.get_video_file_path(ref.index, image_key)
+            # lerobot takes the nearest frame within the tolerance, which a neighbouring episode's frame in the
+            # same file can be: the episode's span must hold one frame per row (packet timestamps, no decoding).
+            n = _frames_in_span(video, ref.from_timestamp, ref.to_timestamp, tol, name, image_key)
+            if n != len(ts):
+                raise DemoError(f"video has {n} frames in the episode's span but the data has {len(ts)} rows",
+                                file=video, episode=name, key=image_key)
+            try:
+                frames = decode_video_frames(video, (ref.from_timestamp + ts).tolist(), tol, backend="pyav")
+            except Exception as exc:  # lerobot asserts on frames outside the tolerance; PyAV's own errors
+                raise DemoError(f"lerobot cannot decode the episode's frames ({type(exc).__name__}: {exc})",
+                                file=video, episode=name, key=image_key) from exc
+            images = (frames * 255).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+            image_file = video
+        else:
+            images = np.stack([np.asarray(rows[int(i)][image_key], np.uint8) for i in order])
+            image_file = data_path
+        out.append(_to_episode(name, state, actions, ts, images, cfg, data_path, image_file, image_key, expected_hw))
+    return out
+
+
+def _frames_in_span(video: Path, from_ts: float, to_ts: float | None, tol: float, episode: str, key: str) -> int:
+    """Video frames with timestamps in [from_ts - tol, to_ts - tol) (packets only: nothing is decoded)."""
+    hi = (to_ts - tol) if to_ts is not None else np.inf
+    n = 0
+    try:
+        with av.open(str(video)) as container:
+            if not container.streams.video:
+                raise DemoError("file has no video stream", file=video, episode=episode, key=key)
+            stream = container.streams.video[0]
+            for packet in container.demux(stream):
+                if packet.pts is None:
+                    continue  # the flushing packet
+                t = float(packet.pts * stream.time_base)
+                n += from_ts - tol <= t < hi
+    except DemoError:
+        raise
+    except _AV_ERRORS as exc:
+        raise DemoError(f"cannot read video ({type(exc).__name__}: {exc})", file=video, episode=episode,
+                        key=key) from exc
+    return n
+
+
 def _read_episode(root: Path, ref: _EpisodeRef, table: pa.Table, cfg: LerobotConfig, image_key: str,
                   image_dtype: str, fps: float, tol: float, expected_hw: tuple[int, int] | None,
                   version: str) -> Episode:
@@ -439,6 +567,27 @@ def _read_episode(root: Path, ref: _EpisodeRef, table: pa.Table, cfg: LerobotCon
                         file=data_path, episode=name, key="length")
 
     state = _column(rows, cfg.state_key, data_path, name)
+    actions = _column(rows, cfg.action_key, data_path, name) if cfg.action_key else np.zeros((T, 0))
+    if "timestamp" in rows.column_names:
+        ts = _column(rows, "timestamp", data_path, name)[:, 0]
+    else:
+        ts = np.arange(T, dtype=np.float64) / fps
+
+    if image_dtype == "video":
+        assert ref.video_file is not None
+        images = _decode_video(root / ref.video_file, ref.from_timestamp + ts, ref.from_timestamp,
+                               ref.to_timestamp if version in _V3 else None, tol, name, image_key)
+        image_file: Path = root / ref.video_file
+    else:
+        images = _decode_parquet_images(rows, image_key, root, data_path, name)
+        image_file = data_path
+    return _to_episode(name, state, actions, ts, images, cfg, data_path, image_file, image_key, expected_hw)
+
+
+def _to_episode(name: str, state: np.ndarray, actions: np.ndarray, ts: np.ndarray, images: np.ndarray,
+                cfg: LerobotConfig, data_path: Path, image_file: Path, image_key: str,
+                expected_hw: tuple[int, int] | None) -> Episode:
+    """The episode from its columns (state [T, S], actions [T, A], timestamps [T]) and frames [T, H, W, 3]."""
     used = cfg.position_indices + cfg.orientation_indices + cfg.gripper_indices
     if max(used) >= state.shape[1]:
         raise DemoError(f"index {max(used)} is out of range for a state of width {state.shape[1]}",
@@ -459,24 +608,6 @@ def _read_episode(root: Path, ref: _EpisodeRef, table: pa.Table, cfg: LerobotCon
         raise DemoError(f"orientation {cfg.orientation_indices}: {exc}", file=data_path, episode=name,
                         key=cfg.state_key) from exc
     gripper = state[:, cfg.gripper_indices].astype(np.float32)
-    if cfg.action_key:
-        actions = _column(rows, cfg.action_key, data_path, name).astype(np.float32)
-    else:
-        actions = np.zeros((T, 0), np.float32)
-
-    if "timestamp" in rows.column_names:
-        ts = _column(rows, "timestamp", data_path, name)[:, 0]
-    else:
-        ts = np.arange(T, dtype=np.float64) / fps
-
-    if image_dtype == "video":
-        assert ref.video_file is not None
-        images = _decode_video(root / ref.video_file, ref.from_timestamp + ts, ref.from_timestamp,
-                               ref.to_timestamp if version in _V3 else None, tol, name, image_key)
-        image_file: Path = root / ref.video_file
-    else:
-        images = _decode_parquet_images(rows, image_key, root, data_path, name)
-        image_file = data_path
     if expected_hw is not None and images.shape[1:3] != expected_hw:
         raise DemoError(f"frames are {images.shape[1]}x{images.shape[2]} (HxW) but info.json declares "
                         f"{expected_hw[0]}x{expected_hw[1]}", file=image_file, episode=name, key=image_key)
@@ -485,7 +616,7 @@ def _read_episode(root: Path, ref: _EpisodeRef, table: pa.Table, cfg: LerobotCon
         images=images,
         world_from_eef=make_pose(R, pos),
         gripper=gripper,
-        actions=actions,
+        actions=np.asarray(actions, np.float32),
         timestamps=ts - ts[0],
     )
 
