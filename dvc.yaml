@@ -12,6 +12,7 @@ stages:
       - pipeline/sources
       - safeset
       - ${demos.path}
+      - pipeline/state_layout.py
     params:
       - demos
     outs:
@@ -39,6 +40,7 @@ stages:
       - safeset
       - artifacts/demos.zarr
       - ${policy.checkpoint}
+      - pipeline/state_layout.py
     params:
       - policy
     outs:
@@ -78,6 +80,8 @@ stages:
       - artifacts/policy/model
       - artifacts/sfm/alignment.json
       - artifacts/splat/splat.ply
+      - pipeline/lerobot_policy.py
+      - pipeline/state_layout.py
     params:
       - embed
     outs:
@@ -177,6 +181,8 @@ stages:
       - artifacts/splat/splat.ply
       - artifacts/embed/recog.npz
       - artifacts/policy/model
+      - pipeline/lerobot_policy.py
+      - pipeline/state_layout.py
     params:
       - score
     outs:
@@ -246,6 +252,7 @@ stages:
       - artifacts/policy/model
       - artifacts/splat/splat.ply
       - artifacts/embed/recog.npz
+      - pipeline/state_layout.py
     params:
       - evaluate
     outs:

@@ -162,8 +162,11 @@ policy:
       - 64
       - 128
       - 256
+      noise_scheduler_type: DDIM
       num_inference_steps: 10
       dim_model: 128
+      dim_feedforward: null
+      n_encoder_layers: 2
       spatial_softmax_num_keypoints: 32
     train:
       steps: 1500
@@ -171,6 +174,7 @@ policy:
       val_every: 250
       seed: 0
       threads: 0
+      device: auto
   model:
     resize:
     - 96

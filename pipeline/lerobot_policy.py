@@ -14,64 +14,48 @@ reads from a LeRobot dataset (``demos.lerobot``). The action must be in the demo
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pipeline.encoders.safe_load import CheckpointError, load_json
+from pipeline.state_layout import StateLayout
 from safeset.errors import ConfigError, MissingInputError
 
 STATE_KEY = "observation.state"
-ORIENTATION_FORMATS = ("quat_xyzw", "quat_wxyz", "axis_angle")
 
 
-@dataclass
-class StateLayout:
-    """Where the eef pose and gripper go in a LeRobot policy's `observation.state` (the layout of the dataset
-    it was trained on: the same indices as `demos.lerobot`)."""
+def _device_overrides(folder: Path, config_filename: str, device: str) -> dict:
+    """lerobot's processor overrides that put a saved pipeline's device steps on ``device`` (a policy trained on
+    a GPU saves ``"cuda"`` there, which would not load on a machine without one)."""
+    steps = load_json(folder / config_filename).get("steps", [])
+    if any(s.get("registry_name") == "device_processor" for s in steps):
+        return {"device_processor": {"device": device}}
+    return {}
 
-    position_indices: list[int] = field(default_factory=lambda: [0, 1, 2])
-    """Indices of the eef position (x, y, z), metres, in the world (robot base) frame."""
-    orientation_indices: list[int] = field(default_factory=lambda: [3, 4, 5, 6])
-    """Indices of the eef orientation, in `orientation_format`."""
-    orientation_format: str = "quat_xyzw"
-    """One of "quat_xyzw", "quat_wxyz" (4 indices) or "axis_angle" (3 indices, rotation vector, radians)."""
-    gripper_indices: list[int] = field(default_factory=list)
-    """Indices of the gripper state (the world's gripper command, in order)."""
 
-    def __post_init__(self) -> None:
-        if self.orientation_format not in ORIENTATION_FORMATS:
-            raise ConfigError(f"state_layout.orientation_format must be one of {ORIENTATION_FORMATS}, got "
-                              f"{self.orientation_format!r}")
-        n_rot = 3 if self.orientation_format == "axis_angle" else 4
-        if len(self.orientation_indices) != n_rot or len(self.position_indices) != 3:
-            raise ConfigError(f"state_layout needs 3 position_indices and {n_rot} orientation_indices for "
-                              f"{self.orientation_format}, got {self.position_indices} / {self.orientation_indices}")
+def load_processor(folder: str | Path, config_filename: str, device: str = "cpu", **converters: Any) -> Any:
+    """A saved lerobot ``PolicyProcessorPipeline`` (``policy_preprocessor.json`` / ``policy_postprocessor.json``)
+    with its device steps on ``device``; ``converters``: lerobot's ``to_transition`` / ``to_output``."""
+    from lerobot.processor import PolicyProcessorPipeline
 
-    def indices(self) -> list[int]:
-        return [*self.position_indices, *self.orientation_indices, *self.gripper_indices]
+    folder = Path(folder)
+    return PolicyProcessorPipeline.from_pretrained(str(folder), config_filename=config_filename, local_files_only=True,
+                                                   overrides=_device_overrides(folder, config_filename, device),
+                                                   **converters)
 
-    def fill(self, world_from_eef: np.ndarray, gripper: np.ndarray, dim: int) -> np.ndarray:
-        """State vectors [B, dim] float32 from eef poses [B, 4, 4] and gripper states [B, G]."""
-        from scipy.spatial.transform import Rotation
 
-        B = len(world_from_eef)
-        gripper = np.asarray(gripper, np.float64).reshape(B, -1)
-        if gripper.shape[1] < len(self.gripper_indices):
-            raise ConfigError(f"state_layout.gripper_indices has {len(self.gripper_indices)} entries but the world "
-                              f"gives {gripper.shape[1]} gripper values")
-        state = np.zeros((B, dim), np.float64)
-        state[:, self.position_indices] = world_from_eef[:, :3, 3]
-        rot = Rotation.from_matrix(world_from_eef[:, :3, :3])
-        if self.orientation_format == "axis_angle":
-            state[:, self.orientation_indices] = rot.as_rotvec()
-        else:
-            q = rot.as_quat()  # xyzw
-            state[:, self.orientation_indices] = q if self.orientation_format == "quat_xyzw" else q[:, [3, 0, 1, 2]]
-        state[:, self.gripper_indices] = gripper[:, :len(self.gripper_indices)]
-        return state.astype(np.float32)
+def load_policy_module(folder: str | Path, kind: str, device: str = "cpu") -> Any:
+    """lerobot's policy class for ``kind`` loaded from ``folder`` onto ``device``, in eval mode (the saved config's
+    device, e.g. the GPU it was trained on, is replaced by ``device``)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+
+    cfg = PreTrainedConfig.from_pretrained(str(folder), local_files_only=True)
+    cfg.device = device
+    policy = get_policy_class(kind).from_pretrained(str(folder), config=cfg, local_files_only=True)
+    return policy.to(device).eval()
 
 
 class LeRobotPolicy:
@@ -91,11 +75,11 @@ class LeRobotPolicy:
         self.image_key, self.state_dim, self.layout = image_key, state_dim, layout
         self.to_float = ImagePreprocess(input_hw=image_shape[1:], flip_vertical=flip_vertical)  # [0, 1], resized
 
-    @classmethod
-    def load(cls, folder: str | Path, layout: StateLayout, camera: str = "", flip_vertical: bool = False
-             ) -> LeRobotPolicy:
-        """Load ``folder`` (config.json, model.safetensors, the processor files) with lerobot; ``camera``
-        picks the image feature when the policy has several (it is then the only one it may have)."""
+    @staticmethod
+    def check(folder: str | Path, layout: StateLayout, camera: str = "") -> tuple[str, tuple[int, ...], int]:
+        """Check from the files alone (nothing is loaded) that evaluate's world can run ``folder``: its files,
+        one camera, and every ``observation.state`` entry laid out by ``layout``. Returns (image feature, its
+        shape [3, H, W], state width)."""
         folder = Path(folder)
         cfg_file = folder / "config.json"
         for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
@@ -115,15 +99,23 @@ class LeRobotPolicy:
         state_dim = int(feats[STATE_KEY]["shape"][0]) if STATE_KEY in feats else 0
         if state_dim:
             idx = layout.indices()
-            if len(set(idx)) != len(idx) or max(idx) >= state_dim:
+            if max(idx) >= state_dim:
                 raise ConfigError(f"file '{cfg_file}': {STATE_KEY} has {state_dim} entries; policy.state_layout "
-                                  f"indices {idx} must be distinct and below that")
+                                  f"indices {idx} must be below that")
             missing = sorted(set(range(state_dim)) - set(idx))
             if missing:
                 raise ConfigError(f"file '{cfg_file}': {STATE_KEY} entries {missing} are neither eef pose nor "
                                   "gripper in policy.state_layout; evaluate's world cannot observe them")
-        from lerobot.policies.factory import get_policy_class
-        from lerobot.processor import PolicyProcessorPipeline
+        return images[0], tuple(int(v) for v in feats[images[0]]["shape"]), state_dim
+
+    @classmethod
+    def load(cls, folder: str | Path, layout: StateLayout, camera: str = "", flip_vertical: bool = False
+             ) -> LeRobotPolicy:
+        """Load ``folder`` (config.json, model.safetensors, the processor files) with lerobot onto the CPU, after
+        :meth:`check`; ``camera`` picks the image feature when the policy has several (it is then the only one
+        it may have)."""
+        image_key, shape, state_dim = cls.check(folder, layout, camera)
+        folder = Path(folder)
         from lerobot.processor.converters import (
             batch_to_transition,
             policy_action_to_transition,
@@ -132,18 +124,14 @@ class LeRobotPolicy:
         )
 
         try:
-            policy = get_policy_class(cfg.get("type")).from_pretrained(str(folder), local_files_only=True)
-            pre = PolicyProcessorPipeline.from_pretrained(str(folder), config_filename="policy_preprocessor.json",
-                                                          local_files_only=True, to_transition=batch_to_transition,
-                                                          to_output=transition_to_batch)
-            post = PolicyProcessorPipeline.from_pretrained(str(folder), config_filename="policy_postprocessor.json",
-                                                           local_files_only=True,
-                                                           to_transition=policy_action_to_transition,
-                                                           to_output=transition_to_policy_action)
+            policy = load_policy_module(folder, load_json(folder / "config.json").get("type"))
+            pre = load_processor(folder, "policy_preprocessor.json", to_transition=batch_to_transition,
+                                 to_output=transition_to_batch)
+            post = load_processor(folder, "policy_postprocessor.json", to_transition=policy_action_to_transition,
+                                  to_output=transition_to_policy_action)
         except Exception as e:  # lerobot raises many kinds (draccus, safetensors, missing keys)
             raise CheckpointError(f"LeRobot policy folder '{folder}': lerobot could not load it: {e}") from e
-        shape = tuple(int(v) for v in feats[images[0]]["shape"])
-        return cls(policy.to("cpu").eval(), pre, post, images[0], shape, state_dim, layout, flip_vertical)
+        return cls(policy, pre, post, image_key, shape, state_dim, layout, flip_vertical)
 
     def reset(self) -> None:
         """Clear the observation history and the action queue (at the start of an episode)."""

@@ -25,7 +25,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from pipeline.lerobot_policy import STATE_KEY, StateLayout
+from pipeline.lerobot_policy import STATE_KEY
+from pipeline.state_layout import StateLayout
+from safeset.errors import ConfigError
 
 log = logging.getLogger("safeset.policy")
 
@@ -58,10 +60,16 @@ class LeRobotModelConfig:
     """(H, W) crop (random in training, centre at inference; diffusion only)."""
     down_dims: tuple[int, ...] = (64, 128, 256)
     """Diffusion: channels of the U-Net's stages."""
-    num_inference_steps: int = 10
-    """Diffusion: denoising steps at inference (DDIM)."""
+    noise_scheduler_type: Literal["DDIM", "DDPM"] = "DDIM"
+    """Diffusion: the noise scheduler (lerobot's default is DDPM; DDIM lets inference take few steps)."""
+    num_inference_steps: int | None = 10
+    """Diffusion: denoising steps at inference; None: as many as the training timesteps (100)."""
     dim_model: int = 128
     """ACT: transformer width."""
+    dim_feedforward: int | None = None
+    """ACT: width of the transformer's feed-forward layers; None: 4 x `dim_model`."""
+    n_encoder_layers: int = 2
+    """ACT: transformer encoder layers (lerobot's default: 4)."""
     spatial_softmax_num_keypoints: int = 32
     """Diffusion: keypoints of the spatial softmax (the feature the encoder tap returns is its projection)."""
 
@@ -80,6 +88,27 @@ class LeRobotTrainConfig:
     """Seed of the weights, the sampling and the noise."""
     threads: int = 0
     """Torch CPU threads (0: torch's default)."""
+    device: str = "auto"
+    """Where to train: "cpu", "cuda" (or "cuda:N"), or "auto" (a GPU if torch sees one, else the CPU). The
+    saved folder loads on any machine: embed and evaluate put it on the CPU."""
+
+    def __post_init__(self) -> None:
+        if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
+            raise ConfigError(f"policy.lerobot.train.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got "
+                              f"{self.device!r}")
+
+
+def resolve_device(device: str) -> str:
+    """The torch device ``device`` (`LeRobotTrainConfig.device`) names on this machine; an error if it asks for
+    a GPU that torch does not see."""
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"policy.lerobot.train.device is {device!r} but torch sees no GPU (torch "
+                          f"{torch.__version__}, CUDA build {torch.version.cuda}): use 'cpu' or 'auto'")
+    return device
 
 
 @dataclass
@@ -127,8 +156,8 @@ def write_dataset(ds: Any, episodes: list[str], root: Path, image_hw: tuple[int,
     return out
 
 
-def make_config(kind: LeRobotKind, meta: Any, model: LeRobotModelConfig) -> Any:
-    """lerobot's config object for ``kind`` on the dataset ``meta``."""
+def make_config(kind: LeRobotKind, meta: Any, model: LeRobotModelConfig, device: str = "cpu") -> Any:
+    """lerobot's config object for ``kind`` on the dataset ``meta``, training on ``device``."""
     from lerobot.configs.types import FeatureType
     from lerobot.datasets.utils import dataset_to_policy_features
 
@@ -136,7 +165,7 @@ def make_config(kind: LeRobotKind, meta: Any, model: LeRobotModelConfig) -> Any:
     inputs = {k: f for k, f in feats.items() if f.type is not FeatureType.ACTION}
     outputs = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
     common = {"input_features": inputs, "output_features": outputs, "n_action_steps": model.n_action_steps,
-              "pretrained_backbone_weights": None, "device": "cpu", "push_to_hub": False}
+              "pretrained_backbone_weights": None, "device": device, "push_to_hub": False}
     if kind == "diffusion":
         from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
@@ -144,13 +173,15 @@ def make_config(kind: LeRobotKind, meta: Any, model: LeRobotModelConfig) -> Any:
         return DiffusionConfig(**common, n_obs_steps=model.n_obs_steps, horizon=model.horizon,
                                crop_shape=tuple(crop) if crop else None, down_dims=tuple(model.down_dims),
                                spatial_softmax_num_keypoints=model.spatial_softmax_num_keypoints,
-                               noise_scheduler_type="DDIM", num_inference_steps=model.num_inference_steps,
+                               noise_scheduler_type=model.noise_scheduler_type,
+                               num_inference_steps=model.num_inference_steps,
                                use_group_norm=True,
                                drop_n_last_frames=model.horizon - model.n_action_steps - model.n_obs_steps + 1)
     from lerobot.policies.act.configuration_act import ACTConfig
 
     return ACTConfig(**common, chunk_size=model.horizon, dim_model=model.dim_model, n_heads=8,
-                     dim_feedforward=4 * model.dim_model, n_encoder_layers=2, n_decoder_layers=1)
+                     dim_feedforward=model.dim_feedforward or 4 * model.dim_model,
+                     n_encoder_layers=model.n_encoder_layers, n_decoder_layers=1)
 
 
 def train_lerobot(kind: LeRobotKind, ds: Any, out_dir: Path, work_dir: Path, options: LeRobotPolicyOptions,
@@ -164,6 +195,7 @@ def train_lerobot(kind: LeRobotKind, ds: Any, out_dir: Path, work_dir: Path, opt
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     m, tr = options.model, options.train
+    device = resolve_device(tr.device)
     if tr.threads > 0:
         torch.set_num_threads(tr.threads)
     torch.manual_seed(tr.seed)
@@ -173,16 +205,16 @@ def train_lerobot(kind: LeRobotKind, ds: Any, out_dir: Path, work_dir: Path, opt
     train_ds = write_dataset(ds, list(ds.train), work_dir / "train", image_hw)
     val_ds = write_dataset(ds, list(ds.calib), work_dir / "calib", image_hw)
     conv_s = time.perf_counter() - t_conv
-    cfg = make_config(kind, train_ds.meta, m)
+    cfg = make_config(kind, train_ds.meta, m, device)
     delta = resolve_delta_timestamps(cfg, train_ds.meta)
     train_ds = LeRobotDataset("safeset/demos", root=work_dir / "train", delta_timestamps=delta)
     val_ds = LeRobotDataset("safeset/demos", root=work_dir / "calib", delta_timestamps=delta)
     policy = make_policy(cfg, ds_meta=train_ds.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=train_ds.meta.stats)
-    optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
-    scheduler_preset = cfg.get_scheduler_preset()
+    optimizer_preset, scheduler_preset = cfg.get_optimizer_preset(), cfg.get_scheduler_preset()
+    optimizer = optimizer_preset.build(policy.get_optim_params())
     scheduler = scheduler_preset.build(optimizer, tr.steps) if scheduler_preset is not None else None
-    grad_clip = getattr(cfg.get_optimizer_preset(), "grad_clip_norm", 10.0)
+    grad_clip = getattr(optimizer_preset, "grad_clip_norm", 10.0)
     # As lerobot's train script: diffusion drops the last frames of each episode (its action window would
     # run past the end), through lerobot's episode-aware sampler.
     if hasattr(cfg, "drop_n_last_frames"):
@@ -195,8 +227,8 @@ def train_lerobot(kind: LeRobotKind, ds: Any, out_dir: Path, work_dir: Path, opt
     else:
         loader = torch.utils.data.DataLoader(train_ds, batch_size=tr.batch_size, shuffle=True, drop_last=True,
                                              generator=torch.Generator().manual_seed(tr.seed))
-    log.info("training a LeRobot %s policy on %d frames (%d train episodes) for %d steps; converting the demos "
-             "took %.1f s", kind, train_ds.num_frames, len(ds.train), tr.steps, conv_s)
+    log.info("training a LeRobot %s policy on %d frames (%d train episodes) for %d steps on %s; converting the "
+             "demos took %.1f s", kind, train_ds.num_frames, len(ds.train), tr.steps, device, conv_s)
 
     def val_loss() -> float:
         # Diffusion in eval mode (centre crops; the loss still samples noise and timesteps). ACT's loss needs its
@@ -235,7 +267,7 @@ def train_lerobot(kind: LeRobotKind, ds: Any, out_dir: Path, work_dir: Path, opt
                 on_log(row)
     train_s = time.perf_counter() - t0
     policy.eval()
-    policy.save_pretrained(out_dir)
+    policy.save_pretrained(out_dir)  # config.json keeps the training device; loaders put it on the CPU
     pre.save_pretrained(out_dir)
     post.save_pretrained(out_dir)
     shutil.rmtree(work_dir, ignore_errors=True)
@@ -244,6 +276,6 @@ def train_lerobot(kind: LeRobotKind, ds: Any, out_dir: Path, work_dir: Path, opt
                "train_frames": int(train_ds.num_frames), "calib_frames": int(val_ds.num_frames), "steps": tr.steps,
                "final_train_loss": last.get("train_loss"), "final_val_loss": last.get("val_loss"),
                "train_time_s": round(train_s, 2), "steps_per_s": round(tr.steps / max(train_s, 1e-9), 2),
-               "convert_time_s": round(conv_s, 2),
+               "convert_time_s": round(conv_s, 2), "device": device,
                "parameters": int(sum(p.numel() for p in policy.parameters()))}
     return metrics, history

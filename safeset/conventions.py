@@ -119,6 +119,37 @@ def matrix_to_quat(R: ArrayLike) -> NDArray[np.float64]:
     return q.reshape(batch + (4,))
 
 
+# How an orientation is written in a flat state vector (LeRobot's observation.state, robot drivers).
+ORIENTATION_FORMATS = ("quat_xyzw", "quat_wxyz", "axis_angle")
+
+
+def orientation_size(fmt: str) -> int:
+    """Entries of an orientation in ``fmt`` (one of :data:`ORIENTATION_FORMATS`); ValueError otherwise."""
+    if fmt not in ORIENTATION_FORMATS:
+        raise ValueError(f"orientation_format must be one of {ORIENTATION_FORMATS}, got {fmt!r}")
+    return 3 if fmt == "axis_angle" else 4
+
+
+def orientation_to_matrix(rot: ArrayLike, fmt: str) -> NDArray[np.float64]:
+    """Rotation matrices [..., 3, 3] from orientations [..., 3 | 4] in ``fmt``; quaternions are renormalised
+    (:func:`normalize_quat` raises ValueError on one far from unit norm)."""
+    orientation_size(fmt)
+    if fmt == "axis_angle":
+        return so3_exp(rot)
+    q = np.asarray(rot, dtype=np.float64) if fmt == "quat_xyzw" else wxyz_to_xyzw(rot)
+    return quat_to_matrix(normalize_quat(q))
+
+
+def matrix_to_orientation(R: ArrayLike, fmt: str) -> NDArray[np.float64]:
+    """Orientations [..., 3 | 4] in ``fmt`` from rotation matrices [..., 3, 3] (quaternions with w >= 0,
+    rotation vectors with norm <= pi): the inverse of :func:`orientation_to_matrix`."""
+    orientation_size(fmt)
+    if fmt == "axis_angle":
+        return so3_log(R)
+    q = matrix_to_quat(R)
+    return q if fmt == "quat_xyzw" else xyzw_to_wxyz(q)
+
+
 def hat(v: ArrayLike) -> NDArray[np.float64]:
     """Skew-symmetric matrices [..., 3, 3] with hat(a) @ b = a x b, from vectors [..., 3]."""
     v = np.asarray(v, dtype=np.float64)

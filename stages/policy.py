@@ -25,9 +25,9 @@ import numpy as np
 
 from pipeline.encoders import KINDS, EncoderOptions, EncoderSpec
 from pipeline.io import atomic_folder, write_json
-from pipeline.lerobot_policy import StateLayout
 from pipeline.lerobot_train import LeRobotPolicyOptions
 from pipeline.policy import BCModelConfig, BCTrainConfig
+from pipeline.state_layout import StateLayout
 from safeset.errors import ConfigError
 from stages.common import NO_INPUT, main, outside_input
 
@@ -113,8 +113,9 @@ def _record_checkpoint(cfg: PolicyConfig, model_dir: Path) -> dict:
     if spec.kind == "lerobot":
         from pipeline.lerobot_policy import LeRobotPolicy
 
-        # Fails now, naming the feature, if evaluate could not run it (cameras, state entries, processors).
-        LeRobotPolicy.load(cfg.checkpoint, cfg.state_layout, spec.camera, spec.flip_vertical)
+        # Fails now, naming the feature, if evaluate could not run it (files, cameras, state entries); the
+        # weights and the preprocessor have just loaded as the encoder.
+        LeRobotPolicy.check(cfg.checkpoint, cfg.state_layout, spec.camera)
         runner = {"kind": "lerobot", "path": cfg.checkpoint, "camera": spec.camera,
                   "flip_vertical": spec.flip_vertical, "state_layout": asdict(cfg.state_layout)}
     else:

@@ -68,22 +68,26 @@ def _spatial_mean(out: Any) -> Tensor:
     return fmap.mean(dim=(-2, -1))
 
 
-def _processor_normalize(path: Path, cam: str) -> Callable[[Tensor], Tensor]:
-    """The image normalisation of the policy's saved preprocessor (lerobot's NormalizerProcessorStep)."""
-    from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
-    from lerobot.processor.converters import create_transition
-    from lerobot.processor.core import TransitionKey
+def _processor_normalizers(path: Path) -> list[Any]:
+    """The saved preprocessor's normalizer steps (lerobot's NormalizerProcessorStep), loaded once per folder."""
+    from lerobot.processor import NormalizerProcessorStep
+
+    from pipeline.lerobot_policy import load_processor
 
     if not (path / PREPROCESSOR_FILE).is_file():
         raise MissingInputError(
             f"LeRobot policy folder '{path}' has no {PREPROCESSOR_FILE}: save the policy's preprocessor beside it "
             "(lerobot >= 0.4 does; older checkpoints: lerobot's migrate_policy_normalization script)")
-    pipe = PolicyProcessorPipeline.from_pretrained(str(path), config_filename=PREPROCESSOR_FILE,
-                                                   local_files_only=True)
-    steps = [s for s in pipe.steps if isinstance(s, NormalizerProcessorStep)]
+    steps = [s for s in load_processor(path, PREPROCESSOR_FILE).steps if isinstance(s, NormalizerProcessorStep)]
     if not steps:
         log.info("%s: the preprocessor has no normalizer step: images reach the policy unnormalised", path)
-        return lambda x: x
+    return steps
+
+
+def _normalize_camera(steps: list[Any], cam: str) -> Callable[[Tensor], Tensor]:
+    """The image normalisation of camera ``cam`` through the normalizer ``steps``."""
+    from lerobot.processor.converters import create_transition
+    from lerobot.processor.core import TransitionKey
 
     def normalize(x: Tensor) -> Tensor:
         for step in steps:
@@ -119,16 +123,16 @@ def read_lerobot(path: Path, spec: Any) -> list[EncoderParts]:
         raise CheckpointError(f"file '{cfg_file}': input_features has no VISUAL feature")
     cams = _select(images, spec.camera, f"file '{cfg_file}'")
 
-    from lerobot.policies.factory import get_policy_class
+    from pipeline.lerobot_policy import load_policy_module
 
     try:
-        policy = get_policy_class(kind).from_pretrained(str(path), local_files_only=True)
+        policy = load_policy_module(path, kind)
     except Exception as e:  # lerobot raises many kinds (draccus, safetensors, missing keys)
         raise CheckpointError(f"LeRobot policy folder '{path}': lerobot could not load it: {e}") from e
-    policy = policy.to("cpu").eval()
+    normalizers = _processor_normalizers(path)
     parts = []
     for cam in cams:
-        normalize = _processor_normalize(path, cam)
+        normalize = _normalize_camera(normalizers, cam)
         if kind == "diffusion":
             rgb = policy.diffusion.rgb_encoder
             enc = rgb[images.index(cam)] if isinstance(rgb, nn.ModuleList) else rgb

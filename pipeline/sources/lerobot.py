@@ -58,10 +58,10 @@ from PIL import Image
 from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_dataset
 from pipeline.io import hash_path
 from pipeline.sources.common import CameraConfig, source_splits
-from safeset.conventions import make_pose, normalize_quat, quat_to_matrix, so3_exp, wxyz_to_xyzw
+from pipeline.state_layout import StateLayout, check_layout
+from safeset.conventions import make_pose
 from safeset.errors import ConfigError
 
-ORIENTATION_FORMATS = ("quat_xyzw", "quat_wxyz", "axis_angle")
 READERS = ("auto", "lerobot", "own")
 _V2 = ("v2.0", "v2.1")
 _V3 = ("v3.0",)
@@ -102,24 +102,19 @@ class LerobotConfig:
     for v2.x); "lerobot": through lerobot (v3.0 only; an error if it is missing); "own": our own reader."""
 
     def __post_init__(self) -> None:
-        if self.orientation_format not in ORIENTATION_FORMATS:
-            raise ConfigError(f"lerobot.orientation_format must be one of {ORIENTATION_FORMATS}, "
-                              f"got {self.orientation_format!r}")
-        n_rot = 3 if self.orientation_format == "axis_angle" else 4
-        if len(self.orientation_indices) != n_rot:
-            raise ConfigError(f"lerobot.orientation_indices must have {n_rot} entries for "
-                              f"{self.orientation_format}, got {self.orientation_indices}")
-        if len(self.position_indices) != 3:
-            raise ConfigError(f"lerobot.position_indices must have 3 entries, got {self.position_indices}")
-        for name in ("position_indices", "orientation_indices", "gripper_indices"):
-            if any(i < 0 for i in getattr(self, name)):
-                raise ConfigError(f"lerobot.{name} must be non-negative, got {getattr(self, name)}")
+        check_layout(self.position_indices, self.orientation_indices, self.orientation_format, self.gripper_indices,
+                     "lerobot")
         if not self.state_key:
             raise ConfigError("lerobot.state_key must not be empty")
         if self.tolerance_s is not None and not self.tolerance_s > 0:
             raise ConfigError(f"lerobot.tolerance_s must be positive, got {self.tolerance_s}")
         if self.reader not in READERS:
             raise ConfigError(f"lerobot.reader must be one of {READERS}, got {self.reader!r}")
+
+    def layout(self) -> StateLayout:
+        """Where the pose and gripper are in `state_key` (the same layout evaluate fills for a LeRobot policy)."""
+        return StateLayout(self.position_indices, self.orientation_indices, self.orientation_format,
+                           self.gripper_indices)
 
 
 @dataclass
@@ -183,10 +178,10 @@ def read_lerobot(path: Path, cfg: LerobotConfig, camera: CameraConfig) -> DemoDa
     tol = cfg.tolerance_s if cfg.tolerance_s is not None else 0.5 / float(fps)
     expected_hw = _expected_hw(features[image_key])
     reader = _reader(cfg.reader, version, info_path)
-    episodes = []
     if reader == "lerobot":
         episodes = _read_through_lerobot(root, refs, cfg, image_key, image_dtype, tol, expected_hw)
     else:
+        episodes = []
         tables: dict[str, pa.Table] = {}
         for ref in refs:
             if ref.data_file not in tables:
@@ -588,26 +583,22 @@ def _to_episode(name: str, state: np.ndarray, actions: np.ndarray, ts: np.ndarra
                 cfg: LerobotConfig, data_path: Path, image_file: Path, image_key: str,
                 expected_hw: tuple[int, int] | None) -> Episode:
     """The episode from its columns (state [T, S], actions [T, A], timestamps [T]) and frames [T, H, W, 3]."""
-    used = cfg.position_indices + cfg.orientation_indices + cfg.gripper_indices
+    layout = cfg.layout()
+    used = layout.indices()
     if max(used) >= state.shape[1]:
         raise DemoError(f"index {max(used)} is out of range for a state of width {state.shape[1]}",
                         file=data_path, episode=name, key=cfg.state_key)
-    pos = state[:, cfg.position_indices]
-    rot = state[:, cfg.orientation_indices]
-    bad = ~np.isfinite(np.concatenate([pos, rot], axis=1)).all(axis=1)
+    pose_cols = np.concatenate([state[:, cfg.position_indices], state[:, cfg.orientation_indices]], axis=1)
+    bad = ~np.isfinite(pose_cols).all(axis=1)
     if np.any(bad):
         raise DemoError(f"eef pose at frame {int(np.argmax(bad))} contains NaN or inf", file=data_path,
                         episode=name, key=cfg.state_key)
     try:
-        if cfg.orientation_format == "axis_angle":
-            R = so3_exp(rot)
-        else:
-            q = rot if cfg.orientation_format == "quat_xyzw" else wxyz_to_xyzw(rot)
-            R = quat_to_matrix(normalize_quat(q))
+        R, pos, gripper = layout.decode(state)
     except ValueError as exc:
         raise DemoError(f"orientation {cfg.orientation_indices}: {exc}", file=data_path, episode=name,
                         key=cfg.state_key) from exc
-    gripper = state[:, cfg.gripper_indices].astype(np.float32)
+    gripper = gripper.astype(np.float32)
     if expected_hw is not None and images.shape[1:3] != expected_hw:
         raise DemoError(f"frames are {images.shape[1]}x{images.shape[2]} (HxW) but info.json declares "
                         f"{expected_hw[0]}x{expected_hw[1]}", file=image_file, episode=name, key=image_key)

@@ -61,13 +61,20 @@ except ImportError as exc:  # pragma: no cover - the extra is missing
     raise ImportError("safeset.integrations.lerobot needs lerobot and torch: pip install 'safeset[lerobot]'") from exc
 
 import safeset
-from safeset.conventions import matrix_to_quat, quat_to_matrix, so3_exp, so3_log, wxyz_to_xyzw
+from safeset.conventions import (
+    ORIENTATION_FORMATS,
+    matrix_to_quat,
+    orientation_size,
+    quat_to_matrix,
+    so3_exp,
+    so3_log,
+    wxyz_to_xyzw,
+)
 from safeset.errors import ConfigError, SafesetInputError
 from safeset.runtime import FilterResult, FilterStatus, SafeSet
 
 logger = logging.getLogger(__name__)
 
-ORIENTATION_FORMATS = ("quat_xyzw", "quat_wxyz", "axis_angle")
 FAULTS = frozenset({FilterStatus.OUTSIDE, FilterStatus.NO_GRADIENT, FilterStatus.INFEASIBLE})
 OnFault = Literal["stop", "recover", "raise"]
 _INTERVENTIONS = frozenset({FilterStatus.INTERVENED, FilterStatus.BACKOFF, FilterStatus.RECOVERING})
@@ -108,7 +115,7 @@ def _indices(value: Sequence[int], n: int, name: str) -> tuple[int, ...]:
 def _check_orientation(fmt: str, n: int, name: str) -> None:
     if fmt not in ORIENTATION_FORMATS:
         raise ConfigError(f"orientation_format must be one of {ORIENTATION_FORMATS}, got {fmt!r}")
-    want = 3 if fmt == "axis_angle" else 4
+    want = orientation_size(fmt)
     if n != want:
         raise ConfigError(f"{name} must have {want} entries for orientation_format {fmt!r}, got {n}")
 
