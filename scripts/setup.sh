@@ -8,13 +8,16 @@ venv="${SAFESET_VENV:-.venv}"
 python="${PYTHON:-python3.11}"
 command -v "$python" >/dev/null || python=python3
 
-# open3d needs libusb and libgomp (the only system libraries the pipeline needs); the inspector's headless
-# browser test needs chromium (best effort: without it that one test skips and says why).
+# open3d needs libusb and libgomp, MuJoCo's headless rendering (robosuite, MUJOCO_GL=egl) EGL with Mesa's
+# drivers; the inspector's headless browser test needs chromium (best effort: without it that one test
+# skips and says why).
 sudo_cmd=""
 [ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
-if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || ! ldconfig -p 2>/dev/null | grep -q libgomp.so.1; then
+libs="$(ldconfig -p 2>/dev/null || true)"
+if ! grep -q libusb-1.0.so.0 <<<"$libs" || ! grep -q libgomp.so.1 <<<"$libs" || ! grep -q libEGL_mesa.so.0 <<<"$libs"; then
   $sudo_cmd apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libusb-1.0-0 libgomp1 >/dev/null
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 \
+    libgl1-mesa-dri >/dev/null
 fi
 if ! command -v chromium >/dev/null; then
   { $sudo_cmd apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq chromium >/dev/null; } \
@@ -29,4 +32,6 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 "$venv/bin/python" -m pip install -q --upgrade pip
 "$venv/bin/python" -m pip install -q -e ".[dev]"
+# robosuite without its pins (see the sim extra in pyproject.toml: its mink==0.0.5 would force numpy<2).
+"$venv/bin/python" -m pip install -q --no-deps "robosuite==1.5.2"
 echo "safeset: environment ready in $venv ($("$venv/bin/python" --version))"

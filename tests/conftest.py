@@ -8,6 +8,7 @@ import sys
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("MUJOCO_GL", "egl")  # robosuite renders headless
 
 
 @pytest.fixture(scope="session")

@@ -23,6 +23,7 @@ from pipeline.world import WorldConfig, pose_error
 from safeset.conventions import so3_log
 from safeset.errors import ConfigError
 from stages import evaluate
+from tests.sim import require_sim
 
 Y_MAX = 0.02  # S = {y <= Y_MAX}; the grasp is at y = 0, so S's boundary is inside the success tolerance
 DRIFT = 0.09  # m/s along +y: the raw controller settles at y = DRIFT / GAIN = 0.06, outside S and tolerance
@@ -601,7 +602,7 @@ class Floor(HalfSpace):
 @pytest.mark.slow
 def test_robosuite_lift_world_with_filter(tmp_path) -> None:
     """The optional robosuite backend: exact twist semantics, and the stage's clean + OOD-I runs on Lift."""
-    pytest.importorskip("robosuite", reason="the sim extra (robosuite==1.5.2, mujoco==3.3.7) is not installed")
+    require_sim()
     from pipeline.robosuite_world import RobosuiteConfig, RobosuiteWorld
     from pipeline.world import step_pose
 

@@ -1,0 +1,82 @@
+"""Scripted robosuite Lift demos (physics, OSC_POSE) written as robomimic HDF5 with the simulator's truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.robosuite_demos import LiftDemosConfig, collect, truth_file
+from safeset.conventions import so3_log
+from safeset.errors import ConfigError
+from tests.sim import require_sim
+
+
+@pytest.fixture(scope="module")
+def lift_file(tmp_path_factory) -> tuple[Path, dict, LiftDemosConfig]:
+    require_sim()
+    cfg = LiftDemosConfig(out=tmp_path_factory.mktemp("lift") / "lift.hdf5", n_demos=4, width=48, height=48,
+                          valid_fraction=0.5, seed=3)
+    return cfg.out, collect(cfg), cfg
+
+
+def test_demos_lift_the_cube_and_read_back_through_the_robomimic_source(lift_file) -> None:
+    import h5py
+
+    from pipeline.sources.common import CameraConfig
+    from pipeline.sources.robomimic import RobomimicConfig, read_robomimic
+
+    path, summary, cfg = lift_file
+    truth = json.loads(truth_file(path).read_text())
+    with h5py.File(path) as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        assert env_args["env_name"] == "Lift"
+        assert env_args["env_kwargs"]["controller_configs"]["body_parts"]["right"]["type"] == "OSC_POSE"
+        assert [n.decode() for n in f["mask/valid"][:]] == ["demo_1", "demo_3"]
+        assert [n.decode() for n in f["mask/train"][:]] == ["demo_0", "demo_2"]
+        for name in ("demo_0", "demo_1", "demo_2", "demo_3"):
+            g = f["data"][name]
+            actions = g["actions"][:]
+            assert actions.shape[1] == 7 and np.all(np.abs(actions) <= 1)
+            assert set(np.unique(actions[:, 6])) <= {-1.0, 1.0}  # gripper open / closed
+            assert g["rewards"][-1] == 1.0 and g["dones"][-1] == 1  # robosuite's own success check at the end
+            assert g.attrs["num_samples"] == len(actions) == len(g["obs/robot0_eye_in_hand_image"])
+    # The reader, with the truth's calibration, gives the same poses and images (flipped to top row first).
+    ds = read_robomimic(path, RobomimicConfig(), CameraConfig(K=truth["K"], eef_from_cam=truth["eef_from_cam"]))
+    # robomimic files have train / valid masks only: the reader halves valid into calib and test
+    assert ds.calib == ["demo_1"] and ds.test == ["demo_3"] and sorted(ds.train) == ["demo_0", "demo_2"]
+    with h5py.File(path) as f:
+        ep = ds.episode("demo_0")
+        raw = f["data/demo_0/obs/robot0_eye_in_hand_image"][:]
+        np.testing.assert_array_equal(ep.images, raw[:, ::-1])
+        np.testing.assert_allclose(ep.world_from_eef[:, :3, 3], f["data/demo_0/obs/robot0_eef_pos"][:], atol=1e-6)
+    np.testing.assert_allclose(ds.K, truth["K"])
+    # Each demo turns the gripper by about start_rotation_deg (SfM and hand-eye need rotation between views).
+    assert summary["rotation_span_deg"] > 0.8 * cfg.start_rotation_deg
+    assert summary["demos"] == 4 and summary["frames"] == sum(e.length for e in ds.episodes)
+
+
+def test_the_truth_is_the_worlds_camera_mount(lift_file) -> None:
+    """The sidecar's K and eef_from_cam are what the evaluate stage's robosuite world computes on its own."""
+    from pipeline.robosuite_world import RobosuiteConfig, RobosuiteWorld
+    from pipeline.world import WorldConfig
+
+    path, _, cfg = lift_file
+    truth = json.loads(truth_file(path).read_text())
+    assert truth["eef_from_cam_spread"] < 1e-9  # rigid on the hand
+    world = RobosuiteWorld(RobosuiteConfig(width=cfg.width, height=cfg.height), WorldConfig())
+    try:
+        np.testing.assert_allclose(world.eef_from_cam(), truth["eef_from_cam"], atol=1e-9)
+    finally:
+        world.close()
+    T = np.asarray(truth["eef_from_cam"])
+    assert np.linalg.norm(so3_log(T[:3, :3])) > 1.0 and np.linalg.norm(T[:3, 3]) > 0.05  # a real mount, not I
+
+
+def test_bad_settings_are_refused() -> None:
+    with pytest.raises(ConfigError, match="valid_fraction"):
+        LiftDemosConfig(valid_fraction=1.0)
+    with pytest.raises(ConfigError, match="start_offset_m"):
+        LiftDemosConfig(start_offset_m=(0.1, 0.0))
