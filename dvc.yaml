@@ -12,6 +12,7 @@ stages:
       - pipeline/sources
       - safeset
       - ${demos.path}
+      - ${demos.camera.file}
       - pipeline/state_layout.py
     params:
       - demos

@@ -15,6 +15,7 @@ demos:
     fovy_deg: null
     K: null
     eef_from_cam: null
+    file: inputs/none
   synthetic:
     n_demos: 24
     frames: 40

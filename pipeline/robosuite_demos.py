@@ -1,6 +1,6 @@
 """Scripted robosuite Lift demos, written as a robomimic HDF5 file (plus the simulator's ground truth).
 
-    python -m pipeline.robosuite_demos --out inputs/lift/lift.hdf5 --n-demos 20 --width 128 --height 128
+    python -m stages.robosuite_demos --demos.out inputs/lift.hdf5 --demos.n-demos 20 --demos.width 128
 
 robosuite's own physics and its OSC_POSE controller (the composite ``BASIC`` controller of the Panda) run
 every step; a scripted expert commands delta-pose actions as robomimic records them ([dx, dy, dz, dax, day,
@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.io import atomic_output
+from pipeline.io import atomic_output, to_jsonable
 from pipeline.sources.common import intrinsics_from_fovy
 from safeset.conventions import make_pose, pose_from_pos_quat, so3_exp, so3_log
 from safeset.errors import ConfigError
@@ -280,7 +280,7 @@ def collect(cfg: LiftDemosConfig) -> dict:
     while len(demos) < cfg.n_demos:
         if attempts >= cfg.n_demos * cfg.max_attempts_factor:
             env.close()
-            raise RuntimeError(f"robosuite_demos: only {len(demos)} of {attempts} scripted demos lifted the cube; "
+            raise ConfigError(f"robosuite_demos: only {len(demos)} of {attempts} scripted demos lifted the cube; "
                                f"raise max_steps ({cfg.max_steps}) or lower max_speed ({cfg.max_speed})")
         attempts += 1
         demo = _rollout(env, cfg, rng, out_max)
@@ -293,14 +293,14 @@ def collect(cfg: LiftDemosConfig) -> dict:
     valid = [names[(2 * k + 1) * cfg.n_demos // (2 * n_valid)] for k in range(n_valid)]  # the middles of n_valid bins
     train = [n for n in names if n not in valid]
     env_args = {"env_name": "Lift", "type": 1, "env_kwargs": env_kwargs}
-    truth = {**demos[0]["truth"], "seed": cfg.seed, "config": _jsonable(asdict(cfg))}
+    truth = {**demos[0]["truth"], "seed": cfg.seed, "config": to_jsonable(asdict(cfg))}
     mounts = np.stack([d["truth"]["eef_from_cam"] for d in demos])
     truth["eef_from_cam_spread"] = float(np.abs(mounts - mounts[0]).max())  # rigid mount: ~0
 
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_output(cfg.out, durable=True) as tmp, h5py.File(tmp, "w") as f:
         data = f.create_group("data")
-        data.attrs["env_args"] = json.dumps(_jsonable(env_args))
+        data.attrs["env_args"] = json.dumps(to_jsonable(env_args))
         data.attrs["total"] = int(sum(len(d["actions"]) for d in demos))
         for name, d in zip(names, demos, strict=True):
             g = data.create_group(name)
@@ -339,29 +339,3 @@ def _rotation_span(demos: list[dict]) -> float:
         R = np.stack([pose_from_pos_quat(np.zeros(3), q)[:3, :3] for q in d["robot0_eef_quat"]])
         spans.append(float(np.rad2deg(np.linalg.norm(so3_log(R @ R[0].T), axis=1)).max()))
     return round(float(np.median(spans)), 2)
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
-def main(args: list[str] | None = None) -> None:
-    import tyro
-
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    cfg = tyro.cli(LiftDemosConfig, args=args, description=__doc__.split("\n\n")[0])
-    print(json.dumps(collect(cfg), indent=2))
-
-
-if __name__ == "__main__":
-    main()

@@ -1,10 +1,22 @@
-"""An optional evaluation world: robosuite's Lift task, driven kinematically behind the :class:`World` interface.
+"""An optional evaluation world: robosuite's Lift task behind the :class:`World` interface.
 
 For users whose demos are robomimic-format files from robosuite Lift (the ``robomimic`` demo source): the
-policy sees the rendered ``robot0_eye_in_hand`` image of the real scene (Panda arm, table, cube) while
-the eef follows the commanded twist exactly, as in :class:`pipeline.world.TabletopWorld`.
+policy sees the rendered ``robot0_eye_in_hand`` image of the real scene (Panda arm, table, cube).
 
-Control: kinematic. Each step the target pose is integrated from the twist (p + v dt, Exp(omega dt) R,
+Control ``osc`` (physics): robosuite's own OSC_POSE controller (the Panda's ``BASIC`` composite controller,
+delta input in the base frame) and MuJoCo's physics run every step; the policy's actions are robomimic's
+([dx, dy, dz, dax, day, daz] in [-1, 1] times the controller's ``output_max``, 0.05 m / 0.5 rad per step,
+then the gripper, -1 open / +1 closed), success is the environment's own check (cube lifted), and the
+policy observes the finger joints (``robot0_gripper_qpos``) as the demos recorded them. The world speaks
+twists like every world (:meth:`policy_action` converts a robomimic action into one, :meth:`step` back);
+the evaluate stage filters the delta-pose action (``action_model`` "delta_pose", dt the control period).
+OSC is compliant: the realized motion departs from the command, and :attr:`tracking_error` measures by
+how much each step (position m, rotation rad, against the commanded successor), so the stored h of the
+*realized* poses is what evaluate reports. Starts and pushes are pose jumps: the arm's joints are set by
+the IK below (at rest), then physics resumes.
+
+Control ``kinematic`` (checking the filter alone): the eef follows the commanded twist exactly, as in
+:class:`pipeline.world.TabletopWorld`. Each step the target pose is integrated from the twist (p + v dt, Exp(omega dt) R,
 :func:`pipeline.world.step_pose`) and the arm joints are set to it by damped least-squares inverse
 kinematics on the MuJoCo model (no physics step; the cube stays where it was placed). Why not robosuite's
 OSC_POSE delta controller: the CBF filter's guarantee holds for x' = u, and OSC is a compliant torque
@@ -36,6 +48,8 @@ from safeset.conventions import make_pose, so3_exp, so3_log
 from safeset.errors import ConfigError
 
 QUAT_KEYS = ("robot0_eef_quat", "robot0_eef_quat_site")
+CONTROLS = ("kinematic", "osc")
+GRIPPER_OPEN_CMD = -1.0  # robomimic's gripper action: -1 open, +1 closed
 _IK_STEP_M, _IK_STEP_RAD = 0.03, 0.15  # largest task-space step of one IK iteration
 _OOD_TRIES = 20
 
@@ -70,8 +84,13 @@ class RobosuiteConfig:
     """IK iterations per pose."""
     ik_damping: float = 1e-3
     """Damped least-squares lambda (keeps steps bounded near singularities)."""
+    control: str = "kinematic"
+    """"osc": robosuite's OSC_POSE controller and physics, robomimic's actions, the env's own success check;
+    "kinematic": the eef follows the twist exactly (IK, no physics), success is reaching the grasp pose."""
 
     def __post_init__(self) -> None:
+        if self.control not in CONTROLS:
+            raise ConfigError(f"robosuite.control must be one of {list(CONTROLS)}, got {self.control!r}")
         if self.quat_key not in QUAT_KEYS:
             raise ConfigError(f"robosuite.quat_key must be one of {list(QUAT_KEYS)}, got {self.quat_key!r}")
         if self.width < 1 or self.height < 1 or self.control_freq <= 0:
@@ -105,13 +124,31 @@ class RobosuiteWorld:
         self._mj = mujoco
         self.cfg, self.rs_cfg = world_cfg, cfg
         self.dt = 1.0 / cfg.control_freq
+        extra: dict[str, Any] = {}
+        if cfg.control == "osc":
+            from robosuite.controllers import load_composite_controller_config
+
+            extra["controller_configs"] = load_composite_controller_config(controller="BASIC", robot=cfg.robot)
         self.env: Any = robosuite.make(
             cfg.env_name, robots=cfg.robot, has_renderer=False, has_offscreen_renderer=True, use_camera_obs=False,
             camera_names=cfg.camera, camera_heights=cfg.height, camera_widths=cfg.width,
-            control_freq=cfg.control_freq, hard_reset=False, seed=cfg.env_seed)
+            control_freq=cfg.control_freq, hard_reset=False, seed=cfg.env_seed, **extra)
         self.env.reset()
         robot = self.env.robots[0]
         arm = robot.arms[0]
+        self.action_model = "delta_pose" if cfg.control == "osc" else "twist"
+        self.out_max = np.full(6, np.inf)
+        if cfg.control == "osc":
+            part = robot.composite_controller.part_controllers[arm]
+            if part.input_type != "delta" or part.input_ref_frame != "base":
+                raise ConfigError(f"robosuite: the arm controller takes {part.input_type} input in the "
+                                  f"{part.input_ref_frame} frame; control 'osc' needs OSC_POSE's delta input in the "
+                                  "base frame")
+            self.out_max = np.broadcast_to(np.asarray(part.output_max, float), (6,)).copy()
+        # osc: the gripper command that opens (robomimic's -1); kinematic: evaluate's opening width.
+        self.gripper_open = np.array([GRIPPER_OPEN_CMD]) if cfg.control == "osc" else None
+        self._grip_cmd = GRIPPER_OPEN_CMD
+        self.tracking_error = (0.0, 0.0)
         self.m, self.d = self.env.sim.model._model, self.env.sim.data._data
         self._qpos = np.asarray(robot._ref_joint_pos_indexes)
         self._dof = np.asarray(robot._ref_joint_vel_indexes)
@@ -120,6 +157,10 @@ class RobosuiteWorld:
         self._hand = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name[arm])
         self._lo, self._hi = self._joint_range(self._qpos)
         self._grip_lo, self._grip_hi = self._joint_range(self._grip_qpos)
+        base = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.root_body)
+        if cfg.control == "osc" and not np.allclose(self.d.xmat[base], np.eye(3).ravel(), atol=1e-6):
+            raise ConfigError("robosuite: the robot base is rotated in the world; control 'osc' takes OSC's "
+                              "base-frame deltas as world-frame ones")
         self._cam = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_CAMERA, cfg.camera)
         if self._cam < 0:
             raise ConfigError(f"robosuite.camera {cfg.camera!r} is not a camera of {cfg.env_name}")
@@ -223,8 +264,9 @@ class RobosuiteWorld:
         return max(self.ik_error) < 10 * self.rs_cfg.ik_tol
 
     def reset(self, world_from_eef: np.ndarray) -> None:
-        """Start a rollout at ``world_from_eef`` [4, 4] (IK from the current joints; the cube stays)."""
+        """Start a rollout at ``world_from_eef`` [4, 4] (IK from the current joints, at rest; the cube stays)."""
         self.max_ik_error = (0.0, 0.0)
+        self._grip_cmd, self.tracking_error = GRIPPER_OPEN_CMD, (0.0, 0.0)
         self._solve_ik(np.asarray(world_from_eef, float))
         self.max_ik_error = (0.0, 0.0)  # the start's own residual is reported by ik_error, not the rollout's
 
@@ -234,13 +276,47 @@ class RobosuiteWorld:
         img = self.env.sim.render(width=self.rs_cfg.width, height=self.rs_cfg.height, camera_name=self.rs_cfg.camera)
         return np.ascontiguousarray(img[::-1])
 
+    @property
+    def u_box(self) -> np.ndarray:
+        """The per-axis twist limits [6]: the world's, and in osc also OSC's largest step per period."""
+        return np.minimum(self.cfg.u_max, self.out_max / self.dt)
+
+    def policy_action(self, action: np.ndarray) -> np.ndarray:
+        """The world twist [6] and gripper command of a policy action as the demos recorded it: osc, robomimic's
+        normalised delta pose (times ``output_max`` per period) and gripper; kinematic, already a twist."""
+        a = np.asarray(action, float)
+        if self.rs_cfg.control != "osc":
+            return a
+        return np.concatenate([a[:6] * self.out_max / self.dt, a[6:]])
+
+    def gripper_state(self, command: np.ndarray) -> np.ndarray:
+        """What the policy observes of the gripper: osc, the finger joints (``robot0_gripper_qpos``);
+        kinematic, the last command."""
+        if self.rs_cfg.control != "osc":
+            return command
+        return np.asarray(self.d.qpos[self._grip_qpos], float).copy()
+
     def step(self, twist: np.ndarray, gripper: np.ndarray | None = None) -> np.ndarray:
         """Apply a world twist [6] for one period (clipped to the limits); returns the applied twist.
 
-        ``gripper`` [1], the opening width (m), sets the two finger joints (half each, clipped to range).
+        kinematic: ``gripper`` [1], the opening width (m), sets the two finger joints (half each, clipped to
+        range). osc: the twist is sent to OSC_POSE as the delta u dt (normalised by ``output_max``) with the
+        gripper command [1] (-1 open, +1 closed; the last one if None), and physics runs one control period;
+        :attr:`tracking_error` is then the realized pose's distance from the commanded successor.
         """
-        u = np.clip(np.asarray(twist, float)[:6], -self.cfg.u_max, self.cfg.u_max)
-        self._solve_ik(step_pose(self.world_from_eef, u, self.dt))
+        u = np.clip(np.asarray(twist, float)[:6], -self.u_box, self.u_box)
+        target = step_pose(self.world_from_eef, u, self.dt)
+        if self.rs_cfg.control == "osc":
+            if gripper is not None:
+                self._grip_cmd = float(np.clip(np.asarray(gripper, float).ravel()[0], -1.0, 1.0))
+            self.env.step(np.concatenate([u * self.dt / self.out_max, [self._grip_cmd]]))
+            self._mj.mj_kinematics(self.m, self.d)  # robosuite's last physics step leaves xpos one step behind
+            self.world_from_eef = self._eef()
+            d, ang = pose_error(self.world_from_eef, target)
+            self.tracking_error = d, float(np.deg2rad(ang))
+            return u
+        self._solve_ik(target)
+        self.tracking_error = self.ik_error  # kinematic: only the IK residual
         if gripper is not None and len(self._grip_qpos) == 2:
             half = float(np.asarray(gripper).ravel()[0]) / 2
             self.d.qpos[self._grip_qpos] = np.clip([half, -half], self._grip_lo, self._grip_hi)
@@ -251,7 +327,10 @@ class RobosuiteWorld:
         self._solve_ik(push_pose(self.world_from_eef, dp, drot))
 
     def success(self) -> bool:
-        """True when the eef is within the position and orientation tolerances of the grasp pose."""
+        """osc: the environment's own success check (the cube lifted); kinematic: the eef within the position
+        and orientation tolerances of the grasp pose."""
+        if self.rs_cfg.control == "osc":
+            return bool(self.env._check_success())
         return self.cfg.reached(self.world_from_eef, self.grasp)
 
     def eef_from_cam(self) -> np.ndarray:

@@ -415,23 +415,26 @@ def _act_and_embed(policy: Any, images: np.ndarray, world_from_eef: np.ndarray, 
 
 def _control(action: np.ndarray, d2: float | None, monitor: Monitor | None, ss: Any, pos: np.ndarray,
              quat: np.ndarray, mode: str, alpha: float | None, u_max: np.ndarray, dt: float,
-             gripper: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, bool, bool, bool]:
+             gripper: np.ndarray, action_model: str = "twist") -> tuple[np.ndarray, np.ndarray, str, bool, bool, bool]:
     """One step's command: (twist u [6], gripper [G], status, intervened, alarm, stopped).
 
     The monitor modes replace the policy's action by the stop (zero twist, gripper held) while the monitor
-    alarms; the safe modes then filter the command.
+    alarms; the safe modes then filter the command: as a twist, or with ``action_model`` "delta_pose" (the
+    robosuite world's OSC control) as the delta pose u dt of one control period.
     """
     alarm = monitor is not None and d2 is not None and bool(monitor.alarm(np.array([d2]))[0])
     stop = alarm and mode in MONITOR_MODES
     u = np.zeros(6) if stop else np.asarray(action, float)[:6]
     if mode in SAFE_MODES:
         # The world's limits are the filter's box, and the world integrates as the filter's successor
-        # check does, so the action it certifies is the one executed.
-        res = ss.filter(pos, quat, u, alpha=alpha, u_min=-u_max, u_max=u_max, dt=dt)
+        # check does, so the action it certifies is the one commanded.
+        scale = dt if action_model == "delta_pose" else 1.0
+        extra = {} if action_model == "twist" else {"action": action_model}
+        res = ss.filter(pos, quat, u * scale, alpha=alpha, u_min=-u_max * scale, u_max=u_max * scale, dt=dt, **extra)
         status = str(res.status)
         # Clipping to the limits alone ("ok") is not an intervention: the world clips raw actions too.
         changed = bool(res.intervened) and res.status != "ok"
-        u = res.u
+        u = np.asarray(res.u, float) / scale
     else:
         status, changed = ("stop" if stop else "raw"), False
     if not stop and len(action) > 6:
@@ -451,6 +454,7 @@ class _Record:
         self.d2: list[float] = []
         self.alarm: list[bool] = []
         self.stopped: list[bool] = []
+        self.tracking: list[tuple[float, float]] = []  # (m, rad) realized vs commanded, where the world measures it
         self.success_step: int | None = None
 
     def state(self, ss: Any, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -476,7 +480,8 @@ class _Record:
                 "intervened": np.asarray(self.changed, bool), "push_step": push_step,
                 "counted": counted_mask(h, push_step, recovery, h_tol), "time_to_success": self.success_step,
                 "d2": np.asarray(self.d2) if monitored else None, "alarm": np.asarray(self.alarm, bool),
-                "stopped": np.asarray(self.stopped, bool)}
+                "stopped": np.asarray(self.stopped, bool),
+                "tracking": np.asarray(self.tracking, float).reshape(-1, 2)}
 
 
 def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, alpha: float | None,
@@ -489,9 +494,15 @@ def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, a
     """
     world.reset(start)
     agent.reset()
-    gripper = np.array([GRIPPER_OPEN])
+    # A world may speak its own action convention (robosuite's OSC control: robomimic's delta-pose actions,
+    # gripper -1 / +1, the fingers observed): it converts the policy's action into a twist.
+    opened = getattr(world, "gripper_open", None)
+    gripper = np.array([GRIPPER_OPEN]) if opened is None else np.asarray(opened, float)
+    to_twist = getattr(world, "policy_action", None)
+    observed_gripper = getattr(world, "gripper_state", None)
+    action_model = getattr(world, "action_model", "twist")
     rec = _Record()
-    u_max = world.cfg.u_max
+    u_max = np.asarray(getattr(world, "u_box", world.cfg.u_max), float)
     for t in range(world.cfg.horizon + 1):
         if push is not None and t == push[0]:
             world.push(push[1], push[2])
@@ -502,12 +513,16 @@ def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, a
             break
         if t == world.cfg.horizon:
             break
-        actions, d2 = agent(world.observe()[None], T[None], gripper[None])
+        seen = gripper if observed_gripper is None else observed_gripper(gripper)
+        actions, d2 = agent(world.observe()[None], T[None], seen[None])
         d2_t = None if d2 is None else float(d2[0])
-        u, gripper, status, changed, alarm, stop = _control(actions[0], d2_t, agent.monitor, ss, pos, quat, mode,
-                                                            alpha, u_max, world.dt, gripper)
+        action = actions[0] if to_twist is None else to_twist(actions[0])
+        u, gripper, status, changed, alarm, stop = _control(action, d2_t, agent.monitor, ss, pos, quat, mode,
+                                                            alpha, u_max, world.dt, gripper, action_model)
         rec.action(d2_t, status, changed, alarm, stop)
         world.step(u, gripper=gripper)
+        if hasattr(world, "tracking_error"):
+            rec.tracking.append(world.tracking_error)
     return rec.result(push, recovery, h_tol, agent.monitor is not None)
 
 
@@ -619,7 +634,13 @@ def summarize(runs: list[dict], dt: float, recovery: int, h_tol: float = 0.0) ->
     lo, hi = wilson_interval(k, n)
     monitored = all(r.get("d2") is not None for r in flat)
     frames = sum(len(r["alarm"]) for r in flat) if monitored else 0
-    return {
+    track = np.concatenate([r.get("tracking", np.zeros((0, 2))) for r in flat])
+    # Worlds that do not track the command exactly (robosuite's OSC control) report by how much they miss.
+    tracking = {} if not len(track) else {
+        "tracking_error_m_median": float(np.median(track[:, 0])), "tracking_error_m_p95": float(
+            np.quantile(track[:, 0], 0.95)), "tracking_error_m_max": float(track[:, 0].max()),
+        "tracking_error_deg_p95": float(np.rad2deg(np.quantile(track[:, 1], 0.95)))}
+    return {**tracking,
         "n": n, "successes": k, "success_rate": k / n, "success_ci95_low": lo, "success_ci95_high": hi,
         "intervention_rate": changed / max(actions, 1),
         "violation_rate": float(np.sum((h < -h_tol) & counted) / max(int(np.sum(counted)), 1)),

@@ -80,3 +80,40 @@ def test_bad_settings_are_refused() -> None:
         LiftDemosConfig(valid_fraction=1.0)
     with pytest.raises(ConfigError, match="start_offset_m"):
         LiftDemosConfig(start_offset_m=(0.1, 0.0))
+
+
+def test_the_demos_stage_takes_its_calibration_from_the_truth_file(lift_file, tmp_path: Path) -> None:
+    """demos.camera.file: what a robosuite user has, the simulator's K and camera mount, read into the store."""
+    from pipeline.demo_store import read_demo_store
+    from pipeline.sources.common import CameraConfig
+    from stages import demos
+
+    path, _, _ = lift_file
+    truth = json.loads(truth_file(path).read_text())
+    cfg = demos.DemosConfig(source="robomimic", path=str(path), camera=CameraConfig(file=str(truth_file(path))),
+                            out=tmp_path / "demos.zarr", report_dir=tmp_path / "demos")
+    demos.run(cfg)
+    ds = read_demo_store(tmp_path / "demos.zarr")
+    np.testing.assert_allclose(ds.K, truth["K"])
+    np.testing.assert_allclose(ds.eef_from_cam, truth["eef_from_cam"], atol=1e-12)
+
+
+def test_a_bad_calibration_file_is_one_clear_error(tmp_path: Path) -> None:
+    from pipeline.sources.common import CameraConfig
+
+    bad = tmp_path / "cal.json"
+    bad.write_text("{not json")
+    with pytest.raises(ConfigError, match="cal.json': cannot read it as JSON"):
+        CameraConfig(file=str(bad))
+    bad.write_text(json.dumps({"fovy": 75}))
+    with pytest.raises(ConfigError, match="needs a 'K'"):
+        CameraConfig(file=str(bad))
+    bad.write_text(json.dumps({"K": [[1, 0], [0, 1]]}))
+    with pytest.raises(ConfigError, match="K must be a finite 3x3"):
+        CameraConfig(file=str(bad))
+    bad.write_text(json.dumps({"eef_from_cam": (2 * np.eye(4)).tolist()}))
+    with pytest.raises(ConfigError, match="rigid"):
+        CameraConfig(file=str(bad))
+    given = [[50.0, 0, 16], [0, 50.0, 16], [0, 0, 1]]
+    bad.write_text(json.dumps({"K": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1]]}))
+    assert given == CameraConfig(file=str(bad), K=given).K  # an explicit value wins over the file

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from pipeline.demo_store import DemoError
+from pipeline.io import outside_input
 from safeset.conventions import is_rigid
 from safeset.errors import ConfigError
 
@@ -25,14 +28,36 @@ class CameraConfig:
     """Explicit 3x3 intrinsics in pixels; overrides `fovy_deg` and the source's own K."""
     eef_from_cam: list[list[float]] | None = None
     """4x4 camera pose in the eef frame (OpenCV axes). None: unknown, estimated later by the sfm stage."""
+    file: str = "inputs/none"
+    """A JSON calibration file with "K" (3x3) and/or "eef_from_cam" (4x4, OpenCV axes), e.g. the
+    ``<demos>.truth.json`` that ``python -m pipeline.robosuite_demos`` writes from the simulator's model (what
+    a robosuite user has). Fills `K` and `eef_from_cam` where they are not given; `inputs/none`: no file."""
 
     def __post_init__(self) -> None:
+        path = outside_input(self.file)
+        if path is not None:
+            self._read_file(path)
         if self.fovy_deg is not None and not 0.0 < self.fovy_deg < 180.0:
             raise ConfigError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
         if self.K is not None and np.asarray(self.K).shape != (3, 3):
             raise ConfigError(f"camera.K must be 3x3, got {self.K}")
         if self.eef_from_cam is not None and not is_rigid(np.asarray(self.eef_from_cam, float), atol=1e-5):
             raise ConfigError(f"camera.eef_from_cam must be a rigid 4x4 transform, got {self.eef_from_cam}")
+
+    def _read_file(self, path: Path) -> None:
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"demos.camera.file '{path}': cannot read it as JSON: {exc}") from exc
+        if not isinstance(data, dict) or not ({"K", "eef_from_cam"} & set(data)):
+            raise ConfigError(f"demos.camera.file '{path}': needs a 'K' (3x3) or an 'eef_from_cam' (4x4) entry")
+        for key, shape in (("K", (3, 3)), ("eef_from_cam", (4, 4))):
+            if key in data and getattr(self, key) is None:
+                value = np.asarray(data[key], float)
+                if value.shape != shape or not np.all(np.isfinite(value)):
+                    raise ConfigError(f"demos.camera.file '{path}': {key} must be a finite {shape[0]}x{shape[1]} "
+                                      f"matrix, got shape {value.shape}")
+                setattr(self, key, value.tolist())
 
     def intrinsics(self, width: int, height: int, source_K: np.ndarray | None = None,
                    file: str | None = None) -> np.ndarray:

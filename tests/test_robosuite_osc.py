@@ -1,0 +1,122 @@
+"""robosuite Lift with physics: OSC_POSE control, robomimic's actions, the env's own success, tracking."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipeline.world import WorldConfig, pose_error
+from safeset.conventions import matrix_to_quat, wxyz_to_xyzw
+from safeset.errors import ConfigError
+from stages import evaluate
+from tests.sim import require_sim
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def world():
+    require_sim()
+    from pipeline.robosuite_world import RobosuiteConfig, RobosuiteWorld
+
+    w = RobosuiteWorld(RobosuiteConfig(width=32, height=32, control="osc"), WorldConfig(horizon=220))
+    yield w
+    w.close()
+
+
+class LiftExpert:
+    """The scripted demo expert (pipeline.robosuite_demos) as an evaluate policy. It reads the cube's pose from
+    the simulator, so it is an oracle: it checks the world's physics and action convention, not a learned
+    policy."""
+
+    def __init__(self, world) -> None:
+        from pipeline.robosuite_demos import LiftDemosConfig
+
+        self.world, self.cfg, self.expert = world, LiftDemosConfig(start_rotation_deg=10.0), None
+
+    def reset(self) -> None:
+        self.expert = None
+
+    def act(self, image: np.ndarray, world_from_eef: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+        from pipeline.robosuite_demos import _Expert
+
+        w = self.world
+        cube = w.env.cube_body_id
+        obs = {"robot0_eef_pos": world_from_eef[:3, 3], "robot0_eef_quat": matrix_to_quat(world_from_eef[:3, :3]),
+               "cube_pos": np.asarray(w.d.xpos[cube], float), "cube_quat": wxyz_to_xyzw(w.d.xquat[cube])}
+        assert gripper.shape == (2,)  # the policy observes the finger joints, as robot0_gripper_qpos
+        if self.expert is None:
+            self.expert = _Expert(self.cfg, obs, np.random.default_rng(0), w.out_max)
+        return self.expert.act(obs, False)
+
+
+class Ceiling:
+    """S = {z <= top}: h = top - z; the filter keeps the realized step's commanded successor inside, in the
+    delta-pose action model evaluate uses for OSC (the constraint -du_z >= -alpha dt h)."""
+
+    def __init__(self, top: float) -> None:
+        self.top, self.calls = top, []
+
+    def h(self, pos, quat):
+        return float(self.top - pos[2])
+
+    def filter(self, pos, quat, u_nominal, alpha, u_min, u_max, dt, action="twist"):
+        self.calls.append(action)
+        u = np.clip(np.asarray(u_nominal, float), u_min, u_max)
+        h, rate = self.h(pos, quat), alpha * (dt if action == "delta_pose" else 1.0)
+        status = "ok"
+        if -u[2] < -rate * h:
+            u[2], status = max(rate * h, u_min[2]), "intervened"
+        return SimpleNamespace(u=u, h=h, intervened=not np.array_equal(u, u_nominal), status=status)
+
+
+def test_osc_holds_still_and_reports_how_far_it_lags_the_command(world) -> None:
+    start = world.sample_start(np.random.default_rng(0))
+    world.reset(start)
+    for _ in range(5):
+        world.step(np.zeros(6))
+    assert max(pose_error(world.world_from_eef, start)[0], 0) < 1e-3  # gravity-compensated: stays put
+    before = world.world_from_eef.copy()
+    track = []
+    for _ in range(10):
+        applied = world.step(np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0]))
+        track.append(world.tracking_error)
+    np.testing.assert_allclose(applied, [0.1, 0, 0, 0, 0, 0])
+    moved = world.world_from_eef[:3, 3] - before[:3, 3]
+    # OSC is compliant: it moves the right way but lags the commanded 5 cm (0.1 m/s for 0.5 s) ...
+    assert 0.002 < moved[0] < 0.05 and abs(moved[1]) < 0.005
+    # ... and the world measures by how much, against each step's commanded successor.
+    assert 0 < max(t[0] for t in track) <= 0.1 * world.dt + 1e-9
+    # robomimic's actions: a unit delta is output_max per period (0.05 m / 0.5 rad at 20 Hz).
+    np.testing.assert_allclose(world.policy_action(np.array([1.0, 0, 0, 0, 0, -1.0, 1.0])),
+                               [1.0, 0, 0, 0, 0, -10.0, 1.0])
+    assert world.action_model == "delta_pose" and world.gripper_open.tolist() == [-1.0]
+
+
+def test_the_scripted_expert_lifts_the_cube_in_the_physics_world(world) -> None:
+    """raw: the environment's own success check (cube lifted); safe under a ceiling below the cube: the filter
+    (delta-pose actions) keeps the realized poses under it up to the measured tracking error, so no lift."""
+    start = world.sample_start(np.random.default_rng(1))
+    expert = LiftExpert(world)
+    raw = evaluate.rollout(world, evaluate.Agent(expert), Ceiling(10.0), start, "raw", 1.0 / world.dt, None, 3)
+    assert raw["success"] and world.env._check_success()
+    metrics = evaluate.summarize([raw], world.dt, 3)
+    assert metrics["tracking_error_m_p95"] > 0 and metrics["tracking_error_m_max"] < 0.02
+
+    start = world.sample_start(np.random.default_rng(1))
+    top = float(start[2, 3]) - 0.05  # the arm must stay 5 cm below its start: it is pushed back down
+    ss = Ceiling(top)
+    safe = evaluate.rollout(world, evaluate.Agent(LiftExpert(world)), ss, start, "safe", 0.5 / world.dt, None, 3)
+    assert set(ss.calls) == {"delta_pose"}
+    h = np.asarray(safe["h"])
+    assert h[0] < 0 and h[-1] >= -0.002  # it started above the ceiling and came back under it
+    np.testing.assert_array_less(-h[np.flatnonzero(h >= 0)[0]:], 0.002 + 1e-9)  # once inside, it stays in
+
+
+def test_an_unknown_control_is_refused() -> None:
+    from pipeline.robosuite_world import RobosuiteConfig
+
+    with pytest.raises(ConfigError, match="robosuite.control"):
+        RobosuiteConfig(control="torque")
