@@ -395,6 +395,7 @@ evaluate:
     ik_tol: 1.0e-05
     ik_max_iters: 200
     ik_damping: 0.001
+    control: kinematic
   conditions:
   - clean
   - cluttered

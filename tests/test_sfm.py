@@ -236,14 +236,19 @@ def test_hand_eye_when_calibration_withheld(sfm_demos: DemoDataset, tmp_path: Pa
 
 
 @pytest.mark.slow
-def test_auto_falls_back_when_calibration_is_wrong(sfm_demos: DemoDataset, tmp_path: Path) -> None:
-    """A mount 2 cm / 3 deg off: the robot poses do not explain the matches, so auto maps and estimates it."""
+def test_a_wrong_given_calibration_is_flagged_but_never_replaced(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+    """A mount 2 cm / 3 deg off: the check sees that the robot poses do not explain the matches and says so,
+    but auto uses the given mount; with trust_calibration false it maps and estimates the mount instead."""
     ds = sfm_demos
     X_true = ds.eef_from_cam
     X_bad = X_true @ make_pose(so3_exp(np.deg2rad([3.0, 0.0, 0.0])), [0.02, 0.0, 0.0])
-    _, metrics, align = _run(_store(ds, tmp_path, eef_from_cam=X_bad), tmp_path)
-    assert align["mode"] == "incremental" and "disagrees" in align["mode_reason"]
-    assert align["calibration_check"]["ratio"] > 2.0
+    store = _store(ds, tmp_path, eef_from_cam=X_bad)
+    _, _, used = _run(store, tmp_path / "given")
+    assert used["mode"] == "known_poses" and "epipolar lines" in used["mode_reason"]
+    assert used["calibration_check"]["ratio"] > 2.0 and used["eef_from_cam_estimated"] is False
+    np.testing.assert_allclose(used["eef_from_cam"], X_bad, atol=1e-12)
+    _, metrics, align = _run(store, tmp_path / "estimated", trust_calibration=False)
+    assert align["mode"] == "incremental" and "trust_calibration is false" in align["mode_reason"]
     assert align["eef_from_cam_estimated"] is True
     X = np.asarray(align["eef_from_cam"])
     assert np.linalg.norm(X[:3, 3] - X_true[:3, 3]) <= EXTRINSIC_T_TOL_M

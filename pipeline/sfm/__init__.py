@@ -10,10 +10,13 @@ Two ways to a reconstruction in the robot frame:
 - ``known_poses``: cameras fixed at ``world_from_eef @ eef_from_cam``; pycolmap only triangulates.
   Needs a trusted calibration; much faster and exact in pose when the calibration is right.
 
-``auto`` runs ``known_poses`` when the calibration is given, trusted, and consistent with the images (the
-robot-frame poses explain the verified matches about as well as each pair's own geometry, see
-:func:`epipolar_check`, and most images observe triangulated points); otherwise ``incremental`` with the
-mount estimated by hand-eye. The result says which ran and why.
+``auto`` runs ``known_poses`` when the calibration is given and trusted (``trust_calibration``), and
+``incremental`` with the mount estimated by hand-eye when it is unknown or not trusted. A given mount is
+never replaced: it is checked against the images (the robot-frame poses should explain the verified
+matches about as well as each pair's own geometry, :func:`epipolar_check`, leaving out matches on things
+fixed to the camera such as the gripper's fingers) and a disagreement is a warning in the log and in
+``mode_reason``; when too few images observe known-pose triangulated points, ``auto`` maps incrementally
+and aligns that model with the given mount. The result says which ran and why.
 
 Small policy images (84-128 px) give SIFT few keypoints: frames are upscaled by an integer factor before
 extraction (``FeatureOptions.upscale``) and the model is rescaled back, so every pixel quantity the

@@ -134,19 +134,19 @@ class SfmOptions:
     mode: Mode = "auto"
     """`incremental`: SfM, then a robust Sim(3) to the robot-frame camera centres (hand-eye first when
     eef_from_cam is unknown); `known_poses`: cameras fixed at world_from_eef @ eef_from_cam, triangulation
-    only; `auto`: known poses when the calibration is given, trusted and consistent with the images, else
-    incremental."""
+    only; `auto`: known poses when the calibration is given and trusted, else incremental with hand-eye."""
     trust_calibration: bool = True
-    """`auto` may use the demo store's eef_from_cam as exact (known-pose triangulation). False: `auto` maps
-    incrementally and estimates the mount by hand-eye, reporting how far it is from the given one."""
+    """`auto` uses the demo store's eef_from_cam as exact (known-pose triangulation), warning when the images
+    disagree with it. False: `auto` maps incrementally and estimates the mount by hand-eye, reporting how far
+    it is from the given one."""
     auto_max_epipolar_ratio: float = 2.0
-    """`auto` distrusts the calibration (and maps incrementally, estimating the mount by hand-eye) when the
-    robot-frame poses leave the verified matches further from their epipolar lines than this factor times
-    the match noise (each pair's own geometry), measured on pairs that rotate >= 10 deg."""
+    """The calibration check warns when the robot-frame poses leave the verified matches further from their
+    epipolar lines than this factor times the match noise (each pair's own geometry), measured on pairs that
+    rotate >= 10 deg, matches fixed to the camera left out."""
     min_registration_rate: float = 0.9
-    """`auto` falls back to incremental mapping when fewer images than this fraction observe known-pose
-    triangulated points; the sfm stage's quality gate also fails below it (images registered or observing
-    points)."""
+    """`auto` maps incrementally (aligned with the given mount) when fewer images than this fraction observe
+    known-pose triangulated points; the sfm stage's quality gate also fails below it (images registered or
+    observing points)."""
     features: FeatureOptions = field(default_factory=FeatureOptions)
     """SIFT extraction."""
     matching: MatchingOptions = field(default_factory=MatchingOptions)

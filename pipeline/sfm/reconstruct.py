@@ -109,6 +109,7 @@ class SfmResult:
                 "match_noise_px": epi.own_px,
                 "ratio": epi.ratio,
                 "pairs": epi.pairs,
+                "camera_fixed_fraction": epi.camera_fixed_fraction,
             },
             ground_truth=ground_truth,
         )
@@ -198,31 +199,34 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
         log.info("calibration check: the robot-frame poses leave the verified matches %.3f px (median Sampson) off "
                  "their epipolar lines, the pairs' own geometry %.3f px (%d pairs, ratio %.2f, max %.1f)",
                  epi.robot_px, epi.own_px, epi.pairs, epi.ratio, auto_max_epipolar_ratio)
-        rec, reg, err, rate = None, 0, float("inf"), 0.0
-        if mode != "auto" or calibration_ok:
-            t = time.perf_counter()
-            rec = known_pose_reconstruction(database, image_dir, work_dir / "known_poses", robot_from_cam, mapper,
-                                            seed, features.upscale)
-            rescale_to_native(rec, features.upscale, K, image_size)
-            timings["reconstruction_s"] = time.perf_counter() - t
-            reg = _registered_known(rec, mapper.min_observations_per_image)
-            err = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("inf")
-            rate = reg / len(frames)
-        if mode == "auto" and (not calibration_ok or rate < auto_min_registration_rate):
-            fallback = KnownPoseAttempt(calibration_consistent=bool(calibration_ok),
-                                        registration_rate=rate if rec is not None else None,
-                                        points3d=int(rec.num_points3D()) if rec is not None else None)
-            chosen, align_mount = "incremental", None
-            why = (f"the robot-frame poses leave the verified matches {epi.robot_px:.2f} px off their epipolar "
-                   f"lines, {epi.ratio:.1f}x the match noise of {epi.own_px:.2f} px, max {auto_max_epipolar_ratio}x"
-                   if rec is None else
-                   f"known-pose triangulation leaves {rate:.0%} of images observing points, min "
-                   f"{auto_min_registration_rate:.0%}")
-            reason = (f"eef_from_cam is given, but it disagrees with the images ({why}): incremental mapping and "
-                      "hand-eye instead")
+        if not calibration_ok:
+            # A given calibration is used as given: a check can be fooled (too few scene features, a wrong K), and
+            # a wrong mount shows again downstream (the splat's held-out frames, the embedding's gap).
+            warning = (f"eef_from_cam is given, but the robot-frame poses leave the verified matches "
+                       f"{epi.robot_px:.2f} px off their epipolar lines, {epi.ratio:.1f}x the match noise of "
+                       f"{epi.own_px:.2f} px (max {auto_max_epipolar_ratio}x; {epi.camera_fixed_fraction:.0%} of "
+                       "the matches left out as fixed to the camera)")
+            log.warning("%s: using it as given%s", warning, "; set sfm.trust_calibration false to estimate the "
+                        "mount by hand-eye instead" if mode == "auto" else "")
+            reason += f" ({warning})"
+        t = time.perf_counter()
+        rec = known_pose_reconstruction(database, image_dir, work_dir / "known_poses", robot_from_cam, mapper,
+                                        seed, features.upscale)
+        rescale_to_native(rec, features.upscale, K, image_size)
+        timings["reconstruction_s"] = time.perf_counter() - t
+        reg = _registered_known(rec, mapper.min_observations_per_image)
+        err = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("inf")
+        rate = reg / len(frames)
+        if mode == "auto" and rate < auto_min_registration_rate:
+            # Too few images observe triangulated points: incremental mapping registers more, and the given mount
+            # still places the model in the robot frame (it is never replaced).
+            fallback = KnownPoseAttempt(calibration_consistent=bool(calibration_ok), registration_rate=rate,
+                                        points3d=int(rec.num_points3D()))
+            chosen = "incremental"
+            reason = (f"known-pose triangulation leaves {rate:.0%} of images observing points, min "
+                      f"{auto_min_registration_rate:.0%}: incremental mapping, aligned with the given eef_from_cam")
             log.warning("%s", reason)
         else:
-            assert rec is not None
             step("known-pose triangulation")
             log.info("known poses: %d points, %d/%d images observe >= %d points, %.2f px", rec.num_points3D(), reg,
                      len(frames), mapper.min_observations_per_image, err)
