@@ -120,3 +120,56 @@ def test_an_unknown_control_is_refused() -> None:
 
     with pytest.raises(ConfigError, match="robosuite.control"):
         RobosuiteConfig(control="torque")
+
+
+class Descend:
+    """A robomimic action that moves straight down at half the controller's speed, gripper open."""
+
+    def act(self, image: np.ndarray, world_from_eef: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+        return np.array([0.0, 0.0, -0.5, 0.0, 0.0, 0.0, -1.0])
+
+
+class Floor(Ceiling):
+    """S = {z >= floor}: h = z - floor (the delta-pose constraint du_z >= -alpha dt h)."""
+
+    h_out = -1.0
+    axes = SimpleNamespace(lower=(-1.0, -1.0, 0.0, -3.2, -3.2, -3.2), upper=(1.0, 1.0, 2.0, 3.2, 3.2, 3.2))
+
+    def h(self, pos, quat):
+        return float(pos[2] - self.top)
+
+    def h_batch(self, pos, quat):
+        return np.asarray(pos)[:, 2] - self.top
+
+    def filter(self, pos, quat, u_nominal, alpha, u_min, u_max, dt, action="twist"):
+        self.calls.append(action)
+        u = np.clip(np.asarray(u_nominal, float), u_min, u_max)
+        h, rate = self.h(pos, quat), alpha * (dt if action == "delta_pose" else 1.0)
+        status = "ok"
+        if u[2] < -rate * h:
+            u[2], status = min(-rate * h, u_max[2]), "intervened"
+        return SimpleNamespace(u=u, h=h, intervened=not np.array_equal(u, u_nominal), status=status)
+
+
+def test_the_evaluate_stage_runs_the_physics_world(tmp_path) -> None:
+    """evaluate.run with backend robosuite, control osc: raw descends through the floor of S; safe keeps the
+    realized poses above it up to the tracking error the metrics report."""
+    import json
+
+    require_sim()
+    from pipeline.robosuite_world import RobosuiteConfig
+
+    rs = RobosuiteConfig(width=32, height=32, control="osc")
+    floor = Floor(0.95)  # 6 cm below the Panda's home grip site in Lift
+    cfg = evaluate.EvaluateConfig(backend="robosuite", robosuite=rs, conditions=("clean", "ood1"),
+                                  modes=("raw", "safe"), out_dir=tmp_path / "eval", rollouts=1,
+                                  world=WorldConfig(horizon=40), recovery_steps=3, h_tol=0.003, alpha=10.0,
+                                  direct_states=0)
+    evaluate.run(cfg, policy=Descend(), safe_set=floor)
+    m = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert set(floor.calls) == {"delta_pose"}
+    assert m["clean"]["raw"]["h_negative_rate"] > 0  # the raw descent leaves S within the horizon
+    for cond in ("clean", "ood1"):
+        safe = m[cond]["safe"]
+        assert safe["violation_rate"] == 0.0  # h_tol 3 mm: the measured tracking margin
+        assert 0 < safe["tracking_error_m_p95"] < 0.02  # OSC lags the commanded 12.5 mm steps
