@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.io import atomic_output, to_jsonable
+from pipeline.robosuite_world import grasp_orientation, world_from_camera
 from pipeline.sources.common import intrinsics_from_fovy
 from safeset.conventions import make_pose, pose_from_pos_quat, so3_exp, so3_log
 from safeset.errors import ConfigError
@@ -138,14 +139,6 @@ def _arm(env: Any) -> dict:
     return {"output_max": out_max}
 
 
-def _grasp_orientation(R_down: np.ndarray, cube_quat_xyzw: np.ndarray) -> np.ndarray:
-    """``R_down`` turned about the vertical to the nearest pair of cube faces (a cube repeats every 90 deg)."""
-    cube_x = pose_from_pos_quat(np.zeros(3), cube_quat_xyzw)[:3, 0]
-    turn = np.arctan2(cube_x[1], cube_x[0]) - np.arctan2(R_down[1, 0], R_down[0, 0])
-    turn = (turn + np.pi / 4) % (np.pi / 2) - np.pi / 4
-    return so3_exp(np.array([0.0, 0.0, turn])) @ R_down
-
-
 class _Expert:
     """The scripted expert: phases turn -> approach -> descend -> close -> lift, P-control of the eef pose."""
 
@@ -179,7 +172,7 @@ class _Expert:
 
     def act(self, obs: dict, success: bool) -> np.ndarray:
         cur, cube = self._pose(obs), np.asarray(obs["cube_pos"], float)
-        grasp_R = _grasp_orientation(self.R_down, obs["cube_quat"])
+        grasp_R = grasp_orientation(self.R_down, pose_from_pos_quat(np.zeros(3), obs["cube_quat"])[:3, :3])
         self.count += 1
         if self.phase == "turn":
             action, done = self._toward(cur, self.turn, GRIPPER_OPEN)
@@ -221,8 +214,7 @@ def _camera_truth(env: Any, cfg: LiftDemosConfig) -> dict:
     m, d = env.sim.model._model, env.sim.data._data
     mujoco.mj_forward(m, d)
     cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA)
-    world_from_cam = make_pose(np.asarray(d.cam_xmat[cam], float).reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]),
-                               np.asarray(d.cam_xpos[cam], float))
+    world_from_cam = world_from_camera(d, cam)
     robot = env.robots[0]
     arm = robot.arms[0]
     hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name[arm])

@@ -54,6 +54,21 @@ _IK_STEP_M, _IK_STEP_RAD = 0.03, 0.15  # largest task-space step of one IK itera
 _OOD_TRIES = 20
 
 
+def grasp_orientation(R_down: np.ndarray, cube_R: np.ndarray) -> np.ndarray:
+    """``R_down`` [3, 3] turned about the vertical to the nearest pair of faces of a cube with orientation
+    ``cube_R`` [3, 3] (a cube looks the same every 90 degrees)."""
+    turn = np.arctan2(cube_R[1, 0], cube_R[0, 0]) - np.arctan2(R_down[1, 0], R_down[0, 0])
+    turn = (turn + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    return so3_exp(np.array([0.0, 0.0, turn])) @ R_down
+
+
+def world_from_camera(d: Any, cam: int) -> np.ndarray:
+    """MuJoCo camera ``cam``'s pose [4, 4] in OpenCV axes (MuJoCo cameras look along -z with y up); the camera
+    poses come from mj_camlight, so run mj_forward first."""
+    return make_pose(np.asarray(d.cam_xmat[cam], float).reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]),
+                     np.asarray(d.cam_xpos[cam], float))
+
+
 @dataclass
 class RobosuiteConfig:
     """The robosuite Lift world of the evaluate stage's ``robosuite`` backend."""
@@ -192,12 +207,8 @@ class RobosuiteWorld:
     def _new_grasp(self) -> None:
         """The grasp pose of the cube where robosuite placed it (see the class docstring)."""
         cube = self.env.cube_body_id
-        p = np.asarray(self.d.xpos[cube], float)
-        cube_x = np.asarray(self.d.xmat[cube], float).reshape(3, 3)[:, 0]
-        home_x = self._home_R[:, 0]
-        turn = np.arctan2(cube_x[1], cube_x[0]) - np.arctan2(home_x[1], home_x[0])
-        turn = (turn + np.pi / 4) % (np.pi / 2) - np.pi / 4  # a cube looks the same every 90 degrees
-        self.grasp = make_pose(so3_exp(np.array([0.0, 0.0, turn])) @ self._home_R, p)
+        cube_R = np.asarray(self.d.xmat[cube], float).reshape(3, 3)
+        self.grasp = make_pose(grasp_orientation(self._home_R, cube_R), np.asarray(self.d.xpos[cube], float))
 
     def _solve_ik(self, target: np.ndarray) -> None:
         """Set the arm joints so that the eef reaches ``target`` [4, 4] (damped least squares, joint limits)."""
@@ -335,10 +346,8 @@ class RobosuiteWorld:
 
     def eef_from_cam(self) -> np.ndarray:
         """The camera mount [4, 4] in OpenCV axes (MuJoCo cameras look along -z with y up)."""
-        self._mj.mj_forward(self.m, self.d)  # camera poses come from mj_camlight, not mj_kinematics
-        world_from_cam = make_pose(np.asarray(self.d.cam_xmat[self._cam], float).reshape(3, 3) @ np.diag([1, -1, -1]),
-                                   np.asarray(self.d.cam_xpos[self._cam], float))
-        return np.linalg.inv(self._eef()) @ world_from_cam
+        self._mj.mj_forward(self.m, self.d)
+        return np.linalg.inv(self._eef()) @ world_from_camera(self.d, self._cam)
 
     def close(self) -> None:
         """Free the renderer."""
