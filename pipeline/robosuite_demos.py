@@ -7,6 +7,7 @@ every step; a scripted expert commands delta-pose actions as robomimic records t
 daz] in [-1, 1], scaled by the controller's ``output_max`` 0.05 m / 0.5 rad per step, then the gripper, -1
 open / +1 closed). Each demo:
 
+0. **settle** (not recorded): hold still while the gripper opens fully (robosuite resets it half open);
 1. **turn**: from robosuite's randomized start (cube placement, joint noise), move by a random offset and
    turn by ``start_rotation_deg`` about a random axis: scripted reaches otherwise barely rotate, and SfM and
    hand-eye calibration need rotation between views;
@@ -92,6 +93,9 @@ class LiftDemosConfig:
     """Steps the gripper closes for before lifting."""
     hold_steps: int = 5
     """Steps the environment's success check must hold before the demo ends."""
+    settle_steps: int = 40
+    """Before recording, the arm holds still with the gripper opening for up to this many steps, until the
+    fingers stop moving (robosuite resets them half open)."""
     max_steps: int = 300
     """A demo still not successful after this many steps is dropped."""
     max_attempts_factor: int = 3
@@ -237,6 +241,13 @@ def _rollout(env: Any, cfg: LiftDemosConfig, rng: np.random.Generator, out_max: 
     """One scripted demo from a fresh reset (env.rng reseeded from ``rng``); None if it does not succeed."""
     env.rng.bit_generator.state = np.random.default_rng(rng.integers(2**63)).bit_generator.state
     obs = env.reset()
+    # robosuite resets the fingers half open; they open during the first steps and would move in the image
+    # while the camera moves (SfM's static-pixel mask expects them still). Settle them first, unrecorded.
+    for _ in range(cfg.settle_steps):
+        before = np.asarray(obs["robot0_gripper_qpos"], float)
+        obs, _, _, _ = env.step(np.concatenate([np.zeros(6), [GRIPPER_OPEN]]))
+        if np.abs(np.asarray(obs["robot0_gripper_qpos"], float) - before).max() < 1e-4:
+            break
     expert = _Expert(cfg, obs, rng, out_max)
     rec: dict[str, list] = {k: [] for k in (*OBS_KEYS, "image", "actions", "rewards", "dones", "states")}
     held = 0

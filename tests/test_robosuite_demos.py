@@ -43,6 +43,9 @@ def test_demos_lift_the_cube_and_read_back_through_the_robomimic_source(lift_fil
             assert set(np.unique(actions[:, 6])) <= {-1.0, 1.0}  # gripper open / closed
             assert g["rewards"][-1] == 1.0 and g["dones"][-1] == 1  # robosuite's own success check at the end
             assert g.attrs["num_samples"] == len(actions) == len(g["obs/robot0_eye_in_hand_image"])
+            # The fingers are fully open and still from the first recorded frame until the gripper closes.
+            fingers = g["obs/robot0_gripper_qpos"][: int(np.argmax(actions[:, 6] > 0))]
+            assert np.ptp(fingers[:, 0]) < 2e-3 and fingers[0, 0] > 0.035
     # The reader, with the truth's calibration, gives the same poses and images (flipped to top row first).
     ds = read_robomimic(path, RobomimicConfig(), CameraConfig(K=truth["K"], eef_from_cam=truth["eef_from_cam"]))
     # robomimic files have train / valid masks only: the reader halves valid into calib and test
