@@ -2,7 +2,7 @@
 
 Layout (documented in README.md, "Demo store schema")::
 
-    demos.zarr/                      attrs: schema, schema_version (2), episodes, train, calib, test,
+    demos.zarr/                      attrs: schema, schema_version (3), episodes, train, calib, test,
                                             camera, eef_from_cam, eef_from_cam_known, world_from_goal,
                                             source, conventions, extra
       episodes/<name>/images         [T, H, W, 3] uint8   eye-in-hand RGB, top row first
@@ -18,7 +18,12 @@ Three disjoint episode splits (DESIGN.md correction 9), each non-empty, together
 - ``calib``: the RECOG anchor, tau, monitor thresholds;
 - ``test``: every reported coverage number.
 
-Schema version 1 had one ``heldout`` list; such a store is refused (rerun ``dvc repro demos``).
+The ``camera`` attribute is the eye-in-hand camera's :class:`safeset.camera.CameraModel` record (name, model,
+K, D, width, height: pinhole, OpenCV radial-tangential or fisheye; images are stored as the camera took them,
+distorted).
+
+Schema version 1 had one ``heldout`` list, version 2 no lens model; such stores are refused (rerun
+``dvc repro demos``).
 """
 
 from __future__ import annotations
@@ -31,11 +36,12 @@ import numpy as np
 import zarr
 
 from pipeline.io import atomic_output, to_jsonable
+from safeset.camera import CameraModel
 from safeset.conventions import conventions_dict, is_rigid
 from safeset.errors import ConfigError, SafesetInputError
 
 SCHEMA = "safeset.demos"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 SPLITS = ("train", "calib", "test")
 _EPISODE_ARRAYS = ("images", "world_from_eef", "gripper", "actions", "timestamps")
 
@@ -78,7 +84,7 @@ class DemoDataset:
     """A set of episodes from one eye-in-hand camera, plus dataset-level calibration and provenance."""
 
     episodes: list[Episode]
-    K: np.ndarray  # [3, 3] pinhole intrinsics of the eye-in-hand camera
+    K: np.ndarray  # [3, 3] intrinsics of the eye-in-hand camera
     image_size: tuple[int, int]  # (W, H)
     camera_name: str
     eef_from_cam: np.ndarray | None  # [4, 4]; None means unknown (the sfm stage estimates it)
@@ -88,6 +94,14 @@ class DemoDataset:
     source: dict[str, Any]  # kind, path, content_hash
     world_from_goal: np.ndarray | None = None  # [4, 4] goal object pose when the source has it
     extra: dict[str, Any] = field(default_factory=dict)  # source-specific metadata (JSON-able)
+    camera_model: str = "pinhole"  # lens model (safeset.camera.CAMERA_MODELS)
+    D: tuple[float, ...] = ()  # its distortion coefficients, OpenCV's order
+
+    @property
+    def camera(self) -> CameraModel:
+        """The eye-in-hand camera: intrinsics, image size and lens model."""
+        return CameraModel(K=np.asarray(self.K, np.float64), width=int(self.image_size[0]),
+                           height=int(self.image_size[1]), model=self.camera_model, D=tuple(self.D))
 
     def split(self, name: str) -> list[str]:
         """The episode names of split ``name`` (one of ``SPLITS``)."""
@@ -164,6 +178,10 @@ def validate_dataset(ds: DemoDataset, file: str | Path | None = None, allow_unas
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise DemoError(f"intrinsics K must be a finite 3x3 with positive focal lengths, got {K.tolist()}",
                         file=file, key="K")
+    try:
+        ds.camera  # noqa: B018 (validates the lens model and its coefficients)
+    except ConfigError as exc:
+        raise DemoError(str(exc), file=file, key="camera") from exc
     if ds.eef_from_cam is not None and not is_rigid(ds.eef_from_cam, atol=1e-5):
         raise DemoError("eef_from_cam is not a rigid 4x4 transform", file=file, key="eef_from_cam")
     validate_splits(ds, file=file, allow_unassigned=allow_unassigned)
@@ -246,8 +264,7 @@ def write_demo_store(ds: DemoDataset, path: str | Path) -> Path:
             "train": list(ds.train),
             "calib": list(ds.calib),
             "test": list(ds.test),
-            "camera": {"name": ds.camera_name, "K": np.asarray(ds.K, np.float64),
-                       "width": int(ds.image_size[0]), "height": int(ds.image_size[1])},
+            "camera": {"name": ds.camera_name, **ds.camera.to_dict()},
             "eef_from_cam": None if ds.eef_from_cam is None else np.asarray(ds.eef_from_cam, np.float64),
             "eef_from_cam_known": ds.eef_from_cam is not None,
             "world_from_goal": None if ds.world_from_goal is None else np.asarray(ds.world_from_goal, np.float64),
@@ -278,7 +295,7 @@ def read_demo_store(path: str | Path, load_images: bool = True) -> DemoDataset:
     version = attrs.get("schema_version")
     if isinstance(version, int) and version < SCHEMA_VERSION:
         raise DemoError(f"demo store schema_version {version} is older than {SCHEMA_VERSION} (version 1 had one "
-                        "'heldout' split; version 2 has train, calib and test): rerun `dvc repro demos`", file=path)
+                        "'heldout' split, version 2 no lens model): rerun `dvc repro demos`", file=path)
     if version != SCHEMA_VERSION:
         raise DemoError(f"demo store schema_version {version!r} is not {SCHEMA_VERSION} (written by a newer "
                         "safeset?)", file=path)
@@ -305,12 +322,17 @@ def read_demo_store(path: str | Path, load_images: bool = True) -> DemoDataset:
         if "depth" in g:
             depth = g["depth"][...] if load_images else g["depth"]
         episodes.append(Episode(name=name, depth=depth, **arrays))
-    cam = attrs["camera"]
+    try:
+        cam = CameraModel.from_dict(attrs["camera"], "the camera attribute")
+    except ConfigError as exc:
+        raise DemoError(str(exc), file=path, key="camera") from exc
     ds = DemoDataset(
         episodes=episodes,
-        K=np.asarray(cam["K"], np.float64),
-        image_size=(int(cam["width"]), int(cam["height"])),
-        camera_name=cam["name"],
+        K=cam.K,
+        image_size=cam.size,
+        camera_name=attrs["camera"].get("name", ""),
+        camera_model=cam.model,
+        D=cam.D,
         eef_from_cam=None if attrs["eef_from_cam"] is None else np.asarray(attrs["eef_from_cam"], np.float64),
         train=list(attrs["train"]),
         calib=list(attrs["calib"]),

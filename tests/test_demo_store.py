@@ -35,7 +35,7 @@ def test_round_trip(tiny_synthetic, tmp_path) -> None:
     assert (back.train, back.calib, back.test) == (ds.train, ds.calib, ds.test)
     assert [back.split_of(e.name) for e in back.episodes] == list(SPLITS)
     attrs = zarr.open_group(str(path), mode="r").attrs
-    assert attrs["schema_version"] == 2 and [attrs[s] for s in SPLITS] == [ds.train, ds.calib, ds.test]
+    assert attrs["schema_version"] == 3 and [attrs[s] for s in SPLITS] == [ds.train, ds.calib, ds.test]
     for a, b in zip(ds.episodes, back.episodes, strict=True):
         np.testing.assert_array_equal(a.images, b.images)
         np.testing.assert_array_equal(a.world_from_eef, b.world_from_eef)
@@ -171,10 +171,13 @@ def test_v1_store_is_refused(tiny_synthetic, tmp_path) -> None:
     for split in ("calib", "test"):
         del attrs[split]
     root.attrs.put({**attrs, "schema_version": 1, "heldout": [ds.episodes[2].name]})
-    with pytest.raises(DemoError, match=r"schema_version 1 is older than 2.*rerun `dvc repro demos`"):
+    with pytest.raises(DemoError, match=r"schema_version 1 is older than 3.*rerun `dvc repro demos`"):
         read_demo_store(path)
-    root.attrs["schema_version"] = 3
-    with pytest.raises(DemoError, match="schema_version 3 is not 2"):
+    root.attrs["schema_version"] = 2
+    with pytest.raises(DemoError, match=r"schema_version 2 is older than 3 .*no lens model"):
+        read_demo_store(path)
+    root.attrs["schema_version"] = 4
+    with pytest.raises(DemoError, match="schema_version 4 is not 3"):
         read_demo_store(path)
 
 
@@ -205,3 +208,19 @@ def test_assign_seeded_splits_round_trips(tiny_synthetic, tmp_path) -> None:
     assert ds.train == [] and split.episodes is ds.episodes  # a copy; the fixture is untouched
     back = read_demo_store(write_demo_store(split, tmp_path / "d.zarr"))
     assert (back.train, back.calib, back.test) == (split.train, split.calib, split.test)
+
+
+def test_lens_model_round_trips(tiny_synthetic, tmp_path) -> None:
+    _, ds = tiny_synthetic
+    fish = dataclasses.replace(_copy(ds), camera_model="fisheye", D=(0.05, -0.01, 0.002, -0.0005))
+    back = read_demo_store(write_demo_store(fish, tmp_path / "demos.zarr"))
+    assert back.camera == fish.camera and back.camera.model == "fisheye"
+    assert back.camera.D == (0.05, -0.01, 0.002, -0.0005)
+
+
+def test_distortion_without_a_model_is_refused(tiny_synthetic, tmp_path) -> None:
+    _, ds = tiny_synthetic
+    bad = dataclasses.replace(_copy(ds), D=(0.1, 0.0, 0.0, 0.0, 0.0))
+    with pytest.raises(DemoError, match=r"camera: .*'pinhole' takes 0 distortion coefficients.*needs model"):
+        write_demo_store(bad, tmp_path / "demos.zarr")
+    assert not (tmp_path / "demos.zarr").exists()

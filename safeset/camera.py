@@ -1,0 +1,197 @@
+"""Camera models of the eye-in-hand camera: pinhole, OpenCV radial-tangential, and fisheye (equidistant).
+
+The models and their coefficients are OpenCV's, so a calibration from OpenCV (``cv2.calibrateCamera``,
+``cv2.fisheye.calibrate``) or a ROS ``CameraInfo`` carries over as it is. numpy only: the runtime projects the
+goal through the model for FOV. The pipeline's image operations on these models (undistortion, per-pixel
+rays, rendering through the model) use OpenCV itself (:mod:`pipeline.camera`); the tests check this module's
+projection against ``cv2.projectPoints`` / ``cv2.fisheye.projectPoints``.
+
+Convention:
+    Camera axes are OpenCV's (x right, y down, z forward). A point p_c = (X, Y, Z) in the camera has normalized
+    coordinates (x, y) = (X / Z, Y / Z); the model distorts them to (x_d, y_d), and the pixel is
+    K (x_d, y_d, 1). Pixel coordinates put the first pixel's top-left corner at (0, 0) and its centre at
+    (0.5, 0.5), as everywhere in safeset (the ray caster casts through pixel centres; FOV counts u in [0, W)).
+    OpenCV's formulas depend on K only, so they carry over; only ``cv2.remap`` indexes pixels by their centres
+    (:mod:`pipeline.camera` shifts by 0.5 there).
+
+    - ``pinhole``: no coefficients; (x_d, y_d) = (x, y).
+    - ``opencv`` (ROS ``plumb_bob`` with 5, ``rational_polynomial`` with 8 coefficients):
+      D = (k1, k2, p1, p2[, k3[, k4, k5, k6]]), r^2 = x^2 + y^2,
+      radial = (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6),
+      x_d = x radial + 2 p1 x y + p2 (r^2 + 2 x^2), y_d = y radial + p1 (r^2 + 2 y^2) + 2 p2 x y.
+    - ``fisheye`` (ROS ``equidistant``, OpenCV ``cv2.fisheye``): D = (k1, k2, k3, k4), r = |(x, y)|,
+      theta = atan(r), theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8),
+      (x_d, y_d) = (theta_d / r) (x, y).
+
+    A polynomial model folds back beyond some radius (a point far outside the image would land inside it):
+    ``max_radius`` is the largest undistorted radius r up to which the distorted radius keeps growing, and
+    points beyond it (or behind the camera) do not project.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from safeset.errors import ConfigError
+
+CameraModelName = Literal["pinhole", "opencv", "fisheye"]
+CAMERA_MODELS: tuple[str, ...] = ("pinhole", "opencv", "fisheye")
+N_COEFFS: dict[str, tuple[int, ...]] = {"pinhole": (0,), "opencv": (4, 5, 8), "fisheye": (4,)}
+"""How many distortion coefficients each model takes (opencv's are padded with zeros to 8)."""
+MAX_RADIUS_CAP = 20.0  # undistorted radius (tan of about 87 deg) beyond which nothing is projected
+
+
+def _radius_profile(model: str, D: tuple[float, ...], r: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The distorted radius r_d(r) along the x axis (p1 = p2 = 0 there does not hold in general; the radial
+    part is what folds back)."""
+    if model == "opencv":
+        k1, k2, _, _, k3, k4, k5, k6 = D
+        r2 = r * r
+        return r * (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    if model == "fisheye":
+        t = np.arctan(r)
+        t2 = t * t
+        return t * (1 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3]))))
+    return r
+
+
+def _max_radius(model: str, D: tuple[float, ...]) -> float:
+    if model == "pinhole" or not any(D):
+        return MAX_RADIUS_CAP
+    r = np.linspace(0.0, MAX_RADIUS_CAP, 20001)
+    rd = _radius_profile(model, D, r)
+    with np.errstate(all="ignore"):
+        bad = np.flatnonzero(~(np.diff(rd) > 0) | ~np.isfinite(rd[1:]))
+    return MAX_RADIUS_CAP if len(bad) == 0 else float(r[bad[0]])
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Intrinsics, image size and lens model of one camera (see the module docstring for the formulas).
+
+    Args:
+        K: [3, 3] intrinsics (fx, fy > 0).
+        width, height: image size in pixels.
+        model: ``pinhole``, ``opencv`` or ``fisheye``.
+        D: the model's distortion coefficients, in OpenCV's order (``opencv``: 4, 5 or 8; ``fisheye``: 4;
+            ``pinhole``: none). ``opencv``'s are stored padded with zeros to 8.
+
+    Raises:
+        ConfigError: an unknown model, a wrong number of coefficients, non-finite values, or coefficients
+            given to a pinhole.
+    """
+
+    K: NDArray[np.float64]
+    width: int
+    height: int
+    model: str = "pinhole"
+    D: tuple[float, ...] = ()
+    max_radius: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ConfigError(f"camera K must be a finite 3x3 with positive focal lengths, got {K.tolist()}")
+        if not (int(self.width) > 0 and int(self.height) > 0):
+            raise ConfigError(f"camera size must be positive, got {self.width} x {self.height}")
+        if self.model not in CAMERA_MODELS:
+            raise ConfigError(f"unknown camera model {self.model!r} (supported: {', '.join(CAMERA_MODELS)})")
+        D = tuple(float(d) for d in np.asarray(self.D, dtype=np.float64).ravel())
+        if len(D) not in N_COEFFS[self.model]:
+            want = " or ".join(str(n) for n in N_COEFFS[self.model])
+            hint = " (non-zero distortion needs model 'opencv' or 'fisheye')" if self.model == "pinhole" else ""
+            raise ConfigError(f"camera model {self.model!r} takes {want} distortion coefficients, got {len(D)}: "
+                              f"{list(D)}{hint}")
+        if not all(math.isfinite(d) for d in D):
+            raise ConfigError(f"camera distortion coefficients must be finite, got {list(D)}")
+        if self.model == "opencv":
+            D = D + (0.0,) * (8 - len(D))
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        object.__setattr__(self, "D", D)
+        object.__setattr__(self, "max_radius", _max_radius(self.model, D))
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height)."""
+        return self.width, self.height
+
+    @property
+    def is_pinhole(self) -> bool:
+        """True when the model does not distort (a pinhole, or zero coefficients)."""
+        return self.model == "pinhole" or not any(self.D)
+
+    def distort(self, xy: ArrayLike) -> NDArray[np.float64]:
+        """Distorted normalized coordinates [N, 2] of undistorted ones ``xy`` [N, 2]."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        x, y = xy[:, 0], xy[:, 1]
+        if self.model == "opencv":
+            k1, k2, p1, p2, k3, k4, k5, k6 = self.D
+            r2 = x * x + y * y
+            radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+            return np.stack([xd, yd], axis=1)
+        if self.model == "fisheye":
+            r = np.hypot(x, y)
+            t = np.arctan(r)
+            t2 = t * t
+            td = t * (1 + t2 * (self.D[0] + t2 * (self.D[1] + t2 * (self.D[2] + t2 * self.D[3]))))
+            with np.errstate(all="ignore"):
+                s = np.where(r > 1e-12, td / np.where(r > 1e-12, r, 1.0), 1.0)
+            return xy * s[:, None]
+        return xy.copy()
+
+    def project(self, p_cam: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """(uv [N, 2] pixels, valid [N]) of camera-frame points [N, 3]; valid: in front (Z > 1e-6) and within
+        ``max_radius`` (uv is NaN where not valid)."""
+        p = np.asarray(p_cam, dtype=np.float64).reshape(-1, 3)
+        z = p[:, 2]
+        front = z > 1e-6
+        with np.errstate(all="ignore"):
+            xy = p[:, :2] / np.where(front, z, 1.0)[:, None]
+        valid = front & (np.hypot(xy[:, 0], xy[:, 1]) <= self.max_radius)
+        d = self.distort(np.where(valid[:, None], xy, 0.0))
+        uv = d @ self.K[:2, :2].T + self.K[:2, 2]
+        uv[~valid] = np.nan
+        return uv, valid
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able record: {"model", "K", "D", "width", "height"} (D as given, opencv's padded to 8)."""
+        return {"model": self.model, "K": self.K.tolist(), "D": list(self.D), "width": self.width,
+                "height": self.height}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], where: str = "camera") -> CameraModel:
+        """The camera of a :meth:`to_dict` record (``model`` and ``D`` default to a pinhole).
+
+        Raises:
+            ConfigError: naming ``where`` and the missing or bad key.
+        """
+        for key in ("K", "width", "height"):
+            if key not in d:
+                raise ConfigError(f"{where} lacks {key!r}")
+        try:
+            return cls(K=np.asarray(d["K"], dtype=np.float64), width=int(d["width"]), height=int(d["height"]),
+                       model=str(d.get("model") or "pinhole"), D=tuple(d.get("D") or ()))
+        except (ConfigError, TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+
+    def __eq__(self, other: object) -> bool:
+        return (isinstance(other, CameraModel) and self.model == other.model and self.size == other.size
+                and self.D == other.D and np.array_equal(self.K, other.K))
+
+    def __hash__(self) -> int:
+        return hash((self.model, self.size, self.D, self.K.tobytes()))
+
+
+def pinhole(K: ArrayLike, width: int, height: int) -> CameraModel:
+    """A pinhole camera."""
+    return CameraModel(K=np.asarray(K, dtype=np.float64), width=width, height=height)
