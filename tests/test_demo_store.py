@@ -221,6 +221,6 @@ def test_lens_model_round_trips(tiny_synthetic, tmp_path) -> None:
 def test_distortion_without_a_model_is_refused(tiny_synthetic, tmp_path) -> None:
     _, ds = tiny_synthetic
     bad = dataclasses.replace(_copy(ds), D=(0.1, 0.0, 0.0, 0.0, 0.0))
-    with pytest.raises(DemoError, match=r"camera: .*'pinhole' takes 0 distortion coefficients.*needs model"):
+    with pytest.raises(DemoError, match=r"key 'camera': .*'pinhole' takes 0 distortion coefficients.*needs model"):
         write_demo_store(bad, tmp_path / "demos.zarr")
     assert not (tmp_path / "demos.zarr").exists()
