@@ -6,6 +6,7 @@ stages:
       - stages/demos.py
       - stages/common.py
       - pipeline/__init__.py
+      - pipeline/camera.py
       - pipeline/demo_store.py
       - pipeline/io.py
       - pipeline/synthetic.py
@@ -65,6 +66,7 @@ stages:
       - stages/embed.py
       - stages/common.py
       - pipeline/__init__.py
+      - pipeline/camera.py
       - pipeline/recog.py
       - pipeline/encoders
       - pipeline/policy.py
@@ -101,6 +103,7 @@ stages:
       - stages/sfm.py
       - stages/common.py
       - pipeline/__init__.py
+      - pipeline/camera.py
       - pipeline/sfm
       - pipeline/sim3.py
       - pipeline/masks.py
@@ -127,6 +130,7 @@ stages:
       - stages/splat.py
       - stages/common.py
       - pipeline/__init__.py
+      - pipeline/camera.py
       - pipeline/splat
       - pipeline/masks.py
       - pipeline/demo_store.py
@@ -161,6 +165,7 @@ stages:
       - stages/score.py
       - stages/common.py
       - pipeline/__init__.py
+      - pipeline/camera.py
       - pipeline/candidates.py
       - pipeline/scoring.py
       - pipeline/calibration.py
@@ -226,6 +231,7 @@ stages:
       - stages/score.py
       - stages/common.py
       - pipeline/__init__.py
+      - pipeline/camera.py
       - pipeline/world.py
       - pipeline/robosuite_world.py
       - pipeline/synthetic.py

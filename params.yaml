@@ -15,6 +15,8 @@ demos:
     fovy_deg: null
     K: null
     eef_from_cam: null
+    model: ''
+    D: null
     file: inputs/none
   synthetic:
     n_demos: 24
@@ -22,6 +24,8 @@ demos:
     width: 128
     height: 128
     fovy_deg: 70.0
+    camera_model: pinhole
+    distortion: []
     fps: 10.0
     seed: 0
     distractor: false
@@ -280,11 +284,14 @@ sfm:
     attempts: 2
     min_inlier_fraction: 0.9
   sim3_max_error_m: 0.01
+  sim3_max_error_depth_fraction: 0.02
   refine_alignment: true
   handeye_pairs: 3000
   handeye_min_rotation_deg: 5.0
+  handeye_max_cv2_rotation_diff_deg: 2.0
   min_registration_rate: 0.9
   max_alignment_rmse_m: 0.01
+  max_alignment_rmse_depth_fraction: 0.02
   min_alignment_inlier_fraction: 0.8
   num_threads: -1
   seed: 0

@@ -2,7 +2,8 @@
 
 Prints single-call latency (p50/p99) of ``SafeSet.h``, ``h_and_grad`` and ``filter`` for each available
 backend next to ``RegularGridInterpolator`` evaluating h alone (the stored node h) on the same grid, the
-batched throughput, the filter's status mix, the memory held and the load time.
+batched throughput, the filter's status mix, the memory held and the load time; then the per-call cost of a
+fisheye lens (FOV projected through it) as a ratio to the pinhole, measured in the same run on the same poses.
 
     python benchmarks/bench_runtime.py                       # builds a tabletop artifact with write_safeset
     python benchmarks/bench_runtime.py --shape 20 20 16 7 7 7
@@ -35,10 +36,13 @@ from safeset.schema import (
     write_safeset,
 )
 
+FISHEYE_D = (0.08, -0.04, 0.01, -0.002)  # the lens of the fisheye comparison (OpenCV's k1..k4)
 
-def synthetic_artifact(path: Path, shape: tuple[int, ...], layout: str) -> Path:
+
+def synthetic_artifact(path: Path, shape: tuple[int, ...], layout: str, lens: str = "pinhole") -> Path:
     """A tabletop-sized grid: a goal on the table, the eef above it looking down, a smooth rho field on a
-    ball of support (about half the positions), written by write_safeset (h, sdist computed there)."""
+    ball of support (about half the positions), written by write_safeset (h, sdist computed there); ``lens``
+    "fisheye" gives the camera the lens FISHEYE_D (the same K)."""
     lower = np.array([0.3, -0.3, 0.1, -0.9, -0.9, -0.9])
     upper = np.array([0.9, 0.3, 0.6, 0.9, 0.9, 0.9])
     step = (upper - lower) / (np.array(shape) - 1)
@@ -55,7 +59,8 @@ def synthetic_artifact(path: Path, shape: tuple[int, ...], layout: str) -> Path:
     r2 = (ax[0] - goal[0]) ** 2 + (ax[1] - goal[1]) ** 2 + (ax[2] - 0.3) ** 2
     support = np.broadcast_to(r2 < 0.25**2, tuple(shape))
     K = np.array([[70.0, 0.0, 42.0], [0.0, 70.0, 42.0], [0.0, 0.0, 1.0]])
-    camera = Camera(K=K, width=84, height=84, eef_from_cam=make_pose(np.eye(3), [0.0, 0.03, 0.0]))
+    camera = Camera(K=K, width=84, height=84, eef_from_cam=make_pose(np.eye(3), [0.0, 0.03, 0.0]),
+                    **({"model": "fisheye", "D": FISHEYE_D} if lens == "fisheye" else {}))
     constraints = {"d_min": 0.05, "d_max": 0.6, "z_min": 0.12, "theta_max_deg": 55.0, "table_scale": 0.05,
                    "near_goal": 0.08}
     return write_safeset(
@@ -187,6 +192,33 @@ def main() -> None:
 
     print(f"\nmemory: {ss.nbytes / 1e6:.1f} MB held (dense node table (rho, sdist, support) x {ss.axes.n_nodes}, "
           f"{ss._t.dtype}); the stored h alone as float64 would be {h_dense.nbytes / 1e6:.1f} MB")
+
+    # A fisheye lens: the same grid written with the lens (or, for --artifact, the same table with the lens
+    # swapped in), the same poses and nominal actions; ratio = fisheye p50 / pinhole p50 (best of 3 rounds).
+    if args.artifact is None:
+        fpath = Path(tmp.name) / ("fisheye.zarr" + (".zip" if args.layout == "zip" else ""))
+        synthetic_artifact(fpath, tuple(args.shape), args.layout, lens="fisheye")
+        fish = {b: safeset.load(fpath, backend=b) for b in backends}
+        how = "the same grid written with the lens"
+    else:
+        attrs = dict(ss.attrs, camera={**ss.attrs["camera"], "model": "fisheye", "D": list(FISHEYE_D)})
+        fish = {b: safeset.SafeSet(axes=ss.axes, attrs=attrs, table=ss._t, backend=b) for b in backends}
+        how = "the artifact's table with the lens swapped in"
+    print(f"\nfisheye lens D={list(FISHEYE_D)} vs pinhole ({how}); ratio = fisheye p50 / pinhole p50, best of 3")
+    for b in backends:
+        m = n if b == "numba" else min(n, args.numpy_calls)
+        for name, call, al in [("h_and_grad", lambda s, p, q: s.h_and_grad(p, q), single_h[:m]),
+                               ("filter", lambda s, p, q, u: s.filter(p, q, u), single_f[:m]),
+                               ("filter (box bounds)", lambda s, p, q, u: s.filter(p, q, u, **box), single_f[:m])]:
+            best = {"pinhole": np.inf, "fisheye": np.inf}
+            for _ in range(3):  # interleaved rounds: drift on a shared machine hits both alike
+                for lens, s in (("pinhole", sets[b]), ("fisheye", fish[b])):
+                    best[lens] = min(best[lens], latency(lambda *a, s=s, call=call: call(s, *a), al)[0])
+            print(f"  {b + ' ' + name:34s} pinhole p50 {best['pinhole']:8.2f}  fisheye p50 {best['fisheye']:8.2f}"
+                  f"   ratio {best['fisheye'] / best['pinhole']:5.2f}x")
+        mix = Counter(fish[b].filter(*a, **box).status for a in single_f[:m])
+        print(f"  {b} fisheye filter status mix (box bounds): "
+              + ", ".join(f"{k} {v / m:.1%}" for k, v in mix.most_common()))
     tmp.cleanup()
 
 

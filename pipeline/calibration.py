@@ -1,11 +1,11 @@
 """tau and the off-node margin, calibrated on the h the robot evaluates; the fidelity of that h off the nodes.
 
-The shipped safe-set function (schema v2, :mod:`safeset.runtime`) is
+The shipped safe-set function (schema v3, :mod:`safeset.runtime`) is
 
     h_grid(x) = min(FOV(x) * rho(xi) - tau_grid, kappa * m_low(x))
 
-with FOV and m_low computed in closed form at the pose and only rho = RECOG x visible interpolated from the
-nodes. The safe set it stands for is S = {h_direct >= 0}, h_direct = min(FOV * RECOG * visible - tau, kappa
+with FOV (through the camera's lens) and m_low computed in closed form at the pose and only rho = RECOG x
+visible interpolated from the nodes. The safe set it stands for is S = {h_direct >= 0}, h_direct = min(FOV * RECOG * visible - tau, kappa
 * m_low) scored directly at the pose (render + encoder). Interpolating rho errs off the nodes, so the grid
 ships ``tau_grid = tau + margin``: the margin is the smallest that keeps the share of poses the grid calls
 inside but S does not (false inside) under ``false_inside_target`` on the *calib* probes, and tau is the
@@ -36,6 +36,7 @@ from pipeline.scoring import (
     interpolate,
     low_dim_margin,
 )
+from safeset.camera import CameraModel
 from safeset.errors import SafesetInputError
 
 log = logging.getLogger("safeset.calibration")
@@ -59,10 +60,11 @@ class GridTerms:
 
 def grid_terms(rho: np.ndarray, lower: np.ndarray, step: np.ndarray, xi: np.ndarray, world_from_eef: np.ndarray,
                eef_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
-               fov_sigma: float, constraints: LowDimConstraints) -> GridTerms:
-    """:class:`GridTerms` at poses (xi [N, 6] and the same poses as world_from_eef [N, 4, 4])."""
+               fov_sigma: float, constraints: LowDimConstraints, *, camera: CameraModel | None = None) -> GridTerms:
+    """:class:`GridTerms` at poses (xi [N, 6] and the same poses as world_from_eef [N, 4, 4]); FOV through the
+    lens of ``camera`` (its K and size are ``K``, ``image_size``; None: a pinhole), as the runtime computes it."""
     W, H = image_size
-    fov, _, _ = fov_score(world_from_eef @ eef_from_cam, goal, K, W, H, fov_sigma)
+    fov, _, _ = fov_score(world_from_eef @ eef_from_cam, goal, K, W, H, fov_sigma, camera=camera)
     return GridTerms(fov, interpolate(rho, lower, step, xi, 0.0), low_dim_margin(world_from_eef, goal, constraints))
 
 

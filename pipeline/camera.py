@@ -159,11 +159,19 @@ def covering_pinhole(cam: CameraModel, max_scale: float = 4.0) -> CameraModel:
     u_lo, u_hi = fx * xy[:, 0].min() - 1, fx * xy[:, 0].max() + 1
     v_lo, v_hi = fy * xy[:, 1].min() - 1, fy * xy[:, 1].max() + 1
     W, H = int(np.ceil(u_hi - u_lo)), int(np.ceil(v_hi - v_lo))
-    if W > max_scale * cam.width or H > max_scale * cam.height:
+    if max(W / cam.width, H / cam.height) > max_scale:
         raise ConfigError(f"the {cam.model} lens (D={list(cam.D)}) needs a {W} x {H} pinhole view to render its "
                           f"{cam.width} x {cam.height} image (over {max_scale:g}x): too wide for one pinhole render")
     K = np.array([[fx, 0.0, -u_lo], [0.0, fy, -v_lo], [0.0, 0.0, 1.0]])
     return CameraModel(K=K, width=W, height=H)
+
+
+def _numpy(x: Any) -> np.ndarray:
+    """numpy of a numpy or torch array (as :func:`pipeline.views._numpy`; importing that module here would make
+    every stage that renders through a lens depend on the score stage's modules)."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
 
 
 @dataclass
@@ -196,8 +204,6 @@ class DistortingRenderer:
                               f", asked for K={np.asarray(K).tolist()}")
         if (width, height) not in ((None, None), self.camera.size):
             raise ConfigError(f"this renderer draws {self.camera.size} images, asked for {(width, height)}")
-        from pipeline.views import _numpy
-
         poses = world_from_cam if np.ndim(world_from_cam) == 3 else np.asarray(world_from_cam)[None]
         out = self.renderer.render(poses, self.pinhole.K, self.pinhole.width, self.pinhole.height)
         rgb = _numpy(out.rgb)

@@ -5,7 +5,9 @@ and its pixels must not drive the splat loss. A pixel whose colour barely change
 is static; a small morphological clean-up removes speckle and fills holes.
 
 Convention: a mask is ``bool [H, W]`` with True = static (exclude). pycolmap reads the opposite (white =
-keep), see :func:`colmap_mask_image`.
+keep), see :func:`colmap_mask_image`. A mask is in the pixels of the images it was made from (a mask file: the
+demo images as recorded, distorted by the lens); :func:`undistort_mask` resamples it into the pinhole the sfm
+and splat stages work in.
 """
 
 from __future__ import annotations
@@ -18,13 +20,15 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.io import NO_INPUT, outside_input
+from safeset.camera import CameraModel
 from safeset.errors import ConfigError, SafesetInputError
 
 
 class MaskError(SafesetInputError):
     """A mask file that does not fit the images, or demo images a static mask cannot be made from."""
 
-__all__ = ["MASK_SOURCES", "MaskConfig", "MaskError", "MaskSource", "colmap_mask_image", "iou", "load_mask", "resolve_mask", "save_mask", "static_mask"]
+__all__ = ["MASK_SOURCES", "MaskConfig", "MaskError", "MaskSource", "colmap_mask_image", "iou", "load_mask", "resolve_mask",
+           "save_mask", "static_mask", "undistort_mask"]
 
 
 MaskSource = Literal["auto", "file", "none"]
@@ -38,8 +42,9 @@ class MaskConfig:
     source: MaskSource = "auto"
     """`auto`: detect pixels whose colour barely changes across the stream; `file`: read `path`; `none`: no mask."""
     path: str = str(NO_INPUT)
-    """`file`: a PNG of the image size, non-zero (white) = static. The placeholder `inputs/none` (or empty) names
-    no file: dvc.yaml depends on this path, so a changed mask file reruns the stage."""
+    """`file`: a PNG of the image size, non-zero (white) = static, in the demo images' pixels as recorded (through
+    the lens). The placeholder `inputs/none` (or empty) names no file: dvc.yaml depends on this path, so a changed
+    mask file reruns the stage."""
     threshold: float = 4.0
     """`auto`: a pixel is static when its colour's standard deviation over the stream is below this many grey
     levels (0-255)."""
@@ -130,6 +135,31 @@ def static_mask(
         raise MaskError(f"{frac:.0%} of the image is static (threshold {threshold} grey levels over {len(idx)} "
                          f"frames): does the camera move? Lower the threshold or give a mask file")
     return mask
+
+
+def undistort_mask(mask: np.ndarray, camera: CameraModel, pinhole: CameraModel) -> np.ndarray:
+    """``mask`` [H, W] bool of ``camera``'s images resampled (nearest) into the pinhole ``pinhole`` (usually
+    :func:`pipeline.camera.undistorted_pinhole` of ``camera``), its size: ``[pinhole.height, pinhole.width]``.
+
+    Pixels of ``pinhole`` whose ray misses ``camera``'s image (none for the undistorted pinhole, whose pixels all
+    lie inside the distorted image; some for a wider one) hold no data and are masked too. The same pinhole as
+    ``camera`` returns ``mask`` unchanged (a copy).
+    """
+    from pipeline.camera import undistort_images
+
+    mask = np.asarray(mask, bool)
+    if mask.shape != (camera.height, camera.width):
+        raise MaskError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the camera's images are {camera.width}x"
+                        f"{camera.height}")
+    if camera.is_pinhole and camera == type(camera)(K=pinhole.K, width=pinhole.width, height=pinhole.height):
+        return mask.copy()
+    out = undistort_images(mask[None].astype(np.uint8), camera, pinhole, nearest=True)[0] > 0
+    u, v = np.meshgrid(np.arange(pinhole.width) + 0.5, np.arange(pinhole.height) + 0.5)
+    rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1) @ np.linalg.inv(pinhole.K).T
+    uv, valid = camera.project(rays)
+    with np.errstate(invalid="ignore"):
+        inside = valid & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
+    return out | ~inside.reshape(out.shape)
 
 
 def _disk(radius: int) -> np.ndarray:

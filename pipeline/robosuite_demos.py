@@ -28,7 +28,8 @@ Layout written (robomimic's documented dataset structure, what :mod:`pipeline.so
     mask/train, mask/valid      [N] bytes demo names (``valid_fraction`` of the demos, spread evenly)
 
 Beside it, ``<out>.truth.json``: the simulator's ground truth, for checking estimates only (the pipeline
-must not read it unless told): K of the camera at the recorded size, the camera mount ``eef_from_cam``
+must not read it unless told): K of the camera at the recorded size and its lens (``model`` pinhole, empty
+``D``: MuJoCo renders a pinhole), the camera mount ``eef_from_cam``
 (OpenCV axes; eef frame = ``robot0_eef_pos`` + ``robot0_eef_quat``, as the reader and
 :class:`pipeline.robosuite_world.RobosuiteWorld` define it), the robot base pose and the control period.
 
@@ -228,8 +229,9 @@ def _camera_truth(env: Any, cfg: LiftDemosConfig) -> dict:
                                np.asarray(d.site_xpos[int(robot.eef_site_id[arm])], float))
     fovy = float(m.cam_fovy[cam])
     base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.root_body)
-    return {"K": intrinsics_from_fovy(fovy, cfg.width, cfg.height).tolist(), "fovy_deg": fovy,
-            "width": cfg.width, "height": cfg.height, "camera": CAMERA,
+    # MuJoCo renders a pinhole: the lens record says so, for demos.camera.file readers.
+    return {"K": intrinsics_from_fovy(fovy, cfg.width, cfg.height).tolist(), "model": "pinhole", "D": [],
+            "fovy_deg": fovy, "width": cfg.width, "height": cfg.height, "camera": CAMERA,
             "eef_from_cam": (np.linalg.inv(world_from_eef) @ world_from_cam).tolist(),
             "world_from_base": make_pose(np.asarray(d.xmat[base], float).reshape(3, 3),
                                          np.asarray(d.xpos[base], float)).tolist(),

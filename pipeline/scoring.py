@@ -34,6 +34,7 @@ from typing import Any, Literal, get_args
 import numpy as np
 
 from safeset import geometry
+from safeset.camera import CameraModel
 from safeset.conventions import invert_pose
 from safeset.errors import ConfigError, MissingInputError, SafesetInputError
 
@@ -54,11 +55,20 @@ class ViewPool(abc.ABC):
         """``(i, (RECOG [B], goal-pixel depth [B]))`` of ``chunks[i]``, for every chunk, in the order they finish."""
 
 
-def project_goal(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel (u, v) [N, 2] and camera depth z [N] of the goal point in each camera [N, 4, 4]."""
+def project_goal(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray, *, camera: CameraModel | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel (u, v) [N, 2] and camera depth z [N] of the goal point in each camera [N, 4, 4].
+
+    With ``camera`` (its K must be ``K``) the pixel is projected through its lens (NaN where the goal does not
+    project: behind the camera or beyond the lens's ``max_radius``); a pinhole camera gives the pinhole pixel.
+    """
     cam_from_world = invert_pose(world_from_cam)
     p = (cam_from_world[:, :3, :3] @ goal) + cam_from_world[:, :3, 3]
     z = p[:, 2]
+    if camera is not None and not camera.is_pinhole:
+        if not np.array_equal(camera.K, np.asarray(K, np.float64)):
+            raise ConfigError(f"project_goal: camera K={camera.K.tolist()} is not K={np.asarray(K).tolist()}")
+        return camera.project(p)[0], z
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = (p @ K.T)[:, :2] / z[:, None]
     return uv, z
@@ -434,15 +444,22 @@ class NodeGeometry:
     """(width, height) in pixels."""
     constraints: LowDimConstraints
     """The low-dimensional constraints of m_low."""
+    camera: CameraModel | None = None
+    """The camera's lens (``DemoDataset.camera``; its K and size are ``K`` and ``image_size``): FOV projects the
+    goal through it. None: a pinhole."""
 
 
 def score_poses(world_from_eef: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray,
                 image_size: tuple[int, int], constraints: LowDimConstraints, scorer: ViewScorer | ViewPool,
-                params: ScoreParams, cache: ChunkCache, progress: Callable[[int], None] | None = None) -> PoseScores:
-    """Score poses [N, 4, 4] directly: closed-form FOV and m_low, a render for RECOG and occlusion."""
+                params: ScoreParams, cache: ChunkCache, progress: Callable[[int], None] | None = None, *,
+                camera: CameraModel | None = None) -> PoseScores:
+    """Score poses [N, 4, 4] directly: closed-form FOV and m_low, a render for RECOG and occlusion.
+
+    ``camera``: the lens FOV projects through (its K and size are ``K``, ``image_size``); None: a pinhole.
+    """
     W, H = image_size
     world_from_cam = world_from_eef @ eef_from_cam
-    fov, _, z = fov_score(world_from_cam, goal, K, W, H, params.fov_sigma)
+    fov, _, z = fov_score(world_from_cam, goal, K, W, H, params.fov_sigma, camera=camera)
     recog, depth = score_views(scorer, world_from_cam, params.chunk_size, cache, progress)
     occluded = np.isfinite(depth) & (depth < z - params.occlusion_tol)
     return PoseScores(fov, ~occluded, recog, low_dim_margin(world_from_eef, goal, constraints))
@@ -475,7 +492,7 @@ def score_support(
         return recog, (~occluded).astype(np.float64)
 
     world_from_eef, world_from_cam = nodes.xi_to_cam(nodes.node_xi(support_idx))
-    fov, _, z = fov_score(world_from_cam, goal, K, W, H, p.fov_sigma)
+    fov, _, z = fov_score(world_from_cam, goal, K, W, H, p.fov_sigma, camera=nodes.camera)
     m_low = low_dim_margin(world_from_eef, goal, constraints)
     M = len(support_idx)
     recog = np.zeros(M)
@@ -688,7 +705,7 @@ def interpolate(grid: np.ndarray, lower: np.ndarray, step: np.ndarray, xi: np.nd
 # --------------------------------------------------------------------------------------- the score artifact
 
 SCORE_SCHEMA = "safeset.score"
-SCORE_SCHEMA_VERSION = 1
+SCORE_SCHEMA_VERSION = 2  # 2: the camera's lens model (model, D) beside K
 SCORES_FILE, SCORE_META_FILE = "scores.npz", "score.json"
 _SUPPORT_ARRAYS = ("fov", "rho", "recog", "m_low", "status")  # [M] each, beside support_idx
 _SUPPORT_COUNTS = ("verify_checked", "verify_sign_changes", "renders", "verify_unsafe_sign_changes",
@@ -741,6 +758,8 @@ class ScoreArtifact:
     height: int  # pixels
     fov_sigma: float
     dt: float  # median control period of the train demos (s)
+    camera_model: str = "pinhole"  # the lens model FOV projected through (safeset.camera.CAMERA_MODELS)
+    D: tuple[float, ...] = ()  # its distortion coefficients, OpenCV's order
     constraints: LowDimConstraints
     kappa: float
     tau: float  # calibrated threshold of S (direct h)
@@ -759,9 +778,14 @@ class ScoreArtifact:
         return self.scores.tau_gate
 
     def camera(self) -> dict[str, Any]:
-        """The safe set's camera attribute: K, width, height, eef_from_cam."""
+        """The safe set's camera attribute: K, width, height, eef_from_cam and the lens (model, D)."""
         return {"K": self.K.tolist(), "width": self.width, "height": self.height,
-                "eef_from_cam": self.eef_from_cam.tolist()}
+                "eef_from_cam": self.eef_from_cam.tolist(), "model": self.camera_model, "D": list(self.D)}
+
+    @property
+    def lens(self) -> CameraModel:
+        """The camera (K, size and lens model) the scores were projected through."""
+        return CameraModel(K=self.K, width=self.width, height=self.height, model=self.camera_model, D=self.D)
 
     def save(self, directory: str | Path) -> Path:
         """Write ``scores.npz`` and ``score.json`` into ``directory`` (created); returns it.
@@ -790,7 +814,8 @@ class ScoreArtifact:
             "schema": SCORE_SCHEMA, "schema_version": SCORE_SCHEMA_VERSION,
             "goal_position": self.goal_position, "goal_source": self.goal_source,
             "world_from_ref": self.world_from_ref, "reference_quat_xyzw": self.reference_quat_xyzw,
-            "eef_from_cam": self.eef_from_cam, "camera": {"K": self.K, "width": self.width, "height": self.height},
+            "eef_from_cam": self.eef_from_cam, "camera": {"K": self.K, "width": self.width, "height": self.height,
+                                                          "model": self.camera_model, "D": list(self.D)},
             "fov_sigma": self.fov_sigma, "dt": self.dt, "constraints": self.constraints.to_dict(),
             "kappa": self.kappa, "tau_gate": sc.tau_gate, "tau": self.tau, "margin": self.margin,
             "tau_grid": self.tau_grid, "boundary_band": self.boundary_band, "identity": self.identity,
@@ -872,6 +897,12 @@ class ScoreArtifact:
             constraints = LowDimConstraints(**m("constraints"))
         except TypeError as exc:
             raise ScoreArtifactError(f"file '{meta_file}', key 'constraints': {exc}: {rerun}") from exc
+        for key in ("K", "width", "height", "model", "D"):  # the lens must be recorded too (raises naming the key)
+            m("camera", key)
+        try:
+            CameraModel.from_dict(m("camera"), "camera")
+        except ConfigError as exc:
+            raise ScoreArtifactError(f"file '{meta_file}', key 'camera': {exc}: {rerun}") from exc
         return cls(
             scores=scores, lower=a("lower"), step=a("step"), shape=tuple(int(k) for k in a("shape")),
             calib=states("calib"), test=states("test"), probe=states("probe"), probe_split=a("probe_split"),
@@ -881,6 +912,7 @@ class ScoreArtifact:
             reference_quat_xyzw=np.asarray(m("reference_quat_xyzw"), float),
             eef_from_cam=np.asarray(m("eef_from_cam"), float), K=np.asarray(m("camera", "K"), float),
             width=int(m("camera", "width")), height=int(m("camera", "height")),
+            camera_model=str(m("camera", "model")), D=tuple(float(d) for d in m("camera", "D")),
             fov_sigma=float(m("fov_sigma")), dt=float(m("dt")), constraints=constraints,
             kappa=float(m("kappa")), tau=float(m("tau")), margin=float(m("margin")),
             tau_grid=float(m("tau_grid")), boundary_band=float(m("boundary_band")), identity=dict(m("identity")),

@@ -7,17 +7,22 @@ to an unknown scale: ``robot_from_sfm`` is a Sim(3) and ``eef_from_cam`` a rigid
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from safeset.conventions import invert_pose, make_pose, so3_exp, so3_log
 
 __all__ = [
+    "CV2_HAND_EYE_METHODS",
     "HandEyeResult",
+    "HandEyeScaleError",
     "Sim3",
     "Sim3Fit",
+    "cross_check_hand_eye_rotation",
     "estimate_sim3_robust",
+    "hand_eye_from_centres",
+    "hand_eye_rotation_cv2",
     "hand_eye_scaled",
     "ransac_sim3",
     "refine_hand_eye",
@@ -206,6 +211,21 @@ class HandEyeResult:
     translation_residual_m: float  # RMS translation of A X - X B over the inlier motion pairs
     num_pairs: int  # motion pairs used (rotation above the minimum)
     num_inlier_pairs: int
+    init: str = "motion_pairs"  # how the estimate started: "motion_pairs" or "camera_centres" (the fallback)
+    note: str = ""  # why the fallback ran (the motion-pair solve's error), empty otherwise
+    # OpenCV's rotation of the mount on the same frames, by method, and its angle (deg) to ``eef_from_cam``'s.
+    cv2_rotations: dict[str, np.ndarray] = field(default_factory=dict)  # method -> [3, 3]
+    cv2_rotation_diff_deg: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def cv2_max_rotation_diff_deg(self) -> float | None:
+        """The largest angle between this estimate's rotation and OpenCV's (None: not cross-checked)."""
+        vals = [v for v in self.cv2_rotation_diff_deg.values() if np.isfinite(v)]
+        return max(vals) if vals else None
+
+
+class HandEyeScaleError(ValueError):
+    """The motion-pair hand-eye gave a non-positive SfM scale: the SfM motions contradict the robot's."""
 
 
 def _motion_pairs(n: int, max_pairs: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -270,10 +290,119 @@ def hand_eye_scaled(world_from_eef: np.ndarray, sfm_from_cam: np.ndarray, max_pa
             break
         inl = new
     if s <= 0:
-        raise ValueError(f"hand-eye gave a non-positive SfM scale ({s:.3g}): the SfM motions do not match the robot's")
+        rot = np.degrees(np.linalg.norm(a, axis=1))
+        raise HandEyeScaleError(
+            f"hand-eye gave a non-positive SfM scale ({s:.3g} m per SfM unit) from {len(A)} motion pairs rotating "
+            f">= {min_rotation_deg} deg ({int(inl.sum())} inliers; median pair rotation {np.median(rot):.1f} deg, "
+            f"largest {rot.max():.1f} deg, rotation-axis spread {sv[1] / sv[0]:.2f} of 1): the SfM camera motions "
+            "contradict the robot's (too little wrist rotation to separate the mount offset from the scale, a "
+            "deformed model from a wrong lens model or repetitive texture, or poses out of sync with the images). "
+            "Give frames that turn the wrist by tens of degrees about two axes, more frames, or the mount as "
+            "demos.camera.eef_from_cam")
     rot_res, trans_res = _pair_residuals(A[inl], B[inl], R_X, t_X, s)
     return HandEyeResult(make_pose(R_X, t_X), float(s), float(np.sqrt(np.mean(rot_res**2))),
                          float(np.sqrt(np.mean(trans_res**2))), int(len(A)), int(inl.sum()))
+
+
+def hand_eye_from_centres(world_from_eef: np.ndarray, sfm_from_cam: np.ndarray, max_error_m: float, seed: int = 0
+                          ) -> tuple[np.ndarray, Sim3, np.ndarray]:
+    """A starting mount and alignment from positions alone, for when the motion-pair solve fails.
+
+    The eef positions stand in for the camera centres (the lever arm ``t_X`` is unknown, so it starts at 0 and
+    the threshold ``max_error_m`` must cover how far it moves the centres); a robust Sim(3) from the SfM centres
+    to them gives the scale and the frame, and the mount's rotation is the chordal mean of
+    ``R_eef_i^T R_S R_cam_i`` over its inliers. Long, translation-rich episodes with little wrist rotation, where
+    the motion pairs carry too little rotation to fix the scale, are this start's strength;
+    :func:`refine_hand_eye` then solves ``t_X`` with everything else.
+
+    Args:
+        world_from_eef: [N, 4, 4] robot eef poses.
+        sfm_from_cam: [N, 4, 4] the same frames' SfM camera poses.
+        max_error_m: inlier threshold (m) of the centre fit.
+        seed: RANSAC seed.
+
+    Returns:
+        ``eef_from_cam`` [4, 4] (zero translation), ``robot_from_sfm`` and the inlier mask [N].
+
+    Raises:
+        ValueError: fewer than 3 frames, eef positions (nearly) collinear, or no consensus.
+    """
+    Te, Tc = np.asarray(world_from_eef, np.float64), np.asarray(sfm_from_cam, np.float64)
+    fit = estimate_sim3_robust(Tc[:, :3, 3], Te[:, :3, 3], max_error_m, seed=seed)
+    inl = fit.inliers
+    M = (np.swapaxes(Te[inl, :3, :3], 1, 2) @ fit.sim3.rotation @ Tc[inl, :3, :3]).sum(0)
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return make_pose(U @ D @ Vt, np.zeros(3)), fit.sim3, inl
+
+
+CV2_HAND_EYE_METHODS = ("park", "tsai")
+"""OpenCV hand-eye methods whose rotation ignores the translations, so the unknown SfM scale does not bias it."""
+
+
+def hand_eye_rotation_cv2(world_from_eef: np.ndarray, sfm_from_cam: np.ndarray, method: str = "park",
+                          max_frames: int = 80) -> np.ndarray:
+    """The mount's rotation ``R_X`` [3, 3] by ``cv2.calibrateHandEye`` (an independent solver, for cross-checks).
+
+    OpenCV's ``gripper2base`` is ``world_from_eef``, its ``target2cam`` is ``cam_from_sfm`` (the SfM frame plays
+    the calibration target) and its ``cam2gripper`` is ``eef_from_cam``. OpenCV forms every motion pair of the
+    frames it is given, so long sequences are subsampled evenly to ``max_frames`` frames. Park and Tsai solve the
+    rotation from the rotations alone; their translation is in mixed units here and not returned.
+
+    Args:
+        world_from_eef: [N, 4, 4] robot eef poses.
+        sfm_from_cam: [N, 4, 4] the same frames' SfM camera poses.
+        method: one of :data:`CV2_HAND_EYE_METHODS`.
+        max_frames: frames given to OpenCV at most.
+
+    Raises:
+        ValueError: an unknown method, fewer than 3 frames, or OpenCV found too few informative motions.
+    """
+    import cv2
+
+    flags = {"park": cv2.CALIB_HAND_EYE_PARK, "tsai": cv2.CALIB_HAND_EYE_TSAI}
+    if method not in flags:
+        raise ValueError(f"method must be one of {list(CV2_HAND_EYE_METHODS)}, got {method!r}")
+    Te, Tc = np.asarray(world_from_eef, np.float64), np.asarray(sfm_from_cam, np.float64)
+    n = Te.shape[0]
+    if n < 3:
+        raise ValueError(f"cv2.calibrateHandEye needs at least 3 frames, got {n}")
+    idx = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+    cam_from_sfm = invert_pose(Tc[idx])
+    R, _ = cv2.calibrateHandEye(list(Te[idx, :3, :3]), list(Te[idx, :3, 3]), list(cam_from_sfm[:, :3, :3]),
+                                list(cam_from_sfm[:, :3, 3]), method=flags[method])
+    R = np.asarray(R, np.float64)
+    # Tsai drops pairs rotating under ~17 deg and, when too few are left, logs "Not enough informative motions"
+    # and returns the identity (or NaN) instead of raising.
+    if not np.all(np.isfinite(R)) or np.array_equal(R, np.eye(3)):
+        raise ValueError(f"cv2.calibrateHandEye ({method}) found too few informative motions in {len(idx)} frames")
+    return R
+
+
+def cross_check_hand_eye_rotation(world_from_eef: np.ndarray, sfm_from_cam: np.ndarray, eef_from_cam: np.ndarray,
+                                  methods: tuple[str, ...] = CV2_HAND_EYE_METHODS, max_frames: int = 80
+                                  ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """OpenCV's mount rotation by each method and its angle (deg) to ``eef_from_cam``'s, on the same frames.
+
+    A method that fails or returns a non-rotation gets NaN (and is left out of the rotations).
+    """
+    import cv2
+
+    X_R = np.asarray(eef_from_cam, np.float64)[:3, :3]
+    rots: dict[str, np.ndarray] = {}
+    diffs: dict[str, float] = {}
+    for m in methods:
+        try:
+            R = hand_eye_rotation_cv2(world_from_eef, sfm_from_cam, m, max_frames)
+        except (cv2.error, ValueError, np.linalg.LinAlgError):  # degenerate input: the check is not available
+            diffs[m] = float("nan")
+            continue
+        if not (np.all(np.isfinite(R)) and abs(np.linalg.det(R) - 1.0) < 1e-3):
+            diffs[m] = float("nan")
+            continue
+        rots[m] = R
+        diffs[m] = float(rotation_angle_deg(X_R, R))
+    return rots, diffs
 
 
 def _solve_translation_scale(A: np.ndarray, B: np.ndarray, R_X: np.ndarray) -> tuple[np.ndarray, float]:

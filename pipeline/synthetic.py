@@ -4,8 +4,11 @@ The scene is the ground truth later stages are checked against (SfM alignment, s
 poses, FOV vs true visibility, closed-loop success), so it is fully described by a JSON-able
 :class:`SceneConfig` that the demo store carries and every stage can rebuild exactly.
 
+The camera is a pinhole (K) or any :class:`safeset.camera.CameraModel`: the ray caster casts the lens's own
+ray through each pixel (a fisheye's, a distorted camera's), so its images are the ground truth of that lens.
+
 Convention: world frame = robot base frame, table top at z = 0, cameras OpenCV (x right, y down,
-z forward); depth is the z coordinate in the camera frame (not the ray length).
+z forward); depth is the z coordinate in the camera frame (not the ray length), for every lens.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from typing import Any
 import numpy as np
 import open3d as o3d
 
+from safeset.camera import CameraModel
 from safeset.conventions import invert_pose, make_pose, so3_exp
 
 # Per-pixel labels returned by the renderer.
@@ -244,8 +248,9 @@ class TabletopScene:
             m.compute_vertex_normals()
             o3d.io.write_triangle_mesh(str(directory / f"{name}.ply"), m)
 
-    def render(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-               supersample: int = 2) -> RenderOutput:
+    def render(self, world_from_cam: np.ndarray, K: np.ndarray | None = None, width: int | None = None,
+               height: int | None = None, supersample: int = 2, *, camera: CameraModel | None = None
+               ) -> RenderOutput:
         """Render colour, depth and labels.
 
         Args:
@@ -254,7 +259,11 @@ class TabletopScene:
             width, height: image size.
             supersample: s x s rays per pixel averaged for colour (anti-aliasing); depth and labels come
                 from the ray through the pixel centre.
+            camera: the lens: rays through its pixels as its model maps them (a fisheye's or a distorted
+                camera's own rays, see :func:`lens_rays`); ``K``, ``width``, ``height`` then default to its
+                own and must agree with them. None: a pinhole with ``K``.
         """
+        K, width, height = resolve_lens(K, width, height, camera)
         world_from_cam = np.asarray(world_from_cam, np.float64)
         single = world_from_cam.ndim == 2
         poses = world_from_cam[None] if single else world_from_cam
@@ -264,8 +273,8 @@ class TabletopScene:
             acc = np.zeros((height, width, 3), np.float32)
             for oy in offsets:
                 for ox in offsets:
-                    acc += self._shade(T, K, width, height, ox, oy)[0]
-            rgb, depth, label = self._shade(T, K, width, height, 0.5, 0.5)
+                    acc += self._shade(T, K, width, height, ox, oy, camera)[0]
+            rgb, depth, label = self._shade(T, K, width, height, 0.5, 0.5, camera)
             if supersample > 1:
                 rgb = acc / supersample**2
             rgbs.append(np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8))
@@ -276,14 +285,18 @@ class TabletopScene:
             out = RenderOutput(out.rgb[0], out.depth[0], out.label[0])
         return out
 
-    def _rays_cam(self, K: np.ndarray, width: int, height: int, ox: float, oy: float) -> np.ndarray:
+    def _rays_cam(self, K: np.ndarray, width: int, height: int, ox: float, oy: float,
+                  camera: CameraModel | None = None) -> np.ndarray:
+        if camera is not None and not camera.is_pinhole:
+            return lens_rays(camera, ox, oy)
         u, v = np.meshgrid(np.arange(width) + ox, np.arange(height) + oy)
         pix = np.stack([u, v, np.ones_like(u)], axis=-1)  # [H, W, 3]
         return pix @ np.linalg.inv(K).T  # directions with z = 1 in the camera frame
 
     def _shade(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int, ox: float,
-               oy: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        d_cam = self._rays_cam(K, width, height, ox, oy)  # [H, W, 3], z = 1
+               oy: float, camera: CameraModel | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # [H, W, 3], z = 1; a ray the lens cannot reach is NaN and hits nothing (black, depth inf, no label).
+        d_cam = self._rays_cam(K, width, height, ox, oy, camera)
         R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
         d_world = d_cam @ R.T
         rays = np.concatenate([np.broadcast_to(t, d_world.shape), d_world], axis=-1).astype(np.float32)
@@ -326,12 +339,58 @@ class TabletopScene:
             label[front] = LABEL_GRIPPER
         return rgb, depth, label
 
-    def goal_pixel(self, world_from_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, float]:
-        """Projection (u, v) of the goal cube centre and its depth along camera +z."""
+    def goal_pixel(self, world_from_cam: np.ndarray, K: np.ndarray | None = None, *,
+                   camera: CameraModel | None = None) -> tuple[np.ndarray, float]:
+        """Projection (u, v) of the goal cube centre and its depth along camera +z (through ``camera``'s
+        model when given; NaN where it does not project)."""
         cam_from_world = invert_pose(world_from_cam)
         p = cam_from_world[:3, :3] @ self.world_from_goal[:3, 3] + cam_from_world[:3, 3]
+        if camera is not None and not camera.is_pinhole:
+            return camera.project(p[None])[0][0], float(p[2])
+        if K is None:
+            if camera is None:
+                raise ValueError("goal_pixel needs K or camera")
+            K = camera.K
         uv = (K @ p)[:2] / p[2]
         return uv, float(p[2])
+
+
+def resolve_lens(K: np.ndarray | None, width: int | None, height: int | None, camera: CameraModel | None
+                 ) -> tuple[np.ndarray, int, int]:
+    """(K, width, height) of a render: as given, or ``camera``'s (which given ones must agree with).
+
+    Raises:
+        ValueError: neither complete, or given ones that disagree with ``camera``.
+    """
+    if camera is None:
+        if K is None or width is None or height is None:
+            raise ValueError("render needs K, width and height, or a camera")
+        return K, width, height
+    if K is not None and not np.allclose(np.asarray(K, np.float64), camera.K):
+        raise ValueError(f"render: K={np.asarray(K).tolist()} is not the camera's K={camera.K.tolist()}")
+    if (width is not None and int(width) != camera.width) or (height is not None and int(height) != camera.height):
+        raise ValueError(f"render: size {(width, height)} is not the camera's {camera.size}")
+    return camera.K, camera.width, camera.height
+
+
+_LENS_RAYS: dict[tuple[CameraModel, float, float], np.ndarray] = {}
+
+
+def lens_rays(camera: CameraModel, ox: float = 0.5, oy: float = 0.5) -> np.ndarray:
+    """Camera-frame directions [H, W, 3] (z = 1) through each pixel of ``camera`` at offset (ox, oy) from the
+    pixel's corner, as its lens model maps them (:func:`pipeline.camera.pixel_rays`: OpenCV's inverse of the
+    model; NaN where the model does not reach); cached (read-only), the supersampling offsets included."""
+    key = (camera, float(ox), float(oy))
+    rays = _LENS_RAYS.get(key)
+    if rays is None:
+        from pipeline.camera import pixel_rays  # OpenCV: only distorted cameras need it
+
+        if len(_LENS_RAYS) > 32:
+            _LENS_RAYS.clear()
+        rays = pixel_rays(camera, ox, oy)
+        rays.setflags(write=False)
+        _LENS_RAYS[key] = rays
+    return rays
 
 
 def _bilinear(tex: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -8,6 +8,10 @@ A renderer is anything with ``render(world_from_cam [B, 4, 4], K, W, H)`` return
 The ``ray`` backend of the score stage (:class:`RayViewPool`) builds the view scorer once per worker
 process, from a :class:`ViewScorerSpec` (file paths and camera, small and picklable), and sends it chunks of
 camera poses.
+
+A policy camera that is not a pinhole (:class:`safeset.camera.CameraModel`: fisheye, OpenCV radial-tangential)
+gets views rendered through its lens (:func:`through_lens`: a wider pinhole render, resampled) and the goal's
+pixel projected through it, so RECOG scores the images the policy sees.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ import numpy as np
 
 from pipeline.parallel import ActorPool, RayOptions
 from pipeline.scoring import ViewPool, ViewScorer, project_goal
+from safeset.camera import CameraModel
+from safeset.errors import ConfigError
 
 
 class Renderer(Protocol):
@@ -52,18 +58,49 @@ def depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return out
 
 
+def through_lens(renderer: Renderer, camera: CameraModel | None) -> Renderer:
+    """A renderer of ``camera``'s images: ``renderer`` itself for a pinhole (or no) camera or when it already
+    renders through ``camera``; else :class:`pipeline.camera.DistortingRenderer` around the pinhole
+    ``renderer`` (the splat, the ray caster), so the encoder sees what the policy's camera sees."""
+    if camera is None or camera.is_pinhole:
+        return renderer
+    from pipeline.camera import DistortingRenderer
+
+    if isinstance(renderer, DistortingRenderer):
+        if renderer.camera != camera:
+            raise ConfigError(f"the renderer draws a {renderer.camera.model} camera (D={list(renderer.camera.D)}), "
+                              f"asked for a {camera.model} one (D={list(camera.D)})")
+        return renderer
+    return DistortingRenderer(renderer, camera)
+
+
+def goal_pixel(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray, camera: CameraModel | None = None
+               ) -> np.ndarray:
+    """The goal's pixel uv [N, 2] in cameras world_from_cam [N, 4, 4], through ``camera``'s lens when given (NaN
+    where it does not project): :func:`pipeline.scoring.project_goal`."""
+    poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
+    return project_goal(poses, np.asarray(goal, np.float64), np.asarray(K, np.float64), camera=camera)[0]
+
+
 def make_view_scorer(renderer: Renderer, embed: Callable[[np.ndarray], np.ndarray],
                      recog: Callable[[np.ndarray], np.ndarray], K: np.ndarray, width: int, height: int,
-                     goal: np.ndarray) -> ViewScorer:
+                     goal: np.ndarray, camera: CameraModel | None = None) -> ViewScorer:
     """Render each camera pose, embed the view with the frozen encoder, score its recognizability.
 
     Args:
-        renderer: see the module docstring.
+        renderer: see the module docstring (a pinhole renderer, or one already drawing ``camera``).
         embed: uint8 images [B, H, W, 3] -> embeddings [B, D] (the policy's frozen encoder).
         recog: embeddings [B, D] -> calibrated RECOG [B] in (0, 1].
         K, width, height: the policy camera's intrinsics and image size.
         goal: [3] goal point; its pixel's rendered depth tells occlusion.
+        camera: the policy camera's lens (K and size ``K``, ``width``, ``height``): views are rendered through
+            it (:func:`through_lens`) and the goal's pixel is projected through it. None: a pinhole.
     """
+    if camera is not None and (not np.allclose(np.asarray(K, np.float64), camera.K)
+                               or (int(width), int(height)) != camera.size):
+        raise ConfigError(f"make_view_scorer: K={np.asarray(K).tolist()}, size {(width, height)} are not the "
+                          f"camera's (K={camera.K.tolist()}, size {camera.size})")
+    renderer = through_lens(renderer, camera)
 
     def scorer(world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         out = renderer.render(world_from_cam, K, width, height)
@@ -71,7 +108,7 @@ def make_view_scorer(renderer: Renderer, embed: Callable[[np.ndarray], np.ndarra
         if rgb.ndim == 3:
             rgb = rgb[None]
         depth = _numpy(out.depth).reshape(len(rgb), height, width)
-        uv, _ = project_goal(world_from_cam, goal, K)
+        uv = goal_pixel(world_from_cam, goal, K, camera)
         return np.asarray(recog(embed(rgb)), np.float64), depth_at(depth, uv)
 
     return scorer
@@ -94,6 +131,9 @@ class ViewScorerSpec:
     workdir: str = ""
     """The driver's working directory: relative paths (those above, the encoder path inside the RECOG file)
     are read from there; the workers must see the same files (this machine, or a shared filesystem)."""
+    camera: CameraModel | None = None
+    """The policy camera's lens when it is not a pinhole (its K and size are ``K``, ``width``, ``height``): the
+    workers render the splat through it. None: a pinhole."""
 
     def build(self) -> ViewScorer:
         """Load the splat renderer (CUDA where there is one, as locally), the encoder and RECOG."""
@@ -119,7 +159,8 @@ class ViewScorerSpec:
         recog = load_recog(self.recog)
         encoder = recog.load_encoder()
         renderer = SplatRenderer.from_ply(self.splat)
-        scorer = make_view_scorer(renderer, encoder.embed, recog.score, self.K, self.width, self.height, self.goal)
+        scorer = make_view_scorer(renderer, encoder.embed, recog.score, self.K, self.width, self.height, self.goal,
+                                  self.camera)
         return scorer, encoder
 
 

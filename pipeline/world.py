@@ -2,7 +2,8 @@
 
 The eef pose integrates the commanded world twist (v, omega) over dt, after clipping to the action
 limits: p <- p + v dt, R <- Exp(omega dt) R (the same convention as the demos' actions). Each step
-the ray-cast renderer produces the eye-in-hand image. Success: the eef within the position and
+the ray-cast renderer produces the eye-in-hand image, through the wrist camera's lens model when it has
+one (a fisheye's own rays: the images the policy's camera takes). Success: the eef within the position and
 orientation tolerances of the grasp pose.
 
 :class:`World` is the interface the evaluate stage drives; :class:`TabletopWorld` implements it here and
@@ -29,6 +30,7 @@ from safeset.errors import ConfigError
 
 if TYPE_CHECKING:
     from pipeline.synthetic import SceneConfig, TabletopScene
+    from safeset.camera import CameraModel
 
 
 @dataclass
@@ -126,10 +128,13 @@ class TabletopWorld:
 
     def __init__(self, scene_cfg: SceneConfig, eef_from_cam: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
                  grasp: np.ndarray, dt: float, cfg: WorldConfig, gripper_in_view: bool = True,
-                 extra_boxes: list | None = None, base: TabletopScene | None = None):
+                 extra_boxes: list | None = None, base: TabletopScene | None = None,
+                 camera: CameraModel | None = None):
         """``base`` (optional): a scene built from the same ``scene_cfg``, ``eef_from_cam`` and
-        ``gripper_in_view`` without extra boxes, whose textures this world reuses (:func:`scene_with_boxes`)."""
-        from pipeline.synthetic import TabletopScene  # open3d: only the tabletop world needs it
+        ``gripper_in_view`` without extra boxes, whose textures this world reuses (:func:`scene_with_boxes`).
+        ``camera`` (optional): the wrist camera's lens (its K and size are ``K`` and ``image_size``); the
+        observations are ray cast through it, as the policy's camera sees the scene. None: a pinhole."""
+        from pipeline.synthetic import TabletopScene, resolve_lens  # open3d: only the tabletop world needs it
 
         if base is None:
             self.scene = TabletopScene(scene_cfg, eef_from_cam=eef_from_cam, gripper_in_view=gripper_in_view,
@@ -137,6 +142,9 @@ class TabletopWorld:
         else:
             self.scene = scene_with_boxes(base, extra_boxes)
         self.eef_from_cam, self.K, self.size = eef_from_cam, K, image_size
+        if camera is not None:
+            resolve_lens(K, *image_size, camera)  # the lens must be this K and size
+        self.camera = camera
         self.grasp, self.dt, self.cfg = grasp, dt, cfg
         self.world_from_eef = np.eye(4)
 
@@ -146,7 +154,8 @@ class TabletopWorld:
 
     def observe(self) -> np.ndarray:
         """The wrist camera's image, uint8 [H, W, 3]."""
-        return self.scene.render(self.world_from_eef @ self.eef_from_cam, self.K, *self.size, supersample=1).rgb
+        return self.scene.render(self.world_from_eef @ self.eef_from_cam, self.K, *self.size, supersample=1,
+                                 camera=self.camera).rgb
 
     def step(self, twist: np.ndarray, gripper: np.ndarray | None = None) -> np.ndarray:
         """Apply a world twist [6] for one period (clipped to the limits); returns the applied twist.
@@ -199,12 +208,14 @@ def scene_with_boxes(base: TabletopScene, extra_boxes: list | None) -> TabletopS
 _SHADE_CHUNK = 4  # cameras shaded together: more spill the per-pixel temporaries out of the CPU caches
 
 
-def render_batch(scenes: list[TabletopScene], world_from_cam: np.ndarray, K: np.ndarray, width: int,
-                 height: int) -> np.ndarray:
-    """The wrist images uint8 [B, H, W, 3] of cameras world_from_cam [B, 4, 4], camera b in ``scenes[b]``.
+def render_batch(scenes: list[TabletopScene], world_from_cam: np.ndarray, K: np.ndarray | None = None,
+                 width: int | None = None, height: int | None = None, *, camera: CameraModel | None = None
+                 ) -> np.ndarray:
+    """The wrist images uint8 [B, H, W, 3] of cameras world_from_cam [B, 4, 4], camera b in ``scenes[b]``;
+    ``camera`` (optional): the lens whose rays are cast (K, width, height then default to its own).
 
-    The same pixels as ``scenes[b].render(world_from_cam[b], K, width, height, supersample=1).rgb``: the
-    same rays (cast together for the cameras of one scene), and the same per-pixel arithmetic in the same
+    The same pixels as ``scenes[b].render(world_from_cam[b], K, width, height, supersample=1, camera=camera)
+    .rgb``: the same rays (cast together for the cameras of one scene), and the same per-pixel arithmetic in the same
     order, a few images at a time; it shades each pixel once (``render`` with supersample 1 shades twice)
     and casts the gripper's rays, the same in every frame, once.
     """
@@ -213,9 +224,12 @@ def render_batch(scenes: list[TabletopScene], world_from_cam: np.ndarray, K: np.
         raise ValueError(f"render_batch: {len(scenes)} scenes for {len(poses)} cameras")
     if any(s.planes is not scenes[0].planes for s in scenes):
         raise ValueError("render_batch: the scenes must share their planes (build them with scene_with_boxes)")
+    from pipeline.synthetic import resolve_lens
+
+    K, width, height = resolve_lens(K, width, height, camera)
     out = np.zeros((len(poses), height, width, 3), np.uint8)
     if len(poses):
-        d_cam = scenes[0]._rays_cam(K, width, height, 0.5, 0.5)  # [H, W, 3], z = 1
+        d_cam = scenes[0]._rays_cam(K, width, height, 0.5, 0.5, camera)  # [H, W, 3], z = 1
         for s in range(0, len(poses), _SHADE_CHUNK):
             out[s:s + _SHADE_CHUNK] = _render_chunk(scenes[s:s + _SHADE_CHUNK], poses[s:s + _SHADE_CHUNK], d_cam)
     return out

@@ -70,7 +70,8 @@ def summarize(path: str | Path, verify: bool = True) -> dict[str, Any]:
             "recovery_speed": a["recovery_speed"],
             "fov_sigma": a["fov_sigma"],
             "camera": {"width": a["camera"]["width"], "height": a["camera"]["height"], "K": a["camera"]["K"],
-                       "eef_from_cam": a["camera"]["eef_from_cam"]},
+                       "eef_from_cam": a["camera"]["eef_from_cam"], "model": a["camera"]["model"],
+                       "D": a["camera"]["D"]},
             "goal_position": a["goal_position"],
             "constraints": a["constraints"],
             "reference_quat_xyzw": a["reference_quat_xyzw"],
@@ -106,8 +107,9 @@ def _print_summary(s: dict[str, Any]) -> None:
     print(f"  recovery      {s['recovery_speed'][0]:.4g} m/s, {s['recovery_speed'][1]:.4g} rad/s along -grad(sdist); "
           f"rot_scale {s['rot_scale']:.4g} m/rad")
     cam = s["camera"]
+    lens = cam["model"] + (f" D={[round(d, 6) for d in cam['D']]}" if cam["D"] else "")
     print(f"  camera        {cam['width']}x{cam['height']} px, fx {cam['K'][0][0]:.4g} fy {cam['K'][1][1]:.4g}, "
-          f"fov_sigma {s['fov_sigma']:.4g}")
+          f"{lens}, fov_sigma {s['fov_sigma']:.4g}")
     print(f"  goal          {[round(c, 4) for c in s['goal_position']]}")
     print(f"  constraints   {json.dumps(s['constraints'], sort_keys=True)}")
     print(f"  R_ref (xyzw)  {[round(c, 6) for c in s['reference_quat_xyzw']]}")

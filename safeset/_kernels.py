@@ -11,10 +11,11 @@ Every function here uses only arithmetic, comparisons, ``&``/``|``, the helpers 
 
 Branches on data are written as ``where(c, a, b)`` (both sides are computed, so every division guards
 its denominator: Python floats raise on a division by zero); Python ``if`` appears only on flags that
-are plain booleans in every mode (``grad``) or inside single-pose code (the QP and the filter, which are
-never vectorized). Integers live in the float64 ``model`` array (exact below 2**53), so a compiled call
-passes one array for all the grid, camera and constraint scalars; the layout is the constants below
-(see :func:`pack_model`).
+are plain booleans in every mode (``grad``), on model constants (the lens id: one float for all rows, so
+a pinhole never pays for the distortion and keeps its own arithmetic), or inside single-pose code (the QP
+and the filter, which are never vectorized). Integers live in the float64 ``model`` array (exact below
+2**53), so a compiled call passes one array for all the grid, camera and constraint scalars; the layout is
+the constants below (see :func:`pack_model`).
 
 Model of h (DESIGN.md corrections 1, 6-8)::
 
@@ -48,7 +49,12 @@ ECT = 140  # [3] eef_from_cam translation
 DMIN, DMAX, ZMIN, THMAX, TSCALE, NEAR = 143, 144, 145, 146, 147, 148
 TOL, QTOL = 149, 150  # grid-boundary tolerance (cells), quaternion-norm tolerance
 RSV, RSW = 151, 152  # recovery speed: linear (m/s), angular (rad/s)
-NMODEL = 153
+LENS = 153  # [NLENS] the lens (see lens_xy): model id, 8 distortion coefficients, max_radius
+NMODEL = 163
+
+NLENS = 10  # a lens block: id (LENS_IDS), k1, k2, p1, p2, k3, k4, k5, k6 (opencv) or k1..k4 (fisheye), max_radius
+LENS_IDS = {"pinhole": 0, "opencv": 1, "fisheye": 2}  # model name -> the id stored in a lens block
+PINHOLE_LENS = (0.0,) * (NLENS - 1) + (math.inf,)
 
 NWORK = 7 * 64  # work buffer of one interpolation: 64 corner values + 6 rows of 64 partial derivatives
 BISECT = 12  # bisection steps of the back-off (the last certified fraction is within 2**-12 of the best)
@@ -105,6 +111,10 @@ def cos(x):  # type: ignore[no-untyped-def]
 
 def tan(x):  # type: ignore[no-untyped-def]
     return np.tan(x) if isinstance(x, np.ndarray) else math.tan(x)
+
+
+def atan(x):  # type: ignore[no-untyped-def]
+    return np.arctan(x) if isinstance(x, np.ndarray) else math.atan(x)
 
 
 def acos(x):  # type: ignore[no-untyped-def]
@@ -245,13 +255,61 @@ def twist_map(a, b, c, ga, gb, gc, m):  # type: ignore[no-untyped-def]
 # Closed-form geometry (the pipeline's scorer: pipeline.scoring.fov_score / low_dim_margin)
 
 
+def lens_xy(x, y, c, o, grad):  # type: ignore[no-untyped-def]
+    """Distorted normalized coordinates (x_d, y_d) of undistorted ones (x, y) through the lens block
+    ``c[o:o + NLENS]``, and with ``grad`` their Jacobian d(x_d, y_d)/d(x, y) = [[j00, j01], [j10, j11]]
+    (zeros without). Returns (x_d, y_d, j00, j01, j10, j11).
+
+    The one implementation of the lens models of :mod:`safeset.camera` (OpenCV's formulas and coefficient
+    order): ``CameraModel.distort`` and :func:`fov_cols` run it. Block: c[o] the id (0 pinhole: the identity,
+    1 opencv: c[o + 1:o + 9] = k1, k2, p1, p2, k3, k4, k5, k6, radial (1 + k1 r^2 + k2 r^4 + k3 r^6) /
+    (1 + k4 r^2 + k5 r^4 + k6 r^6) and tangential p1, p2; 2 fisheye: c[o + 1:o + 5] = k1..k4,
+    theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8), theta = atan(r), scaled by
+    theta_d / r), c[o + 9] the largest undistorted radius that projects (used by fov_cols).
+    """
+    lens = c[o]
+    if lens == 1.0:
+        k1, k2, p1, p2, k3, k4, k5, k6 = c[o + 1], c[o + 2], c[o + 3], c[o + 4], c[o + 5], c[o + 6], c[o + 7], c[o + 8]
+        r2 = x * x + y * y
+        b = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        bs = where(b == 0.0, 1e-300, b)
+        radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / bs
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        if not grad:
+            return xd, yd, 0.0, 0.0, 0.0, 0.0
+        # d radial / d r^2 = (a' - radial b') / b, with r^2 = x^2 + y^2
+        dr = (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2) - radial * (k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2))) / bs
+        off = 2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y
+        return (xd, yd, radial + 2.0 * x * x * dr + 2.0 * p1 * y + 6.0 * p2 * x, off, off,
+                radial + 2.0 * y * y * dr + 6.0 * p1 * y + 2.0 * p2 * x)
+    if lens == 2.0:
+        k1, k2, k3, k4 = c[o + 1], c[o + 2], c[o + 3], c[o + 4]
+        r = sqrt(x * x + y * y)
+        t = atan(r)
+        t2 = t * t
+        td = t * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+        far = r > 1e-12
+        rs = where(far, r, 1.0)
+        sc = where(far, td / rs, 1.0)  # theta_d / r -> 1 at the centre
+        if not grad:
+            return x * sc, y * sc, 0.0, 0.0, 0.0, 0.0
+        # J = s I + q (x, y)^T (x, y), q = (ds/dr) / r = (dtheta_d/dr - s) / r^2: near 0 the rounding of
+        # dtheta_d/dr - s (~eps) is scaled by x_i x_j / r^2 <= 1, so J stays exact to ~eps
+        dtd = (1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)))) / (1.0 + r * r)
+        q = where(far, (dtd - sc) / (rs * rs), 0.0)
+        return x * sc, y * sc, sc + q * x * x, q * x * y, q * x * y, sc + q * y * y
+    return x, y, 1.0, 0.0, 0.0, 1.0
+
+
 def fov_cols(c00, c01, c02, c10, c11, c12, c20, c21, c22, tx, ty, tz, ex, ey, ez, m, grad):  # type: ignore[no-untyped-def]
     """FOV of the goal in a camera (world_from_cam rotation c (row-major) and position t), and its gradient.
 
     FOV = exp(-(du^2 + dv^2) / 2), du = (u - W/2) / (sigma W), dv = (v - H/2) / (sigma H), (u, v) the goal's
-    pixel, 0 behind the camera (z <= 1e-6) or outside the image. Returns (fov, u, v, z, g [6]): g is the
-    gradient in twist coordinates of the *eef* (at position e, the camera rigidly attached):
-    p_c = R_c^T (g - t_c) moves as R_c^T (-v + (g - e) x omega). Zero where the goal is outside the image.
+    pixel K (x_d, y_d, 1) through the lens of the model (:func:`lens_xy`; a pinhole: K p_c / z), 0 behind the
+    camera (z <= 1e-6), beyond the lens's max_radius, or outside the image. Returns (fov, u, v, z, g [6]): g
+    is the gradient in twist coordinates of the *eef* (at position e, the camera rigidly attached):
+    p_c = R_c^T (g - t_c) moves as R_c^T (-v + (g - e) x omega). Zero where the goal is not in the image.
     """
     gx, gy, gz = m[GOAL], m[GOAL + 1], m[GOAL + 2]
     dx, dy, dz = gx - tx, gy - ty, gz - tz
@@ -261,23 +319,44 @@ def fov_cols(c00, c01, c02, c10, c11, c12, c20, c21, c22, tx, ty, tz, ex, ey, ez
     k00, k01, k02, k10, k11, k12 = m[KCAM], m[KCAM + 1], m[KCAM + 2], m[KCAM + 3], m[KCAM + 4], m[KCAM + 5]
     wd, ht, sg = m[WIDTH], m[HEIGHT], m[SIGMA]
     zd = where(pz == 0.0, 1e-300, pz)
-    u = (k00 * px + k01 * py + k02 * pz) / zd
-    v = (k10 * px + k11 * py + k12 * pz) / zd
+    pinhole = m[LENS] == 0.0  # a model constant: the pinhole keeps its own arithmetic
+    if pinhole:
+        u = (k00 * px + k01 * py + k02 * pz) / zd
+        v = (k10 * px + k11 * py + k12 * pz) / zd
+        inside = (pz > 1e-6) & (u >= 0.0) & (u < wd) & (v >= 0.0) & (v < ht)
+        x, y, j00, j01, j10, j11 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    else:
+        x, y = px / zd, py / zd
+        xd, yd, j00, j01, j10, j11 = lens_xy(x, y, m, LENS, grad)
+        u = k00 * xd + k01 * yd + k02
+        v = k10 * xd + k11 * yd + k12
+        rmax = m[LENS + NLENS - 1]
+        inside = ((pz > 1e-6) & (x * x + y * y <= rmax * rmax) & (u >= 0.0) & (u < wd) & (v >= 0.0)
+                  & (v < ht))
     du = (u - 0.5 * wd) / (sg * wd)
     dv = (v - 0.5 * ht) / (sg * ht)
-    inside = (pz > 1e-6) & (u >= 0.0) & (u < wd) & (v >= 0.0) & (v < ht)
     duc, dvc = where(inside, du, 0.0), where(inside, dv, 0.0)
     fov = where(inside, exp(-0.5 * (duc * duc + dvc * dvc)), 0.0)
     if not grad:
         return fov, u, v, pz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     zs = where(inside, pz, 1.0)
-    uc, vc = where(inside, u, 0.0), where(inside, v, 0.0)
     au = -fov * duc / (sg * wd)  # dFOV/du
     av = -fov * dvc / (sg * ht)
-    # d(u, v)/dp_c = (K_row - (u, v) e_z) / z
-    gpx = (au * k00 + av * k10) / zs
-    gpy = (au * k01 + av * k11) / zs
-    gpz = (au * (k02 - uc) + av * (k12 - vc)) / zs
+    if pinhole:
+        uc, vc = where(inside, u, 0.0), where(inside, v, 0.0)
+        # d(u, v)/dp_c = (K_row - (u, v) e_z) / z
+        gpx = (au * k00 + av * k10) / zs
+        gpy = (au * k01 + av * k11) / zs
+        gpz = (au * (k02 - uc) + av * (k12 - vc)) / zs
+    else:
+        # dFOV/d(x_d, y_d) = (au, av) K[:2, :2], through the lens Jacobian to d/d(x, y), then
+        # d(x, y)/dp_c = [[1, 0, -x], [0, 1, -y]] / z
+        fxd, fyd = au * k00 + av * k10, au * k01 + av * k11
+        fx = where(inside, fxd * j00 + fyd * j10, 0.0)
+        fy = where(inside, fxd * j01 + fyd * j11, 0.0)
+        gpx = fx / zs
+        gpy = fy / zs
+        gpz = -(fx * where(inside, x, 0.0) + fy * where(inside, y, 0.0)) / zs
     bx = c00 * gpx + c01 * gpy + c02 * gpz  # b = R_c dFOV/dp_c
     by = c10 * gpx + c11 * gpy + c12 * gpz
     bz = c20 * gpx + c21 * gpy + c22 * gpz
@@ -847,8 +926,9 @@ def corner_offsets(shape):  # type: ignore[no-untyped-def]
 
 
 def pack_model(*, lower, step, shape, reference_quat_xyzw, world_from_ref, h_out, tau, kappa, goal, K, width,  # type: ignore[no-untyped-def]
-               height, sigma, eef_from_cam, constraints, recovery_speed, boundary_tol, quat_tol):
-    """The float64 model array (layout in the module constants)."""
+               height, sigma, eef_from_cam, constraints, recovery_speed, boundary_tol, quat_tol, lens=PINHOLE_LENS):
+    """The float64 model array (layout in the module constants); ``lens`` the camera's lens block [NLENS]
+    (``CameraModel.lens_block``, default a pinhole)."""
     m = np.zeros(NMODEL)
     strides, offs = corner_offsets(shape)
     if math.prod(int(n) for n in shape) >= 2**53:
@@ -875,4 +955,7 @@ def pack_model(*, lower, step, shape, reference_quat_xyzw, world_from_ref, h_out
         m[idx] = constraints[name]
     m[TOL], m[QTOL] = boundary_tol, quat_tol
     m[RSV], m[RSW] = recovery_speed
+    if len(lens) != NLENS:
+        raise ValueError(f"lens must be a block of {NLENS} values, got {len(lens)}")
+    m[LENS:LENS + NLENS] = lens
     return m

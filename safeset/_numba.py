@@ -97,6 +97,11 @@ def _tan(x):  # type: ignore[no-untyped-def]
     return lambda x: math.tan(x)
 
 
+@overload(_k.atan)
+def _atan(x):  # type: ignore[no-untyped-def]
+    return lambda x: math.atan(x)
+
+
 @overload(_k.acos)
 def _acos(x):  # type: ignore[no-untyped-def]
     return lambda x: math.acos(x)
@@ -131,9 +136,9 @@ def _gather64(t, row, base, m, w):  # type: ignore[no-untyped-def]
 
 
 for _fn in (_k.clip, _k.quat_to_rot, _k.quat_mul, _k.quat_from_rotvec, _k.quat_log, _k.rel_rotvec, _k.quat_of_xi,
-            _k.jl_inv_coef, _k.jl_inv_t, _k.twist_map, _k.fov_cols, _k.mlow_cols, _k._axis, _k.cell, _k._level,
-            _k.interp, _k.pose_eval, _k.successor, _k.h_pose, _k.h_after, _k.pose_in, _k.pose_row, _k.qp_box,
-            _k._recover, _k._not_faster, _k.filter_core):
+            _k.jl_inv_coef, _k.jl_inv_t, _k.twist_map, _k.lens_xy, _k.fov_cols, _k.mlow_cols, _k._axis, _k.cell,
+            _k._level, _k.interp, _k.pose_eval, _k.successor, _k.h_pose, _k.h_after, _k.pose_in, _k.pose_row,
+            _k.qp_box, _k._recover, _k._not_faster, _k.filter_core):
     register_jitable(_fn)
 
 pose_row, pose_eval, rel_rotvec, quat_of_xi = _k.pose_row, _k.pose_eval, _k.rel_rotvec, _k.quat_of_xi

@@ -26,6 +26,10 @@ Convention:
     A polynomial model folds back beyond some radius (a point far outside the image would land inside it):
     ``max_radius`` is the largest undistorted radius r up to which the distorted radius keeps growing, and
     points beyond it (or behind the camera) do not project.
+
+    The formulas run once, in :func:`safeset._kernels.lens_xy` (distorted coordinates and their Jacobian): this
+    module's :meth:`CameraModel.distort` and the runtime's FOV (:mod:`safeset.geometry`, :class:`safeset.SafeSet`)
+    both call it.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from safeset import _kernels as _k
 from safeset.errors import ConfigError
 
 CameraModelName = Literal["pinhole", "opencv", "fisheye"]
@@ -47,26 +52,20 @@ N_COEFFS: dict[str, tuple[int, ...]] = {"pinhole": (0,), "opencv": (4, 5, 8), "f
 MAX_RADIUS_CAP = 20.0  # undistorted radius (tan of about 87 deg) beyond which nothing is projected
 
 
-def _radius_profile(model: str, D: tuple[float, ...], r: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The distorted radius r_d(r) along the x axis (p1 = p2 = 0 there does not hold in general; the radial
-    part is what folds back)."""
-    if model == "opencv":
-        k1, k2, _, _, k3, k4, k5, k6 = D
-        r2 = r * r
-        return r * (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    if model == "fisheye":
-        t = np.arctan(r)
-        t2 = t * t
-        return t * (1 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3]))))
-    return r
+def _lens_block(model: str, D: tuple[float, ...], max_radius: float) -> tuple[float, ...]:
+    """The lens block of :func:`safeset._kernels.lens_xy` (id, 8 coefficients, max_radius)."""
+    return (float(_k.LENS_IDS[model]),) + tuple(D) + (0.0,) * (8 - len(D)) + (float(max_radius),)
 
 
 def _max_radius(model: str, D: tuple[float, ...]) -> float:
-    if model == "pinhole" or not any(D):
+    if model == "pinhole" or (model == "opencv" and not any(D)):
         return MAX_RADIUS_CAP
+    # The distorted radius along the x axis, from the one implementation of the models (the radial part folds
+    # back; the tangential coefficients p1, p2 are left out of the profile).
+    radial = D[:2] + (0.0, 0.0) + D[4:] if model == "opencv" else D
     r = np.linspace(0.0, MAX_RADIUS_CAP, 20001)
-    rd = _radius_profile(model, D, r)
     with np.errstate(all="ignore"):
+        rd = _k.lens_xy(r, np.zeros_like(r), _lens_block(model, radial, math.inf), 0, False)[0]
         bad = np.flatnonzero(~(np.diff(rd) > 0) | ~np.isfinite(rd[1:]))
     return MAX_RADIUS_CAP if len(bad) == 0 else float(r[bad[0]])
 
@@ -125,29 +124,33 @@ class CameraModel:
 
     @property
     def is_pinhole(self) -> bool:
-        """True when the model does not distort (a pinhole, or zero coefficients)."""
-        return self.model == "pinhole" or not any(self.D)
+        """True when the model does not distort: a pinhole, or an opencv lens with zero coefficients (a fisheye
+        with zero coefficients is the equidistant projection theta_d = atan(r), not a pinhole)."""
+        return self.model == "pinhole" or (self.model == "opencv" and not any(self.D))
+
+    @property
+    def lens_block(self) -> tuple[float, ...]:
+        """The lens as the runtime's kernels take it (:func:`safeset._kernels.lens_xy`): the model id (0 when
+        :attr:`is_pinhole`), the coefficients padded to 8, and :attr:`max_radius`."""
+        if self.is_pinhole:
+            return _k.PINHOLE_LENS
+        return _lens_block(self.model, self.D, self.max_radius)
+
+    def _distort(self, xy: ArrayLike, jacobian: bool) -> tuple[Any, ...]:
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        with np.errstate(all="ignore"):
+            r = _k.lens_xy(xy[:, 0], xy[:, 1], _lens_block(self.model, self.D, self.max_radius), 0, jacobian)
+        n = len(xy)
+        cols = [np.broadcast_to(np.asarray(c, dtype=np.float64), (n,)) for c in r]
+        return np.stack(cols[:2], axis=1), np.stack(cols[2:], axis=1).reshape(n, 2, 2)
 
     def distort(self, xy: ArrayLike) -> NDArray[np.float64]:
         """Distorted normalized coordinates [N, 2] of undistorted ones ``xy`` [N, 2]."""
-        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        x, y = xy[:, 0], xy[:, 1]
-        if self.model == "opencv":
-            k1, k2, p1, p2, k3, k4, k5, k6 = self.D
-            r2 = x * x + y * y
-            radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-            return np.stack([xd, yd], axis=1)
-        if self.model == "fisheye":
-            r = np.hypot(x, y)
-            t = np.arctan(r)
-            t2 = t * t
-            td = t * (1 + t2 * (self.D[0] + t2 * (self.D[1] + t2 * (self.D[2] + t2 * self.D[3]))))
-            with np.errstate(all="ignore"):
-                s = np.where(r > 1e-12, td / np.where(r > 1e-12, r, 1.0), 1.0)
-            return xy * s[:, None]
-        return xy.copy()
+        return self._distort(xy, False)[0]  # type: ignore[no-any-return]
+
+    def distort_and_jacobian(self, xy: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(distorted coordinates [N, 2], their Jacobian d(x_d, y_d)/d(x, y) [N, 2, 2]) of ``xy`` [N, 2]."""
+        return self._distort(xy, True)  # type: ignore[return-value]
 
     def project(self, p_cam: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
         """(uv [N, 2] pixels, valid [N]) of camera-frame points [N, 3]; valid: in front (Z > 1e-6) and within

@@ -7,8 +7,9 @@ correction 8). Vectorized over N poses; numpy only. The arithmetic is that of :m
 
 Convention:
     Poses are ``world_from_eef`` / ``world_from_cam`` [N, 4, 4] (see :mod:`safeset.conventions`); camera
-    axes OpenCV (x right, y down, z forward), intrinsics K [3, 3], image size (width, height) in pixels.
-    The eef approach axis is its +z axis.
+    axes OpenCV (x right, y down, z forward), intrinsics K [3, 3], image size (width, height) in pixels,
+    and optionally the lens (:class:`safeset.camera.CameraModel`: OpenCV radial-tangential or fisheye), through
+    which the goal projects: pixel = K (x_d, y_d, 1). The eef approach axis is its +z axis.
 
     Gradients are in *twist coordinates* of the end effector: for a world-frame twist u = (v, omega)
     applied to the eef (p_dot = v, R_dot = [omega]x R; the camera moves rigidly with it,
@@ -25,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safeset import _kernels as _k
+from safeset.camera import CameraModel
 from safeset.errors import ConfigError
 
 CONSTRAINT_KEYS = ("d_min", "d_max", "z_min", "theta_max_deg", "table_scale", "near_goal")
@@ -78,7 +80,8 @@ def _vec(x: ArrayLike, n: int, name: str) -> NDArray[np.float64]:
 
 
 def _model(goal: ArrayLike, K: ArrayLike | None = None, width: float = 1.0, height: float = 1.0,
-           sigma: float = 1.0, constraints: Mapping[str, Any] | Any = None) -> list[float]:
+           sigma: float = 1.0, constraints: Mapping[str, Any] | Any = None,
+           camera: CameraModel | None = None) -> list[float]:
     m = np.zeros(_k.NMODEL)
     m[_k.GOAL:_k.GOAL + 3] = _vec(goal, 3, "goal")
     if K is not None:
@@ -89,6 +92,15 @@ def _model(goal: ArrayLike, K: ArrayLike | None = None, width: float = 1.0, heig
             raise ValueError(f"width, height and sigma must be > 0, got {width}, {height}, {sigma}")
         m[_k.KCAM:_k.KCAM + 9] = Ka.ravel()
         m[_k.WIDTH], m[_k.HEIGHT], m[_k.SIGMA] = float(width), float(height), float(sigma)
+        m[_k.LENS:_k.LENS + _k.NLENS] = _k.PINHOLE_LENS
+        if camera is not None:
+            if not isinstance(camera, CameraModel):
+                raise TypeError(f"camera must be a safeset.camera.CameraModel, got {type(camera).__name__}")
+            if not (np.array_equal(camera.K, Ka) and camera.width == width and camera.height == height):
+                raise ConfigError(f"camera (K={camera.K.tolist()}, {camera.width} x {camera.height}) is not the camera "
+                                  f"of K={Ka.tolist()}, {width} x {height} given with it: pass the same camera's K and "
+                                  "size")
+            m[_k.LENS:_k.LENS + _k.NLENS] = camera.lens_block
     if constraints is not None:
         c = constraints_dict(constraints)
         for key, idx in zip(CONSTRAINT_KEYS, (_k.DMIN, _k.DMAX, _k.ZMIN, _k.THMAX, _k.TSCALE, _k.NEAR), strict=True):
@@ -104,13 +116,14 @@ def _stack6(n: int, g: tuple[Any, ...]) -> NDArray[np.float64]:
     return np.stack([np.broadcast_to(np.asarray(x, dtype=np.float64), (n,)) for x in g], axis=1)
 
 
-def fov(world_from_cam: ArrayLike, goal: ArrayLike, K: ArrayLike, width: float, height: float, sigma: float,
+def fov(world_from_cam: ArrayLike, goal: ArrayLike, K: ArrayLike, width: float, height: float, sigma: float, *,
+        camera: CameraModel | None = None,
         ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """FOV [N] in [0, 1]: a Gaussian of the goal's pixel distance from the image centre.
 
     ``exp(-(du^2 + dv^2) / 2)`` with du = (u - W/2) / (sigma W), dv = (v - H/2) / (sigma H), (u, v) the goal's
-    pixel; zero behind the camera (depth <= 1e-6) or outside the image. ``sigma`` is a fraction of the image
-    size.
+    pixel (through the lens of ``camera`` when given); zero behind the camera (depth <= 1e-6), beyond the
+    lens's ``max_radius``, or outside the image. ``sigma`` is a fraction of the image size.
 
     Args:
         world_from_cam: [N, 4, 4] camera poses.
@@ -119,12 +132,17 @@ def fov(world_from_cam: ArrayLike, goal: ArrayLike, K: ArrayLike, width: float, 
         width: image width (pixels).
         height: image height (pixels).
         sigma: the Gaussian's width as a fraction of the image size.
+        camera: the camera's lens model (:class:`safeset.camera.CameraModel`, e.g. a demo store's
+            ``DemoDataset.camera``); its K and size must be ``K``, ``width``, ``height``. None: a pinhole.
 
     Returns:
-        (fov [N], uv [N, 2] the goal's pixel, z [N] its depth in the camera).
+        (fov [N], uv [N, 2] the goal's (distorted) pixel, z [N] its depth in the camera).
+
+    Raises:
+        ConfigError: ``camera`` has another K or size than the ones given.
     """
     T = _poses(world_from_cam, "world_from_cam")
-    m = _model(goal, K, width, height, sigma)
+    m = _model(goal, K, width, height, sigma, camera=camera)
     with np.errstate(all="ignore"):
         f, u, v, z = _k.fov_cols(*_rot_cols(T), T[:, 0, 3], T[:, 1, 3], T[:, 2, 3], T[:, 0, 3], T[:, 1, 3],
                                  T[:, 2, 3], m, False)[:4]
@@ -134,18 +152,20 @@ def fov(world_from_cam: ArrayLike, goal: ArrayLike, K: ArrayLike, width: float, 
 
 
 def fov_and_grad(world_from_eef: ArrayLike, eef_from_cam: ArrayLike, goal: ArrayLike, K: ArrayLike, width: float,
-                 height: float, sigma: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+                 height: float, sigma: float, *, camera: CameraModel | None = None,
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """FOV [N] of the camera at ``world_from_eef @ eef_from_cam`` and its eef twist gradient [N, 6].
 
-    The goal in camera coordinates p_c = R_c^T (g - t_c) moves as p_c_dot = R_c^T (-v + (g - t_e) x omega).
-    Arguments as :func:`fov`, with eef poses [N, 4, 4] and ``eef_from_cam`` [4, 4].
+    The goal in camera coordinates p_c = R_c^T (g - t_c) moves as p_c_dot = R_c^T (-v + (g - t_e) x omega); the
+    pixel follows through the lens Jacobian (chain rule). Arguments as :func:`fov`, with eef poses [N, 4, 4] and
+    ``eef_from_cam`` [4, 4].
     """
     E = _poses(world_from_eef, "world_from_eef")
     ec = np.asarray(eef_from_cam, dtype=np.float64)
     if ec.shape != (4, 4) or not np.all(np.isfinite(ec)):
         raise ValueError(f"eef_from_cam must be a finite 4x4 pose, got shape {ec.shape}")
     C = E @ ec
-    m = _model(goal, K, width, height, sigma)
+    m = _model(goal, K, width, height, sigma, camera=camera)
     with np.errstate(all="ignore"):
         r = _k.fov_cols(*_rot_cols(C), C[:, 0, 3], C[:, 1, 3], C[:, 2, 3], E[:, 0, 3], E[:, 1, 3], E[:, 2, 3], m,
                         True)

@@ -10,14 +10,15 @@ Convention:
     phi_dot = J_l(phi)^-1 R_ref^T omega (J_l the SO(3) left Jacobian) a gradient in xi maps to
     ``[dh/dp, R_ref J_l(phi)^-T dh/dphi]`` (DESIGN.md correction 6).
 
-The model (schema v2)::
+The model (schema v3)::
 
     h(pose) = min(FOV(pose) * rho(xi) - tau, kappa * m_low(pose))   on the grid and the support
             = h_out                                                 off the grid or off the support
 
-FOV (the goal's place in the image) and m_low (the low-dimensional margins) are computed in closed form
-at the query pose from the camera, goal and constraints stored with the artifact (:mod:`safeset.geometry`,
-the scorer's own formulas); only rho (RECOG x goal-not-occluded) is interpolated, multilinearly from the 64
+FOV (the goal's place in the image, projected through the camera's lens: pinhole, OpenCV radial-tangential
+or fisheye, :mod:`safeset.camera`) and m_low (the low-dimensional margins) are computed in closed form at
+the query pose from the camera, goal and constraints stored with the artifact (:mod:`safeset.geometry`, the
+scorer's own formulas); only rho (RECOG x goal-not-occluded) is interpolated, multilinearly from the 64
 corners of the grid cell. A pose is *off the support* when its nearest node (the corner of largest
 interpolation weight) has no candidate support. ``grad`` is the exact gradient of this h (the active term of
 the min; the multilinear rho differentiated within its cell), so the filter constrains the function it
@@ -75,7 +76,7 @@ from safeset import _kernels as _k
 from safeset import qp as _qp
 from safeset.conventions import QUAT_NORM_TOL, normalize_quat, quat_to_matrix
 from safeset.errors import ConfigError
-from safeset.schema import GridAxes, open_artifact
+from safeset.schema import Camera, GridAxes, open_artifact
 
 
 class FilterStatus(enum.StrEnum):
@@ -260,6 +261,7 @@ class SafeSet:
         self.recovery_speed = (float(a["recovery_speed"][0]), float(a["recovery_speed"][1]))
         self.goal_position = np.asarray(a["goal_position"], dtype=np.float64)
         self.camera = dict(a["camera"])
+        self.lens = Camera.from_dict(self.camera).lens  # K, size and lens model: FOV projects through it
         self.fov_sigma = float(a["fov_sigma"])
         self.constraints = dict(a["constraints"])
         self.path, self.layout = path, layout
@@ -272,7 +274,8 @@ class SafeSet:
             world_from_ref=self.world_from_ref, h_out=self.h_out, tau=self.tau, kappa=self.kappa,
             goal=self.goal_position, K=self.camera["K"], width=self.camera["width"], height=self.camera["height"],
             sigma=self.fov_sigma, eef_from_cam=self.camera["eef_from_cam"], constraints=self.constraints,
-            recovery_speed=self.recovery_speed, boundary_tol=_BOUNDARY_TOL, quat_tol=QUAT_NORM_TOL)
+            recovery_speed=self.recovery_speed, boundary_tol=_BOUNDARY_TOL, quat_tol=QUAT_NORM_TOL,
+            lens=self.lens.lens_block)
         self._ml = _k.ModelList(self._m.tolist())  # the model as Python floats, for the reference path
         self._ml.offs = self._m[_k.OFF:_k.OFF + 64].astype(np.int64)
         self._w_default, self._lo_default, self._hi_default = np.ones(6), np.full(6, -math.inf), np.full(6, math.inf)
@@ -664,8 +667,8 @@ class SafeSet:
         E = make_pose(quat_to_matrix(q), p)
         cam = self.camera
         C = E @ np.asarray(cam["eef_from_cam"], np.float64)
-        fov = geometry.fov(C, self.goal_position, np.asarray(cam["K"], np.float64), float(cam["width"]),
-                           float(cam["height"]), self.fov_sigma)[0]
+        lens = self.lens
+        fov = geometry.fov(C, self.goal_position, lens.K, lens.width, lens.height, self.fov_sigma, camera=lens)[0]
         m_low = geometry.low_dim_margin(E, self.goal_position, self.constraints)
         return HComponents(h=h, fov=fov, rho=rho, m_low=m_low, on_grid=np.array(on_grid), on_support=on_support,
                            recog_active=fov * rho - self.tau <= self.kappa * m_low)

@@ -3,9 +3,11 @@
 The ``grid`` stage writes it with :func:`write_safeset`; the runtime (:func:`safeset.load`) reads it.
 Both sides use this module, so the schema is written down once.
 
-Schema v2. The runtime evaluates ``h(pose) = min(FOV(pose) * rho(xi) - tau, kappa * m_low(pose))``: FOV and
+Schema v3. The runtime evaluates ``h(pose) = min(FOV(pose) * rho(xi) - tau, kappa * m_low(pose))``: FOV and
 m_low in closed form at the pose (from the camera, goal and constraints in the attributes, see
-:mod:`safeset.geometry`), rho interpolated from the grid. Layout (zarr v3 group; a directory store or a
+:mod:`safeset.geometry`), rho interpolated from the grid. The ``camera`` attribute holds the intrinsics K,
+image size and mount ``eef_from_cam`` and the lens: ``model`` (pinhole, opencv or fisheye) and its
+distortion coefficients ``D`` in OpenCV's order (:mod:`safeset.camera`), through which FOV projects the goal. Layout (zarr v3 group; a directory store or a
 single ``.zip`` file)::
 
     safeset.zarr/            attrs: see :func:`write_safeset` (schema, schema_version, axes, camera, ...)
@@ -16,7 +18,8 @@ single ``.zip`` file)::
       h         [n0..n5]     float32  h at the nodes (inspection and plots; the runtime recomputes it)
       <component> [n0..n5]   float32  optional, named in attrs["components"] (e.g. fov, recog, m_low)
 
-Schema v1 (stored h and grad_h, both interpolated) is refused: rebuild it with ``dvc repro grid``.
+Schema v1 (stored h and grad_h, both interpolated) and v2 (a pinhole camera, no lens model) are refused:
+rebuild them with ``dvc repro grid``.
 
 Convention:
     The grid is over xi = (p, phi): p the end-effector position in the world (robot base) frame in
@@ -57,12 +60,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from safeset import geometry
 from safeset._atomic import atomic_output
+from safeset.camera import CameraModel
 from safeset.conventions import QUAT_NORM_TOL, conventions_dict, is_rigid, make_pose, quat_to_matrix, so3_exp
 from safeset.errors import ConfigError, SafesetInputError
 
 SCHEMA = "safeset.safeset"
-SCHEMA_VERSION = 2
-SUPPORTED_SCHEMA_VERSIONS = (2,)
+SCHEMA_VERSION = 3
+SUPPORTED_SCHEMA_VERSIONS = (3,)
 MODEL = "h(pose) = min(FOV(pose) * rho(xi) - tau, kappa * m_low(pose)) on the support, h_out elsewhere"
 CHECKSUM_ALGORITHM = "sha256-nonempty-chunks-v1"
 
@@ -260,8 +264,9 @@ def node_h(axes: GridAxes, rho: NDArray[np.floating], support: NDArray[np.bool_]
            components: bool = False) -> tuple[NDArray[np.float64], dict[str, NDArray[np.float64]]]:
     """h at every node, min(FOV * rho - tau, kappa * m_low) with FOV and m_low in closed form at the node's
     pose, h_out off the support: h [n0..n5], and with ``components`` the FOV and m_low grids (0 off support)."""
-    K, W, H, ec = (np.asarray(camera["K"], float), camera["width"], camera["height"],
-                   np.asarray(camera["eef_from_cam"], float))
+    cam = Camera.from_dict(camera)
+    lens = cam.lens
+    K, W, H, ec = lens.K, lens.width, lens.height, np.asarray(cam.eef_from_cam, float)
     h = np.full(axes.shape, h_out, dtype=np.float64)
     comps = {"fov": np.zeros(axes.shape), "m_low": np.zeros(axes.shape)} if components else {}
     flat = np.flatnonzero(support)
@@ -269,7 +274,7 @@ def node_h(axes: GridAxes, rho: NDArray[np.floating], support: NDArray[np.bool_]
     for s in range(0, len(flat), block):
         ids = flat[s:s + block]
         T = node_poses(axes, reference_quat_xyzw, ids)
-        fov = geometry.fov(T @ ec, goal_position, K, W, H, fov_sigma)[0]
+        fov = geometry.fov(T @ ec, goal_position, K, W, H, fov_sigma, camera=lens)[0]
         m_low = geometry.low_dim_margin(T, goal_position, constraints)
         h_flat[ids] = np.minimum(fov * rho_flat[ids] - tau, kappa * m_low)
         if components:
@@ -309,39 +314,71 @@ class Camera:
         width: image width (pixels), a positive integer.
         height: image height (pixels), a positive integer.
         eef_from_cam: [4, 4] the camera's pose in the end-effector frame.
+        model: the lens model, "pinhole", "opencv" or "fisheye" (:mod:`safeset.camera`).
+        D: its distortion coefficients in OpenCV's order (opencv: 4, 5 or 8, stored padded to 8; fisheye: 4;
+            pinhole: none).
     """
 
     K: ArrayLike  # [3, 3]
     width: int
     height: int
     eef_from_cam: ArrayLike  # [4, 4]
+    model: str = "pinhole"
+    D: tuple[float, ...] = ()
+
+    @classmethod
+    def from_model(cls, camera: CameraModel, eef_from_cam: ArrayLike) -> Camera:
+        """The camera of a :class:`safeset.camera.CameraModel` (e.g. ``DemoDataset.camera``) on a mount [4, 4]."""
+        return cls(K=camera.K, width=camera.width, height=camera.height, eef_from_cam=eef_from_cam,
+                   model=camera.model, D=tuple(camera.D))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Camera:
-        """From a mapping with K, width, height, eef_from_cam (the artifact's ``camera`` attribute)."""
+        """From a mapping with K, width, height, eef_from_cam and the lens (model, D; default a pinhole): the
+        artifact's ``camera`` attribute."""
         if not isinstance(d, Mapping):
             raise ConfigError(f"camera must be a mapping with K, width, height, eef_from_cam, got {type(d).__name__}")
         for key in ("K", "width", "height", "eef_from_cam"):
             if key not in d:
                 raise ConfigError(f"camera lacks {key!r} (need K, width, height, eef_from_cam)")
-        return cls(K=d["K"], width=d["width"], height=d["height"], eef_from_cam=d["eef_from_cam"])
+        D = d.get("D") or ()
+        if isinstance(D, (str, bytes)) or not hasattr(D, "__iter__"):
+            raise ConfigError(f"camera D must be a list of distortion coefficients, got {D!r}")
+        return cls(K=d["K"], width=d["width"], height=d["height"], eef_from_cam=d["eef_from_cam"],
+                   model=str(d.get("model") or "pinhole"), D=tuple(D))
 
-    def to_dict(self) -> dict[str, Any]:
-        """The validated ``camera`` attribute: K and eef_from_cam as nested lists, width and height as ints.
+    @property
+    def lens(self) -> CameraModel:
+        """Intrinsics, size and lens model as a :class:`safeset.camera.CameraModel` (validated).
 
         Raises:
             ConfigError: naming the bad field.
         """
+        width, height = self.width, self.height
+        if not all(isinstance(x, (int, np.integer)) and not isinstance(x, bool) and x > 0 for x in (width, height)):
+            raise ConfigError(f"camera width and height must be positive integers, got {width!r}, {height!r}")
         K = np.asarray(self.K, dtype=np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)):
             raise ConfigError(f"camera K must be a finite 3x3 matrix, got {self.K!r}")
-        width, height = self.width, self.height
-        if not all(isinstance(x, (int, np.integer)) and x > 0 for x in (width, height)):
-            raise ConfigError(f"camera width and height must be positive integers, got {width!r}, {height!r}")
+        try:
+            D = tuple(float(x) for x in self.D)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"camera D must be numbers, got {self.D!r}") from exc
+        return CameraModel(K=K, width=int(width), height=int(height), model=self.model, D=D)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The validated ``camera`` attribute: K and eef_from_cam as nested lists, width and height as ints, the
+        lens model and its coefficients D (opencv's padded to 8).
+
+        Raises:
+            ConfigError: naming the bad field.
+        """
+        lens = self.lens
         ec = np.asarray(self.eef_from_cam, dtype=np.float64)
         if ec.shape != (4, 4) or not is_rigid(ec):
             raise ConfigError(f"camera eef_from_cam must be a rigid 4x4 pose, got {self.eef_from_cam!r}")
-        return {"K": K.tolist(), "width": int(width), "height": int(height), "eef_from_cam": ec.tolist()}
+        return {"K": lens.K.tolist(), "width": lens.width, "height": lens.height, "eef_from_cam": ec.tolist(),
+                "model": lens.model, "D": list(lens.D)}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -823,6 +860,11 @@ def _validate_attrs(attrs: dict[str, Any], path: Path) -> GridAxes:
                             key="schema")
     version = attrs.get("schema_version")
     if version not in SUPPORTED_SCHEMA_VERSIONS:
+        if version == 2:
+            raise ArtifactError("schema v2 (a pinhole camera: no lens model beside K) is not supported: this runtime "
+                                f"reads schema v{SCHEMA_VERSION} (the camera's lens model and distortion "
+                                "coefficients stored with K); rebuild the artifact with `dvc repro grid`", path=path,
+                                key="schema_version")
         if version == 1:
             raise ArtifactError("schema v1 (stored h and grad_h) is not supported: this runtime reads schema "
                                 f"v{SCHEMA_VERSION} (rho on the grid, FOV and margins in closed form); rebuild the "
@@ -851,8 +893,12 @@ def _validate_attrs(attrs: dict[str, Any], path: Path) -> GridAxes:
     rs = attrs["recovery_speed"]
     if not (isinstance(rs, list) and len(rs) == 2 and all(isinstance(x, (int, float)) and x > 0 for x in rs)):
         raise ArtifactError(f"must be two numbers > 0, got {rs!r}", path=path, key="recovery_speed")
+    cam = attrs["camera"]
+    if isinstance(cam, Mapping) and not ("model" in cam and "D" in cam):
+        raise ArtifactError(f"the camera lacks its lens ('model' and 'D'; schema v{SCHEMA_VERSION} stores them beside "
+                            "K): rebuild the artifact with `dvc repro grid`", path=path, key="camera")
     try:
-        Camera.from_dict(attrs["camera"]).to_dict()
+        Camera.from_dict(cam).to_dict()
         geometry.constraints_dict(attrs["constraints"])
     except (ConfigError, ValueError) as exc:  # numpy raises ValueError for a ragged K
         raise ArtifactError(str(exc), path=path, key="camera" if "camera" in str(exc) else "constraints") from exc

@@ -29,7 +29,7 @@ from pipeline.demo_store import read_demo_store
 from pipeline.recog import load_recog
 from pipeline.scoring import ScoreArtifact
 from pipeline.splat import SplatRenderer
-from pipeline.views import to_uint8
+from pipeline.views import through_lens, to_uint8
 from stages.common import load_params, setup_logging
 from stages.score import ScoreConfig
 
@@ -64,7 +64,7 @@ def run(cfg: CellConfig, score_cfg: ScoreConfig) -> dict:
     eef_from_cam = resolve_eef_from_cam(score_cfg.alignment, ds.eef_from_cam, demos=score_cfg.demos).eef_from_cam
     recog = load_recog(score_cfg.recog)
     encoder = recog.load_encoder()
-    renderer = SplatRenderer.from_ply(str(score_cfg.splat))
+    renderer = through_lens(SplatRenderer.from_ply(str(score_cfg.splat)), ds.camera)
     W, H = ds.image_size
     R_ref = art.world_from_ref[:3, :3]
 

@@ -90,17 +90,17 @@ def run(cfg: CornerConfig, score_cfg: ScoreConfig) -> dict:
     ds = read_demo_store(score_cfg.demos)
     eef_from_cam = resolve_eef_from_cam(score_cfg.alignment, ds.eef_from_cam, demos=score_cfg.demos).eef_from_cam
     goal = estimate_goal(ds, list(ds.train))
-    scorer, identity = build_view_scorer(score_cfg, ds.K, ds.image_size, goal.position)
+    scorer, identity = build_view_scorer(score_cfg, ds.K, ds.image_size, goal.position, ds.camera)
     cache = ChunkCache(score_cfg.cache_dir, json.dumps({**identity, "script": "corner_bias"}, sort_keys=True))
     R_ref = art.world_from_ref[:3, :3]
     direct = score_poses(xi_to_pose(lower + todo * step, R_ref), eef_from_cam, goal.position, ds.K, ds.image_size,
-                         art.constraints, scorer, p, cache)
+                         art.constraints, scorer, p, cache, camera=ds.camera)
     full = rho.copy()
     full[tuple(todo.T)] = direct.recog * direct.visible
 
     def terms(r: np.ndarray, xi: np.ndarray) -> GridTerms:
         return grid_terms(r, lower, step, xi, xi_to_pose(xi, R_ref), art.eef_from_cam, art.goal_position, art.K,
-                          (art.width, art.height), art.fov_sigma, art.constraints)
+                          (art.width, art.height), art.fov_sigma, art.constraints, camera=art.lens)
 
     def subset(t: GridTerms | PoseScores, m: np.ndarray):
         return type(t)(**{k: v[m] for k, v in t.__dict__.items()})

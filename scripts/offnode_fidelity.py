@@ -62,11 +62,11 @@ def main() -> None:
     ds = read_demo_store(cfg.demos)
     goal = np.asarray(meta["goal_position"], float)
     eef_from_cam = np.asarray(meta["eef_from_cam"], float)
-    scorer, _ = build_view_scorer(cfg, ds.K, ds.image_size, goal)
+    scorer, _ = build_view_scorer(cfg, ds.K, ds.image_size, goal, ds.camera)
     cams = T @ eef_from_cam
     recog, depth = score_views(scorer, cams, 64, ChunkCache(None, ""))
     W, H = ds.image_size
-    fov, _, z = fov_score(cams, goal, ds.K, W, H, cfg.scoring.fov_sigma)
+    fov, _, z = fov_score(cams, goal, ds.K, W, H, cfg.scoring.fov_sigma, camera=ds.camera)
     fov = np.where(np.isfinite(depth) & (depth < z - cfg.scoring.occlusion_tol), 0.0, fov)
     m_low = low_dim_margin(T, goal, LowDimConstraints(**meta["constraints"]))
     h_direct = np.minimum(fov * recog - tau, kappa * m_low)

@@ -61,7 +61,7 @@ def run(cfg: ProbeConfig, score_cfg: ScoreConfig) -> dict:
     goal = estimate_goal(ds)
     eef_from_cam = resolve_eef_from_cam(score_cfg.alignment, ds.eef_from_cam, demos=score_cfg.demos).eef_from_cam
     _set_threads(score_cfg.threads)
-    scorer, _ = build_view_scorer(score_cfg, ds.K, ds.image_size, goal.position)
+    scorer, _ = build_view_scorer(score_cfg, ds.K, ds.image_size, goal.position, ds.camera)
     fr = np.asarray(cfg.fractions, float)
     with tqdm(total=len(xi) * (1 + 6 * len(fr)), desc="probe renders", unit="view") as bar:
         d = recog_variation(scorer, xi, art.step, fr, lambda x: xi_to_pose(x, goal.R_ref) @ eef_from_cam,

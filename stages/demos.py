@@ -5,6 +5,10 @@ v3.0), `mcap` (ROS 2). Writes `artifacts/demos.zarr`, `artifacts/demos/metrics.j
 plot, and `artifacts/demos/scene/` (calibration; for the synthetic source also the ground truth: scene
 meshes, object poses, K, eef_from_cam).
 
+The camera's lens model (pinhole, OpenCV radial-tangential, fisheye: `safeset.camera`) comes from
+`demos.camera.model` / `D` when set, else from the source (an MCAP file's CameraInfo), else a pinhole; images
+are stored as recorded, and the metrics and the log say which model the store holds.
+
 Every episode goes to exactly one of three disjoint, non-empty splits (DESIGN.md correction 9): `train`,
 `calib`, `test`. Sources with their own split keys (robomimic masks, LeRobot `info.json` splits) keep them
 (see `demos.robomimic.*_filter_key`, `demos.lerobot.*_split`); the others (synthetic, MCAP) get a seeded
@@ -84,7 +88,7 @@ class DemosConfig:
     report_dir: Path = Path("artifacts/demos")
     """Where metrics.json, the preview plot and scene/ (calibration, synthetic ground truth) go."""
     camera: CameraConfig = field(default_factory=CameraConfig)
-    """Camera calibration for sources that store none."""
+    """Camera calibration (intrinsics, lens model, mount) for sources that store none, or overriding theirs."""
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     """Options of the `synthetic` source."""
     robomimic: RobomimicConfig = field(default_factory=RobomimicConfig)
@@ -173,13 +177,16 @@ def run(cfg: DemosConfig) -> Path:
         "frames_per_episode_max": int(max(lengths)),
         "image_width": ds.image_size[0],
         "image_height": ds.image_size[1],
+        "camera_model": ds.camera_model,
+        "camera_distorts": not ds.camera.is_pinhole,
         "eef_from_cam_known": ds.eef_from_cam is not None,
         "wall_time_s": round(time.perf_counter() - t0, 2),
     }
     write_json(cfg.report_dir / "metrics.json", metrics)
-    log.info("wrote %d episodes (%d frames) from %s; splits (%s) train %d, calib %d, test %d", metrics["episodes"],
-             metrics["frames"], cfg.source, metrics["split_method"], metrics["train_episodes"],
-             metrics["calib_episodes"], metrics["test_episodes"])
+    log.info("wrote %d episodes (%d frames) from %s; splits (%s) train %d, calib %d, test %d; camera %s%s",
+             metrics["episodes"], metrics["frames"], cfg.source, metrics["split_method"], metrics["train_episodes"],
+             metrics["calib_episodes"], metrics["test_episodes"], ds.camera_model,
+             f" D={list(ds.D)}" if ds.D else "")
     return cfg.out
 
 
@@ -190,6 +197,7 @@ def _write_scene(ds: DemoDataset, directory: Path) -> None:
         "source": ds.source,
         "K": ds.K,
         "image_size": list(ds.image_size),
+        "camera": ds.camera.to_dict(),
         "eef_from_cam": ds.eef_from_cam,
         "world_from_goal": ds.world_from_goal,
         "synthetic": ds.source["kind"] == "synthetic",

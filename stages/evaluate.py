@@ -1,7 +1,8 @@
 """Stage `evaluate`: closed-loop success of the policy raw, monitored, and filtered by the safe set (Table 2).
 
 World (``backend``): "tabletop", the embedded synthetic tabletop with a kinematic eef and the wrist camera
-rendered each step (:mod:`pipeline.world`); or "robosuite", the optional robosuite Lift backend
+rendered each step (:mod:`pipeline.world`; ray cast through the demo store's lens, a fisheye's rays for a fisheye
+camera, so the policy sees the images it was trained on); or "robosuite", the optional robosuite Lift backend
 (:mod:`pipeline.robosuite_world`, the ``sim`` extra) with the same kinematic twist semantics. Conditions:
 clean; cluttered (a distractor cube of the same shape and another colour); OOD-I (starts outside the
 demos' start distribution plus a mid-trajectory push); OOD-II (novel distractor objects); OOD-III (both).
@@ -548,8 +549,9 @@ def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: A
     cfg, dt = w0.cfg, w0.dt
     for ep in episodes:
         w = ep.world
-        if not hasattr(w, "scene") or w.cfg is not cfg or w.dt != dt or w.size != w0.size:
-            raise ValueError("rollout_batch needs tabletop worlds of one world config, period and image size")
+        if (not hasattr(w, "scene") or w.cfg is not cfg or w.dt != dt or w.size != w0.size
+                or getattr(w, "camera", None) != getattr(w0, "camera", None)):
+            raise ValueError("rollout_batch needs tabletop worlds of one world config, period, image size and lens")
     N, u_max = len(episodes), cfg.u_max
     with ExitStack() as stack:
         pool = (stack.enter_context(ThreadPoolExecutor(max_workers=1, thread_name_prefix="render"))
@@ -590,7 +592,8 @@ def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: A
 
             def render(idx: list[int]) -> np.ndarray:
                 cams = np.stack([T[i] @ episodes[i].world.eef_from_cam for i in idx])
-                return render_batch([episodes[i].world.scene for i in idx], cams, w0.K, *w0.size)
+                return render_batch([episodes[i].world.scene for i in idx], cams, w0.K, *w0.size,
+                                    camera=getattr(w0, "camera", None))
 
             # The next chunk renders (numpy and the ray caster release the GIL) while the agent runs on this one.
             ahead = pool.submit(render, chunks[0]) if pool is not None and chunks else None
@@ -732,6 +735,7 @@ def _tabletop_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
                       **{demo_key: tuple(getattr(cfg, name)) for name, demo_key in OOD_RANGES.items()
                          if getattr(cfg, name) is not None and name != "ood_start_azimuth_deg"})
     bases: dict[bool, TabletopScene] = {}  # the procedural textures take seconds: one scene per distractor flag
+    lens = None if ds.camera.is_pinhole else ds.camera  # the policy's observations are ray cast through its lens
 
     def base(distractor: bool) -> TabletopScene:
         if distractor not in bases:
@@ -750,7 +754,8 @@ def _tabletop_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
         boxes = _novel_boxes(r_clutter, world_from_goal[:3, 3], cfg.novel_objects) if cond in ("ood2", "ood3") else None
         distractor = cond == "cluttered" or scene_cfg.distractor
         world = TabletopWorld(replace(scene_cfg, distractor=distractor), ds.eef_from_cam, ds.K, ds.image_size, grasp, dt,
-                              cfg.world, gripper_in_view=gripper_in_view, extra_boxes=boxes, base=base(distractor))
+                              cfg.world, gripper_in_view=gripper_in_view, extra_boxes=boxes, base=base(distractor),
+                              camera=lens)
         ood = cond in ("ood1", "ood3")
         start = ood_start(r_start) if ood else start_pose(r_start, syn_cfg, world_from_goal)
         return Episode(seed, world, start, _push(r_push, cfg) if ood else None)
@@ -758,7 +763,7 @@ def _tabletop_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
     def calib_frames(world_from_eef: np.ndarray) -> np.ndarray:
         scene = base(scene_cfg.distractor)
         cams = np.stack([T @ ds.eef_from_cam for T in np.asarray(world_from_eef, float)])
-        return render_batch([scene] * len(cams), cams, ds.K, *ds.image_size)
+        return render_batch([scene] * len(cams), cams, ds.K, *ds.image_size, camera=lens)
 
     return Backend(episode, dt, True, calib_frames)
 
@@ -807,11 +812,12 @@ def direct_h(ss: Any, world_from_eef: np.ndarray, scorer: Any) -> np.ndarray:
 
     a = ss.attrs
     cam = a["camera"]
+    lens = ss.lens  # FOV through the artifact's lens
     constraints = LowDimConstraints(**a["constraints"])
     params = ScoreParams(fov_sigma=float(a["fov_sigma"]), kappa=float(a["kappa"]))
     scores = score_poses(world_from_eef, np.asarray(cam["eef_from_cam"], float), np.asarray(a["goal_position"]),
                          np.asarray(cam["K"], float), (int(cam["width"]), int(cam["height"])), constraints, scorer,
-                         params, ChunkCache(None, ""))
+                         params, ChunkCache(None, ""), camera=None if lens.is_pinhole else lens)
     return scores.h(float(a["provenance"]["tau_direct"]), float(a["kappa"]))
 
 
@@ -831,8 +837,10 @@ def _direct_scorer(cfg: EvaluateConfig, ss: Any) -> Any:
     encoder = recog.load_encoder()
     renderer = SplatRenderer.from_ply(str(cfg.splat))
     cam = a["camera"]
+    lens = ss.lens
     return make_view_scorer(renderer, encoder.embed, recog.score, np.asarray(cam["K"], float), int(cam["width"]),
-                            int(cam["height"]), np.asarray(a["goal_position"], float))
+                            int(cam["height"]), np.asarray(a["goal_position"], float),
+                            None if lens.is_pinhole else lens)
 
 
 

@@ -1,11 +1,12 @@
 """Stage `grid`: write the scored support as the safe-set artifact `artifacts/safeset.zarr` and measure it.
 
-The artifact (schema v2, :mod:`safeset.schema`) stores rho = RECOG x visible on the nodes, the camera, goal
-and low-dimensional constraints, and tau_grid = tau + the off-node margin (both calibrated by the score
-stage on the calib split); the runtime computes h = min(FOV * rho - tau_grid, kappa * m_low) with FOV and
-m_low in closed form at the pose. This stage then loads the artifact with the runtime and reports, on the
-*test* split only: how many test demo states are inside, and how faithful h is off the nodes (test probes
-scored directly by the score stage): ``offnode_false_inside_rate`` (probes the grid calls inside whose
+The artifact (schema v3, :mod:`safeset.schema`) stores rho = RECOG x visible on the nodes, the camera (K, size,
+mount and lens model, carried from the score stage), goal and low-dimensional constraints, and tau_grid =
+tau + the off-node margin (both calibrated by the score stage on the calib split); the runtime computes
+h = min(FOV * rho - tau_grid, kappa * m_low) with FOV (through the lens) and m_low in closed form at the
+pose. This stage then loads the artifact with the runtime and reports, on the *test* split only: how many
+test demo states are inside, and how faithful h is off the nodes (test probes scored directly by the score
+stage): ``offnode_false_inside_rate`` (probes the grid calls inside whose
 direct h < 0), ``boundary_sign_agreement`` (probes with |h_grid| < boundary_band), and the median errors.
 It stops when fewer than ``min_demo_inside`` of the test demo states are inside (a safe set that excludes
 the demos is not shipped). Plots: the zero level set of h in position slices at orientation offsets, with
@@ -27,6 +28,7 @@ from pipeline.calibration import fidelity
 from pipeline.candidates import xi_to_pose
 from pipeline.io import atomic_output, hash_path, write_json
 from pipeline.scoring import SCORES_FILE, ScoreArtifact, combine_h, dense_components, dense_rho
+from safeset.camera import CameraModel
 from safeset.conventions import invert_pose, matrix_to_quat, so3_exp
 from safeset.errors import ConfigError, SafesetInputError
 from safeset.schema import (
@@ -87,21 +89,50 @@ class GridStageConfig:
 
 
 def unseen_poses(world_from_eef: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray,
-                 width: int, border_px: float) -> np.ndarray:
+                 width: int, border_px: float, *, camera: CameraModel | None = None) -> np.ndarray:
     """The poses [N, 4, 4] turned about the camera's y axis until the goal projects ``border_px`` beyond
-    the nearer left/right image border (the smallest turn that takes the goal out of view sideways)."""
+    the nearer left/right image border (the smallest turn that takes the goal out of view sideways).
+
+    ``camera``: the lens the goal projects through (its K and width are ``K``, ``width``); None or a pinhole:
+    the border's azimuth in closed form; a lens: found by bisection on the goal's projected pixel."""
     cam = world_from_eef @ eef_from_cam
     cam_from_world = invert_pose(cam)
     p = np.einsum("nij,j->ni", cam_from_world[:, :3, :3], goal) + cam_from_world[:, :3, 3]
     az = np.arctan2(p[:, 0], p[:, 2])  # the goal's azimuth in the camera (x right, z forward)
-    right = np.arctan((width + border_px - K[0, 2]) / K[0, 0])
-    left = np.arctan((-border_px - K[0, 2]) / K[0, 0])
+    if camera is None or camera.is_pinhole:
+        right = np.arctan((width + border_px - K[0, 2]) / K[0, 0])
+        left = np.arctan((-border_px - K[0, 2]) / K[0, 0])
+    else:
+        right = _border_azimuth(camera, p, az, width + border_px, +1)
+        left = _border_azimuth(camera, p, az, -border_px, -1)
     target = np.where(right - az < az - left, right, left)
     beta = az - target  # turning the camera by +beta about its y axis moves the azimuth to az - beta
     turn = so3_exp(np.stack([np.zeros_like(beta), beta, np.zeros_like(beta)], axis=1))
     cam_turned = cam.copy()
     cam_turned[:, :3, :3] = cam[:, :3, :3] @ turn
     return cam_turned @ invert_pose(eef_from_cam)[None]
+
+
+def _border_azimuth(camera: CameraModel, p: np.ndarray, az: np.ndarray, u_border: float, side: int,
+                    iters: int = 60) -> np.ndarray:
+    """The goal azimuth [N] nearest ``az`` on ``side`` (+1 right, -1 left) at which the goal (camera-frame p
+    [N, 3]; a turn about the camera's y axis keeps its y and its distance from that axis) projects through
+    ``camera`` at u beyond ``u_border`` (>= on the right, < on the left) or not at all."""
+    rho, y = np.hypot(p[:, 0], p[:, 2]), p[:, 1]
+
+    def out(a: np.ndarray) -> np.ndarray:
+        uv, valid = camera.project(np.stack([rho * np.sin(a), y, rho * np.cos(a)], axis=1))
+        with np.errstate(invalid="ignore"):
+            return ~valid | (uv[:, 0] >= u_border if side > 0 else uv[:, 0] < u_border)
+
+    edge = side * (np.pi / 2 - 1e-9)  # the goal at the side of the camera: never projects
+    lo = np.clip(az, -np.pi / 2 + 1e-9, np.pi / 2 - 1e-9)  # still in view here (else the search ends here)
+    hi = np.where(out(lo), lo, edge)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        o = out(mid)
+        lo, hi = np.where(o, lo, mid), np.where(o, mid, hi)
+    return hi
 
 
 def run(cfg: GridStageConfig) -> Path:
@@ -160,7 +191,8 @@ def run(cfg: GridStageConfig) -> Path:
                                     f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test "
                                     "demos are not like the calib demos, or the lattice is too coarse (score.lattice)")
         test_T = xi_to_pose(art.test.xi, R_ref)
-        unseen = unseen_poses(test_T, art.eef_from_cam, art.goal_position, art.K, art.width, cfg.unseen_border_px)
+        unseen = unseen_poses(test_T, art.eef_from_cam, art.goal_position, art.K, art.width, cfg.unseen_border_px,
+                              camera=art.lens)
         h_unseen = ss.h_batch(unseen[:, :3, 3], matrix_to_quat(unseen[:, :3, :3]))
         h_nodes = _node_h(candidate)
         cell = float(np.prod(step))

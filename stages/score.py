@@ -64,6 +64,7 @@ from stages.common import main
 
 if TYPE_CHECKING:
     from pipeline.views import ViewScorerSpec
+    from safeset.camera import CameraModel
 
 log = logging.getLogger("safeset.score")
 
@@ -121,32 +122,36 @@ def _set_threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
-def build_view_scorer(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray
-                      ) -> tuple[ViewScorer, dict]:
+def build_view_scorer(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray,
+                      camera: CameraModel | None = None) -> tuple[ViewScorer, dict]:
     """Splat renderer + frozen encoder + calibrated RECOG, and their identities for provenance: the scorer
-    that :func:`view_scorer_spec`'s spec builds on each Ray worker, built here."""
-    scorer, encoder = _spec(cfg, K, size, goal).load()
+    that :func:`view_scorer_spec`'s spec builds on each Ray worker, built here. ``camera``: the policy camera's
+    lens (the demo store's ``ds.camera``; K and size ``K``, ``size``): the splat is rendered through it
+    (:func:`pipeline.views.through_lens`) when it is not a pinhole."""
+    scorer, encoder = _spec(cfg, K, size, goal, camera).load()
     return scorer, _identity(cfg, encoder)
 
 
-def view_scorer_spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray
-                     ) -> tuple[ViewScorerSpec, dict]:
-    """What each Ray worker builds :func:`build_view_scorer`'s scorer from, and the same identity (the encoder's
-    weights are checked here, before any worker starts)."""
+def view_scorer_spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray,
+                     camera: CameraModel | None = None) -> tuple[ViewScorerSpec, dict]:
+    """What each Ray worker builds :func:`build_view_scorer`'s scorer from (the lens included), and the same
+    identity (the encoder's weights are checked here, before any worker starts)."""
     from pipeline.recog import load_recog
 
-    spec = _spec(cfg, K, size, goal)
+    spec = _spec(cfg, K, size, goal, camera)
     return spec, _identity(cfg, load_recog(cfg.recog).load_encoder())
 
 
-def _spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray) -> ViewScorerSpec:
+def _spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarray,
+          camera: CameraModel | None = None) -> ViewScorerSpec:
     from pipeline.views import ViewScorerSpec
 
     if not cfg.splat.exists():
         raise MissingInputError(f"{cfg.splat} is missing: run `dvc repro splat`")
+    lens = None if camera is None or camera.is_pinhole else camera  # a pinhole's spec is as it always was
     return ViewScorerSpec(splat=str(cfg.splat), recog=str(cfg.recog), K=np.asarray(K, float), width=int(size[0]),
                           height=int(size[1]), goal=np.asarray(goal, float), threads=cfg.threads,
-                          workdir=str(Path.cwd()))
+                          workdir=str(Path.cwd()), camera=lens)
 
 
 def _identity(cfg: ScoreConfig, encoder: Any) -> dict:
@@ -157,7 +162,7 @@ def _identity(cfg: ScoreConfig, encoder: Any) -> dict:
 def _direct(poses: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, ds: Any, constraints: Any,
             scorer: ViewScorer | ViewPool, cfg: ScoreConfig, cache: ChunkCache, bar: Any) -> PoseScores:
     return score_poses(poses, eef_from_cam, goal, ds.K, ds.image_size, constraints, scorer, cfg.scoring, cache,
-                       bar.update)
+                       bar.update, camera=ds.camera)
 
 
 def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | None = None) -> Path:
@@ -178,12 +183,12 @@ def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | Non
 
             work: Any = scorer
             if scorer is None:
-                work, identity = view_scorer_spec(cfg, ds.K, ds.image_size, goal.position)
+                work, identity = view_scorer_spec(cfg, ds.K, ds.image_size, goal.position, ds.camera)
             ray = stack.enter_context(ray_session(cfg.ray, "score.ray"))
             views = stack.enter_context(RayViewPool(ray, work, cfg.ray, "score.ray"))
         elif scorer is None:
             _set_threads(cfg.threads)
-            views, identity = build_view_scorer(cfg, ds.K, ds.image_size, goal.position)
+            views, identity = build_view_scorer(cfg, ds.K, ds.image_size, goal.position, ds.camera)
         else:
             views = scorer
         return _score(cfg, ds, eef_from_cam, goal, views, identity, t0)
@@ -216,22 +221,24 @@ def _score(cfg: ScoreConfig, ds: DemoDataset, eef_from_cam: np.ndarray, goal: Go
         T = xi_to_pose(x, goal.R_ref)
         return T, T @ eef_from_cam
 
+    # The lens joins the key only when it distorts, so a pinhole's cached views stay valid.
+    lens = {} if ds.camera.is_pinhole else {"camera": ds.camera.to_dict()}
     cache = ChunkCache(cfg.cache_dir, json.dumps({**identity, "K": ds.K.tolist(), "size": list(ds.image_size),
-                                                   "eef_from_cam": eef_from_cam.tolist()}, sort_keys=True))
+                                                   "eef_from_cam": eef_from_cam.tolist(), **lens}, sort_keys=True))
     t_render = time.perf_counter()
     with tqdm(desc="views", unit="view") as bar:
         # The node-level tau (gating and refinement) from direct renders at the calib split's demo states.
         calib = _direct(calib_poses, eef_from_cam, goal.position, ds, constraints, scorer, cfg, cache, bar)
         tau_gate = calibrate_tau(calib.s, p.inside_fraction, p.tau_min)
         nodes = NodeGeometry(node_xi=lambda i: node_xi(i, axes), xi_to_cam=xi_to_cam, goal=goal.position, K=ds.K,
-                             image_size=ds.image_size, constraints=constraints)
+                             image_size=ds.image_size, constraints=constraints, camera=ds.camera)
         scores = score_support(idx, nodes=nodes, tau_gate=tau_gate, scorer=scorer, params=p, cache=cache,
                                progress=bar.update)
         rho, _ = dense_rho(axes.shape, scores)
 
         def terms(x: np.ndarray) -> GridTerms:
             return grid_terms(rho, lower, step, x, xi_to_pose(x, goal.R_ref), eef_from_cam, goal.position, ds.K,
-                              ds.image_size, p.fov_sigma, constraints)
+                              ds.image_size, p.fov_sigma, constraints, camera=ds.camera)
 
         # Off-node probes, uniform in the cells near S; half calibrate the margin, half are kept for the report.
         # They must cover the shipped set (tau_grid >= tau_probe - band); if the calibration ends lower, they
@@ -285,7 +292,8 @@ def _score(cfg: ScoreConfig, ds: DemoDataset, eef_from_cam: np.ndarray, goal: Go
         test_episode_lengths=np.array([ds.episode(n).length for n in ds.test]),
         goal_position=goal.position, goal_source=goal.source, world_from_ref=goal.world_from_ref,
         reference_quat_xyzw=matrix_to_quat(goal.R_ref), eef_from_cam=eef_from_cam, K=np.asarray(ds.K, float),
-        width=int(ds.image_size[0]), height=int(ds.image_size[1]), fov_sigma=p.fov_sigma, dt=float(np.median(dts)),
+        width=int(ds.image_size[0]), height=int(ds.image_size[1]), camera_model=ds.camera.model, D=ds.camera.D,
+        fov_sigma=p.fov_sigma, dt=float(np.median(dts)),
         constraints=constraints, kappa=p.kappa, tau=cal.tau, margin=cal.margin, tau_grid=cal.tau_grid,
         boundary_band=p.boundary_band, identity=identity, train_episodes=list(ds.train),
         calib_episodes=list(ds.calib), test_episodes=list(ds.test),

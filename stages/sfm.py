@@ -5,6 +5,15 @@ image resolution), `points.ply`, `alignment.json` (Sim(3) `robot_from_sfm`, its 
 and why, the `eef_from_cam` downstream stages must use), `mask.png` (static pixels, white) and
 `metrics.json`. A quality gate (registration rate, alignment RMSE) fails the stage, writing nothing, rather
 than passing a bad frame downstream.
+
+Lenses: SfM runs on undistorted images. When the demo store's camera distorts (an OpenCV radial-tangential or
+fisheye model, `safeset.camera`), every frame (bilinear) and the static mask (nearest) are resampled into
+`pipeline.camera.undistorted_pinhole(camera)`, the same-size pinhole whose pixels all lie inside the distorted
+image, before feature extraction; feature extraction, known-pose triangulation, incremental mapping, the
+calibration check, hand-eye and the alignment errors all run on that pinhole. COLMAP's own distortion models
+would work too, but one pinhole makes every later step (the splat trains in the same one) model-agnostic. The
+model's camera (`model/`) and `mask.png` are in that pinhole, which `metrics.json` records (`camera_model`: the
+lens of the recording, `sfm_camera`: the pinhole's K and size); a pinhole recording runs as it is.
 """
 
 from __future__ import annotations
@@ -20,9 +29,10 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.alignment import FILE_NAME as ALIGNMENT_FILE
+from pipeline.camera import undistort_images, undistorted_pinhole
 from pipeline.demo_store import DemoDataset, read_demo_store
 from pipeline.io import atomic_output, write_json
-from pipeline.masks import MaskConfig, resolve_mask, save_mask
+from pipeline.masks import MaskConfig, resolve_mask, save_mask, undistort_mask
 from pipeline.sfm import (
     SfmError,
     SfmOptions,
@@ -33,7 +43,10 @@ from pipeline.sfm import (
     reconstruct,
     write_points_ply,
 )
+from pipeline.sfm.align import check_alignment, observed_points
+from pipeline.sfm.mapping import sfm_from_cam_poses
 from pipeline.sim3 import rotation_angle_deg
+from safeset.camera import CameraModel
 from safeset.conventions import invert_pose
 from safeset.errors import ConfigError
 from stages.common import main
@@ -64,9 +77,14 @@ class SfmConfig(SfmOptions):
     min_frame_motion_deg: float = 0.5
     """See `min_frame_motion_m`."""
     mask: MaskConfig = field(default_factory=MaskConfig)
-    """Static-pixel mask (the gripper): no features are extracted there."""
+    """Static-pixel mask (the gripper): no features are extracted there. Detected on, or given in, the frames as
+    recorded; resampled with them into the undistorted pinhole when the lens distorts."""
     max_alignment_rmse_m: float = 0.01
-    """Quality gate: fail above this camera-centre RMSE (m) after alignment."""
+    """Quality gate: fail above this camera-centre RMSE (m) after alignment: its absolute part (see
+    `max_alignment_rmse_depth_fraction`)."""
+    max_alignment_rmse_depth_fraction: float = 0.02
+    """Quality gate: the RMSE limit is max(max_alignment_rmse_m, this x the median camera-to-scene depth), as
+    SfM's camera positions are good to a fraction of the distance to what they see. 0 = the absolute limit only."""
     min_alignment_inlier_fraction: float = 0.8
     """Quality gate: fail when fewer registered cameras than this fraction are Sim(3) inliers (a deformed model)."""
     work_dir: str = ""
@@ -83,14 +101,20 @@ class SfmConfig(SfmOptions):
                               f"{self.min_frame_motion_m}, {self.min_frame_motion_deg}")
         if self.max_alignment_rmse_m <= 0:
             raise ConfigError(f"sfm.max_alignment_rmse_m must be positive, got {self.max_alignment_rmse_m}")
+        if self.max_alignment_rmse_depth_fraction < 0:
+            raise ConfigError(f"sfm.max_alignment_rmse_depth_fraction must be >= 0, got "
+                              f"{self.max_alignment_rmse_depth_fraction}")
         if not 0.0 <= self.min_alignment_inlier_fraction <= 1.0:
             raise ConfigError(f"sfm.min_alignment_inlier_fraction must be in [0, 1], got "
                               f"{self.min_alignment_inlier_fraction}")
         self.demos, self.out_dir = Path(self.demos), Path(self.out_dir)
 
 
-def quality_gate(res: SfmResult, cfg: SfmConfig) -> None:
-    """Raise :class:`SfmError` saying what to try when the reconstruction is not good enough to pass on."""
+def quality_gate(res: SfmResult, cfg: SfmConfig, world_from_eef: dict[str, np.ndarray]) -> None:
+    """Raise :class:`SfmError` saying what to try when the reconstruction is not good enough to pass on.
+
+    ``world_from_eef``: image name -> [4, 4] eef pose of every frame reconstructed from.
+    """
     rate = res.registration_rate
     if rate < cfg.min_registration_rate:
         what = ("images observe triangulated points" if res.mode == "known_poses" else "images registered")
@@ -101,20 +125,13 @@ def quality_gate(res: SfmResult, cfg: SfmConfig) -> None:
             "matching.method=exhaustive (more pairs), mapper.abs_pose_min_num_inliers lower, a smaller "
             "frame_stride; or check that the frames share texture (textureless or blank views cannot register)")
     if res.mode == "incremental":
-        frac = res.alignment_inliers / max(res.registered_images, 1)
-        if frac < cfg.min_alignment_inlier_fraction:
-            raise SfmError(
-                f"quality gate: only {frac:.0%} of the registered cameras agree with the robot poses within "
-                f"{cfg.sim3_max_error_m} m (min_alignment_inlier_fraction = {cfg.min_alignment_inlier_fraction:.0%}): "
-                "the model is deformed or the poses are not the camera's. Try: mapper.attempts higher, "
-                "mapper.init_min_num_inliers higher, more demos with wider baselines; check eef_from_cam and the "
-                "pose/image synchronisation")
-        if res.camera_center_rmse_m > cfg.max_alignment_rmse_m:
-            raise SfmError(
-                f"quality gate: camera-centre RMSE after alignment is {res.camera_center_rmse_m * 1000:.1f} mm "
-                f"(max_alignment_rmse_m = {cfg.max_alignment_rmse_m * 1000:.1f} mm). Try: features.upscale higher, "
-                "a mask that hides the gripper (mask.threshold, mask.dilate_px), more overlapping demos; if the "
-                "calibration is known, check it or use mode=known_poses")
+        # Inliers, RMSE (both scaled to the scene depth) and the hand-eye cross-check with OpenCV.
+        model_from_cam = sfm_from_cam_poses(res.reconstruction)  # robot frame after the alignment
+        robot_from_cam = {n: world_from_eef[n] @ res.eef_from_cam for n in model_from_cam}
+        check_alignment(robot_from_cam, model_from_cam, res.hand_eye, cfg, max_rmse_m=cfg.max_alignment_rmse_m,
+                        max_rmse_depth_fraction=cfg.max_alignment_rmse_depth_fraction,
+                        min_inlier_fraction=cfg.min_alignment_inlier_fraction,
+                        points=observed_points(res.reconstruction))
 
 
 def _ground_truth(ds: DemoDataset, res: SfmResult, names_poses: dict[str, np.ndarray]) -> dict[str, Any] | None:
@@ -135,6 +152,13 @@ def _ground_truth(ds: DemoDataset, res: SfmResult, names_poses: dict[str, np.nda
     }
 
 
+def sfm_camera_record(pinhole: CameraModel) -> dict[str, Any]:
+    """The pinhole SfM ran in (:class:`safeset.camera.CameraModel`), as ``metrics.json`` records it."""
+    K = pinhole.K
+    return {"model": pinhole.model, "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]),
+            "cy": float(K[1, 2]), "width": pinhole.width, "height": pinhole.height}
+
+
 def run(cfg: SfmConfig) -> Path:
     """Reconstruct, align, gate, and write `cfg.out_dir` atomically."""
     t0 = time.perf_counter()
@@ -144,6 +168,14 @@ def run(cfg: SfmConfig) -> Path:
     # The mask uses every frame: the pauses do not change which pixels are static.
     mask = resolve_mask(cfg.mask, frames.images, ds.image_size)
     frames, skipped = drop_stationary(frames, cfg.min_frame_motion_m, cfg.min_frame_motion_deg)
+    camera = ds.camera
+    pinhole = undistorted_pinhole(camera)  # the camera itself when it does not distort
+    if not camera.is_pinhole:
+        frames.images = undistort_images(frames.images, camera, pinhole)
+        mask = undistort_mask(mask, camera, pinhole)
+        log.info("sfm: the %s lens (D=%s) is undistorted into a %dx%d pinhole, fx %.2f fy %.2f cx %.2f cy %.2f",
+                 camera.model, list(camera.D), *pinhole.size, pinhole.K[0, 0], pinhole.K[1, 1], pinhole.K[0, 2],
+                 pinhole.K[1, 2])
     log.info("sfm: %d frames from %d episodes (%d stationary skipped), %dx%d px, %.1f%% static pixels masked, "
              "eef_from_cam %s", len(frames), len(episodes), skipped, *ds.image_size, 100 * mask.mean(),
              "given" if ds.eef_from_cam is not None else "unknown")
@@ -157,9 +189,10 @@ def run(cfg: SfmConfig) -> Path:
                 bar.set_postfix_str(f"{name} done")
                 bar.update(1)
 
-            res = reconstruct(frames, ds.K, ds.image_size, ds.eef_from_cam, work, cfg, mask=mask, progress=step)
+            res = reconstruct(frames, pinhole.K, pinhole.size, ds.eef_from_cam, work, cfg, mask=mask,
+                              progress=step)
     log.info("sfm ran %s: %s", res.mode, res.mode_reason)
-    quality_gate(res, cfg)
+    quality_gate(res, cfg, dict(zip(frames.names, frames.world_from_eef, strict=True)))
 
     alignment = res.alignment(ds.eef_from_cam, _ground_truth(ds, res, dict(zip(frames.names, frames.world_from_eef,
                                                                                 strict=True))))
@@ -178,6 +211,11 @@ def run(cfg: SfmConfig) -> Path:
         "keypoints_median": res.keypoints_median,
         "mode": res.mode,
         "eef_from_cam_estimated": res.eef_from_cam_estimated,
+        **({} if res.hand_eye is None or res.hand_eye.cv2_max_rotation_diff_deg is None else
+           {"handeye_cv2_rotation_diff_deg": round(res.hand_eye.cv2_max_rotation_diff_deg, 4)}),
+        "camera_model": camera.model,
+        "undistorted": not camera.is_pinhole,
+        "sfm_camera": sfm_camera_record(pinhole),
         "wall_time_s": 0.0,
     }
     with atomic_output(cfg.out_dir) as tmp:

@@ -9,6 +9,13 @@ curve and side-by-side real-vs-render images. For the embedded synthetic default
 *novel* poses (±10 cm, ±15° off the demo paths) with the ground-truth ray caster and reports their PSNR.
 A quality gate (held-out frame PSNR and SSIM, test-episode PSNR) fails the stage, writing nothing, rather than
 passing a splat that does not reproduce the demo frames to the embed and score stages.
+
+Lenses: the splat is a pinhole model. When the demo store's camera distorts (`safeset.camera`: OpenCV
+radial-tangential or fisheye), the training, held-out and unseen-episode frames (and depth, nearest) are resampled
+into `pipeline.camera.undistorted_pinhole(camera)`, the pinhole the sfm stage reconstructed in (its mask.png is in
+that pinhole already), the splat is trained with that K, and every PSNR/SSIM is measured on undistorted frames.
+The splat records that pinhole (`K`, `width`, `height`, as for any training camera) and the recording's lens
+(`undistorted_from`); renders for the policy's own, distorted, view go through `pipeline.camera.DistortingRenderer`.
 """
 
 from __future__ import annotations
@@ -26,14 +33,16 @@ from tqdm import tqdm
 
 from pipeline.alignment import FILE_NAME as ALIGNMENT_FILE
 from pipeline.alignment import resolve_eef_from_cam
+from pipeline.camera import undistort_images, undistorted_pinhole
 from pipeline.demo_store import DemoDataset, DemoError, read_demo_store
 from pipeline.io import atomic_folder, write_json
-from pipeline.masks import MaskConfig, load_mask, resolve_mask
+from pipeline.masks import MaskConfig, load_mask, resolve_mask, undistort_mask
 from pipeline.splat.init import filter_points, points_from_depth, points_in_frusta, splat_from_points, voxel_dedup
 from pipeline.splat.metrics import perturb_poses, psnr, side_by_side, ssim, to_uint8
 from pipeline.splat.model import GaussianSplat, save_ply
 from pipeline.splat.render import render, resolve_backend
 from pipeline.splat.train import TrainConfig, Views, train
+from safeset.camera import CameraModel
 from safeset.errors import ConfigError, MissingInputError, SafesetInputError
 from stages.common import main
 
@@ -84,7 +93,8 @@ class SplatConfig:
     mask_from_sfm: bool = True
     """Use the sfm stage's mask.png when it exists; otherwise (or when False) `mask` decides."""
     mask: MaskConfig = field(default_factory=MaskConfig)
-    """Gripper mask excluded from the loss when no sfm mask is used (auto-detected static pixels, a file, or none)."""
+    """Gripper mask excluded from the loss when no sfm mask is used (auto-detected static pixels, a file, or none),
+    in the recorded frames' pixels (resampled with them when the lens distorts)."""
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """RGB in [0, 1] behind the Gaussians (the synthetic renderer's misses are black)."""
     backend: Backend = "auto"
@@ -190,8 +200,10 @@ class _Frames:
     names: list[str]  # "episode:t"
 
 
-def _frames(ds: DemoDataset, episodes: list[str], eef_from_cam: np.ndarray, keep: Any) -> _Frames:
-    """Frames of ``episodes`` whose index t satisfies ``keep(t)``."""
+def _frames(ds: DemoDataset, episodes: list[str], eef_from_cam: np.ndarray, keep: Any,
+            pinhole: CameraModel | None = None) -> _Frames:
+    """Frames of ``episodes`` whose index t satisfies ``keep(t)``, resampled into ``pinhole`` (images bilinear,
+    depth nearest) when given and ``ds.camera`` distorts."""
     imgs, w2e, deps, names = [], [], [], []
     has_depth = all(ds.episode(n).depth is not None for n in episodes)
     for name in episodes:
@@ -204,16 +216,24 @@ def _frames(ds: DemoDataset, episodes: list[str], eef_from_cam: np.ndarray, keep
         names += [f"{name}:{t}" for t in idx]
     world_from_eef = np.concatenate(w2e) if w2e else np.zeros((0, 4, 4))
     H, W = ds.image_size[1], ds.image_size[0]
-    return _Frames(images=np.concatenate(imgs) if imgs else np.zeros((0, H, W, 3), np.uint8),
-                   world_from_cam=world_from_eef @ eef_from_cam, world_from_eef=world_from_eef,
-                   depth=np.concatenate(deps) if has_depth and deps else None, names=names)
+    images = np.concatenate(imgs) if imgs else np.zeros((0, H, W, 3), np.uint8)
+    depth = np.concatenate(deps) if has_depth and deps else None
+    camera = ds.camera
+    if pinhole is not None and not camera.is_pinhole:
+        images = undistort_images(images, camera, pinhole)
+        depth = None if depth is None else undistort_images(depth, camera, pinhole, nearest=True)
+    return _Frames(images=images, world_from_cam=world_from_eef @ eef_from_cam, world_from_eef=world_from_eef,
+                   depth=depth, names=names)
 
 
-def _mask(cfg: SplatConfig, ds: DemoDataset, images: np.ndarray) -> tuple[np.ndarray, str]:
+def _mask(cfg: SplatConfig, ds: DemoDataset, images: np.ndarray, pinhole: CameraModel) -> tuple[np.ndarray, str]:
+    """The loss mask in ``pinhole``'s pixels: the sfm stage's (already there), else ``cfg.mask`` on the recorded
+    ``images`` [N, H, W, 3], resampled."""
     path = cfg.sfm_dir / "mask.png"
     if cfg.mask_from_sfm and path.is_file():
-        return load_mask(path, ds.image_size), "sfm"
-    return resolve_mask(cfg.mask, images, ds.image_size), cfg.mask.source
+        return load_mask(path, pinhole.size), "sfm"
+    mask = resolve_mask(cfg.mask, images, ds.image_size)
+    return (mask if ds.camera.is_pinhole else undistort_mask(mask, ds.camera, pinhole)), cfg.mask.source
 
 
 def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -225,10 +245,10 @@ def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return pts, cols
 
 
-def _initial_points(cfg: SplatConfig, ds: DemoDataset, frames: _Frames, exclude: np.ndarray,
+def _initial_points(cfg: SplatConfig, frames: _Frames, K: np.ndarray, W: int, H: int, exclude: np.ndarray,
                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, str, dict[str, int]]:
-    """Points and colours to start from, the path that ran, and counts for the metrics."""
-    W, H = ds.image_size
+    """Points and colours to start from, the path that ran, and counts for the metrics (``frames`` in the pinhole
+    ``K``, ``W`` x ``H``)."""
     info: dict[str, int] = {}
     order = ["sfm", "depth", "random"] if cfg.init == "auto" else [cfg.init]
     for path in order:
@@ -240,7 +260,7 @@ def _initial_points(cfg: SplatConfig, ds: DemoDataset, frames: _Frames, exclude:
                 continue
             pts, cols = _read_points(ply)
             info["sfm_points"] = len(pts)
-            pts, cols = filter_points(pts, cols, frames.world_from_cam, ds.K, W, H)
+            pts, cols = filter_points(pts, cols, frames.world_from_cam, K, W, H)
             info["sfm_points_kept"] = len(pts)
             if len(pts) >= max(cfg.min_sfm_points if cfg.init == "auto" else 4, 4):
                 pts, cols = voxel_dedup(pts, cols, 0.0, cfg.init_max_points, rng)
@@ -254,14 +274,14 @@ def _initial_points(cfg: SplatConfig, ds: DemoDataset, frames: _Frames, exclude:
                     raise DemoError("splat.init='depth' but the demo store has no depth", file=cfg.demos, key="depth")
                 continue
             s = slice(None, None, cfg.init_frame_stride)
-            pts, cols = points_from_depth(frames.images[s], frames.depth[s], frames.world_from_cam[s], ds.K,
+            pts, cols = points_from_depth(frames.images[s], frames.depth[s], frames.world_from_cam[s], K,
                                           exclude=exclude, pixel_stride=cfg.init_pixel_stride)
             info["depth_points"] = len(pts)
             pts, cols = voxel_dedup(pts, cols, cfg.init_voxel, cfg.init_max_points, rng)
             if len(pts) >= 4:
                 return pts, cols, "depth", info
         else:
-            pts, cols = points_in_frusta(frames.world_from_cam, ds.K, W, H, cfg.init_max_points, 0.05,
+            pts, cols = points_in_frusta(frames.world_from_cam, K, W, H, cfg.init_max_points, 0.05,
                                          cfg.random_far, rng)
             return pts, cols, "random", info
     raise AssertionError("unreachable: random always succeeds")
@@ -311,8 +331,10 @@ def _run(cfg: SplatConfig) -> Path:
     rng = np.random.default_rng(cfg.seed)
     backend = resolve_backend(cfg.backend)
     ds = read_demo_store(cfg.demos)
-    W, H = ds.image_size
-    K = np.asarray(ds.K, np.float64)
+    camera = ds.camera
+    pinhole = undistorted_pinhole(camera)  # the camera itself when it does not distort
+    W, H = pinhole.size
+    K = np.asarray(pinhole.K, np.float64)
     mount = resolve_eef_from_cam(cfg.sfm_dir / ALIGNMENT_FILE, ds.eef_from_cam, demos=cfg.demos)
     eef_from_cam, mount_source = mount.eef_from_cam, mount.source
 
@@ -320,16 +342,18 @@ def _run(cfg: SplatConfig) -> Path:
     if not episodes:
         raise DemoError("no training episodes", file=cfg.demos, key="train")
     k = cfg.heldout_every
-    train_frames = _frames(ds, episodes, eef_from_cam, lambda t: k == 0 or t % k != k // 2)
-    held_frames = _frames(ds, episodes, eef_from_cam, lambda t: k != 0 and t % k == k // 2)
+    train_frames = _frames(ds, episodes, eef_from_cam, lambda t: k == 0 or t % k != k // 2, pinhole)
+    held_frames = _frames(ds, episodes, eef_from_cam, lambda t: k != 0 and t % k == k // 2, pinhole)
     if len(train_frames.names) == 0:
         raise DemoError(f"no training frames with heldout_every={k}", file=cfg.demos)
     all_images = np.concatenate([np.asarray(ds.episode(n).images) for n in [e.name for e in ds.episodes]])
-    exclude, mask_source = _mask(cfg, ds, all_images)
-    log.info("%d training frames, %d held out; mask: %s (%d px); camera mount from %s", len(train_frames.names),
-             len(held_frames.names), mask_source, int(exclude.sum()), mount_source)
+    exclude, mask_source = _mask(cfg, ds, all_images, pinhole)
+    log.info("%d training frames, %d held out; mask: %s (%d px); camera mount from %s; camera %s%s",
+             len(train_frames.names), len(held_frames.names), mask_source, int(exclude.sum()), mount_source,
+             camera.model, "" if camera.is_pinhole else f", trained on frames undistorted into the pinhole fx "
+             f"{K[0, 0]:.2f} fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f}")
 
-    pts, cols, init_path, init_info = _initial_points(cfg, ds, train_frames, exclude, rng)
+    pts, cols, init_path, init_info = _initial_points(cfg, train_frames, K, W, H, exclude, rng)
     init = splat_from_points(pts, cols, cfg.sh_degree, opacity=cfg.init_opacity)
     log.info("init '%s': %d Gaussians", init_path, init.num_gaussians)
 
@@ -347,6 +371,8 @@ def _run(cfg: SplatConfig) -> Path:
     splat.meta = {"eef_from_cam": eef_from_cam, "eef_from_cam_source": mount_source, "K": K, "width": W,
                   "height": H, "background": list(cfg.background), "init": init_path,
                   "source": ds.source.get("kind", "")}
+    if not camera.is_pinhole:  # K above is the undistorted pinhole of this lens (a pinhole's splat records none)
+        splat.meta["undistorted_from"] = camera.to_dict()
 
     # Held-out frames of the training episodes (masked like the loss).
     keep = torch.from_numpy(~exclude)
@@ -366,7 +392,7 @@ def _run(cfg: SplatConfig) -> Path:
     # Whole episodes the splat never saw (every 4th frame): test always, calib unless trained on.
     unseen = {"test": ds.test} if cfg.train_splits == "train+calib" else {"test": ds.test, "calib": ds.calib}
     for split, names in unseen.items():
-        ep_frames = _frames(ds, list(names), eef_from_cam, lambda t: t % 4 == 0)
+        ep_frames = _frames(ds, list(names), eef_from_cam, lambda t: t % 4 == 0, pinhole)
         gt = torch.from_numpy(ep_frames.images).float() / 255.0
         out = _render_all(splat, ep_frames.world_from_cam, K, W, H, backend, f"{split} episode renders")
         metrics[f"{split}_episode_psnr"] = round(psnr(out, gt, keep), 3)
@@ -404,6 +430,10 @@ def _run(cfg: SplatConfig) -> Path:
         "mask_source": mask_source,
         "mask_pixels": int(exclude.sum()),
         "eef_from_cam_source": mount_source,
+        "camera_model": camera.model,
+        "undistorted": not camera.is_pinhole,
+        "train_camera": {"model": pinhole.model, "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]),
+                         "cy": float(K[1, 2]), "width": W, "height": H},
         "backend": backend,
         "threads": torch.get_num_threads(),
         "final_loss": round(history[-1]["loss"], 5) if history else None,

@@ -1,7 +1,7 @@
 """Small safe-set artifacts written with the same schema code the grid stage uses.
 
 A tabletop scene: a goal on the table, an eef above it whose +z (approach) axis points down at the reference
-orientation, a camera on the eef looking along that axis. The artifact stores a rho field on the grid
+orientation, a camera on the eef looking along that axis (a pinhole, or a lens: ``camera_model``, ``D``). The artifact stores a rho field on the grid
 (smooth random, or constant) with holes in the support; FOV and m_low come from the scene's geometry, as on
 the robot. ``h_direct`` scores a pose with the same formulas independently of the runtime (through
 :mod:`safeset.geometry` and an explicit multilinear interpolation of rho), for ground-truth checks.
@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from safeset import geometry
+from safeset.camera import CameraModel
 from safeset.conventions import make_pose, matrix_to_quat, so3_exp
 from safeset.schema import (
     ArtifactInfo,
@@ -47,6 +48,8 @@ class Scene:
     width: int = 84
     height: int = 84
     cam_offset: tuple[float, float, float] = (0.0, 0.02, 0.0)
+    camera_model: str = "pinhole"  # the lens (safeset.camera): "pinhole", "opencv" or "fisheye"
+    D: tuple[float, ...] = ()  # its distortion coefficients, OpenCV's order
     fov_sigma: float = 0.35
     constraints: dict = field(default_factory=lambda: {"d_min": 0.05, "d_max": 0.5, "z_min": 0.14,
                                                        "theta_max_deg": 50.0, "table_scale": 0.05,
@@ -76,7 +79,13 @@ class Scene:
 
     @property
     def camera(self) -> dict:
-        return {"K": self.K, "width": self.width, "height": self.height, "eef_from_cam": self.eef_from_cam}
+        return {"K": self.K, "width": self.width, "height": self.height, "eef_from_cam": self.eef_from_cam,
+                "model": self.camera_model, "D": list(self.D)}
+
+    @property
+    def lens(self) -> CameraModel:
+        """K, image size and lens model."""
+        return CameraModel(K=self.K, width=self.width, height=self.height, model=self.camera_model, D=self.D)
 
     def axis(self, k: int) -> np.ndarray:
         return self.lower[k] + self.step[k] * np.arange(self.shape[k])
@@ -141,7 +150,8 @@ class Scene:
         from safeset.conventions import pose_from_pos_quat
 
         T = pose_from_pos_quat(pos, quat)
-        fov = geometry.fov(T @ self.eef_from_cam, self.goal, self.K, self.width, self.height, self.fov_sigma)[0]
+        fov = geometry.fov(T @ self.eef_from_cam, self.goal, self.K, self.width, self.height, self.fov_sigma,
+                           camera=self.lens)[0]
         m_low = geometry.low_dim_margin(T, self.goal, self.constraints)
         return np.where(near, np.minimum(fov * r - self.tau, self.kappa * m_low), np.nan)
 

@@ -4,8 +4,10 @@
 - :func:`write_lerobot`: a LeRobot dataset folder, format v2.1 or v3.0, camera as mp4 (H.264 yuv444p,
   qp 0 via PyAV) or as PNG images inside the parquet.
 - :func:`write_mcap`: a ROS 2 MCAP episode written with ``mcap_ros2.writer.Writer``, pose from a
-  PoseStamped topic or from a /tf chain with an upward (inverted) edge, optional camera_info, joint
-  states, twist actions and a static camera transform.
+  PoseStamped topic or from a /tf chain with an upward (inverted) edge, optional camera_info (any
+  distortion_model and d), joint states, twist actions and a static camera transform.
+- :func:`through_lens`: a synthetic demo set seen through another lens (a fisheye, a radial-tangential
+  camera), every frame ray cast at its exact pose: distorted frames with ground-truth poses.
 """
 
 from __future__ import annotations
@@ -379,7 +381,8 @@ def write_mcap(path: Path, T: int = 6, H: int = 12, W: int = 16, seed: int = 0, 
                joint_state: bool = True, twist_actions: bool = True, camera_tf: bool = True,
                missing_pose: tuple[int, ...] = (), pose_offset_s: float = 0.003,
                pose_fn: Callable[[int, np.ndarray, np.ndarray], tuple] | None = None,
-               image_fn: Callable[[int, dict], dict] | None = None) -> Truth:
+               image_fn: Callable[[int, dict], dict] | None = None, distortion_model: str = "plumb_bob",
+               distortion: list[float] | None = None) -> Truth:
     """One MCAP episode of ``T`` images at ``fps``; returns the truth for the frames a reader keeps.
 
     Args:
@@ -390,6 +393,7 @@ def write_mcap(path: Path, T: int = 6, H: int = 12, W: int = 16, seed: int = 0, 
         pose_offset_s: pose stamps lag image stamps by this much (inside the default tolerance).
         pose_fn: (i, pos [3], quat [4]) -> (pos, quat) written for pose sample i, to corrupt it.
         image_fn: (i, message dict) -> message dict, to corrupt image i.
+        distortion_model, distortion: camera_info's ``distortion_model`` and ``d`` (default plumb_bob, 5 zeros).
     """
     tr = make_truth(path.stem, T, H, W, seed=seed, fps=fps, n_gripper=2, n_action=6)
     if encoding == "mono8":
@@ -415,8 +419,8 @@ def write_mcap(path: Path, T: int = 6, H: int = 12, W: int = 16, seed: int = 0, 
             w.write_message("/camera/color/image_raw", schemas[schema], msg, log_time=log)
             if camera_info and i == 0:
                 w.write_message("/camera/color/camera_info", schemas["sensor_msgs/msg/CameraInfo"], {
-                    "header": _header(t, "camera_optical"), "height": H, "width": W, "distortion_model": "plumb_bob",
-                    "d": [0.0] * 5, "k": MCAP_K.ravel().tolist(), "r": np.eye(3).ravel().tolist(),
+                    "header": _header(t, "camera_optical"), "height": H, "width": W, "distortion_model": distortion_model,
+                    "d": [0.0] * 5 if distortion is None else [float(d) for d in distortion], "k": MCAP_K.ravel().tolist(), "r": np.eye(3).ravel().tolist(),
                     "p": np.hstack([MCAP_K, np.zeros((3, 1))]).ravel().tolist(), "binning_x": 0, "binning_y": 0,
                     "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}},
                     log_time=log)
@@ -479,3 +483,32 @@ def check_demo_error(err: BaseException, file: str | Path, episode: str | None =
         assert f"episode '{episode}'" in msg, msg
     if key is not None:
         assert key in msg, msg
+
+
+# ------------------------------------------------------------------------------------------- lenses
+
+
+def through_lens(ds, model: str, D: tuple[float, ...], K: np.ndarray | None = None):
+    """A copy of the synthetic :class:`~pipeline.demo_store.DemoDataset` ``ds`` whose frames (and depth) are those
+    of the ``model`` lens with coefficients ``D`` (and intrinsics ``K``, default ``ds.K``) at the same poses:
+    :class:`pipeline.camera.DistortingRenderer` over the scene (gripper in view when ``ds`` has it), and the
+    store's camera set to that lens."""
+    import copy
+
+    from pipeline.camera import DistortingRenderer
+    from pipeline.synthetic import SceneConfig, TabletopScene
+    from safeset.camera import CameraModel
+
+    out = copy.deepcopy(ds)
+    W, H = ds.image_size
+    camera = CameraModel(K=np.asarray(ds.K if K is None else K, np.float64), width=W, height=H, model=model, D=D)
+    syn = ds.extra["synthetic"]
+    scene = TabletopScene(SceneConfig.from_dict(syn["scene"]), eef_from_cam=ds.eef_from_cam,
+                          gripper_in_view=bool(syn.get("gripper_in_view", False)))
+    lens = DistortingRenderer(scene, camera)
+    for ep in out.episodes:
+        frames = lens.render(ep.world_from_eef @ ds.eef_from_cam)
+        ep.images = frames.rgb
+        ep.depth = None if ep.depth is None else frames.depth.astype(np.float32)
+    out.K, out.camera_model, out.D = camera.K, camera.model, camera.D
+    return out

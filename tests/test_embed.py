@@ -154,3 +154,36 @@ def test_embed_uses_the_splat_when_it_exists(small_pipeline, tmp_path: Path) -> 
     metrics = json.loads((tmp_path / "embed" / "metrics.json").read_text())
     assert metrics["renderer"] == "splat" and out == tmp_path / "embed" and (out / "recog.npz").is_file()
     assert metrics["rendering_gap"] > EmbedConfig.max_rendering_gap, metrics
+
+
+@pytest.mark.slow
+def test_embed_renders_a_fisheye_store_through_its_lens(small_pipeline, tmp_path: Path) -> None:
+    """A fisheye demo store: the stage's renders are the fisheye's (the ray caster's lens rays, as its frames),
+    not the pinhole's at the same K, and the rendering gap stays as small as a pinhole store's."""
+    import dataclasses
+
+    from pipeline.demo_store import assign_seeded_splits, read_demo_store, write_demo_store
+    from pipeline.recog import GroundTruthRenderer, load_recog
+    from pipeline.sources.synthetic import SyntheticConfig, make_synthetic
+    from stages.embed import run
+
+    cfg, pinhole_recog = small_pipeline
+    fisheye = SyntheticConfig(n_demos=8, frames=20, width=64, height=64, supersample=1, camera_model="fisheye",
+                              distortion=(0.1009, -0.0049, -0.0226, 0.0093))  # README "Fisheye variant"
+    write_demo_store(assign_seeded_splits(make_synthetic(fisheye, progress=False), 0.25, 0.25), tmp_path / "d.zarr")
+    out = run(dataclasses.replace(cfg, demos=tmp_path / "d.zarr", out_dir=tmp_path / "embed", render_stride=4,
+                                  n_perturbed=20, n_step_views=10, min_auroc_far=0.0))
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["renderer"] == "ground_truth"
+    ds = read_demo_store(tmp_path / "d.zarr")
+    emb = np.load(out / "embeddings.npz")
+    i = emb["render_index"][:4]
+    poses = np.concatenate([np.asarray(e.world_from_eef) for e in ds.episodes])[i] @ ds.eef_from_cam
+    truth = GroundTruthRenderer(ds.extra["synthetic"]["scene"])
+    lens = truth.scene.render(poses, camera=ds.camera, supersample=1).rgb
+    enc = load_recog(out / "recog.npz").load_encoder()
+    np.testing.assert_allclose(enc.embed(lens), emb["render"][:4], atol=1e-5)
+    flat = truth.render_uint8(poses, ds.K, *ds.image_size)  # the pinhole at the same K: not what was embedded
+    assert np.abs(enc.embed(flat) - emb["render"][:4]).max() > 1e-3
+    pinhole_gap = json.loads((cfg.out_dir / "metrics.json").read_text())["rendering_gap"]
+    assert metrics["rendering_gap"] <= max(1.5, 1.5 * pinhole_gap), (metrics["rendering_gap"], pinhole_gap)

@@ -3,6 +3,7 @@ differences of the runtime's own h, and safeset.conventions."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +29,13 @@ BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not _has_num
 SMOOTH = Scene(seed=0)  # smooth random rho with support holes
 ROUGH = Scene(seed=3, holes=10, support_radius=0.14, step=(0.04, 0.04, 0.04, 0.25, 0.25, 0.25),
               shape=(9, 9, 9, 5, 5, 5), lower=(0.34, -0.16, 0.13, -0.5, -0.5, -0.5))
+# The same with lenses (a wider view, so the distortion matters across the image)
+FISHEYE = dataclasses.replace(ROUGH, focal=45.0, camera_model="fisheye", D=(0.08, -0.04, 0.01, -0.002))
+OPENCV = dataclasses.replace(SMOOTH, focal=50.0, camera_model="opencv",
+                             D=(-0.25, 0.08, 0.0012, -0.0008, -0.01, 0.05, 0.01, 0.002))
+SCENES = {"smooth": SMOOTH, "rough": ROUGH, "fisheye": FISHEYE, "opencv": OPENCV}
 
-DTYPE = {"smooth": "float64", "rough": "float32"}
+DTYPE = {"smooth": "float64", "rough": "float32", "fisheye": "float32", "opencv": "float64"}
 VALUE_TOL = 1e-12  # the same arithmetic, float64
 DIRECT_TOL = 1e-9  # against the scene scored through safeset.geometry and an explicit corner loop
 FD_EPS = 1e-6  # central-difference step along a twist (s, for |v| ~ 0.1 m/s, |omega| ~ 1 rad/s)
@@ -43,6 +49,8 @@ def arts(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         "smooth": write_scene(root / "smooth.zarr", SMOOTH, dtype="float64"),
         "rough": write_scene(root / "rough.zarr", ROUGH),
         "rough_split": write_scene(root / "rough_split.zarr", ROUGH, chunks=(4, 4, 4, 2, 5, 3)),
+        "fisheye": write_scene(root / "fisheye.zarr", FISHEYE),
+        "opencv": write_scene(root / "opencv.zarr", OPENCV, dtype="float64"),
     }
 
 
@@ -102,8 +110,9 @@ def test_h_at_nodes_equals_the_stored_node_h(arts: dict[str, Path], backend: str
 
 
 def test_h_is_the_scene_scored_directly(arts: dict[str, Path], backend: str) -> None:
-    """Off the nodes too: closed-form FOV and m_low at the pose, rho interpolated (the model of schema v2)."""
-    for name, scene in (("smooth", SMOOTH), ("rough", ROUGH)):
+    """Off the nodes too: closed-form FOV (through the lens) and m_low at the pose, rho interpolated (the model
+    of schema v3)."""
+    for name, scene in SCENES.items():
         ss = safeset.load(arts[name], backend=backend)
         xi = _in_grid(scene, 3000, 1, margin=1e-6)
         pos, quat = scene.pose(xi)
@@ -167,8 +176,8 @@ def _fd_check(ss: safeset.SafeSet, xi: np.ndarray, seed: int, scene: Scene) -> t
 
 
 def test_grad_is_the_derivative_of_the_h_the_runtime_evaluates(arts: dict[str, Path], backend: str) -> None:
-    """One function: the filter's gradient is the slope of the shipped h, support edges included."""
-    for name, scene in (("smooth", SMOOTH), ("rough", ROUGH)):
+    """One function: the filter's gradient is the slope of the shipped h, support edges and lenses included."""
+    for name, scene in SCENES.items():
         ss = safeset.load(arts[name], backend=backend)
         xi = _in_grid(scene, 1500, 5, margin=0.05)
         n_smooth, g = _fd_check(ss, xi, 6, scene)
@@ -245,8 +254,7 @@ def test_off_the_grid(arts: dict[str, Path], backend: str) -> None:
 
 def test_numba_equals_numpy(arts: dict[str, Path]) -> None:
     pytest.importorskip("numba")
-    for name in ("smooth", "rough"):
-        scene = SMOOTH if name == "smooth" else ROUGH
+    for name, scene in SCENES.items():
         a = safeset.load(arts[name], backend="numpy")
         b = a.with_backend("numba")
         xi = _in_grid(scene, 2000, 12)

@@ -3,6 +3,7 @@ recovery back into S at bounded speed, statuses, action models, and failing clos
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,8 @@ SCENE = Scene(seed=3, holes=10, support_radius=0.14, step=(0.04, 0.04, 0.04, 0.2
 FEAS_TOL = 1e-9  # slack on the QP's half-space (rounding)
 STEP_TOL = 1e-9  # x+ recomputed with so3_exp matrices instead of the filter's quaternions: rounding only
 N_PROPERTY = {"numba": 100_000, "numpy": 3_000}  # (state, nominal, box) triples per backend
+N_PROPERTY_LENS = {"numba": 20_000, "numpy": 1_000}  # the same on the fisheye grid
+FISHEYE = dataclasses.replace(SCENE, focal=45.0, camera_model="fisheye", D=(0.08, -0.04, 0.01, -0.002))
 RECOVERY_STEPS = 400  # bound on the steps back into S (distance to S / recovery speed is about 100 steps)
 
 _loaded: dict[str, SafeSet] = {}
@@ -37,6 +40,11 @@ _loaded: dict[str, SafeSet] = {}
 @pytest.fixture(scope="module")
 def path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_scene(tmp_path_factory.mktemp("filter") / "safeset.zarr", SCENE)
+
+
+@pytest.fixture(scope="module")
+def fisheye_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_scene(tmp_path_factory.mktemp("filter_fisheye") / "safeset.zarr", FISHEYE)
 
 
 @pytest.fixture(scope="module", params=BACKENDS)
@@ -52,7 +60,7 @@ def _sample(ss: SafeSet, n: int, seed: int, margin: float = 0.0) -> tuple[np.nda
     lo, hi = np.array(ss.axes.lower), np.array(ss.axes.upper)
     st = np.array(ss.axes.step)
     xi = lo + margin * st + (hi - lo - 2 * margin * st) * rng.random((n, 6))
-    pos, quat = SCENE.pose(xi)
+    pos, quat = SCENE.pose(xi)  # the reference orientation of every scene here
     return pos, quat, ss.h_batch(pos, quat)
 
 
@@ -120,7 +128,16 @@ def _random_box(rng: np.random.Generator) -> dict:
 def test_one_step_invariance_on_the_shipped_grid(ss: SafeSet) -> None:
     """Property: for >= 1e5 random (state in S, nominal, box, alpha, gamma, action), h(x+) >= (1 - gamma) h(x)
     on the runtime's own h, with x+ the worlds' integration of the returned action; no exceptions."""
-    n = N_PROPERTY[ss.backend]
+    _check_invariance(ss, N_PROPERTY[ss.backend])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_one_step_invariance_with_a_fisheye_lens(fisheye_path: Path, backend: str) -> None:
+    """The same certificate when FOV projects through a fisheye lens (fewer samples)."""
+    _check_invariance(safeset.load(fisheye_path, backend=backend), N_PROPERTY_LENS[backend])
+
+
+def _check_invariance(ss: SafeSet, n: int) -> None:
     pos, quat, h = _inside(ss, n, 2)
     rng = np.random.default_rng(3)
     statuses: dict[str, int] = {}

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from safeset import geometry
+from safeset.camera import CameraModel
 from safeset.conventions import invert_pose, look_at, make_pose, so3_exp
 from safeset.errors import ConfigError
 
@@ -98,6 +99,9 @@ def test_the_pipeline_scorer_is_this_module() -> None:
     cams = _eef_poses(50, 2) @ EEF_FROM_CAM
     np.testing.assert_array_equal(scoring.fov_score(cams, GOAL, K, W, H, SIGMA)[0],
                                   geometry.fov(cams, GOAL, K, W, H, SIGMA)[0])
+    fisheye = CameraModel(K=K, width=W, height=H, model="fisheye", D=(0.08, -0.04, 0.01, -0.002))
+    np.testing.assert_array_equal(scoring.fov_score(cams, GOAL, K, W, H, SIGMA, camera=fisheye)[0],
+                                  geometry.fov(cams, GOAL, K, W, H, SIGMA, camera=fisheye)[0])
     E = _eef_poses(50, 3)
     c = scoring.LowDimConstraints(**CONSTRAINTS)
     np.testing.assert_array_equal(scoring.low_dim_margin(E, GOAL, c), geometry.low_dim_margin(E, GOAL, c))

@@ -19,6 +19,7 @@ import pytest
 
 from safeset import _kernels as _k
 from safeset import conventions as cv
+from safeset.camera import CameraModel
 from safeset.qp import _STATUS, QPStatus
 from safeset.runtime import STATUSES, FilterStatus
 
@@ -75,7 +76,17 @@ def _quats(rng: np.random.Generator, n: int = N) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
-def _model(rng: np.random.Generator, shape: tuple[int, ...] = (4, 3, 3, 3, 4, 3)) -> tuple[_k.ModelList, np.ndarray]:
+LENSES = {  # lens blocks as CameraModel packs them (the models: test_camera)
+    "pinhole": _k.PINHOLE_LENS,
+    "opencv": CameraModel(K=np.diag([70.0, 70.0, 1.0]), width=84, height=84, model="opencv",
+                          D=(-0.25, 0.08, 0.0012, -0.0008, -0.01, 0.05, 0.01, 0.002)).lens_block,
+    "fisheye": CameraModel(K=np.diag([70.0, 70.0, 1.0]), width=84, height=84, model="fisheye",
+                           D=(0.08, -0.04, 0.01, -0.002)).lens_block,
+}
+
+
+def _model(rng: np.random.Generator, shape: tuple[int, ...] = (4, 3, 3, 3, 4, 3), lens: tuple[float, ...] = _k.PINHOLE_LENS
+           ) -> tuple[_k.ModelList, np.ndarray]:
     """A packed model (random reference orientation, a tabletop camera and constraints) as the reference and
     numpy paths take it (ModelList) and as numba takes it (float64 array)."""
     q_ref = _quats(rng, 1)[0]
@@ -86,7 +97,7 @@ def _model(rng: np.random.Generator, shape: tuple[int, ...] = (4, 3, 3, 3, 4, 3)
         sigma=0.35, eef_from_cam=cv.make_pose(cv.so3_exp([0.02, -0.01, 0.0]), [0.0, 0.02, 0.0]),
         constraints={"d_min": 0.05, "d_max": 0.5, "z_min": 0.14, "theta_max_deg": 50.0, "table_scale": 0.05,
                      "near_goal": 0.08},
-        recovery_speed=(0.05, 0.25), boundary_tol=1e-9, quat_tol=cv.QUAT_NORM_TOL)
+        recovery_speed=(0.05, 0.25), boundary_tol=1e-9, quat_tol=cv.QUAT_NORM_TOL, lens=lens)
     ml = _k.ModelList(m.tolist())
     ml.offs = m[_k.OFF:_k.OFF + 64].astype(np.int64)
     return ml, m
@@ -153,9 +164,10 @@ def _eef_poses(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     return p, cv.matrix_to_quat(R)
 
 
-def test_fov_and_low_dim_margin_agree() -> None:
+@pytest.mark.parametrize("lens", list(LENSES))
+def test_fov_and_low_dim_margin_agree(lens: str) -> None:
     rng = np.random.default_rng(5)
-    ml, m = _model(rng)
+    ml, m = _model(rng, lens=LENSES[lens])
     p, q = _eef_poses(rng)
     R = cv.quat_to_matrix(q)
     C = cv.make_pose(R, p) @ cv.make_pose(cv.so3_exp([0.02, -0.01, 0.0]), [0.0, 0.02, 0.0])
@@ -165,6 +177,25 @@ def test_fov_and_low_dim_margin_agree() -> None:
         assert 0.2 < np.mean(fov[0] > 0) < 1.0  # in and out of the image
         mlow = _three_ways(_k.mlow_cols, [R[:, 0, 2], R[:, 1, 2], R[:, 2, 2], *p.T], ml, grad, m_np=m)
         assert np.ptp(mlow[0]) > 0.5
+
+
+@pytest.mark.parametrize("lens", list(LENSES))
+def test_lens_agrees(lens: str) -> None:
+    """The distortion and its Jacobian (one source for CameraModel and FOV) three ways, from the centre to far
+    beyond any image (and r = 0 exactly)."""
+    rng = np.random.default_rng(9)
+    xy = rng.normal(0, 0.8, (N, 2)) * 10.0 ** rng.uniform(-6, 0.5, (N, 1))
+    xy[:3] = 0.0
+    block = _k.ModelList(LENSES[lens])  # Python floats; numba gets it as an array
+    for grad in (False, True):
+        ref = _three_ways(_k.lens_xy, [xy[:, 0], xy[:, 1]], block, 0, grad, m_np=np.array(block))
+        if nb is not None:  # also with the block inside a packed model, as fov_cols reads it
+            _, m = _model(rng, lens=LENSES[lens])
+            out = np.array([_compiled(_k.lens_xy)(float(a), float(b), m, _k.LENS, grad) for a, b in xy]).T
+            np.testing.assert_allclose(out, ref, rtol=AGREE, atol=AGREE)
+    assert np.all(np.isfinite(ref))
+    if lens == "pinhole":
+        np.testing.assert_array_equal(ref[:2].T, xy)
 
 
 def _cell_corner_loop(t: np.ndarray, row: int, xi: np.ndarray, m: np.ndarray, shape: tuple[int, ...]) -> float:

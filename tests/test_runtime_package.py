@@ -17,7 +17,8 @@ HEAVY = ("torch", "pycolmap", "open3d", "h5py")
 
 @pytest.fixture(scope="module")
 def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    spec = Scene(support_radius=0.12, shape=(6, 6, 6, 4, 4, 4), step=(0.05, 0.05, 0.05, 0.4, 0.4, 0.4))
+    spec = Scene(support_radius=0.12, shape=(6, 6, 6, 4, 4, 4), step=(0.05, 0.05, 0.05, 0.4, 0.4, 0.4),
+                 camera_model="fisheye", D=(0.05, -0.02, 0.005, -0.001))  # the lens runs in numpy only too
     return write_analytic(tmp_path_factory.mktemp("pkg") / "safeset.zarr", spec)
 
 
@@ -57,13 +58,14 @@ def test_inspect_cli(artifact: Path) -> None:
     out = res.stdout
     for needle in ("p_x", "phi_z", "step", "tau", "kappa", "h_out", "dt ", "gamma", "recovery", "camera", "goal",
                    "constraints", "theta_max_deg", "fraction", "support", "inside", "encoder", "test-encoder", "params",
-                   "checksums     verified"):
+                   "checksums     verified", "fisheye D=[0.05, -0.02, 0.005, -0.001]"):
         assert needle in out, f"{needle!r} missing from:\n{out}"
 
     res = subprocess.run([sys.executable, "-m", "safeset", "inspect", "--json", str(artifact)], cwd=REPO,
                          capture_output=True, text=True, timeout=120)
     summary = json.loads(res.stdout)
-    assert summary["tau"] == 0.3 and summary["schema_version"] == 2
+    assert summary["tau"] == 0.3 and summary["schema_version"] == 3
+    assert summary["camera"]["model"] == "fisheye" and summary["camera"]["D"] == [0.05, -0.02, 0.005, -0.001]
     assert summary["dt"] == 0.05 and summary["gamma"] == 0.5 and summary["constraints"]["z_min"] == 0.14
     assert 0 < summary["fraction_inside"] <= summary["fraction_support"] < 1
     assert [a["n"] for a in summary["axes"]] == [6, 6, 6, 4, 4, 4]

@@ -50,7 +50,7 @@ def _chunk_files(path: Path, name: str) -> list[Path]:
 def test_round_trip_attributes(artifact: Path) -> None:
     ss = safeset.load(artifact)
     a = ss.attrs
-    assert a["schema"] == SCHEMA and a["schema_version"] == SCHEMA_VERSION == 2
+    assert a["schema"] == SCHEMA and a["schema_version"] == SCHEMA_VERSION == 3
     assert a["conventions"] == conventions_dict()
     assert a["axes"]["shape"] == list(SPEC.shape)
     np.testing.assert_allclose(a["axes"]["lower"], SPEC.lower)
@@ -63,6 +63,8 @@ def test_round_trip_attributes(artifact: Path) -> None:
     np.testing.assert_allclose(ss.camera["K"], SPEC.K)
     np.testing.assert_allclose(ss.camera["eef_from_cam"], SPEC.eef_from_cam)
     assert (ss.camera["width"], ss.camera["height"], ss.fov_sigma) == (SPEC.width, SPEC.height, SPEC.fov_sigma)
+    assert (ss.camera["model"], ss.camera["D"]) == ("pinhole", [])  # the lens, stored beside K
+    assert ss.lens == SPEC.lens
     np.testing.assert_allclose(ss.goal_position, SPEC.goal)
     assert ss.constraints == SPEC.constraints
     assert a["encoder"] == {"id": "test-encoder", "hash": "sha256:0"}
@@ -71,7 +73,8 @@ def test_round_trip_attributes(artifact: Path) -> None:
     assert a["components"] == ["recog"]
     assert set(a["checksums"]) == {"rho", "sdist", "support", "h", "recog"}
     assert 0 < a["inside_nodes"] < a["support_nodes"] < np.prod(SPEC.shape)
-    # The schema v2 attributes, unchanged by the option objects of write_safeset (artifacts stay compatible).
+    # The schema v3 attributes (v2's, with the lens inside "camera"), unchanged by the option objects of
+    # write_safeset.
     assert set(a) == {"schema", "schema_version", "axes", "state", "model", "conventions", "reference_quat_xyzw",
                       "camera", "goal_position", "fov_sigma", "constraints", "tau", "kappa", "h_out", "alpha", "dt",
                       "gamma", "rot_scale", "recovery_speed", "components", "support_nodes", "inside_nodes",
@@ -252,6 +255,30 @@ def test_schema_v1_must_be_rebuilt(tmp_path: Path) -> None:
         safeset.load(path)
 
 
+def test_schema_v2_must_be_rebuilt(tmp_path: Path) -> None:
+    """A v2 artifact knows only a pinhole: the runtime refuses it rather than guess the lens."""
+    path = write_analytic(tmp_path / "safeset.zarr", SPEC)
+    _edit_attrs(path, schema_version=2)
+    with pytest.raises(ArtifactError, match=r"schema v2 \(a pinhole camera: no lens model.*rebuild the artifact with "
+                                            r"`dvc repro grid`"):
+        safeset.load(path)
+
+
+def test_lens_round_trips_and_is_required(tmp_path: Path) -> None:
+    scene = Scene(camera_model="opencv", D=(-0.2, 0.05, 0.001, -0.002, 0.01), **SMALL)
+    path = write_analytic(tmp_path / "safeset.zarr", scene)
+    ss = safeset.load(path)
+    assert ss.camera["model"] == "opencv" and ss.camera["D"] == [-0.2, 0.05, 0.001, -0.002, 0.01, 0.0, 0.0, 0.0]
+    assert ss.lens == scene.lens and not ss.lens.is_pinhole
+    cam = {k: v for k, v in json.loads((path / "zarr.json").read_text())["attributes"]["camera"].items() if k != "D"}
+    _edit_attrs(path, camera=cam)
+    with pytest.raises(ArtifactError, match=r"key 'camera': the camera lacks its lens \('model' and 'D'"):
+        safeset.load(path)
+    _edit_attrs(path, camera={**cam, "model": "kannala", "D": [0.1]})
+    with pytest.raises(ArtifactError, match="unknown camera model 'kannala'"):
+        safeset.load(path)
+
+
 def test_newer_schema_version_says_upgrade(tmp_path: Path) -> None:
     path = write_analytic(tmp_path / "safeset.zarr", SPEC)
     _edit_attrs(path, schema_version=SCHEMA_VERSION + 1)
@@ -322,6 +349,10 @@ S = (3, 3, 3, 2, 2, 2)
         ({"camera": {"K": np.eye(3), "width": 84, "height": 84}}, "camera lacks 'eef_from_cam'"),
         ({"camera": {"K": np.eye(3), "width": 84.5, "height": 84, "eef_from_cam": np.eye(4)}}, "positive integers"),
         ({"camera": {"K": np.eye(3), "width": 84, "height": 84, "eef_from_cam": 2 * np.eye(4)}}, "rigid"),
+        ({"camera": {"K": np.eye(3), "width": 84, "height": 84, "eef_from_cam": np.eye(4), "model": "fisheye",
+                     "D": [0.1, 0.0]}}, "camera model 'fisheye' takes 4 distortion coefficients, got 2"),
+        ({"camera": {"K": np.eye(3), "width": 84, "height": 84, "eef_from_cam": np.eye(4), "D": [0.1, 0, 0, 0]}},
+         "non-zero distortion needs model 'opencv' or 'fisheye'"),
         ({"goal_position": [0, 0]}, "goal_position must be 3 finite numbers"),
         ({"fov_sigma": 0.0}, "fov_sigma must be > 0"),
         ({"constraints": {"d_min": 0.0}}, "constraints lack 'd_max'"),

@@ -3,6 +3,8 @@ same source: values, statuses, errors, unusual inputs, threads."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -17,10 +19,17 @@ VALUE_TOL = 1e-9  # the same arithmetic compiled and interpreted (libm may diffe
 U_TOL = 1e-9  # filtered actions
 
 
-@pytest.fixture(scope="module", params=["float32", "float64"])
+LENSES = {"pinhole": {}, "fisheye": {"camera_model": "fisheye", "D": (0.08, -0.04, 0.01, -0.002)},
+          "opencv": {"camera_model": "opencv", "D": (-0.25, 0.08, 0.0012, -0.0008, -0.01, 0.05, 0.01, 0.002)}}
+
+
+@pytest.fixture(scope="module", params=[("float32", "pinhole"), ("float64", "pinhole"), ("float32", "fisheye"),
+                                        ("float64", "opencv")], ids=lambda p: "-".join(p))
 def pair(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> tuple[SafeSet, SafeSet]:
-    """(numpy, numba) views of one artifact, for both node-table dtypes."""
-    path = write_scene(tmp_path_factory.mktemp("speed") / "safeset.zarr", SCENE, dtype=request.param)
+    """(numpy, numba) views of one artifact, for both node-table dtypes and with a lens."""
+    dtype, lens = request.param
+    scene = dataclasses.replace(SCENE, **LENSES[lens])
+    path = write_scene(tmp_path_factory.mktemp("speed") / "safeset.zarr", scene, dtype=dtype)
     a = safeset.load(path, backend="numpy")
     return a, a.with_backend("numba")
 

@@ -18,7 +18,9 @@ from pipeline.scoring import (
     ScoredStates,
     SupportScores,
 )
+from safeset.camera import CameraModel
 from safeset.errors import MissingInputError, SafesetInputError
+from safeset.schema import Camera
 
 
 def make_artifact(seed: int = 0, m: int = 40) -> ScoreArtifact:
@@ -38,8 +40,8 @@ def make_artifact(seed: int = 0, m: int = 40) -> ScoreArtifact:
         calib=states(7), test=states(8), probe=states(9), probe_split=rng.integers(0, 2, 9).astype(np.uint8),
         train_xi=rng.normal(size=(10, 6)), test_episode_lengths=np.array([4, 4]),
         goal_position=rng.normal(size=3), goal_source="grasp", world_from_ref=np.eye(4),
-        reference_quat_xyzw=np.array([0.0, 0.0, 0.0, 1.0]), eef_from_cam=np.eye(4), K=rng.random((3, 3)),
-        width=64, height=48, fov_sigma=0.35, dt=0.05, kappa=0.5, tau=0.2 / 3, margin=0.01, tau_grid=0.2 / 3 + 0.01,
+        reference_quat_xyzw=np.array([0.0, 0.0, 0.0, 1.0]), eef_from_cam=np.eye(4), K=0.5 + rng.random((3, 3)),
+        width=64, height=48, camera_model="fisheye", D=(0.08, -0.04, 0.01, -0.002), fov_sigma=0.35, dt=0.05, kappa=0.5, tau=0.2 / 3, margin=0.01, tau_grid=0.2 / 3 + 0.01,
         constraints=LowDimConstraints(d_min=-0.1, d_max=0.4, z_min=0.01, theta_max_deg=70.0, table_scale=0.04),
         boundary_band=0.05, identity={"encoder_id": "analytic", "demos_hash": "abc"},
         train_episodes=["a", "b"], calib_episodes=["c"], test_episodes=["d", "e"],
@@ -65,7 +67,11 @@ def test_round_trip_keeps_every_field(tmp_path) -> None:
     back = ScoreArtifact.load(tmp_path / "score")
     assert_equal(art, back)
     assert back.scores.status.dtype == np.uint8 and back.tau_gate == art.scores.tau_gate
-    assert back.camera() == {"K": art.K.tolist(), "width": 64, "height": 48, "eef_from_cam": np.eye(4).tolist()}
+    assert back.camera() == {"K": art.K.tolist(), "width": 64, "height": 48, "eef_from_cam": np.eye(4).tolist(),
+                             "model": "fisheye", "D": [0.08, -0.04, 0.01, -0.002]}
+    assert back.lens == CameraModel(K=art.K, width=64, height=48, model="fisheye", D=(0.08, -0.04, 0.01, -0.002))
+    # The grid stage writes this camera into the safe set as it is.
+    assert Camera.from_dict(back.camera()).lens == back.lens
     # Without the optional upper bound too.
     art.scores.upper = None
     art.save(tmp_path / "no_upper")
@@ -115,6 +121,12 @@ def _rewrite_json(path, drop=(), **replace) -> None:
     (lambda d: _rewrite_json(d / SCORE_META_FILE, camera={"K": np.eye(3).tolist(), "width": 4}), SCORE_META_FILE,
      "camera.height"),
     (lambda d: _rewrite_json(d / SCORE_META_FILE, constraints={"d_min": 0.0}), SCORE_META_FILE, "constraints"),
+    (lambda d: _rewrite_json(d / SCORE_META_FILE, camera={"K": np.eye(3).tolist(), "width": 4, "height": 4, "D": []}),
+     SCORE_META_FILE, "camera.model"),
+    (lambda d: _rewrite_json(d / SCORE_META_FILE, camera={"K": np.eye(3).tolist(), "width": 4, "height": 4,
+                                                          "model": "fisheye", "D": [0.1]}), SCORE_META_FILE,
+     "takes 4 distortion coefficients"),
+    (lambda d: _rewrite_json(d / SCORE_META_FILE, schema_version=1), SCORE_META_FILE, "schema_version"),
     (lambda d: (d / SCORE_META_FILE).write_text("{not json"), SCORE_META_FILE, ""),
     (lambda d: (d / SCORES_FILE).write_bytes(b"PK\x03\x04 cut short"), SCORES_FILE, ""),
 ])

@@ -29,12 +29,15 @@ from pipeline.scoring import (
     fov_score,
     lattice_resolution,
     low_dim_margin,
+    project_goal,
     recog_variation,
     score_poses,
     score_support,
 )
 from pipeline.sources.synthetic import grasp_pose
-from safeset.conventions import look_at, make_pose, matrix_to_quat, so3_exp, so3_log
+from safeset.camera import CameraModel
+from safeset.conventions import invert_pose, look_at, make_pose, matrix_to_quat, so3_exp, so3_log
+from safeset.errors import ConfigError
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +76,29 @@ def test_fov_score_centre_edge_behind() -> None:
     assert fov[0] == pytest.approx(1.0)
     assert fov[1] == 0.0  # goal behind the camera
     assert z[2] > 0 and not (0 <= uv[2, 0] < 64) and fov[2] == 0.0  # in front but outside the image
+
+
+def test_goal_projects_through_the_lens() -> None:
+    """project_goal and fov_score with a camera: the lens's pixel (safeset.camera), NaN where it does not project;
+    a pinhole camera changes nothing."""
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    fisheye = CameraModel(K=K, width=64, height=64, model="fisheye", D=(0.08, -0.04, 0.01, -0.002))
+    goal = np.array([0.1, -0.05, 0.0])
+    cams = np.stack([look_at([0, 0, 1.0], [0.2 * i - 0.5, 0.1, 0.0]) for i in range(6)]
+                    + [look_at([0, 0, -1.0], [0, 0, -2.0])])  # the last: goal behind
+    uv, z = project_goal(cams, goal, K, camera=fisheye)
+    cw = invert_pose(cams)
+    ref, valid = fisheye.project(np.einsum("nij,j->ni", cw[:, :3, :3], goal) + cw[:, :3, 3])
+    np.testing.assert_allclose(uv, ref, rtol=1e-12)  # NaN where ref is
+    assert valid[:-1].all() and not valid[-1] and np.isnan(uv[-1]).all() and z[-1] < 0
+    assert np.max(np.abs(uv[:-1] - project_goal(cams, goal, K)[0][:-1])) > 1.0  # the lens moves the pixel
+    f, uv_f, _ = fov_score(cams, goal, K, 64, 64, 0.35, camera=fisheye)
+    np.testing.assert_allclose(uv_f[:-1], uv[:-1], rtol=1e-12)
+    assert f[-1] == 0.0
+    pin = CameraModel(K=K, width=64, height=64)
+    np.testing.assert_array_equal(project_goal(cams, goal, K, camera=pin)[0], project_goal(cams, goal, K)[0])
+    with pytest.raises(ConfigError, match="not K"):
+        project_goal(cams, goal, 2 * K, camera=fisheye)
 
 
 def test_low_dim_margins_signs(tiny_synthetic) -> None:

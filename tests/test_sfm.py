@@ -51,6 +51,11 @@ POINT_WITHIN_1CM_FRACTION = 0.75
 # Small enough for a test (4 demos x 16 frames), but on the default's code path: 128 px, anti-aliased,
 # gripper in view, more images than exhaustive matching takes, so sequential + pose-prior pairs run.
 SCENE = SyntheticConfig(n_demos=4, frames=16, width=128, height=128, supersample=2)
+# A GoPro-like equidistant fisheye with the pinhole's K: it sees a wider field (its undistorted pinhole has
+# fx 75 px where the pinhole has 91 px) and moves the image edges by 8 px, the corners by 20 px.
+FISHEYE_D = (-0.02, 0.005, 0.0, 0.0)
+# Read as a pinhole, those frames must align clearly worse than through their lens (issue 19's point).
+AS_PINHOLE_MIN_ERROR_FACTOR = 5.0
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +63,15 @@ def sfm_demos() -> DemoDataset:
     from pipeline.demo_store import assign_seeded_splits
 
     return assign_seeded_splits(make_synthetic(SCENE, progress=False))
+
+
+@pytest.fixture(scope="module")
+def fisheye_demos(sfm_demos: DemoDataset) -> DemoDataset:
+    """The same demos seen through a fisheye lens: every frame ray cast through the lens at its exact pose
+    (pipeline.camera.DistortingRenderer over the scene, gripper in view), the store's camera the fisheye."""
+    from tests.source_writers import through_lens
+
+    return through_lens(sfm_demos, "fisheye", FISHEYE_D)
 
 
 def _store(ds: DemoDataset, tmp_path: Path, **changes) -> Path:
@@ -79,10 +93,19 @@ def _check_artifacts(out: Path, ds: DemoDataset, n_images: int) -> None:
     import open3d as o3d
     import pycolmap
 
+    from pipeline.camera import undistorted_pinhole
+
     rec = pycolmap.Reconstruction(str(out / "model"))
     cam = next(iter(rec.cameras.values()))
     assert (cam.width, cam.height) == ds.image_size  # rescaled back from the upscaled extraction
-    np.testing.assert_allclose(cam.calibration_matrix(), ds.K, atol=1e-9)
+    K = undistorted_pinhole(ds.camera).K  # ds.K itself for a pinhole
+    np.testing.assert_allclose(cam.calibration_matrix(), K, atol=1e-9)
+    assert cam.model.name == "PINHOLE"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["camera_model"] == ds.camera_model and metrics["undistorted"] == (not ds.camera.is_pinhole)
+    sfm_cam = metrics["sfm_camera"]
+    assert sfm_cam["model"] == "pinhole" and (sfm_cam["width"], sfm_cam["height"]) == ds.image_size
+    np.testing.assert_allclose([sfm_cam[k] for k in ("fx", "fy", "cx", "cy")], K[[0, 1, 0, 1], [0, 1, 2, 2]])
     assert rec.num_images() == n_images
     pcd = o3d.io.read_point_cloud(str(out / "points.ply"))
     assert len(pcd.points) == rec.num_points3D() > 0 and pcd.has_colors()
@@ -190,15 +213,20 @@ def test_auto_uses_known_poses_when_calibrated(sfm_demos: DemoDataset, tmp_path:
     assert metrics["frames_skipped"] > 0  # the demos hold still at the grasp
     assert metrics["images"] + metrics["frames_skipped"] == sum(e.length for e in ds.episodes)
     _check_artifacts(out, ds, metrics["images"])
+    dist = _point_distances(out, ds)
+    assert np.median(dist) <= POINT_MEDIAN_DIST_TOL_M
+    assert np.mean(dist < 0.01) >= POINT_WITHIN_1CM_FRACTION
+
+
+def _point_distances(out: Path, ds: DemoDataset) -> np.ndarray:
+    """Distance (m) of every point of ``out/points.ply`` to the true scene surfaces."""
     import open3d as o3d
 
     pts = np.asarray(o3d.io.read_point_cloud(str(out / "points.ply")).points, np.float32)
     surfaces = o3d.t.geometry.RaycastingScene()
     for mesh in TabletopScene(SceneConfig.from_dict(ds.extra["synthetic"]["scene"])).meshes().values():
         surfaces.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    dist = surfaces.compute_distance(o3d.core.Tensor(pts)).numpy()
-    assert np.median(dist) <= POINT_MEDIAN_DIST_TOL_M
-    assert np.mean(dist < 0.01) >= POINT_WITHIN_1CM_FRACTION
+    return surfaces.compute_distance(o3d.core.Tensor(pts)).numpy()
 
 
 @pytest.mark.slow
@@ -215,6 +243,53 @@ def test_incremental_aligns_to_robot_frame(sfm_demos: DemoDataset, tmp_path: Pat
     S = np.asarray(align["robot_from_sfm"])
     assert np.linalg.det(S[:3, :3]) ** (1 / 3) == pytest.approx(align["scale"])
     _check_artifacts(out, ds, metrics["images"])
+
+
+@pytest.fixture(scope="module")
+def fisheye_incremental(fisheye_demos: DemoDataset, tmp_path_factory) -> tuple[Path, dict, dict]:
+    """The sfm stage in incremental mode on the fisheye demos, default quality gates: (out, metrics, alignment)."""
+    tmp = tmp_path_factory.mktemp("fisheye_incremental")
+    return _run(_store(fisheye_demos, tmp), tmp, mode="incremental")
+
+
+@pytest.mark.slow
+def test_fisheye_aligns_as_well_as_the_pinhole(fisheye_demos: DemoDataset, fisheye_incremental, tmp_path: Path
+                                               ) -> None:
+    """Issue 19: fisheye frames, undistorted into their pinhole, give the pinhole's accuracy in both modes."""
+    ds = fisheye_demos
+    out, metrics, align = _run(_store(ds, tmp_path), tmp_path / "known", mode="known_poses")
+    assert metrics["registration_rate"] >= MIN_REGISTRATION and metrics["mean_reprojection_error_px"] < 1.0
+    assert align["calibration_check"]["ratio"] < 1.5  # the robot poses explain the undistorted matches
+    _check_artifacts(out, ds, metrics["images"])
+    assert load_mask(out / "mask.png", ds.image_size).mean() > 0  # the gripper, resampled with the frames
+    dist = _point_distances(out, ds)
+    assert np.median(dist) <= POINT_MEDIAN_DIST_TOL_M and np.mean(dist < 0.01) >= POINT_WITHIN_1CM_FRACTION
+    out, metrics, align = fisheye_incremental
+    assert metrics["registration_rate"] >= MIN_REGISTRATION
+    assert metrics["alignment_rmse_m"] <= CENTER_RMSE_TOL_M and align["rotation_error_deg"] <= ROTATION_TOL_DEG
+    gt = align["ground_truth"]
+    assert gt["camera_center_rmse_m"] <= CENTER_RMSE_TOL_M and gt["rotation_error_deg"] <= ROTATION_TOL_DEG
+    _check_artifacts(out, ds, metrics["images"])
+
+
+@pytest.mark.slow
+def test_fisheye_read_as_a_pinhole_aligns_clearly_worse(fisheye_demos: DemoDataset, fisheye_incremental,
+                                                        tmp_path: Path) -> None:
+    """The same fisheye frames with the store claiming a pinhole (the lens ignored): the calibration check flags
+    the known poses, and incremental mapping's alignment is many times worse than through the lens. This is why
+    the lens model must travel with the demos."""
+    store = _store(fisheye_demos, tmp_path, camera_model="pinhole", D=())
+    _, _, known = _run(store, tmp_path / "known", mode="known_poses")
+    assert known["calibration_check"]["ratio"] > SfmConfig().auto_max_epipolar_ratio  # flagged
+    assert "epipolar lines" in known["mode_reason"]
+    # Gates off, to measure it (the default gates may stop it, depending on how the errors spread).
+    _, metrics, wrong = _run(store, tmp_path / "incremental", mode="incremental", max_alignment_rmse_m=1.0,
+                             min_alignment_inlier_fraction=0.0)
+    good, bad = fisheye_incremental[2]["ground_truth"], wrong["ground_truth"]
+    assert bad["camera_center_rmse_m"] > max(AS_PINHOLE_MIN_ERROR_FACTOR * good["camera_center_rmse_m"],
+                                             CENTER_RMSE_TOL_M)
+    assert bad["rotation_error_deg"] > max(AS_PINHOLE_MIN_ERROR_FACTOR * good["rotation_error_deg"], ROTATION_TOL_DEG)
+    assert metrics["camera_model"] == "pinhole" and metrics["undistorted"] is False
 
 
 @pytest.mark.slow

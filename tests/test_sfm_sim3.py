@@ -184,3 +184,33 @@ def test_align_to_robot_needs_three_images() -> None:
     sfm_from_cam, world_from_eef = _registered(rng, np.eye(4), Sim3.identity(), n=2)
     with pytest.raises(SfmError, match="only 2 images registered"):
         align_to_robot(sfm_from_cam, world_from_eef, np.eye(4), SfmOptions())
+
+
+@pytest.mark.parametrize("refine", [True, False])
+@pytest.mark.parametrize("mount_known", [True, False])
+def test_align_to_robot_counts_the_inliers_the_gate_counts(refine: bool, mount_known: bool) -> None:
+    """The alignment's inliers and threshold are those the stage's gate recomputes from the aligned poses."""
+    from pipeline.sfm import SfmOptions, align_to_robot
+    from pipeline.sfm.align import check_alignment
+
+    rng = np.random.default_rng(5)
+    X = make_pose(so3_exp([0.15, -0.3, 0.05]), [0.0, -0.04, -0.10])
+    truth = Sim3(0.05, so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    sfm_from_cam, world_from_eef = _registered(rng, X, truth, n=60)
+    names = sorted(sfm_from_cam)
+    for k, n in enumerate(names):
+        noise = make_pose(so3_exp(rng.normal(scale=np.deg2rad(0.1), size=3)), rng.normal(scale=NOISE_M / 0.05, size=3))
+        sfm_from_cam[n] = sfm_from_cam[n] @ noise
+        if k < 5:  # gross registration outliers
+            sfm_from_cam[n][:3, 3] += 10.0
+    opts = SfmOptions(refine_alignment=refine)
+    res = align_to_robot(sfm_from_cam, world_from_eef, X if mount_known else None, opts)
+    model = {n: res.robot_from_sfm.transform_pose(T) for n, T in sfm_from_cam.items()}
+    robot = {n: world_from_eef[n] @ res.eef_from_cam for n in names}
+    check = check_alignment(robot, model, res.hand_eye, opts, max_rmse_m=1.0, max_rmse_depth_fraction=0.0,
+                            min_inlier_fraction=0.0)
+    assert check.inliers == res.inliers
+    if refine or mount_known:  # the unrefined motion-pair mount is off by about a centimetre
+        assert res.inliers == 55
+    assert check.inlier_threshold_m == pytest.approx(res.inlier_threshold_m, rel=1e-9)
+    assert check.camera_center_rmse_m == pytest.approx(res.camera_center_rmse_m, rel=1e-6)

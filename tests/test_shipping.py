@@ -98,13 +98,17 @@ def test_artifacts_get_from_local_repo(repo: Path, tmp_path: Path) -> None:
     _same(safeset.load(repo / "artifacts" / "safeset.zarr.zip"), safeset.load(robot / "safeset.zarr.zip"))
 
 
-def test_directory_and_zip_layouts_agree(tmp_path: Path) -> None:
-    from tests.safeset_factory import write_analytic
+@pytest.mark.parametrize("lens", [{}, {"camera_model": "fisheye", "D": (0.08, -0.04, 0.01, -0.002)}],
+                         ids=["pinhole", "fisheye"])
+def test_directory_and_zip_layouts_agree(tmp_path: Path, lens: dict) -> None:
+    from tests.safeset_factory import Scene, write_analytic
 
-    d = write_analytic(tmp_path / "s.zarr", layout="directory")
-    z = write_analytic(tmp_path / "s.zarr.zip", layout="zip")
+    scene = Scene(**lens)
+    d = write_analytic(tmp_path / "s.zarr", scene, layout="directory")
+    z = write_analytic(tmp_path / "s.zarr.zip", scene, layout="zip")
     assert z.is_file() and d.is_dir()
     _same(safeset.load(d), safeset.load(z))
+    assert safeset.load(z).lens == scene.lens  # the lens ships with the artifact
 
 
 def test_corrupted_shipped_zip_is_refused(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ from pipeline.sources.common import CameraConfig, intrinsics_from_fovy
 from pipeline.sources.mcap import McapConfig, read_mcap
 from safeset.conventions import so3_log
 from safeset.errors import ConfigError
-from tests.source_writers import GRIPPER_JOINTS, check_demo_error, jpeg_roundtrip, write_mcap
+from tests.source_writers import GRIPPER_JOINTS, MCAP_K, check_demo_error, jpeg_roundtrip, write_mcap
 
 POSE_ATOL = 1e-9  # float64 on the wire; the tf chain composes three transforms
 FLOAT32_RTOL = 1e-6  # gripper and actions are stored as float32
@@ -136,6 +136,69 @@ def test_camera_params_override_source(tmp_path):
     np.testing.assert_allclose(ds.K, K)
     np.testing.assert_allclose(ds.eef_from_cam, np.eye(4))
     assert not ds.extra["mcap"]["K_from_camera_info"] and not ds.extra["mcap"]["eef_from_cam_from_tf"]
+
+
+# A RealSense-like radial-tangential lens (5 and 8 coefficients) and a GoPro-like fisheye; K is MCAP_K.
+PLUMB_BOB_D = [0.11, -0.24, 0.001, -0.002, 0.09]
+RATIONAL_D = [0.3, -0.1, 0.001, 0.002, 0.01, 0.25, -0.05, 0.02]
+EQUIDISTANT_D = [-0.03, 0.01, -0.004, 0.001]
+
+
+@pytest.mark.parametrize(("ros_model", "D", "model", "stored_D"), [
+    ("plumb_bob", PLUMB_BOB_D, "opencv", PLUMB_BOB_D + [0.0] * 3),  # opencv's D is padded to 8
+    ("rational_polynomial", RATIONAL_D, "opencv", RATIONAL_D),
+    ("equidistant", EQUIDISTANT_D, "fisheye", EQUIDISTANT_D),
+    ("plumb_bob", [0.0] * 5, "opencv", [0.0] * 8),  # an undistorted RealSense stream: a pinhole in effect
+    ("", [], "pinhole", []),
+])
+def test_camera_info_lens_model(tmp_path, ros_model, D, model, stored_D):
+    """CameraInfo's distortion_model + d become the dataset's lens, and the demo store keeps it."""
+    folder = tmp_path / "bags"
+    folder.mkdir()
+    for i in range(3):
+        write_mcap(folder / f"ep_{i}.mcap", seed=i, distortion_model=ros_model, distortion=D)
+    ds = read(folder)
+    assert ds.camera_model == model and list(ds.D) == stored_D
+    assert ds.camera.model == model and ds.camera.is_pinhole == (not any(D))
+    np.testing.assert_allclose(ds.camera.K, MCAP_K)
+    meta = ds.extra["mcap"]
+    assert meta["lens_from_camera_info"] and meta["distortion_model"] == (ros_model or None)
+    back = read_demo_store(write_demo_store(assign_seeded_splits(ds), tmp_path / "demos.zarr"))
+    assert back.camera == ds.camera
+
+
+def test_camera_params_override_the_lens(tmp_path):
+    """demos.camera.model / D replace camera_info's lens (even one the reader does not support)."""
+    path = tmp_path / "ep.mcap"
+    write_mcap(path, distortion_model="kannala_brandt", distortion=[0.1, 0.2, 0.3, 0.4])
+    ds = read(path, camera=CameraConfig(model="fisheye", D=EQUIDISTANT_D))
+    assert ds.camera_model == "fisheye" and list(ds.D) == EQUIDISTANT_D
+    assert not ds.extra["mcap"]["lens_from_camera_info"]
+    ds = read(path, camera=CameraConfig(model="pinhole"))
+    assert ds.camera.is_pinhole and ds.D == ()
+
+
+@pytest.mark.parametrize(("ros_model", "D", "match"), [
+    ("kannala_brandt", [0.1, 0.2, 0.3, 0.4], "distortion_model 'kannala_brandt' is not supported"),
+    ("", [0.1, 0.0, 0.0, 0.0, 0.0], r"non-zero distortion .* without a distortion_model"),
+    ("equidistant", [0.1, 0.2], "takes 4 distortion coefficients, got 2"),
+])
+def test_camera_info_lens_errors(tmp_path, ros_model, D, match):
+    """An unsupported model, or distortion without a model, stops the reader: never a silent pinhole."""
+    path = tmp_path / "ep.mcap"
+    write_mcap(path, distortion_model=ros_model, distortion=D)
+    with pytest.raises(DemoError, match=match) as e:
+        read(path)
+    check_demo_error(e.value, path, "ep", "/camera/color/camera_info")
+    assert "demos.camera.model" in str(e.value)  # what to do about it
+
+
+def test_camera_info_lens_must_agree_across_files(tmp_path):
+    write_mcap(tmp_path / "ep_0.mcap", distortion_model="equidistant", distortion=EQUIDISTANT_D)
+    write_mcap(tmp_path / "ep_1.mcap", seed=1, distortion_model="plumb_bob", distortion=PLUMB_BOB_D)
+    with pytest.raises(DemoError, match="lens opencv .* differs from fisheye") as e:
+        read(tmp_path)
+    check_demo_error(e.value, tmp_path / "ep_1.mcap", "ep_1", "/camera/color/camera_info")
 
 
 def test_quaternion_near_unit_is_renormalized(tmp_path):

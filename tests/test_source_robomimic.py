@@ -65,6 +65,18 @@ def test_camera_params_take_precedence(source):
     np.testing.assert_allclose(ds.K, intrinsics_from_fovy(45.0, 16, 12))
 
 
+def test_lens_is_a_pinhole_unless_demos_camera_names_one(source, tmp_path):
+    """robomimic stores no lens: a pinhole (robosuite renders one), or the lens demos.camera gives, kept by the store."""
+    path, _ = source
+    ds = read(path)
+    assert ds.camera_model == "pinhole" and ds.D == () and ds.camera.is_pinhole
+    D = [-0.12, 0.03, 0.001, 0.0005, -0.004]
+    ds = read(path, camera=CameraConfig(model="opencv", D=D))
+    assert ds.camera_model == "opencv" and list(ds.D[:5]) == D and not ds.camera.is_pinhole
+    back = read_demo_store(write_demo_store(ds, tmp_path / "demos.zarr"))
+    assert back.camera == ds.camera
+
+
 def test_no_flip_keeps_stored_rows(source):
     path, truths = source
     ds = read(path, RobomimicConfig(flip_images=False))

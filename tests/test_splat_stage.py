@@ -148,6 +148,76 @@ def test_explicit_init_errors_name_the_missing_input(tiny_store: Path, tmp_path:
     assert not (tmp_path / "splat" / "splat.ply").exists()
 
 
+FISHEYE = ("fisheye", (-0.02, 0.005, 0.0, 0.0))  # GoPro-like equidistant lens (tests/test_sfm.py's)
+
+
+def test_fisheye_trains_on_undistorted_frames(tiny_synthetic, tmp_path: Path) -> None:
+    """A fisheye store: the splat is trained and scored in the lens's undistorted pinhole, records that pinhole
+    (and the lens it came from), and its held-out PSNR is that of the undistorted frames."""
+    from pipeline.camera import undistort_images, undistorted_pinhole
+    from pipeline.masks import MaskConfig, resolve_mask, undistort_mask
+    from tests.source_writers import through_lens
+
+    ds = assign_seeded_splits(through_lens(tiny_synthetic[1], *FISHEYE))
+    store = write_demo_store(ds, tmp_path / "fisheye.zarr")
+    camera = ds.camera
+    pinhole = undistorted_pinhole(camera)
+    assert not camera.is_pinhole and not np.allclose(pinhole.K, camera.K)
+    out = run(_tiny_cfg(store, tmp_path))
+    m = _metrics(tmp_path)
+    assert m["camera_model"] == "fisheye" and m["undistorted"] is True and m["init"] == "depth"
+    np.testing.assert_allclose([m["train_camera"][k] for k in ("fx", "fy", "cx", "cy")],
+                               pinhole.K[[0, 1, 0, 1], [0, 1, 2, 2]])
+    # The auto mask is found on the recorded frames and resampled with them.
+    recorded = resolve_mask(MaskConfig(), np.concatenate([e.images for e in ds.episodes]), ds.image_size)
+    exclude = undistort_mask(recorded, camera, pinhole)
+    assert m["mask_pixels"] == int(exclude.sum()) > 0
+    renderer = SplatRenderer.from_ply(str(out / "splat.ply"), backend="cpu")
+    np.testing.assert_allclose(renderer.K, pinhole.K, atol=1e-9)
+    assert renderer.image_size == pinhole.size
+    assert renderer.splat.meta["undistorted_from"] == camera.to_dict()
+    # Held-out frames of the training episodes, re-measured: against the undistorted frames, as the stage did.
+    keep = torch.from_numpy(~exclude)
+    gt, rendered = [], []
+    for name in ds.train:
+        ep = ds.episode(name)
+        idx = [t for t in range(ep.length) if t % 4 == 2]
+        gt.append(undistort_images(ep.images[idx], camera, pinhole))
+        rendered.append(renderer.render_uint8(ep.world_from_eef[idx] @ renderer.eef_from_cam))
+    got = psnr(torch.from_numpy(np.concatenate(rendered)).float() / 255,
+               torch.from_numpy(np.concatenate(gt)).float() / 255, keep)
+    assert got == pytest.approx(m["heldout_psnr"], abs=RELOAD_PSNR_TOL)
+
+
+def test_pinhole_splat_records_no_lens(tiny_store: Path, tmp_path: Path) -> None:
+    """A pinhole store trains in its own K, as before the lens models (the splat's header is unchanged)."""
+    ds = read_demo_store(tiny_store)
+    out = run(_tiny_cfg(tiny_store, tmp_path))
+    m = _metrics(tmp_path)
+    assert m["camera_model"] == "pinhole" and m["undistorted"] is False
+    splat = load_ply(out / "splat.ply")
+    np.testing.assert_array_equal(np.asarray(splat.meta["K"]), ds.K)
+    assert "undistorted_from" not in splat.meta
+
+
+@pytest.mark.slow
+def test_fisheye_meets_the_quality_targets(small_store: Path, tmp_path: Path) -> None:
+    """The scaled-down default through a fisheye: the same held-out and novel-pose targets as the pinhole (novel
+    poses against the ground-truth ray caster in the undistorted pinhole)."""
+    from tests.source_writers import through_lens
+
+    ds = through_lens(read_demo_store(small_store), *FISHEYE)
+    store = write_demo_store(ds, tmp_path / "fisheye.zarr")
+    cfg = SplatConfig(demos=store, sfm_dir=tmp_path / "no_sfm", out_dir=tmp_path / "splat", heldout_every=4,
+                      init_max_points=8000, init_frame_stride=2, init_pixel_stride=2, novel_views=12,
+                      train=TrainConfig(iterations=500, max_gaussians=15000))
+    run(cfg)
+    m = _metrics(tmp_path)
+    assert m["undistorted"] is True and m["init"] == "depth" and m["mask_pixels"] > 0
+    assert m["heldout_psnr"] >= HELDOUT_PSNR_MIN, m
+    assert m["novel_psnr"] >= NOVEL_PSNR_MIN, m
+
+
 @pytest.mark.parametrize("bad", [{"init": "colmap"}, {"sh_degree": 3}, {"heldout_every": 1},
                                  {"init_opacity": 1.0}, {"background": (0.0, 2.0, 0.0)}, {"backend": "metal"},
                                  {"train_splits": "all"}])

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.demo_store import DemoError, read_demo_store
+from pipeline.sources.common import CameraConfig
 from pipeline.sources.synthetic import SyntheticConfig
 from safeset.errors import ConfigError
 from stages.common import from_dict
@@ -41,6 +42,7 @@ def test_run_synthetic(tmp_path) -> None:
     assert metrics["episodes"] == 3 and metrics["frames"] == 24
     assert (metrics["image_width"], metrics["image_height"]) == (32, 32)
     assert metrics["source"] == "synthetic"
+    assert metrics["camera_model"] == "pinhole" and metrics["camera_distorts"] is False
     scene = json.loads((tmp_path / "demos" / "scene" / "scene.json").read_text())
     assert scene["synthetic"] and "box_0" in scene["objects"]
     assert (tmp_path / "demos" / "scene" / "goal.ply").exists()
@@ -61,6 +63,66 @@ def test_bad_config_values() -> None:
         DemosConfig(source="mcap")
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['n_demo'\]"):
         from_dict(DemosConfig, {"synthetic": {"n_demo": 3}}, "params.yaml:demos")
+
+
+FISHEYE_D = [-0.03, 0.01, -0.004, 0.001]
+OPENCV_D = [-0.12, 0.03, 0.001, 0.0005, -0.004]
+
+
+def test_camera_lens_config() -> None:
+    """demos.camera.model / D: '' keeps the source's lens; a named model needs its coefficients; D needs a model."""
+    assert CameraConfig().lens() == ("pinhole", ())
+    assert CameraConfig().lens("fisheye", tuple(FISHEYE_D)) == ("fisheye", tuple(FISHEYE_D))  # the source's
+    assert CameraConfig(model="opencv", D=OPENCV_D).lens("fisheye", tuple(FISHEYE_D)) == ("opencv", tuple(OPENCV_D))
+    assert CameraConfig(model="pinhole").lens("fisheye", tuple(FISHEYE_D)) == ("pinhole", ())
+    assert CameraConfig(model="pinhole", D=[0.0] * 5).lens() == ("pinhole", ())  # zeros do not distort
+    with pytest.raises(ConfigError, match=r"demos.camera.D = \[0.1.*without demos.camera.model"):
+        CameraConfig(D=[0.1, 0.0, 0.0, 0.0])
+    with pytest.raises(ConfigError, match="'fisheye' but demos.camera.D is not given"):
+        CameraConfig(model="fisheye")
+    with pytest.raises(ConfigError, match="'pinhole' but demos.camera.D = .* distorts"):
+        CameraConfig(model="pinhole", D=[0.1, 0.0, 0.0, 0.0])
+    with pytest.raises(ConfigError, match="'fisheye' takes 4 distortion coefficients, got 5"):
+        CameraConfig(model="fisheye", D=OPENCV_D)
+    with pytest.raises(ConfigError, match="demos.camera.model must be one of .*'kannala'"):
+        CameraConfig(model="kannala")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="demos.camera.D must be finite"):
+        CameraConfig(model="fisheye", D=[float("nan")] * 4)
+
+
+def test_camera_file_gives_the_lens(tmp_path) -> None:
+    """demos.camera.file may carry the lens (a CameraModel.to_dict() record works); params win over the file."""
+    from safeset.camera import CameraModel
+
+    K = [[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]]
+    path = tmp_path / "camera.json"
+    path.write_text(json.dumps(CameraModel(K=K, width=64, height=48, model="fisheye", D=FISHEYE_D).to_dict()))
+    cfg = CameraConfig(file=str(path))
+    assert cfg.K == K and cfg.lens() == ("fisheye", tuple(FISHEYE_D))
+    assert CameraConfig(file=str(path), model="opencv", D=OPENCV_D).lens() == ("opencv", tuple(OPENCV_D))
+    path.write_text(json.dumps({"K": K, "D": FISHEYE_D}))  # coefficients without a model
+    with pytest.raises(ConfigError, match=f"demos.camera.file '{path}': D = .* without model"):
+        CameraConfig(file=str(path))
+    path.write_text(json.dumps({"model": "opencv"}))
+    with pytest.raises(ConfigError, match=f"demos.camera.file '{path}': model is 'opencv' but D is not given"):
+        CameraConfig(file=str(path))
+    path.write_text(json.dumps({"K": K, "model": "pinhole", "D": []}))  # the robosuite truth file's record
+    assert CameraConfig(file=str(path)).lens("fisheye", tuple(FISHEYE_D)) == ("pinhole", ())
+
+
+def test_robomimic_with_a_lens_from_params(tmp_path) -> None:
+    """A source that stores no lens gets demos.camera's; metrics and the store say which."""
+    from tests.source_writers import write_robomimic
+
+    write_robomimic(tmp_path / "lift.hdf5", names=("demo_0", "demo_1", "demo_2"))
+    out = run(tiny_config(tmp_path, source="robomimic", path=str(tmp_path / "lift.hdf5"),
+                          camera=CameraConfig(model="fisheye", D=FISHEYE_D)))
+    ds = read_demo_store(out)
+    assert ds.camera.model == "fisheye" and list(ds.D) == FISHEYE_D
+    metrics = json.loads((tmp_path / "demos" / "metrics.json").read_text())
+    assert metrics["camera_model"] == "fisheye" and metrics["camera_distorts"] is True
+    scene = json.loads((tmp_path / "demos" / "scene" / "scene.json").read_text())
+    assert scene["camera"]["model"] == "fisheye" and scene["camera"]["D"] == FISHEYE_D
 
 
 def test_help_documents_every_parameter() -> None:

@@ -284,3 +284,66 @@ def test_grid_gate_failure_keeps_the_previous_artifact(built, tmp_path, layout) 
     assert after == before
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["grid", "score_bad", good.name])
     assert safeset.load(good).attrs["tau"] > 0
+
+
+FISHEYE_D = (0.08, -0.04, 0.01, -0.002)
+
+
+def test_a_fisheye_lens_goes_from_the_demo_store_to_the_safe_set(built, tmp_path) -> None:
+    """The demo store's lens reaches the shipped safe set: the score stage projects FOV through it, carries it
+    in its artifact, the grid stage writes it beside K and the runtime evaluates FOV through it."""
+    import dataclasses
+
+    from pipeline.candidates import xi_to_pose
+    from pipeline.demo_store import read_demo_store, write_demo_store
+    from pipeline.scoring import ScoreArtifact
+    from safeset import geometry
+
+    tmp, ds = built
+    fish = dataclasses.replace(read_demo_store(tmp / "demos.zarr"), camera_model="fisheye", D=FISHEYE_D)
+    write_demo_store(fish, tmp_path / "demos.zarr")
+    scfg = score.ScoreConfig(demos=tmp_path / "demos.zarr", alignment=tmp_path / "none.json",
+                             out_dir=tmp_path / "score", cache_dir=tmp_path / "cache", candidates=CANDIDATES,
+                             lattice=LATTICE, scoring=SCORING)
+    score.run(scfg, scorer=analytic_scorer(ds.world_from_goal[:3, 3]), identity={"encoder_id": "analytic"})
+    art = ScoreArtifact.load(tmp_path / "score")
+    assert art.lens == fish.camera and not art.lens.is_pinhole
+    # the stored node FOV is the lens's, not the pinhole's
+    xi = art.lower + art.scores.support_idx * art.step
+    C = xi_to_pose(xi, art.world_from_ref[:3, :3]) @ art.eef_from_cam
+    args = (C, art.goal_position, art.K, art.width, art.height, art.fov_sigma)
+    np.testing.assert_array_equal(art.scores.fov, geometry.fov(*args, camera=fish.camera)[0])
+    assert np.max(np.abs(art.scores.fov - geometry.fov(*args)[0])) > 0.05
+    grid.run(grid.GridStageConfig(scores=tmp_path / "score", out=tmp_path / "safeset.zarr",
+                                  report_dir=tmp_path / "grid", extra_layouts=[]))
+    ss = safeset.load(tmp_path / "safeset.zarr")
+    assert ss.lens == fish.camera and ss.camera["model"] == "fisheye" and ss.camera["D"] == list(FISHEYE_D)
+    m = json.loads((tmp_path / "grid" / "metrics.json").read_text())
+    assert m["demo_inside_fraction"] >= 0.8 and m["unseen_outside_fraction"] == 1.0
+
+
+@pytest.mark.parametrize("lens", ["pinhole", "fisheye", "opencv"])
+def test_unseen_poses_put_the_goal_just_beyond_the_border(lens) -> None:
+    """The unseen-view check turns the camera until the goal projects (through the lens) border_px beyond the
+    nearer side border, and no further."""
+    from safeset.camera import CameraModel
+    from safeset.conventions import invert_pose, look_at, make_pose, so3_exp
+
+    K = np.array([[30.0, 0.0, 16.0], [0.0, 30.0, 16.0], [0.0, 0.0, 1.0]])
+    D = {"pinhole": (), "fisheye": FISHEYE_D, "opencv": (-0.3, 0.09, 0.001, -0.001, -0.01)}[lens]
+    cam = CameraModel(K=K, width=32, height=32, model=lens, D=D)
+    goal = np.array([0.5, 0.0, 0.05])
+    rng = np.random.default_rng(0)
+    eef_from_cam = make_pose(so3_exp([0.02, -0.01, 0.0]), [0.0, 0.02, 0.0])
+    E = np.stack([look_at(goal + [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), 0.3], goal
+                          + rng.normal(0, 0.03, 3)) for _ in range(200)]) @ invert_pose(eef_from_cam)
+    border = 2.0
+    turned = grid.unseen_poses(E, eef_from_cam, goal, K, 32, border, camera=cam)
+    cw = invert_pose(turned @ eef_from_cam)
+    p = np.einsum("nij,j->ni", cw[:, :3, :3], goal) + cw[:, :3, 3]
+    uv, valid = cam.project(p)
+    assert valid.all()
+    u = uv[:, 0]
+    np.testing.assert_allclose(np.where(u > 16, u - (32 + border), -border - u), 0.0, atol=1e-6)
+    if lens == "pinhole":  # the closed form, as before lenses
+        np.testing.assert_array_equal(turned, grid.unseen_poses(E, eef_from_cam, goal, K, 32, border))

@@ -100,7 +100,8 @@ def extract_features(database: Path, image_dir: Path, frames: Frames, K: np.ndar
     """SIFT features of every frame into ``database``, with one fixed PINHOLE camera from ``K``.
 
     Args:
-        K: [3, 3] intrinsics at native resolution (scaled here by ``opts.upscale``).
+        K: [3, 3] pinhole intrinsics at native resolution (scaled here by ``opts.upscale``): the frames must be
+            undistorted (the sfm stage resamples a distorting lens's frames into its undistorted pinhole first).
         mask_path: a camera mask file or a per-image mask folder from :func:`write_images`.
 
     Returns:

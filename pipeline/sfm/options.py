@@ -154,13 +154,21 @@ class SfmOptions:
     mapper: MapperOptions = field(default_factory=MapperOptions)
     """Incremental mapping and triangulation."""
     sim3_max_error_m: float = 0.01
-    """RANSAC inlier threshold of the camera-centre Sim(3), in metres."""
+    """RANSAC inlier threshold of the camera-centre Sim(3), in metres: its absolute part (see
+    `sim3_max_error_depth_fraction`)."""
+    sim3_max_error_depth_fraction: float = 0.02
+    """The inlier threshold's scene-relative part: a camera is an inlier within max(sim3_max_error_m, this x the
+    median camera-to-scene depth), as SfM places cameras to a fraction of their distance to what they see (a far
+    target). 0 = the absolute threshold only."""
     refine_alignment: bool = True
     """Refine the camera-centre Sim(3) (and the hand-eye estimate) on full camera poses, orientations included."""
     handeye_pairs: int = 3000
     """Hand-eye: motion pairs drawn at most."""
     handeye_min_rotation_deg: float = 5.0
     """Hand-eye: motion pairs rotating less than this are skipped (they carry no mount information)."""
+    handeye_max_cv2_rotation_diff_deg: float = 2.0
+    """Hand-eye: the quality gate fails when the estimated mount's rotation is further than this from
+    cv2.calibrateHandEye's (Park, Tsai) on the same inlier frames (camera orientations that contradict the robot's)."""
     num_threads: int = -1
     """Threads of feature extraction and geometric verification (-1 = all cores); the artifacts do not depend
     on it. matching.num_threads and mapper.num_threads set those of matching and mapping (1: reproducible)."""
@@ -174,6 +182,12 @@ class SfmOptions:
             raise ConfigError(f"sfm.min_registration_rate must be in [0, 1], got {self.min_registration_rate}")
         if self.sim3_max_error_m <= 0:
             raise ConfigError(f"sfm.sim3_max_error_m must be positive, got {self.sim3_max_error_m}")
+        if self.sim3_max_error_depth_fraction < 0:
+            raise ConfigError(f"sfm.sim3_max_error_depth_fraction must be >= 0, got "
+                              f"{self.sim3_max_error_depth_fraction}")
+        if self.handeye_max_cv2_rotation_diff_deg <= 0:
+            raise ConfigError(f"sfm.handeye_max_cv2_rotation_diff_deg must be positive, got "
+                              f"{self.handeye_max_cv2_rotation_diff_deg}")
 
 
 __all__ = ["MATCHERS", "MODES", "FeatureOptions", "MapperOptions", "MatchMethod", "MatchingOptions", "Mode",

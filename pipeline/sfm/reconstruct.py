@@ -101,6 +101,10 @@ class SfmResult:
                 "scale_m_per_sfm_unit": he.scale,
                 "motion_pairs": he.num_pairs,
                 "inlier_motion_pairs": he.num_inlier_pairs,
+                "init": he.init,
+                "note": he.note,
+                "cv2_rotation_diff_deg": {k: (float(v) if np.isfinite(v) else None)
+                                          for k, v in he.cv2_rotation_diff_deg.items()},
                 **_vs_given(self.eef_from_cam, eef_from_cam_given),
             },
             known_pose_attempt=None if self.known_pose_attempt is None else asdict(self.known_pose_attempt),
@@ -133,8 +137,10 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
     """Reconstruct ``frames`` and bring the model into the robot frame (see :mod:`pipeline.sfm`).
 
     Args:
-        frames: the frames and their ``world_from_eef``.
-        K: [3, 3] intrinsics; image_size: (W, H).
+        frames: the frames and their ``world_from_eef``, undistorted (pinhole images).
+        K: [3, 3] pinhole intrinsics of the frames; image_size: (W, H). For a distorting lens, those of
+            :func:`pipeline.camera.undistorted_pinhole` (the sfm stage resamples frames and mask into it): every
+            step here, and the model it returns, is in that pinhole.
         eef_from_cam: [4, 4] camera mount, or None to estimate it (forces ``incremental``).
         work_dir: scratch folder (images, database, models); the caller removes it.
         options: the mode, how ``auto`` decides (``trust_calibration``, ``auto_max_epipolar_ratio``: the

@@ -1,4 +1,4 @@
-"""Calibration options shared by every demo source."""
+"""Calibration options shared by every demo source: intrinsics, lens model, camera mount."""
 
 from __future__ import annotations
 
@@ -7,18 +7,24 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from pipeline.demo_store import DemoError
 from pipeline.io import outside_input
+from safeset.camera import N_COEFFS
 from safeset.conventions import is_rigid
 from safeset.errors import ConfigError
+
+LensModel = Literal["", "pinhole", "opencv", "fisheye"]
+LENS_MODELS: tuple[str, ...] = get_args(LensModel)
 
 
 @dataclass
 class CameraConfig:
-    """Calibration of the eye-in-hand camera, for sources that store none (robomimic, LeRobot)."""
+    """Calibration of the eye-in-hand camera, for sources that store none (robomimic, LeRobot), or overriding
+    a source's own (MCAP ``CameraInfo``)."""
 
     name: str = ""
     """Camera name to record; empty keeps the source's own name (e.g. the image key)."""
@@ -28,10 +34,19 @@ class CameraConfig:
     """Explicit 3x3 intrinsics in pixels; overrides `fovy_deg` and the source's own K."""
     eef_from_cam: list[list[float]] | None = None
     """4x4 camera pose in the eef frame (OpenCV axes). None: unknown, estimated later by the sfm stage."""
+    model: LensModel = ""
+    """Lens model: `pinhole`, `opencv` (radial-tangential: ROS plumb_bob / rational_polynomial) or `fisheye`
+    (equidistant, cv2.fisheye), OpenCV's formulas (safeset.camera). Empty keeps the source's: an MCAP file's
+    CameraInfo distortion_model and D, else a pinhole (robomimic and LeRobot store no lens)."""
+    D: list[float] | None = None
+    """Distortion coefficients of `model`, OpenCV's order: `opencv` k1, k2, p1, p2[, k3[, k4, k5, k6]] (4, 5 or
+    8), `fisheye` k1, k2, k3, k4; null for a pinhole. Needs `model`: non-zero coefficients are never read as a
+    pinhole."""
     file: str = "inputs/none"
-    """A JSON calibration file with "K" (3x3) and/or "eef_from_cam" (4x4, OpenCV axes), e.g. the
-    ``<demos>.truth.json`` that ``python -m pipeline.robosuite_demos`` writes from the simulator's model (what
-    a robosuite user has). Fills `K` and `eef_from_cam` where they are not given; `inputs/none`: no file."""
+    """A JSON calibration file with "K" (3x3), "eef_from_cam" (4x4, OpenCV axes) and/or "model" with "D" (the lens),
+    e.g. the ``<demos>.truth.json`` that ``python -m pipeline.robosuite_demos`` writes from the simulator's model
+    (what a robosuite user has), or a ``safeset.camera.CameraModel.to_dict()`` record. Fills `K`,
+    `eef_from_cam`, `model` and `D` where they are not given; `inputs/none`: no file."""
 
     def __post_init__(self) -> None:
         path = outside_input(self.file)
@@ -43,14 +58,43 @@ class CameraConfig:
             raise ConfigError(f"camera.K must be 3x3, got {self.K}")
         if self.eef_from_cam is not None and not is_rigid(np.asarray(self.eef_from_cam, float), atol=1e-5):
             raise ConfigError(f"camera.eef_from_cam must be a rigid 4x4 transform, got {self.eef_from_cam}")
+        self._check_lens(self.model, self.D)
+
+    @staticmethod
+    def _check_lens(model: str, D: list[float] | None, where: str = "", at: str = "demos.camera.") -> None:
+        """Raise :class:`ConfigError` (starting with ``where``, keys prefixed by ``at``) unless ``model`` and ``D``
+        make a lens."""
+        if model not in LENS_MODELS:
+            raise ConfigError(f"{where}{at}model must be one of {list(LENS_MODELS)}, got {model!r}")
+        if D is None:
+            if model in ("opencv", "fisheye"):
+                raise ConfigError(f"{where}{at}model is {model!r} but {at}D is not given: give its distortion "
+                                  f"coefficients ({' or '.join(str(n) for n in N_COEFFS[model])} numbers)")
+            return
+        try:
+            values = [float(d) for d in D]
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}{at}D must be a list of numbers, got {D!r}") from None
+        if not all(math.isfinite(d) for d in values):
+            raise ConfigError(f"{where}{at}D must be finite, got {values}")
+        if model == "":
+            raise ConfigError(f"{where}{at}D = {values} is given without {at}model: name the lens model (opencv or "
+                              "fisheye; a pinhole takes no coefficients)")
+        if model == "pinhole" and any(values):
+            raise ConfigError(f"{where}{at}model is 'pinhole' but {at}D = {values} distorts: use model opencv or fisheye "
+                              "for these coefficients")
+        if model != "pinhole" and len(values) not in N_COEFFS[model]:
+            raise ConfigError(f"{where}{at}model {model!r} takes {' or '.join(str(n) for n in N_COEFFS[model])} "
+                              f"distortion coefficients, got {len(values)}: {values}")
 
     def _read_file(self, path: Path) -> None:
         try:
             data = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
             raise ConfigError(f"demos.camera.file '{path}': cannot read it as JSON: {exc}") from exc
-        if not isinstance(data, dict) or not ({"K", "eef_from_cam"} & set(data)):
-            raise ConfigError(f"demos.camera.file '{path}': needs a 'K' (3x3) or an 'eef_from_cam' (4x4) entry")
+        if not isinstance(data, dict) or not ({"K", "eef_from_cam", "model"} & set(data)):
+            raise ConfigError(f"demos.camera.file '{path}': needs a 'K' (3x3), an 'eef_from_cam' (4x4) or a 'model' "
+                              "(with 'D') entry")
         for key, shape in (("K", (3, 3)), ("eef_from_cam", (4, 4))):
             if key in data and getattr(self, key) is None:
                 value = np.asarray(data[key], float)
@@ -58,6 +102,27 @@ class CameraConfig:
                     raise ConfigError(f"demos.camera.file '{path}': {key} must be a finite {shape[0]}x{shape[1]} "
                                       f"matrix, got shape {value.shape}")
                 setattr(self, key, value.tolist())
+        if ("model" in data or "D" in data) and not self.model and self.D is None:
+            # The lens comes whole from the file (model and D together), or not at all.
+            model, D = str(data.get("model") or ""), data.get("D")
+            D = None if D is None or (model == "pinhole" and not D) else D
+            self._check_lens(model, D, f"demos.camera.file '{path}': ", at="")
+            self.model, self.D = model, None if D is None else [float(d) for d in D]  # type: ignore[assignment]
+
+    def lens(self, source_model: str = "pinhole", source_D: tuple[float, ...] | list[float] = (),
+             ) -> tuple[str, tuple[float, ...]]:
+        """(model, D) of the camera: `model` and `D` when `model` is set, else the source's (a pinhole for
+        sources that store no lens)."""
+        if self.model:
+            D = tuple(float(d) for d in (self.D or ()))
+            return self.model, (() if self.model == "pinhole" else D)
+        return source_model, tuple(float(d) for d in source_D)
+
+    def lens_fields(self, source_model: str = "pinhole", source_D: tuple[float, ...] | list[float] = (),
+                    ) -> dict[str, Any]:
+        """:meth:`lens` as the :class:`~pipeline.demo_store.DemoDataset` fields ``camera_model`` and ``D``."""
+        model, D = self.lens(source_model, source_D)
+        return {"camera_model": model, "D": D}
 
     def intrinsics(self, width: int, height: int, source_K: np.ndarray | None = None,
                    file: str | None = None) -> np.ndarray:

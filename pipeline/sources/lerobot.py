@@ -32,7 +32,8 @@ The video frame for a row is the one nearest to ``from_timestamp + timestamp`` (
 v2.x), and it must lie within half a frame period, as lerobot's own decoder checks with its tolerance.
 Image features (dtype "image") stored inside the parquet as {bytes, path} structs are decoded with Pillow.
 
-LeRobot stores no camera calibration: K and ``eef_from_cam`` come from ``demos.camera``.
+LeRobot stores no camera calibration: K, ``eef_from_cam`` and the lens model (a pinhole unless
+``demos.camera.model`` / ``D`` name another) come from ``demos.camera``.
 
 Splits: ``info.json`` ``splits`` ("start:stop" episode ranges) named by ``calib_split`` (default ``val``) and
 ``test_split`` (default ``test``) become the ``calib`` and ``test`` splits, every other episode ``train``.
@@ -200,6 +201,7 @@ def read_lerobot(path: Path, cfg: LerobotConfig, camera: CameraConfig) -> DemoDa
         image_size=(W, H),
         camera_name=camera.name or image_key,
         eef_from_cam=camera.extrinsics(None),
+        **camera.lens_fields(),  # a pinhole unless demos.camera names a lens
         train=train,
         calib=calib,
         test=test,

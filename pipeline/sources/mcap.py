@@ -5,7 +5,10 @@ ROS installation is needed. Topics read (names from :class:`McapConfig`):
 
 - image: ``sensor_msgs/msg/Image`` (rgb8, bgr8, rgba8, bgra8, mono8) or ``sensor_msgs/msg/CompressedImage``
   (jpeg, png; decoded with Pillow); every frame becomes RGB uint8.
-- camera info (optional): ``sensor_msgs/msg/CameraInfo``; K from ``k``, checked against the image size.
+- camera info (optional): ``sensor_msgs/msg/CameraInfo``; K from ``k``, checked against the image size, and the
+  lens from ``distortion_model`` and ``d`` (:func:`pipeline.camera.camera_from_ros`: ``plumb_bob`` and
+  ``rational_polynomial`` -> opencv, ``equidistant`` -> fisheye, an empty model with all-zero ``d`` -> pinhole;
+  another model, or non-zero ``d`` without a model, stops the reader naming the file and topic).
 - eef pose: a ``geometry_msgs/msg/PoseStamped`` topic, or ``tf2_msgs/msg/TFMessage`` on ``/tf`` and
   ``/tf_static``, chained from ``base_frame`` to ``eef_frame`` through any intermediate frames.
 - gripper (optional): ``sensor_msgs/msg/JointState``, positions of the named joints.
@@ -20,7 +23,9 @@ sample within ``sync_tolerance_s`` on any required stream are dropped and counte
 ``extra["mcap"]["dropped_frames"]``. For ``/tf``, each dynamic edge of the chain is matched the same way;
 static edges hold for all times.
 
-Calibration: K comes from ``demos.camera.K``, else ``camera_info``, else ``demos.camera.fovy_deg``.
+Calibration: K comes from ``demos.camera.K``, else ``camera_info``, else ``demos.camera.fovy_deg``. The lens
+model and its coefficients come from ``demos.camera.model`` / ``D`` when set, else ``camera_info``, else a
+pinhole. Images are stored as recorded (distorted); the sfm and splat stages undistort them.
 ``eef_from_cam`` comes from ``demos.camera.eef_from_cam``, else from ``/tf_static`` when a chain of static
 transforms links ``eef_frame`` to the image's ``header.frame_id`` (by the sensor_msgs/Image definition
 that is the camera's optical frame, x right, y down, z forward, as our convention), else unknown.
@@ -129,6 +134,7 @@ def read_mcap(path: Path, cfg: McapConfig, camera: CameraConfig) -> DemoDataset:
     dropped: dict[str, int] = {}
     K_src = eef_from_cam_src = None
     K_file: Path | None = None
+    lens_src: tuple[str, tuple[float, ...]] | None = None  # (model, D) of the first camera_info
     meta: dict[str, Any] = {}
     for f in files:
         ep, info = _read_episode(f, cfg)
@@ -142,6 +148,14 @@ def read_mcap(path: Path, cfg: McapConfig, camera: CameraConfig) -> DemoDataset:
             elif not np.allclose(info["K"], K_src, rtol=1e-6, atol=1e-6):
                 raise DemoError(f"camera_info K {info['K'].tolist()} differs from {K_src.tolist()} in '{K_file}'",
                                 file=f, episode=ep.name, key=cfg.camera_info_topic)
+            if not camera.model:  # the lens comes from camera_info: never a silent pinhole
+                lens = _lens(info, ep.images.shape[2], ep.images.shape[1], f, ep.name, cfg.camera_info_topic)
+                if lens_src is None:
+                    lens_src = lens
+                elif lens != lens_src:
+                    raise DemoError(f"camera_info lens {lens[0]} D={list(lens[1])} differs from {lens_src[0]} "
+                                    f"D={list(lens_src[1])} in '{K_file}'", file=f, episode=ep.name,
+                                    key=cfg.camera_info_topic)
         if info["eef_from_cam"] is not None and eef_from_cam_src is None:
             eef_from_cam_src = info["eef_from_cam"]
         episodes.append(ep)
@@ -160,6 +174,7 @@ def read_mcap(path: Path, cfg: McapConfig, camera: CameraConfig) -> DemoDataset:
         image_size=(W, H),
         camera_name=camera.name or cfg.image_topic,
         eef_from_cam=eef_from_cam,
+        **camera.lens_fields(*(lens_src or ("pinhole", ()))),
         train=[],
         calib=[],
         test=[],
@@ -169,6 +184,7 @@ def read_mcap(path: Path, cfg: McapConfig, camera: CameraConfig) -> DemoDataset:
             "image_topic": cfg.image_topic,
             "camera_info_topic": cfg.camera_info_topic or None,
             "K_from_camera_info": K_src is not None and camera.K is None,
+            "lens_from_camera_info": lens_src is not None and not camera.model,
             "eef_from_cam_from_tf": eef_from_cam_src is not None and camera.eef_from_cam is None
             and cfg.eef_from_cam_from_tf,
             "pose_source": cfg.pose_source,
@@ -561,6 +577,18 @@ def _decode_image(m: Any, schema: str, file: Path, episode: str, key: str, i: in
                             key=key) from exc
     raise DemoError(f"expected sensor_msgs/msg/Image or CompressedImage, got {schema}", file=file, episode=episode,
                     key=key)
+
+
+def _lens(info: dict[str, Any], W: int, H: int, file: Path, episode: str, key: str) -> tuple[str, tuple[float, ...]]:
+    """(model, D) of an episode's camera_info (``info`` from :func:`_read_episode`), or :class:`DemoError`."""
+    from pipeline.camera import camera_from_ros
+
+    try:
+        cam = camera_from_ros(info["distortion_model"], info["D"], info["K"], W, H, where="camera_info")
+    except ConfigError as exc:
+        raise DemoError(f"{exc}; or set demos.camera.model and demos.camera.D", file=file, episode=episode,
+                        key=key) from None
+    return cam.model, cam.D
 
 
 def _camera_info(msgs: list, W: int, H: int, file: Path, episode: str,

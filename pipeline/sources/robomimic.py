@@ -20,7 +20,8 @@ assigns no split and the demos stage draws seeded ones (``demos.split``).
 
 robomimic stores no camera calibration: K comes from ``demos.camera`` or, failing that, from the
 robosuite eye-in-hand field of view (:attr:`RobomimicConfig.fovy_deg`); ``eef_from_cam`` is unknown
-unless ``demos.camera.eef_from_cam`` gives it. Depth (``<camera>_depth``) is not read: robosuite stores
+unless ``demos.camera.eef_from_cam`` gives it, and the lens is a pinhole (robosuite renders one) unless
+``demos.camera.model`` / ``D`` name another. Depth (``<camera>_depth``) is not read: robosuite stores
 it normalized by the simulator's near/far planes, which the file does not record.
 
 The "robot frame" of the demo store is then MuJoCo's world frame (in Lift the arm's base sits at about
@@ -153,6 +154,7 @@ def read_robomimic(path: Path, cfg: RobomimicConfig, camera: CameraConfig) -> De
         image_size=(W, H),
         camera_name=camera.name or cfg.camera_key,
         eef_from_cam=camera.extrinsics(None),
+        **camera.lens_fields(),  # a pinhole unless demos.camera names a lens
         train=train,
         calib=calib,
         test=test,

@@ -2,13 +2,16 @@
 
 Each demo starts at a seeded random pose looking at the goal cube, moves to a pre-grasp pose above
 it along a minimum-jerk path with a smooth seeded detour, descends, and closes the gripper. Actions
-are world-frame eef twists (v, omega) plus the gripper command, as the runtime filter expects.
+are world-frame eef twists (v, omega) plus the gripper command, as the runtime filter expects. The wrist camera
+is a pinhole by default, or any lens of :mod:`safeset.camera` (`camera_model`, `distortion`: e.g. a fisheye,
+whose own rays the ray caster casts; see README "Fisheye variant").
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -16,6 +19,7 @@ from tqdm import tqdm
 from pipeline.demo_store import DemoDataset, Episode
 from pipeline.sources.common import intrinsics_from_fovy
 from pipeline.synthetic import SceneConfig, TabletopScene
+from safeset.camera import CameraModel
 from safeset.conventions import invert_pose, make_pose, so3_exp, so3_log
 from safeset.errors import ConfigError
 
@@ -35,7 +39,14 @@ class SyntheticConfig:
     height: int = 128
     """Image height in pixels."""
     fovy_deg: float = 70.0
-    """Vertical field of view of the eye-in-hand camera."""
+    """Vertical field of view of the eye-in-hand camera as a pinhole: the focal length is the pinhole's for this
+    field of view, whatever the lens (a fisheye's with the same focal length sees wider)."""
+    camera_model: Literal["pinhole", "opencv", "fisheye"] = "pinhole"
+    """The lens (`safeset.camera`): `pinhole`, `opencv` (radial-tangential) or `fisheye` (equidistant); the
+    demos are ray cast through it and the demo store records it."""
+    distortion: tuple[float, ...] = ()
+    """Its distortion coefficients in OpenCV's order: none for a pinhole, (k1, k2, p1, p2[, k3[, k4, k5, k6]])
+    for opencv, (k1, k2, k3, k4) for fisheye."""
     fps: float = 10.0
     """Frame rate; also the control rate of the recorded actions."""
     seed: int = 0
@@ -75,6 +86,17 @@ class SyntheticConfig:
             raise ConfigError(f"synthetic.frames must be >= 4 for an approach and a grasp, got {self.frames}")
         if self.fps <= 0:
             raise ConfigError(f"synthetic.fps must be positive, got {self.fps}")
+        self.distortion = tuple(float(d) for d in self.distortion)
+        try:
+            camera_model(self)
+        except ConfigError as exc:
+            raise ConfigError(f"synthetic.camera_model / synthetic.distortion: {exc}") from exc
+
+
+def camera_model(cfg: SyntheticConfig) -> CameraModel:
+    """The eye-in-hand camera: the pinhole focal length of ``fovy_deg``, centred, with the config's lens."""
+    K = intrinsics_from_fovy(cfg.fovy_deg, cfg.width, cfg.height)
+    return CameraModel(K=K, width=cfg.width, height=cfg.height, model=cfg.camera_model, D=cfg.distortion)
 
 
 def camera_mount(cfg: SyntheticConfig) -> np.ndarray:
@@ -172,13 +194,15 @@ def make_synthetic(cfg: SyntheticConfig, progress: bool = True) -> DemoDataset:
     scene_cfg = SceneConfig.from_dict({**cfg.scene.to_dict(), "distractor": cfg.distractor})
     eef_from_cam = camera_mount(cfg)
     scene = TabletopScene(scene_cfg, eef_from_cam=eef_from_cam, gripper_in_view=cfg.gripper_in_view)
-    K = intrinsics_from_fovy(cfg.fovy_deg, cfg.width, cfg.height)
+    camera = camera_model(cfg)
+    K = camera.K
+    lens = None if camera.is_pinhole else camera  # a pinhole renders with K, as it always has
     rng = np.random.default_rng(cfg.seed)
     dt = 1.0 / cfg.fps
     episodes = []
     for i in tqdm(range(cfg.n_demos), desc="synthetic demos", disable=not progress):
         world_from_eef, gripper = scripted_demo(rng, cfg, scene.world_from_goal)
-        out = scene.render(world_from_eef @ eef_from_cam, K, cfg.width, cfg.height, cfg.supersample)
+        out = scene.render(world_from_eef @ eef_from_cam, K, cfg.width, cfg.height, cfg.supersample, camera=lens)
         episodes.append(Episode(
             name=f"demo_{i:03d}",
             images=out.rgb,
@@ -193,6 +217,8 @@ def make_synthetic(cfg: SyntheticConfig, progress: bool = True) -> DemoDataset:
         K=K,
         image_size=(cfg.width, cfg.height),
         camera_name="eye_in_hand",
+        camera_model=camera.model,
+        D=camera.D,
         eef_from_cam=eef_from_cam,
         train=[],
         calib=[],

@@ -93,11 +93,13 @@ class TrainConfig:
 
 @dataclass
 class Views:
-    """Posed training images."""
+    """Posed training images of one pinhole camera ``K``: the rasterizer projects through a pinhole, so the frames
+    of a distorting lens must be undistorted first (the splat stage resamples them into
+    :func:`pipeline.camera.undistorted_pinhole` and passes its K)."""
 
-    images: Tensor  # [F, H, W, 3] float32 in [0, 1]
+    images: Tensor  # [F, H, W, 3] float32 in [0, 1], pinhole (undistorted) images
     world_from_cam: Tensor  # [F, 4, 4] float32
-    K: Tensor  # [3, 3]
+    K: Tensor  # [3, 3] the pinhole's intrinsics
     exclude: Tensor | None = None  # [H, W] bool, True = not part of the scene (gripper), excluded from the loss
 
     @property
