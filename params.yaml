@@ -267,6 +267,7 @@ sfm:
     overlap: 8
     quadratic_overlap: true
     pose_prior_neighbors: 6
+    loop_neighbors: 0
     pose_prior_max_distance_m: 0.12
     pose_prior_max_angle_deg: 35.0
     max_ratio: 0.8

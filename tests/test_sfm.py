@@ -150,6 +150,26 @@ def test_pair_selection() -> None:
     assert pose_prior_pairs(poses, frames.episode, neighbors=2, max_distance_m=1e-9, max_angle_deg=90.0) == set()
 
 
+def test_loop_pairs_close_a_long_episode() -> None:
+    """One long episode that goes out and comes back: its last frames pair with its first (by robot pose),
+    which neighbours in time never pair, and only frames more than `overlap` apart in time pair."""
+    T = 60
+    x = 0.3 * np.sin(np.linspace(0.0, np.pi, T))  # out to 30 cm and back along x
+    poses = make_pose(np.repeat(np.eye(3)[None], T, 0), np.stack([x, np.zeros(T), np.zeros(T)], 1))
+    frames = Frames([f"e0/{t:05d}.png" for t in range(T)], np.zeros((T, 2, 2, 3), np.uint8), poses, np.zeros(T, int),
+                    np.arange(T))
+    seq = sequential_pairs(frames, overlap=3, quadratic=True)
+    assert (0, T - 1) not in seq
+    loops = pose_prior_pairs(poses, frames.episode, neighbors=2, max_distance_m=0.02, max_angle_deg=10.0,
+                             frame=frames.frame, min_gap=3)
+    assert (0, T - 1) in loops and (1, T - 2) in loops
+    assert all(j - i > 3 and np.linalg.norm(poses[i, :3, 3] - poses[j, :3, 3]) <= 0.02 for i, j in loops)
+    # across demos (the default) an episode never pairs with itself
+    assert pose_prior_pairs(poses, frames.episode, neighbors=2, max_distance_m=0.02, max_angle_deg=10.0) == set()
+    with pytest.raises(ConfigError, match="loop_neighbors >= 0.*-1"):
+        MatchingOptions(loop_neighbors=-1)
+
+
 def test_config_names_bad_values() -> None:
     with pytest.raises(ConfigError, match="'bogus'"):
         SfmConfig(mode="bogus")  # type: ignore[arg-type]

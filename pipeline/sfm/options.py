@@ -62,6 +62,11 @@ class MatchingOptions:
     """Also pair frame i with i + 2^k (k beyond `overlap`): long-baseline pairs within a demo."""
     pose_prior_neighbors: int = 6
     """Pose-prior pairs: each frame is paired with this many nearest frames of other demos (by robot pose)."""
+    loop_neighbors: int = 0
+    """Loop-closure pairs: each frame is also paired with this many nearest frames (by robot pose, within
+    `pose_prior_max_distance_m` / `pose_prior_max_angle_deg`) of its *own* demo that are more than `overlap`
+    frames away in time, for long episodes that come back to where they were (one long recording, a
+    calibration sweep); 0 = off."""
     pose_prior_max_distance_m: float = 0.12
     """Pose-prior pairs: camera (or eef, when the mount is unknown) positions at most this far apart."""
     pose_prior_max_angle_deg: float = 35.0
@@ -80,9 +85,9 @@ class MatchingOptions:
             raise ConfigError(f"matching.num_threads must be -1 (all cores) or >= 1, got {self.num_threads}")
         if self.method not in MATCHERS:
             raise ConfigError(f"matching.method must be one of {list(MATCHERS)}, got {self.method!r}")
-        if self.overlap < 1 or self.pose_prior_neighbors < 0:
-            raise ConfigError(f"matching.overlap must be >= 1 and pose_prior_neighbors >= 0, got {self.overlap}, "
-                             f"{self.pose_prior_neighbors}")
+        if self.overlap < 1 or self.pose_prior_neighbors < 0 or self.loop_neighbors < 0:
+            raise ConfigError(f"matching.overlap must be >= 1, pose_prior_neighbors and loop_neighbors >= 0, got "
+                             f"{self.overlap}, {self.pose_prior_neighbors}, {self.loop_neighbors}")
 
 
 @dataclass

@@ -37,13 +37,17 @@ def sequential_pairs(frames: Frames, overlap: int, quadratic: bool = True) -> se
 
 
 def pose_prior_pairs(world_from_cam: np.ndarray, episode: np.ndarray, neighbors: int, max_distance_m: float,
-                     max_angle_deg: float, chunk: int = 1024) -> set[tuple[int, int]]:
+                     max_angle_deg: float, chunk: int = 1024, *, frame: np.ndarray | None = None,
+                     min_gap: int = 0) -> set[tuple[int, int]]:
     """Pairs (i, j), i < j, across demos whose robot-frame poses are close (position and orientation).
 
     Args:
         world_from_cam: [N, 4, 4] camera poses (or eef poses when the mount is unknown: the camera is
             rigidly attached, so close eef poses mean close cameras).
         episode: [N] episode index; pairs within one demo come from :func:`sequential_pairs`.
+        frame, min_gap: with ``frame`` [N] (each image's index in its demo), pairs *within* one demo instead,
+            of frames more than ``min_gap`` apart in time: loop closures of a long episode that comes back to
+            where it was, which neighbours in time never pair.
     """
     if neighbors <= 0:
         return set()
@@ -54,7 +58,12 @@ def pose_prior_pairs(world_from_cam: np.ndarray, episode: np.ndarray, neighbors:
     for s in range(0, len(pos), chunk):
         d = np.linalg.norm(pos[s:s + chunk, None] - pos[None], axis=-1) / max_distance_m
         c = view[s:s + chunk] @ view.T
-        ok = (d <= 1.0) & (c >= cos_max) & (episode[s:s + chunk, None] != episode[None])
+        if frame is None:
+            allowed = episode[s:s + chunk, None] != episode[None]
+        else:
+            allowed = ((episode[s:s + chunk, None] == episode[None])
+                       & (np.abs(frame[s:s + chunk, None] - frame[None]) > min_gap))
+        ok = (d <= 1.0) & (c >= cos_max) & allowed
         score = np.where(ok, d + (1 - c) / (1 - cos_max), np.inf)
         k = min(neighbors, score.shape[1])
         nearest = np.argpartition(score, k - 1, axis=1)[:, :k]
@@ -74,6 +83,7 @@ class MatchStats:
     pairs: int  # image pairs matched
     sequential_pairs: int  # of which within-demo neighbours in time (sequential only)
     pose_prior_pairs: int  # of which across demos by robot pose (sequential only)
+    loop_pairs: int = 0  # of which within a demo by robot pose, far apart in time (sequential only)
     verified_pairs: int  # pairs that passed geometric verification
 
 
@@ -103,7 +113,7 @@ def match(database: Path, frames: Frames, opts: MatchingOptions, world_from_cam:
     vopts = pycolmap.TwoViewGeometryOptions()
     vopts.min_num_inliers = opts.min_num_inliers
     vopts.ransac.random_seed = seed
-    n_seq = n_prior = 0
+    n_seq = n_prior = n_loop = 0
     if method == "exhaustive":
         pycolmap.match_exhaustive(database, matching_options=mopts, verification_options=vopts,
                                   device=pycolmap.Device.cpu)
@@ -112,14 +122,18 @@ def match(database: Path, frames: Frames, opts: MatchingOptions, world_from_cam:
         seq = sequential_pairs(frames, opts.overlap, opts.quadratic_overlap)
         prior = pose_prior_pairs(world_from_cam, frames.episode, opts.pose_prior_neighbors,
                                  opts.pose_prior_max_distance_m, opts.pose_prior_max_angle_deg) - seq
-        n_seq, n_prior = len(seq), len(prior)
+        loops = pose_prior_pairs(world_from_cam, frames.episode, opts.loop_neighbors, opts.pose_prior_max_distance_m,
+                                 opts.pose_prior_max_angle_deg, frame=np.asarray(frames.frame),
+                                 min_gap=opts.overlap) - seq - prior
+        n_seq, n_prior, n_loop = len(seq), len(prior), len(loops)
         pair_file = work_dir / "pairs.txt"
-        pair_file.write_text("".join(f"{frames.names[i]} {frames.names[j]}\n" for i, j in sorted(seq | prior)))
+        pair_file.write_text("".join(f"{frames.names[i]} {frames.names[j]}\n"
+                                     for i, j in sorted(seq | prior | loops)))
         popts = pycolmap.ImportedPairingOptions()
         popts.match_list_path = str(pair_file)
         pycolmap.match_image_pairs(database, matching_options=mopts, pairing_options=popts,
                                    verification_options=vopts, device=pycolmap.Device.cpu)
-        n_pairs = n_seq + n_prior
+        n_pairs = n_seq + n_prior + n_loop
     # Each pair's RANSAC is reseeded with `seed`, so verification gives the same result on any thread count.
     verifier = pycolmap.GeometricVerifierOptions()
     verifier.num_threads = num_threads
@@ -129,14 +143,14 @@ def match(database: Path, frames: Frames, opts: MatchingOptions, world_from_cam:
         verified = int(db.num_verified_image_pairs())
     finally:
         db.close()
-    log.info("%s matching: %d pairs (%d sequential, %d pose-prior), %d verified", method, n_pairs, n_seq, n_prior,
-             verified)
+    log.info("%s matching: %d pairs (%d sequential, %d pose-prior, %d loop), %d verified", method, n_pairs, n_seq,
+             n_prior, n_loop, verified)
     if verified == 0:
         raise SfmError(f"no image pair passed geometric verification ({n_pairs} pairs matched): the frames share "
                        "no texture. Try features.upscale, a lower features.peak_threshold, matching.method="
                        "exhaustive, or more overlapping demos")
     return MatchStats(method=method, pairs=n_pairs, sequential_pairs=n_seq, pose_prior_pairs=n_prior,
-                      verified_pairs=verified)
+                      loop_pairs=n_loop, verified_pairs=verified)
 
 
 __all__ = ["MatchStats", "match", "pose_prior_pairs", "sequential_pairs"]
