@@ -23,6 +23,7 @@ from pipeline.world import TabletopWorld, WorldConfig, render_batch
 from safeset.camera import CameraModel
 from safeset.conventions import look_at, make_pose, so3_exp
 from safeset.errors import ConfigError
+from tests.scorer_scene import tiny_scorer_scene
 
 # The README's fisheye variant: a GoPro-like equidistant lens (k1..k4), 77 deg vertical / 106 deg diagonal at
 # the 70 deg pinhole's focal length.
@@ -301,42 +302,11 @@ def test_evaluate_world_observes_through_the_lens(fisheye_demos) -> None:
 
 
 def tiny_splat_scene(root, size: int = 32) -> dict:
-    """A random-Gaussian "table" splat, a TorchScript encoder and RECOG statistics fitted on its renders (the
-    real render -> encode -> RECOG path; the images need not look right)."""
-    torch = pytest.importorskip("torch")
-    from pipeline.encoders import EncoderSpec, load_encoder
-    from pipeline.recog import Recog, calibrate, fit_gaussian, mahalanobis_sq
-    from pipeline.splat import GaussianSplat, SplatRenderer, save_ply
-    from pipeline.views import to_uint8
-
-    root.mkdir(parents=True, exist_ok=True)
-    g = torch.Generator().manual_seed(0)
-    n = 800
-    means = torch.rand(n, 3, generator=g) * torch.tensor([0.8, 0.8, 0.05]) + torch.tensor([0.2, -0.4, 0.0])
-    sh = torch.cat([torch.rand(n, 1, 3, generator=g), torch.zeros(n, 3, 3)], dim=1)
-    K = intrinsics_from_fovy(70.0, size, size)
-    splat = GaussianSplat(means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(n, 1),
-                          log_scales=torch.full((n, 3), -3.5), logit_opacities=torch.full((n,), 2.0), sh=sh,
-                          meta={"K": K.tolist(), "width": size, "height": size})
-    save_ply(splat, root / "splat.ply")
-    torch.manual_seed(1)
-    net = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3, stride=2), torch.nn.ReLU(), torch.nn.AdaptiveAvgPool2d(1),
-                              torch.nn.Flatten()).eval()
-    torch.jit.script(net).save(str(root / "enc.pt"))
-    encoder = load_encoder(EncoderSpec(kind="torchscript", path=str(root / "enc.pt"), mean=(0.5, 0.5, 0.5),
-                                       std=(0.5, 0.5, 0.5)))
-    rng = np.random.default_rng(0)
-    target = np.array([0.6, 0.0, 0.0])
-    az = rng.uniform(0, 2 * np.pi, 48)
-    eyes = target + np.stack([0.6 * np.cos(az), 0.6 * np.sin(az), rng.uniform(0.3, 0.7, 48)], axis=1)
-    poses = np.stack([look_at(e, target + rng.normal(0, 0.05, 3)) for e in eyes])
-    emb = encoder.embed(to_uint8(SplatRenderer.from_ply(str(root / "splat.ply")).render(poses[:40], K, size,
-                                                                                          size).rgb))
-    stats = fit_gaussian(emb[:30])
-    Recog(stats, calibrate(mahalanobis_sq(emb[30:], stats.mean, stats.precision)), encoder.info()).save(
-        root / "recog.npz")
-    return {"splat": str(root / "splat.ply"), "recog": str(root / "recog.npz"), "K": K, "width": size,
-            "height": size, "goal": target, "poses": poses[40:]}
+    """The shared tiny splat + encoder + RECOG scene (the real render -> encode -> RECOG path; the images need
+    not look right), at the pinhole K of fovy 70 deg."""
+    pytest.importorskip("torch")
+    return tiny_scorer_scene(root, n_gaussians=800, size=size, K=intrinsics_from_fovy(70.0, size, size),
+                             log_scale=-3.5, n_fit=30, n_calib=10, n_test=8)
 
 
 def test_the_splat_scorer_a_ray_worker_builds_renders_through_the_lens(tmp_path) -> None:

@@ -18,6 +18,7 @@ import pytest
 from pipeline.parallel import RayOptions
 from safeset.errors import ConfigError
 from stages import demos, score
+from tests.scorer_scene import tiny_scorer_scene
 from tests.test_stage_score_grid import CANDIDATES, LATTICE, SCORING, analytic_scorer
 
 ray = pytest.importorskip("ray")
@@ -178,47 +179,8 @@ def test_retries_run_out_with_one_clear_error(store, cluster) -> None:
 
 
 def tiny_scene(root: Path, n_gaussians: int = 1500, size: int = 32) -> dict:
-    """A random-Gaussian "table" splat, a TorchScript encoder and RECOG statistics fitted on its renders:
-    enough to run the real render -> encode -> RECOG path, not to look right. Returns the
-    :class:`pipeline.views.ViewScorerSpec` fields and test poses (``poses``: [64, 4, 4] world_from_cam)."""
-    import torch
-
-    from pipeline.encoders import EncoderSpec, load_encoder
-    from pipeline.recog import Recog, calibrate, fit_gaussian
-    from pipeline.splat import GaussianSplat, SplatRenderer, save_ply
-    from pipeline.views import to_uint8
-    from safeset.conventions import look_at
-
-    root.mkdir(parents=True, exist_ok=True)
-    g = torch.Generator().manual_seed(0)
-    means = torch.rand(n_gaussians, 3, generator=g) * torch.tensor([0.8, 0.8, 0.05]) + torch.tensor([0.2, -0.4, 0.0])
-    sh = torch.cat([torch.rand(n_gaussians, 1, 3, generator=g), torch.zeros(n_gaussians, 3, 3)], dim=1)
-    K = np.array([[0.9 * size, 0, size / 2], [0, 0.9 * size, size / 2], [0, 0, 1.0]])
-    splat = GaussianSplat(means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(n_gaussians, 1),
-                          log_scales=torch.full((n_gaussians, 3), -4.0),
-                          logit_opacities=torch.full((n_gaussians,), 2.0), sh=sh,
-                          meta={"K": K.tolist(), "width": size, "height": size})
-    save_ply(splat, root / "splat.ply")
-    torch.manual_seed(1)
-    net = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3, stride=2), torch.nn.ReLU(), torch.nn.AdaptiveAvgPool2d(1),
-                              torch.nn.Flatten()).eval()
-    torch.jit.script(net).save(str(root / "enc.pt"))
-    encoder = load_encoder(EncoderSpec(kind="torchscript", path=str(root / "enc.pt"), mean=(0.5, 0.5, 0.5),
-                                       std=(0.5, 0.5, 0.5)))
-    rng = np.random.default_rng(0)
-    target = np.array([0.6, 0.0, 0.0])
-    az = rng.uniform(0, 2 * np.pi, 160)
-    eyes = target + np.stack([0.6 * np.cos(az), 0.6 * np.sin(az), rng.uniform(0.3, 0.7, 160)], axis=1)
-    poses = np.stack([look_at(e, target + rng.normal(0, 0.05, 3)) for e in eyes])
-    renderer = SplatRenderer.from_ply(str(root / "splat.ply"))
-    emb = encoder.embed(to_uint8(renderer.render(poses[:96], K, size, size).rgb))
-    stats = fit_gaussian(emb[:64])
-    from pipeline.recog import mahalanobis_sq
-
-    recog = Recog(stats, calibrate(mahalanobis_sq(emb[64:], stats.mean, stats.precision)), encoder.info())
-    recog.save(root / "recog.npz")
-    return {"splat": str(root / "splat.ply"), "recog": str(root / "recog.npz"), "K": K, "width": size,
-            "height": size, "goal": target, "poses": poses[96:]}
+    """The shared tiny splat + encoder + RECOG scene (:func:`tests.scorer_scene.tiny_scorer_scene`)."""
+    return tiny_scorer_scene(root, n_gaussians=n_gaussians, size=size)
 
 
 def test_real_splat_and_encoder_on_ray_workers(tmp_path, cluster) -> None:
