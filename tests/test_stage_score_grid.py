@@ -304,7 +304,8 @@ def test_a_fisheye_lens_goes_from_the_demo_store_to_the_safe_set(built, tmp_path
     write_demo_store(fish, tmp_path / "demos.zarr")
     scfg = score.ScoreConfig(demos=tmp_path / "demos.zarr", alignment=tmp_path / "none.json",
                              out_dir=tmp_path / "score", cache_dir=tmp_path / "cache", candidates=CANDIDATES,
-                             lattice=LATTICE, scoring=SCORING)
+                             lattice=dataclasses.replace(LATTICE, pos_step=0.05, rot_step_deg=20.0),
+                             scoring=SCORING)  # the default lattice: a quarter of the nodes of the fixture's
     score.run(scfg, scorer=analytic_scorer(ds.world_from_goal[:3, 3]), identity={"encoder_id": "analytic"})
     art = ScoreArtifact.load(tmp_path / "score")
     assert art.lens == fish.camera and not art.lens.is_pinhole
