@@ -7,6 +7,7 @@ stages:
       - stages/common.py
       - pipeline/__init__.py
       - pipeline/camera.py
+      - pipeline/images.py
       - pipeline/demo_store.py
       - pipeline/io.py
       - pipeline/synthetic.py
@@ -67,6 +68,7 @@ stages:
       - stages/common.py
       - pipeline/__init__.py
       - pipeline/camera.py
+      - pipeline/images.py
       - pipeline/recog.py
       - pipeline/encoders
       - pipeline/policy.py
@@ -104,6 +106,7 @@ stages:
       - stages/common.py
       - pipeline/__init__.py
       - pipeline/camera.py
+      - pipeline/images.py
       - pipeline/sfm
       - pipeline/sim3.py
       - pipeline/masks.py
@@ -131,6 +134,7 @@ stages:
       - stages/common.py
       - pipeline/__init__.py
       - pipeline/camera.py
+      - pipeline/images.py
       - pipeline/splat
       - pipeline/masks.py
       - pipeline/demo_store.py
@@ -166,6 +170,7 @@ stages:
       - stages/common.py
       - pipeline/__init__.py
       - pipeline/camera.py
+      - pipeline/images.py
       - pipeline/candidates.py
       - pipeline/scoring.py
       - pipeline/calibration.py
@@ -232,6 +237,7 @@ stages:
       - stages/common.py
       - pipeline/__init__.py
       - pipeline/camera.py
+      - pipeline/images.py
       - pipeline/world.py
       - pipeline/robosuite_world.py
       - pipeline/synthetic.py

@@ -14,6 +14,7 @@ demos:
     name: ''
     fovy_deg: null
     K: null
+    K_convention: safeset
     eef_from_cam: null
     model: ''
     D: null

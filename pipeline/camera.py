@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.images import as_numpy, to_uint8
 from safeset.camera import CameraModel
 from safeset.errors import ConfigError
 
@@ -166,14 +167,6 @@ def covering_pinhole(cam: CameraModel, max_scale: float = 4.0) -> CameraModel:
     return CameraModel(K=K, width=W, height=H)
 
 
-def _numpy(x: Any) -> np.ndarray:
-    """numpy of a numpy or torch array (as :func:`pipeline.views._numpy`; importing that module here would make
-    every stage that renders through a lens depend on the score stage's modules)."""
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
 @dataclass
 class _Render:
     rgb: np.ndarray  # [B, H, W, 3]
@@ -199,16 +192,17 @@ class DistortingRenderer:
 
     def render(self, world_from_cam: np.ndarray, K: np.ndarray | None = None, width: int | None = None,
                height: int | None = None) -> _Render:
-        if K is not None and not np.allclose(np.asarray(K, np.float64), self.camera.K):
-            raise ConfigError(f"this renderer draws the {self.camera.model} camera with K={self.camera.K.tolist()}"
-                              f", asked for K={np.asarray(K).tolist()}")
-        if (width, height) not in ((None, None), self.camera.size):
-            raise ConfigError(f"this renderer draws {self.camera.size} images, asked for {(width, height)}")
+        self.camera.check(K, width, height, where="DistortingRenderer")
         poses = world_from_cam if np.ndim(world_from_cam) == 3 else np.asarray(world_from_cam)[None]
         out = self.renderer.render(poses, self.pinhole.K, self.pinhole.width, self.pinhole.height)
-        rgb = _numpy(out.rgb)
+        rgb = as_numpy(out.rgb)
         if rgb.ndim == 3:
             rgb = rgb[None]
-        depth = _numpy(out.depth).reshape(len(rgb), self.pinhole.height, self.pinhole.width)
+        depth = as_numpy(out.depth).reshape(len(rgb), self.pinhole.height, self.pinhole.width)
         return _Render(rgb=_remap(rgb, self._mx, self._my, nearest=False),
                        depth=_remap(depth.astype(np.float32), self._mx, self._my, nearest=True))
+
+    def render_uint8(self, world_from_cam: np.ndarray, K: np.ndarray | None = None, width: int | None = None,
+                     height: int | None = None) -> np.ndarray:
+        """:meth:`render`'s colour as uint8 [B, H, W, 3] (:func:`pipeline.images.to_uint8`'s rounding)."""
+        return to_uint8(self.render(world_from_cam, K, width, height).rgb)

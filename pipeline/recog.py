@@ -320,17 +320,23 @@ class Renderer(Protocol):
 
 class GroundTruthRenderer:
     """The synthetic scene's ray caster behind the :class:`Renderer` protocol (without the gripper, as a
-    splat of the scene would be)."""
+    splat of the scene would be).
 
-    def __init__(self, scene_cfg: dict[str, Any], supersample: int = 1, chunk: int = 32) -> None:
+    ``camera``: the policy camera's lens (a :class:`safeset.camera.CameraModel`; K and size are then its own):
+    the ray caster casts each pixel's own lens ray, so a fisheye's views are a fisheye's. None, or a lens that
+    does not distort: the pinhole of the K given to :meth:`render_uint8`.
+    """
+
+    def __init__(self, scene_cfg: dict[str, Any], supersample: int = 1, chunk: int = 32, camera: Any = None) -> None:
         from pipeline.synthetic import SceneConfig, TabletopScene
 
         self.scene = TabletopScene(SceneConfig.from_dict(scene_cfg), eef_from_cam=None, gripper_in_view=False)
         self.supersample, self.chunk = int(supersample), int(chunk)
+        self.camera = None if camera is None or camera.is_pinhole else camera
 
     def render_uint8(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
         poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
-        out = [self.scene.render(poses[i:i + self.chunk], K, width, height, self.supersample).rgb
+        out = [self.scene.render(poses[i:i + self.chunk], K, width, height, self.supersample, camera=self.camera).rgb
                for i in range(0, poses.shape[0], self.chunk)]
         return np.concatenate(out) if out else np.zeros((0, height, width, 3), np.uint8)
 

@@ -66,8 +66,7 @@ def project_goal(world_from_cam: np.ndarray, goal: np.ndarray, K: np.ndarray, *,
     p = (cam_from_world[:, :3, :3] @ goal) + cam_from_world[:, :3, 3]
     z = p[:, 2]
     if camera is not None and not camera.is_pinhole:
-        if not np.array_equal(camera.K, np.asarray(K, np.float64)):
-            raise ConfigError(f"project_goal: camera K={camera.K.tolist()} is not K={np.asarray(K).tolist()}")
+        camera.check(K, where="project_goal")
         return camera.project(p)[0], z
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = (p @ K.T)[:, :2] / z[:, None]

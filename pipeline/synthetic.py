@@ -360,16 +360,14 @@ def resolve_lens(K: np.ndarray | None, width: int | None, height: int | None, ca
     """(K, width, height) of a render: as given, or ``camera``'s (which given ones must agree with).
 
     Raises:
-        ValueError: neither complete, or given ones that disagree with ``camera``.
+        ValueError: neither complete.
+        ConfigError: given ones that disagree with ``camera`` (:meth:`CameraModel.check`).
     """
     if camera is None:
         if K is None or width is None or height is None:
             raise ValueError("render needs K, width and height, or a camera")
         return K, width, height
-    if K is not None and not np.allclose(np.asarray(K, np.float64), camera.K):
-        raise ValueError(f"render: K={np.asarray(K).tolist()} is not the camera's K={camera.K.tolist()}")
-    if (width is not None and int(width) != camera.width) or (height is not None and int(height) != camera.height):
-        raise ValueError(f"render: size {(width, height)} is not the camera's {camera.size}")
+    camera.check(K, width, height, where="render")
     return camera.K, camera.width, camera.height
 
 

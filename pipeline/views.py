@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from pipeline.images import as_numpy, to_uint8
 from pipeline.parallel import ActorPool, RayOptions
 from pipeline.scoring import ViewPool, ViewScorer, project_goal
 from safeset.camera import CameraModel
@@ -30,20 +31,6 @@ from safeset.errors import ConfigError
 
 class Renderer(Protocol):
     def render(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> Any: ...
-
-
-def _numpy(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
-def to_uint8(rgb: Any) -> np.ndarray:
-    """uint8 [B, H, W, 3] from uint8 or float-in-[0, 1] images (numpy or torch)."""
-    rgb = _numpy(rgb)
-    if rgb.dtype == np.uint8:
-        return rgb
-    return np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
 
 
 def depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -96,10 +83,8 @@ def make_view_scorer(renderer: Renderer, embed: Callable[[np.ndarray], np.ndarra
         camera: the policy camera's lens (K and size ``K``, ``width``, ``height``): views are rendered through
             it (:func:`through_lens`) and the goal's pixel is projected through it. None: a pinhole.
     """
-    if camera is not None and (not np.allclose(np.asarray(K, np.float64), camera.K)
-                               or (int(width), int(height)) != camera.size):
-        raise ConfigError(f"make_view_scorer: K={np.asarray(K).tolist()}, size {(width, height)} are not the "
-                          f"camera's (K={camera.K.tolist()}, size {camera.size})")
+    if camera is not None:
+        camera.check(K, width, height, where="make_view_scorer")
     renderer = through_lens(renderer, camera)
 
     def scorer(world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,7 +92,7 @@ def make_view_scorer(renderer: Renderer, embed: Callable[[np.ndarray], np.ndarra
         rgb = to_uint8(out.rgb)
         if rgb.ndim == 3:
             rgb = rgb[None]
-        depth = _numpy(out.depth).reshape(len(rgb), height, width)
+        depth = as_numpy(out.depth).reshape(len(rgb), height, width)
         uv = goal_pixel(world_from_cam, goal, K, camera)
         return np.asarray(recog(embed(rgb)), np.float64), depth_at(depth, uv)
 

@@ -134,7 +134,7 @@ class TabletopWorld:
         ``gripper_in_view`` without extra boxes, whose textures this world reuses (:func:`scene_with_boxes`).
         ``camera`` (optional): the wrist camera's lens (its K and size are ``K`` and ``image_size``); the
         observations are ray cast through it, as the policy's camera sees the scene. None: a pinhole."""
-        from pipeline.synthetic import TabletopScene, resolve_lens  # open3d: only the tabletop world needs it
+        from pipeline.synthetic import TabletopScene  # open3d: only the tabletop world needs it
 
         if base is None:
             self.scene = TabletopScene(scene_cfg, eef_from_cam=eef_from_cam, gripper_in_view=gripper_in_view,
@@ -143,7 +143,7 @@ class TabletopWorld:
             self.scene = scene_with_boxes(base, extra_boxes)
         self.eef_from_cam, self.K, self.size = eef_from_cam, K, image_size
         if camera is not None:
-            resolve_lens(K, *image_size, camera)  # the lens must be this K and size
+            camera.check(K, *image_size, where="TabletopWorld")  # the lens must be this K and size
         self.camera = camera
         self.grasp, self.dt, self.cfg = grasp, dt, cfg
         self.world_from_eef = np.eye(4)

@@ -12,7 +12,8 @@ Convention:
     K (x_d, y_d, 1). Pixel coordinates put the first pixel's top-left corner at (0, 0) and its centre at
     (0.5, 0.5), as everywhere in safeset (the ray caster casts through pixel centres; FOV counts u in [0, W)).
     OpenCV's formulas depend on K only, so they carry over; only ``cv2.remap`` indexes pixels by their centres
-    (:mod:`pipeline.camera` shifts by 0.5 there).
+    (:mod:`pipeline.camera` shifts by 0.5 there). A K *calibrated* by OpenCV or read from a ROS ``CameraInfo``
+    puts the first pixel's centre at (0, 0): :func:`K_from_opencv` moves its principal point by half a pixel.
 
     - ``pinhole``: no coefficients; (x_d, y_d) = (x, y).
     - ``opencv`` (ROS ``plumb_bob`` with 5, ``rational_polynomial`` with 8 coefficients):
@@ -166,6 +167,26 @@ class CameraModel:
         uv[~valid] = np.nan
         return uv, valid
 
+    def check(self, K: ArrayLike | None = None, width: float | None = None, height: float | None = None, *,
+              where: str = "camera") -> None:
+        """Check that a K and image size given beside this camera are its own (the lens is fixed to them).
+
+        The one check of every function that takes both a K and size and a ``camera``; those left None are not
+        compared. K agrees when every entry is within 1e-6 (relative or absolute, pixels).
+
+        Raises:
+            ConfigError: naming ``where``, the given K or size, and the camera's.
+        """
+        if K is not None:
+            Ka = np.asarray(K, dtype=np.float64)
+            if Ka.shape != (3, 3) or not np.allclose(Ka, self.K, rtol=1e-6, atol=1e-6):
+                raise ConfigError(f"{where}: K={Ka.tolist()} is not the {self.model} camera's K={self.K.tolist()}: "
+                                  "pass the same camera's K and size")
+        if (width is not None and width != self.width) or (height is not None and height != self.height):
+            given = " x ".join("-" if v is None else f"{v:g}" for v in (width, height))
+            raise ConfigError(f"{where}: size {given} is not the {self.model} camera's {self.width} x {self.height}: "
+                              "pass the same camera's K and size")
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-able record: {"model", "K", "D", "width", "height"} (D as given, opencv's padded to 8)."""
         return {"model": self.model, "K": self.K.tolist(), "D": list(self.D), "width": self.width,
@@ -193,6 +214,29 @@ class CameraModel:
 
     def __hash__(self) -> int:
         return hash((self.model, self.size, self.D, self.K.tobytes()))
+
+
+def K_from_opencv(K: ArrayLike) -> NDArray[np.float64]:
+    """K [3, 3] in safeset's pixel convention from one in OpenCV's / ROS's (``CameraInfo.k``, ``cv2.calibrateCamera``).
+
+    OpenCV and ROS put the first pixel's *centre* at (0, 0); safeset puts its top-left *corner* there (module
+    docstring), so the same camera's principal point is half a pixel further along both axes: cx + 0.5,
+    cy + 0.5. Focal lengths, skew and every lens model's coefficients are unchanged (distortion acts before K).
+    """
+    out = np.array(K, dtype=np.float64)
+    if out.shape != (3, 3):
+        raise ConfigError(f"K must be 3x3, got shape {out.shape}")
+    out[:2, 2] += 0.5
+    return out
+
+
+def K_to_opencv(K: ArrayLike) -> NDArray[np.float64]:
+    """The inverse of :func:`K_from_opencv`: OpenCV's / ROS's K of a safeset K (cx - 0.5, cy - 0.5)."""
+    out = np.array(K, dtype=np.float64)
+    if out.shape != (3, 3):
+        raise ConfigError(f"K must be 3x3, got shape {out.shape}")
+    out[:2, 2] -= 0.5
+    return out
 
 
 def pinhole(K: ArrayLike, width: int, height: int) -> CameraModel:

@@ -96,10 +96,7 @@ def _model(goal: ArrayLike, K: ArrayLike | None = None, width: float = 1.0, heig
         if camera is not None:
             if not isinstance(camera, CameraModel):
                 raise TypeError(f"camera must be a safeset.camera.CameraModel, got {type(camera).__name__}")
-            if not (np.array_equal(camera.K, Ka) and camera.width == width and camera.height == height):
-                raise ConfigError(f"camera (K={camera.K.tolist()}, {camera.width} x {camera.height}) is not the camera "
-                                  f"of K={Ka.tolist()}, {width} x {height} given with it: pass the same camera's K and "
-                                  "size")
+            camera.check(Ka, width, height, where="FOV")
             m[_k.LENS:_k.LENS + _k.NLENS] = camera.lens_block
     if constraints is not None:
         c = constraints_dict(constraints)

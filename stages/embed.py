@@ -175,7 +175,9 @@ def load_encoder_for(cfg: EmbedConfig):
 
 def make_renderer(cfg: EmbedConfig, ds):
     """(renderer, name): the splat when it exists, else the synthetic ground truth; either draws the demo
-    store's camera ``ds.camera``, through its lens when it is not a pinhole (:class:`LensRenderer`)."""
+    store's camera ``ds.camera``, through its lens when it is not a pinhole: the ground truth's ray caster casts
+    the lens's own rays; the splat renders a wider pinhole view that
+    :class:`pipeline.camera.DistortingRenderer` resamples through the lens."""
     use_splat = cfg.renderer == "splat" or (cfg.renderer == "auto" and cfg.splat.exists())
     camera = ds.camera
     if use_splat:
@@ -184,40 +186,18 @@ def make_renderer(cfg: EmbedConfig, ds):
         from pipeline.splat import SplatRenderer
 
         splat = SplatRenderer.from_ply(str(cfg.splat))
-        return (splat if camera.is_pinhole else LensRenderer(splat, camera)), "splat"
+        if camera.is_pinhole:
+            return splat, "splat"
+        from pipeline.camera import DistortingRenderer
+
+        return DistortingRenderer(splat, camera), "splat"
     synthetic = ds.extra.get("synthetic", {})
     if "scene" not in synthetic:
         raise MissingInputError(f"no splat at {cfg.splat} and the demos are not synthetic (no ground-truth scene to "
                                 "render): run the splat stage first")
     from pipeline.recog import GroundTruthRenderer
 
-    truth = GroundTruthRenderer(synthetic["scene"], supersample=cfg.gt_supersample)
-    return (truth if camera.is_pinhole else LensRenderer(truth, camera)), "ground_truth"
-
-
-class LensRenderer:
-    """``render_uint8`` of a camera that is not a pinhole (a fisheye, a distorted camera), so the encoder sees
-    what the policy's camera sees: the ground truth's ray caster casts the lens's own rays; any other renderer
-    (the splat, a pinhole) renders a wider pinhole view that :class:`pipeline.camera.DistortingRenderer`
-    resamples through the lens."""
-
-    def __init__(self, renderer, camera) -> None:
-        from pipeline.camera import DistortingRenderer
-        from pipeline.recog import GroundTruthRenderer
-
-        self.renderer, self.camera = renderer, camera
-        self._lens = None if isinstance(renderer, GroundTruthRenderer) else DistortingRenderer(renderer, camera)
-
-    def render_uint8(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
-        """uint8 [B, H, W, 3] views of cameras world_from_cam [B, 4, 4] (K, width, height: the camera's)."""
-        poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
-        if self._lens is not None:
-            rgb = self._lens.render(poses, K, width, height).rgb  # numpy, as the wrapped renderer's dtype
-            return rgb if rgb.dtype == np.uint8 else np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
-        truth = self.renderer
-        out = [truth.scene.render(poses[i:i + truth.chunk], K, width, height, truth.supersample, camera=self.camera).rgb
-               for i in range(0, len(poses), truth.chunk)]
-        return np.concatenate(out) if out else np.zeros((0, height, width, 3), np.uint8)
+    return GroundTruthRenderer(synthetic["scene"], supersample=cfg.gt_supersample, camera=camera), "ground_truth"
 
 
 SPLIT_CODES = {"train": 0, "calib": 1, "test": 2}

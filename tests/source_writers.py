@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 from mcap_ros2.writer import Writer as McapWriter
 from PIL import Image
 
+from safeset.camera import K_to_opencv
 from safeset.conventions import (
     invert_pose,
     make_pose,
@@ -334,7 +335,7 @@ MSGDEFS = {
         "MSG: geometry_msgs/Twist\ngeometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular\n", _VECTOR3),
 }
 
-MCAP_K = np.array([[20.0, 0.0, 8.0], [0.0, 21.0, 6.0], [0.0, 0.0, 1.0]])
+MCAP_K = np.array([[20.0, 0.0, 8.0], [0.0, 21.0, 6.0], [0.0, 0.0, 1.0]])  # safeset's convention (written as ROS's)
 MCAP_T0 = 1_700_000_000.0  # header stamps start here (seconds)
 GRIPPER_JOINTS = ["finger_joint1", "finger_joint2"]
 
@@ -420,8 +421,8 @@ def write_mcap(path: Path, T: int = 6, H: int = 12, W: int = 16, seed: int = 0, 
             if camera_info and i == 0:
                 w.write_message("/camera/color/camera_info", schemas["sensor_msgs/msg/CameraInfo"], {
                     "header": _header(t, "camera_optical"), "height": H, "width": W, "distortion_model": distortion_model,
-                    "d": [0.0] * 5 if distortion is None else [float(d) for d in distortion], "k": MCAP_K.ravel().tolist(), "r": np.eye(3).ravel().tolist(),
-                    "p": np.hstack([MCAP_K, np.zeros((3, 1))]).ravel().tolist(), "binning_x": 0, "binning_y": 0,
+                    "d": [0.0] * 5 if distortion is None else [float(d) for d in distortion], "k": K_to_opencv(MCAP_K).ravel().tolist(), "r": np.eye(3).ravel().tolist(),
+                    "p": np.hstack([K_to_opencv(MCAP_K), np.zeros((3, 1))]).ravel().tolist(), "binning_x": 0, "binning_y": 0,
                     "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}},
                     log_time=log)
             tp = t + pose_offset_s

@@ -166,10 +166,35 @@ def test_fov_is_the_gaussian_of_the_opencv_pixel(name: str) -> None:
     assert np.max(np.abs(f - geometry.fov(C, goal, K, W, H, SIGMA)[0])) > 0.05
 
 
+def test_K_from_opencv_moves_the_principal_point_half_a_pixel() -> None:
+    from safeset.camera import K_from_opencv, K_to_opencv
+
+    K_cv = np.array([[300.0, 0.2, 319.5], [0.0, 301.0, 239.5], [0.0, 0.0, 1.0]])
+    K_ss = K_from_opencv(K_cv)
+    np.testing.assert_array_equal(K_ss, [[300.0, 0.2, 320.0], [0.0, 301.0, 240.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_array_equal(K_to_opencv(K_ss), K_cv)
+    assert K_cv[0, 2] == 319.5  # a copy, the input is not changed
+    with pytest.raises(ConfigError, match="3x3"):
+        K_from_opencv(np.eye(2))
+
+
+def test_check_compares_the_given_K_and_size_only() -> None:
+    cam = _camera("opencv5")
+    cam.check()  # nothing given: nothing to compare
+    cam.check(cam.K.astype(np.float32), W, H)  # float32 rounding of the same K is the same camera
+    cam.check(None, W)
+    with pytest.raises(ConfigError, match=r"here: K=.* is not the opencv camera's K"):
+        cam.check(cam.K + np.diag([1e-3, 0, 0]), where="here")
+    with pytest.raises(ConfigError, match=f"size - x {H + 1} is not the opencv camera's {W} x {H}"):
+        cam.check(height=H + 1)
+    with pytest.raises(ConfigError, match="is not the"):
+        cam.check(np.eye(2))  # not even 3x3
+
+
 def test_camera_must_be_the_K_and_size_given() -> None:
     cam = _camera("fisheye")
     T = np.eye(4)[None]
-    with pytest.raises(ConfigError, match="is not the camera of K="):
+    with pytest.raises(ConfigError, match="FOV: K=.* is not the fisheye camera's K="):
         geometry.fov(T, [0, 0, 1], K * 1.01, W, H, SIGMA, camera=cam)
     with pytest.raises(ConfigError, match="84 x 81"):
         geometry.fov_and_grad(T, np.eye(4), [0, 0, 1], K, W, H + 1, SIGMA, camera=cam)

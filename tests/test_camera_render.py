@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import pickle
+import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -90,7 +92,7 @@ def test_a_pinhole_camera_renders_as_K_does(setup) -> None:
     np.testing.assert_array_equal(render_batch([scene] * len(cams), cams, K, SIZE, SIZE),
                                   render_batch([scene] * len(cams), cams, camera=pin))
     np.testing.assert_array_equal(scene.goal_pixel(cams[0], K)[0], scene.goal_pixel(cams[0], camera=pin)[0])
-    with pytest.raises(ValueError, match="not the camera's K"):
+    with pytest.raises(ConfigError, match="render: K=.* is not the fisheye camera's K"):
         scene.render(cams[0], 2 * K, SIZE, SIZE, camera=setup["fisheye"])
     with pytest.raises(ValueError, match="K, width and height, or a camera"):
         scene.render(cams[0])
@@ -139,7 +141,7 @@ def test_batched_and_world_renders_go_through_the_lens(setup) -> None:
                           base=scene, camera=fisheye)
     world.reset(cams[0] @ np.linalg.inv(setup["eef_from_cam"]))
     np.testing.assert_array_equal(world.observe(), ref[0])
-    with pytest.raises(ValueError, match="size"):
+    with pytest.raises(ConfigError, match="TabletopWorld: size 64 x 65 is not the fisheye camera"):
         TabletopWorld(scene.cfg, setup["eef_from_cam"], fisheye.K, (SIZE, SIZE + 1), np.eye(4), 0.1, WorldConfig(),
                       base=scene, camera=fisheye)
 
@@ -191,21 +193,21 @@ def test_synthetic_rejects_a_bad_lens(model: str, D: tuple, match: str) -> None:
 def test_embed_renders_through_the_lens(fisheye_demos) -> None:
     """The embed stage's renderers draw the fisheye: the ground truth casts the lens's rays (bit for bit the
     ray caster's fisheye render), and a pinhole renderer (the splat's role) goes through DistortingRenderer."""
-    from pathlib import Path
 
-    from stages.embed import EmbedConfig, LensRenderer, make_renderer
+    from pipeline.recog import GroundTruthRenderer
+    from stages.embed import EmbedConfig, make_renderer
 
     _, ds, _ = fisheye_demos
     cam = ds.camera
     cams = np.stack([ep.world_from_eef[2] for ep in ds.episodes]) @ ds.eef_from_cam
     renderer, name = make_renderer(EmbedConfig(renderer="ground_truth", splat=Path("none.ply")), ds)
-    assert name == "ground_truth" and isinstance(renderer, LensRenderer)
+    assert name == "ground_truth" and isinstance(renderer, GroundTruthRenderer) and renderer.camera == cam
     got = renderer.render_uint8(cams, ds.K, *ds.image_size)
     scene = TabletopScene(SceneConfig.from_dict(ds.extra["synthetic"]["scene"]), None, gripper_in_view=False)
     truth = scene.render(cams, camera=cam, supersample=1).rgb
     np.testing.assert_array_equal(got, truth)
     pinhole = PinholeRayCaster(scene, supersample=1)
-    warped = LensRenderer(pinhole, cam).render_uint8(cams, ds.K, *ds.image_size)
+    warped = DistortingRenderer(pinhole, cam).render_uint8(cams, ds.K, *ds.image_size)
     assert min(psnr(t, w) for t, w in zip(truth, warped, strict=True)) >= PSNR_MIN_DB - 4  # 48 px, no supersampling
     assert pinhole.calls[0][1] > cam.width  # the wider pinhole view, then the lens
 
@@ -240,7 +242,7 @@ def test_view_scorer_renders_and_projects_through_the_lens(setup) -> None:
     make_view_scorer(plain, embed, lambda e: np.ones(len(e)), setup["K"], SIZE, SIZE, goal)(cams)
     assert [c[1:] for c in plain.calls] == [(SIZE, SIZE)]
     np.testing.assert_array_equal(seen[1], scene.render(cams, setup["K"], SIZE, SIZE, 2).rgb)
-    with pytest.raises(ConfigError, match="not the camera's"):
+    with pytest.raises(ConfigError, match="make_view_scorer: size 65 x 64 is not the fisheye camera's"):
         make_view_scorer(plain, embed, np.ones, setup["K"], SIZE + 1, SIZE, goal, camera=fisheye)
 
 
@@ -315,7 +317,7 @@ def test_the_splat_scorer_a_ray_worker_builds_renders_through_the_lens(tmp_path)
     other than the pinhole's."""
     from pipeline.splat import SplatRenderer
     from pipeline.views import ViewScorerSpec, make_view_scorer, to_uint8
-    from stages.embed import LensRenderer
+    from stages.embed import EmbedConfig, make_renderer
 
     scene = tiny_splat_scene(tmp_path)
     poses = scene.pop("poses")
@@ -335,5 +337,8 @@ def test_the_splat_scorer_a_ray_worker_builds_renders_through_the_lens(tmp_path)
     np.testing.assert_array_equal(got[1], want[1])
     assert not np.allclose(got[0], plain[0], rtol=1e-3)  # the fisheye views are not the pinhole's
     # The embed stage's splat renders go through the same lens.
-    images = LensRenderer(SplatRenderer.from_ply(scene["splat"]), fisheye).render_uint8(poses, K, size, size)
+    ds = types.SimpleNamespace(camera=fisheye, extra={})
+    embed_renderer, name = make_renderer(EmbedConfig(renderer="splat", splat=Path(scene["splat"])), ds)
+    assert name == "splat" and isinstance(embed_renderer, DistortingRenderer)
+    images = embed_renderer.render_uint8(poses, K, size, size)
     np.testing.assert_array_equal(images, to_uint8(lens.render(poses, K, size, size).rgb))

@@ -97,7 +97,7 @@ def test_goal_projects_through_the_lens() -> None:
     assert f[-1] == 0.0
     pin = CameraModel(K=K, width=64, height=64)
     np.testing.assert_array_equal(project_goal(cams, goal, K, camera=pin)[0], project_goal(cams, goal, K)[0])
-    with pytest.raises(ConfigError, match="not K"):
+    with pytest.raises(ConfigError, match="project_goal: K=.* is not the fisheye camera.s K"):
         project_goal(cams, goal, 2 * K, camera=fisheye)
 
 

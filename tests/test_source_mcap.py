@@ -136,6 +136,31 @@ def test_camera_params_override_source(tmp_path):
     np.testing.assert_allclose(ds.K, K)
     np.testing.assert_allclose(ds.eef_from_cam, np.eye(4))
     assert not ds.extra["mcap"]["K_from_camera_info"] and not ds.extra["mcap"]["eef_from_cam_from_tf"]
+    # A K in OpenCV's convention (as cv2.calibrateCamera gives it) moves by half a pixel, like CameraInfo's.
+    ds = read(path, cfg("tf"), CameraConfig(K=K, K_convention="opencv"))
+    np.testing.assert_allclose(ds.K, [[10.0, 0, 8.5], [0, 10.0, 6.5], [0, 0, 1]])
+
+
+def test_camera_info_K_is_moved_into_safesets_pixel_convention(tmp_path):
+    """ROS puts the first pixel's centre at (0, 0), safeset its corner: the message's cx, cy are 0.5 px less
+    than the demo store's, and the same point projects to ROS's pixel + 0.5 through both."""
+    import cv2
+
+    path = tmp_path / "ep.mcap"
+    write_mcap(path)
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(path, "rb") as fh:
+        msg = next(m for _, _, _, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=["/camera/color/camera_info"]))
+    K_ros = np.asarray(msg.k, float).reshape(3, 3)
+    ds = read(path)
+    np.testing.assert_allclose(ds.K[:2, 2], K_ros[:2, 2] + 0.5)
+    np.testing.assert_array_equal(ds.K[:2, :2], K_ros[:2, :2])
+    p = np.array([[0.03, -0.02, 0.5], [-0.1, 0.05, 0.8]])
+    uv_cv = cv2.projectPoints(p, np.zeros(3), np.zeros(3), K_ros, None)[0].reshape(-1, 2)
+    np.testing.assert_allclose(ds.camera.project(p)[0], uv_cv + 0.5, atol=1e-9)
 
 
 # A RealSense-like radial-tangential lens (5 and 8 coefficients) and a GoPro-like fisheye; K is MCAP_K.

@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.demo_store import DemoError
 from pipeline.io import outside_input
-from safeset.camera import N_COEFFS
+from safeset.camera import N_COEFFS, K_from_opencv
 from safeset.conventions import is_rigid
 from safeset.errors import ConfigError
 
@@ -31,7 +31,12 @@ class CameraConfig:
     fovy_deg: float | None = None
     """Vertical field of view in degrees, used to build K when neither the source nor `K` gives it."""
     K: list[list[float]] | None = None
-    """Explicit 3x3 intrinsics in pixels; overrides `fovy_deg` and the source's own K."""
+    """Explicit 3x3 intrinsics in pixels; overrides `fovy_deg` and the source's own K. In the pixel convention
+    `K_convention` names."""
+    K_convention: Literal["safeset", "opencv"] = "safeset"
+    """Where `K`'s pixel coordinates start: `safeset` (the first pixel's top-left corner at (0, 0), as MuJoCo's and
+    a fovy's K) or `opencv` (its centre at (0, 0): a K from cv2.calibrateCamera or a ROS CameraInfo, whose principal
+    point is then moved by +0.5 px, safeset.camera.K_from_opencv). A file's K (`file`) is safeset's."""
     eef_from_cam: list[list[float]] | None = None
     """4x4 camera pose in the eef frame (OpenCV axes). None: unknown, estimated later by the sfm stage."""
     model: LensModel = ""
@@ -56,6 +61,8 @@ class CameraConfig:
             raise ConfigError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
         if self.K is not None and np.asarray(self.K).shape != (3, 3):
             raise ConfigError(f"camera.K must be 3x3, got {self.K}")
+        if self.K_convention not in ("safeset", "opencv"):
+            raise ConfigError(f"demos.camera.K_convention must be safeset or opencv, got {self.K_convention!r}")
         if self.eef_from_cam is not None and not is_rigid(np.asarray(self.eef_from_cam, float), atol=1e-5):
             raise ConfigError(f"camera.eef_from_cam must be a rigid 4x4 transform, got {self.eef_from_cam}")
         self._check_lens(self.model, self.D)
@@ -102,6 +109,8 @@ class CameraConfig:
                     raise ConfigError(f"demos.camera.file '{path}': {key} must be a finite {shape[0]}x{shape[1]} "
                                       f"matrix, got shape {value.shape}")
                 setattr(self, key, value.tolist())
+                if key == "K":
+                    self.K_convention = "safeset"  # a file's K is in safeset's convention (CameraModel.to_dict)
         if ("model" in data or "D" in data) and not self.model and self.D is None:
             # The lens comes whole from the file (model and D together), or not at all.
             model, D = str(data.get("model") or ""), data.get("D")
@@ -128,7 +137,7 @@ class CameraConfig:
                    file: str | None = None) -> np.ndarray:
         """K [3, 3] from, in order: the explicit `K`, the source's K, `fovy_deg`; else a clear error."""
         if self.K is not None:
-            return np.asarray(self.K, np.float64)
+            return K_from_opencv(self.K) if self.K_convention == "opencv" else np.asarray(self.K, np.float64)
         if source_K is not None:
             return np.asarray(source_K, np.float64)
         if self.fovy_deg is not None:

@@ -5,7 +5,8 @@ ROS installation is needed. Topics read (names from :class:`McapConfig`):
 
 - image: ``sensor_msgs/msg/Image`` (rgb8, bgr8, rgba8, bgra8, mono8) or ``sensor_msgs/msg/CompressedImage``
   (jpeg, png; decoded with Pillow); every frame becomes RGB uint8.
-- camera info (optional): ``sensor_msgs/msg/CameraInfo``; K from ``k``, checked against the image size, and the
+- camera info (optional): ``sensor_msgs/msg/CameraInfo``; K from ``k`` (ROS's pixel convention, moved half a pixel
+  into safeset's: :func:`safeset.camera.K_from_opencv`), checked against the image size, and the
   lens from ``distortion_model`` and ``d`` (:func:`pipeline.camera.camera_from_ros`: ``plumb_bob`` and
   ``rational_polynomial`` -> opencv, ``equidistant`` -> fisheye, an empty model with all-zero ``d`` -> pinhole;
   another model, or non-zero ``d`` without a model, stops the reader naming the file and topic).
@@ -49,6 +50,7 @@ from PIL import Image
 from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_dataset
 from pipeline.io import hash_path
 from pipeline.sources.common import CameraConfig, natural_key
+from safeset.camera import K_from_opencv
 from safeset.conventions import invert_pose, normalize_quat, pose_from_pos_quat, so3_log
 from safeset.errors import ConfigError
 
@@ -593,7 +595,8 @@ def _lens(info: dict[str, Any], W: int, H: int, file: Path, episode: str, key: s
 
 def _camera_info(msgs: list, W: int, H: int, file: Path, episode: str,
                  key: str) -> tuple[np.ndarray | None, str | None, list[float] | None]:
-    """K [3, 3] (None if absent or all zero, i.e. uncalibrated), distortion model and coefficients."""
+    """K [3, 3] in safeset's pixel convention (None if absent or all zero, i.e. uncalibrated), distortion model
+    and coefficients."""
     if not msgs:
         return None, None, None
     _, m, schema = msgs[0]
@@ -608,4 +611,6 @@ def _camera_info(msgs: list, W: int, H: int, file: Path, episode: str,
     if (int(m.width), int(m.height)) != (W, H):
         raise DemoError(f"camera_info is for {m.width}x{m.height} images but the images are {W}x{H}",
                         file=file, episode=episode, key=key)
-    return K.reshape(3, 3), str(getattr(m, "distortion_model", "")) or None, [float(d) for d in getattr(m, "d", [])]
+    # ROS puts the first pixel's centre at (0, 0), safeset its corner (safeset.camera.K_from_opencv).
+    return (K_from_opencv(K.reshape(3, 3)), str(getattr(m, "distortion_model", "")) or None,
+            [float(d) for d in getattr(m, "d", [])])
