@@ -33,7 +33,10 @@ must not read it unless told): K of the camera at the recorded size and its lens
 (OpenCV axes; eef frame = ``robot0_eef_pos`` + ``robot0_eef_quat``, as the reader and
 :class:`pipeline.robosuite_world.RobosuiteWorld` define it), the robot base pose and the control period.
 
-Written atomically: the file, then its sidecar, each appears complete or not at all.
+And ``<out>.mask.png``: the pixels that show the robot (fingers, hand) in any recorded frame, from MuJoCo's
+segmentation render, top row first; give it to sfm and splat as their gripper mask (``sfm.mask.source: file``).
+
+Written atomically: the file, then its mask and sidecar, each appears complete or not at all.
 """
 
 from __future__ import annotations
@@ -239,6 +242,21 @@ def _camera_truth(env: Any, cfg: LiftDemosConfig) -> dict:
             "camera_axes": "opencv", "dt": 1.0 / cfg.control_freq}
 
 
+def robot_pixels(env: Any, width: int, height: int) -> np.ndarray:
+    """bool [H, W]: the eye-in-hand camera's pixels that show the robot itself (its fingers and hand: every geom of
+    a body under the robot's root body), from MuJoCo's segmentation render at the current state, top row first
+    (as the demo store's images)."""
+    import mujoco
+
+    m = env.sim.model._model
+    seg = env.sim.render(width=width, height=height, camera_name=CAMERA, segmentation=True)[::-1]
+    kind, ident = seg[..., 0], seg[..., 1]
+    geom = (kind == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ident >= 0) & (ident < m.ngeom)
+    root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, env.robots[0].robot_model.root_body)
+    body = m.geom_bodyid[np.where(geom, ident, 0)]
+    return geom & (m.body_rootid[body] == m.body_rootid[root])
+
+
 def _rollout(env: Any, cfg: LiftDemosConfig, rng: np.random.Generator, out_max: np.ndarray) -> dict | None:
     """One scripted demo from a fresh reset (env.rng reseeded from ``rng``); None if it does not succeed."""
     env.rng.bit_generator.state = np.random.default_rng(rng.integers(2**63)).bit_generator.state
@@ -253,7 +271,9 @@ def _rollout(env: Any, cfg: LiftDemosConfig, rng: np.random.Generator, out_max: 
     expert = _Expert(cfg, obs, rng, out_max)
     rec: dict[str, list] = {k: [] for k in (*OBS_KEYS, "image", "actions", "rewards", "dones", "states")}
     held = 0
+    robot = np.zeros((cfg.height, cfg.width), bool)  # every pixel that showed the robot in a recorded frame
     for _ in range(cfg.max_steps):
+        robot |= robot_pixels(env, cfg.width, cfg.height)
         success = bool(env._check_success())
         action = expert.act(obs, success)
         for k in OBS_KEYS:
@@ -269,6 +289,7 @@ def _rollout(env: Any, cfg: LiftDemosConfig, rng: np.random.Generator, out_max: 
         if held >= cfg.hold_steps:
             out = {k: np.stack(v) for k, v in rec.items()}
             out["truth"] = _camera_truth(env, cfg)
+            out["robot_pixels"] = robot
             out["model_file"] = env.sim.model.get_xml()
             return out
     return None
@@ -320,6 +341,16 @@ def collect(cfg: LiftDemosConfig) -> dict:
         mask = f.create_group("mask")
         mask.create_dataset("train", data=np.array(train, dtype="S"))
         mask.create_dataset("valid", data=np.array(valid, dtype="S"))
+    # The robot's own pixels in any frame of any demo (fingers open and closed): the gripper mask that sfm and
+    # splat take as `mask.source: file` (the fingers move when the gripper closes, so no static-pixel test finds
+    # them, and a textureless table would pass that test).
+    robot = np.logical_or.reduce([d["robot_pixels"] for d in demos])
+    mask_path = mask_file(cfg.out)
+    truth["robot_mask"], truth["robot_mask_fraction"] = mask_path.name, round(float(robot.mean()), 4)
+    with atomic_output(mask_path, durable=True) as tmp:
+        from PIL import Image
+
+        Image.fromarray(robot.astype(np.uint8) * 255).save(tmp, format="PNG")
     truth_path = truth_file(cfg.out)
     with atomic_output(truth_path, durable=True) as tmp:
         tmp.write_text(json.dumps(truth, indent=2))
@@ -335,6 +366,11 @@ def collect(cfg: LiftDemosConfig) -> dict:
 def truth_file(out: Path) -> Path:
     """The ground-truth sidecar of the robomimic file ``out``."""
     return out.with_name(out.name + ".truth.json")
+
+
+def mask_file(out: Path) -> Path:
+    """The robot mask beside the robomimic file ``out`` (PNG, white = the robot's pixels in some frame)."""
+    return out.with_name(out.name + ".mask.png")
 
 
 def _rotation_span(demos: list[dict]) -> float:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.robosuite_demos import LiftDemosConfig, collect, truth_file
+from pipeline.robosuite_demos import LiftDemosConfig, collect, mask_file, truth_file
 from safeset.conventions import so3_log
 from safeset.errors import ConfigError
 from tests.sim import require_sim
@@ -76,6 +76,33 @@ def test_the_truth_is_the_worlds_camera_mount(lift_file) -> None:
         world.close()
     T = np.asarray(truth["eef_from_cam"])
     assert np.linalg.norm(so3_log(T[:3, :3])) > 1.0 and np.linalg.norm(T[:3, 3]) > 0.05  # a real mount, not I
+
+
+def test_the_robot_mask_covers_the_fingers_and_not_the_cube(lift_file) -> None:
+    """<out>.mask.png: the robot's pixels in any frame, top row first. Checked against the frames themselves: the
+    hand's dark grey pixels are in it, the cube's red pixels before the grasp
+    and the table's far pixels are not; sfm's mask reader takes the file."""
+    from pipeline.masks import load_mask
+    from pipeline.sources.common import CameraConfig
+    from pipeline.sources.robomimic import RobomimicConfig, read_robomimic
+
+    path, _, cfg = lift_file
+    truth = json.loads(truth_file(path).read_text())
+    mask = load_mask(mask_file(path), (cfg.width, cfg.height))
+    assert truth["robot_mask"] == mask_file(path).name and truth["robot_mask_fraction"] == round(float(mask.mean()), 4)
+    assert 0.05 < mask.mean() < 0.5
+    ds = read_robomimic(path, RobomimicConfig(), CameraConfig(K=truth["K"], eef_from_cam=truth["eef_from_cam"]))
+    for ep in ds.episodes:
+        closed = int(np.argmax(ep.actions[:, 6] > 0))
+        img = ep.images.astype(int)
+        # The hand and fingers: the dark grey pixels of the image's lower third (the table is white, the cube red).
+        dark = (img[0].max(-1) < 90) & (np.ptp(img[0], axis=-1) < 25)
+        dark[: 2 * cfg.height // 3] = False
+        assert dark.sum() > 0.05 * dark.size and mask[dark].mean() > 0.9
+        before = img[: closed - 10]
+        red = (before[..., 0] > 120) & (before[..., 1] < 80) & (before[..., 2] < 80)  # the cube
+        assert red.any() and mask[red.any(0)].mean() < 0.05
+    assert not mask[: cfg.height // 4].any()  # the far table, at the top of the image
 
 
 def test_bad_settings_are_refused() -> None:
