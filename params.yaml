@@ -91,6 +91,8 @@ demos:
     flip_images: true
     control_freq: null
     fovy_deg: 75.0
+    object_pos_key: ''
+    object_quat_key: ''
   lerobot:
     image_key: ''
     state_key: observation.state
@@ -487,6 +489,7 @@ splat:
   - 0.0
   - 0.0
   - 0.0
+  background_from_frames: false
   backend: auto
   threads: 1
   novel_views: 24

@@ -775,6 +775,12 @@ def _robosuite_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
     if bad:
         raise ConfigError(f"evaluate.conditions {bad} need clutter, which the robosuite Lift backend does not "
                           "place; use conditions [clean, ood1] with backend robosuite")
+    frame = ds.extra.get("robomimic", {}).get("frame", "world")
+    if frame != "world":
+        raise ConfigError(f"{cfg.demos}: the demos' poses are in the task object's frame ({frame}), but the robosuite "
+                          "backend runs in MuJoCo's world frame: a safe set relative to the object cannot be "
+                          "evaluated there yet; build the demos in the world frame (clear "
+                          "demos.robomimic.object_pos_key / object_quat_key) to evaluate with backend robosuite")
     world = RobosuiteWorld(cfg.robosuite, cfg.world)
 
     def episode(cond: str, seed: int) -> Episode:

@@ -97,6 +97,10 @@ class SplatConfig:
     in the recorded frames' pixels (resampled with them when the lens distorts)."""
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """RGB in [0, 1] behind the Gaussians (the synthetic renderer's misses are black)."""
+    background_from_frames: bool = False
+    """Use the median colour of the training frames' unmasked pixels as the background instead of `background`:
+    for a scene whose backdrop is one plain colour with no texture for SfM to put points on (robosuite's white
+    table), which the Gaussians would otherwise have to cover, drawing them away from the objects."""
     backend: Backend = "auto"
     """Rasterizer for training and evaluation: `cuda` (gsplat), `cpu` (pure PyTorch) or `auto`."""
     threads: int = 1
@@ -360,7 +364,13 @@ def _run(cfg: SplatConfig) -> Path:
     views = Views(images=torch.from_numpy(train_frames.images).float() / 255.0,
                   world_from_cam=torch.from_numpy(train_frames.world_from_cam).float(),
                   K=torch.from_numpy(K).float(), exclude=torch.from_numpy(exclude) if exclude.any() else None)
-    background = torch.tensor(cfg.background, dtype=torch.float32)
+    if cfg.background_from_frames:
+        pixels = train_frames.images[:, ~exclude] if exclude.any() else train_frames.images.reshape(-1, 3)
+        bg = tuple(float(c) for c in np.median(pixels.reshape(-1, 3), axis=0) / 255.0)
+        log.info("background from the training frames' median colour: %.3f %.3f %.3f", *bg)
+    else:
+        bg = tuple(float(c) for c in cfg.background)
+    background = torch.tensor(bg, dtype=torch.float32)
     t_train = time.perf_counter()
     splat, history = train(init, views, cfg.train, progress=True, backend=backend, background=background)
     train_time = time.perf_counter() - t_train
@@ -369,7 +379,7 @@ def _run(cfg: SplatConfig) -> Path:
     splat.camera_centers = torch.from_numpy(c2w[:, :3, 3]).float()
     splat.camera_axes = torch.from_numpy(c2w[:, :3, 2]).float()
     splat.meta = {"eef_from_cam": eef_from_cam, "eef_from_cam_source": mount_source, "K": K, "width": W,
-                  "height": H, "background": list(cfg.background), "init": init_path,
+                  "height": H, "background": list(bg), "init": init_path,
                   "source": ds.source.get("kind", "")}
     if not camera.is_pinhole:  # K above is the undistorted pinhole of this lens (a pinhole's splat records none)
         splat.meta["undistorted_from"] = camera.to_dict()
@@ -429,6 +439,7 @@ def _run(cfg: SplatConfig) -> Path:
         "heldout_frames": len(held_frames.names),
         "mask_source": mask_source,
         "mask_pixels": int(exclude.sum()),
+        "background": [round(c, 4) for c in bg],
         "eef_from_cam_source": mount_source,
         "camera_model": camera.model,
         "undistorted": not camera.is_pinhole,

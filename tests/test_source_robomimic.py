@@ -77,6 +77,39 @@ def test_lens_is_a_pinhole_unless_demos_camera_names_one(source, tmp_path):
     assert back.camera == ds.camera
 
 
+def test_object_frame_puts_each_demos_poses_relative_to_its_object(source):
+    """object_pos_key / object_quat_key: each demo's eef poses in its object's frame at the first frame (robosuite
+    places the cube anew every episode). Checked against scipy's composition of the same poses; a moving
+    object's later frames do not move the frame; missing or half-given keys are one clear error."""
+    from scipy.spatial.transform import Rotation
+
+    path, truths = source
+    rng = np.random.default_rng(0)
+    placed = {}
+    with h5py.File(path, "a") as f:
+        for name in truths:
+            T = len(truths[name].pos)
+            pos = rng.uniform(-0.05, 0.05, (T, 3)) + [0.0, 0.0, 0.82]
+            quat = Rotation.from_euler("z", rng.uniform(0, 2 * np.pi, (T, 1))).as_quat()  # (x, y, z, w)
+            f[f"data/{name}/obs"].create_dataset("cube_pos", data=pos)
+            f[f"data/{name}/obs"].create_dataset("cube_quat", data=quat)
+            placed[name] = (pos[0], Rotation.from_quat(quat[0]))
+    ds = read(path, RobomimicConfig(object_pos_key="cube_pos", object_quat_key="cube_quat"))
+    assert ds.extra["robomimic"]["frame"].startswith("object (cube_pos, cube_quat")
+    for ep in ds.episodes:
+        tr, (p0, R0) = truths[ep.name], placed[ep.name]
+        want_p = R0.inv().apply(tr.pos - p0)
+        want_R = (R0.inv() * Rotation.from_quat(tr.quat)).as_matrix()
+        np.testing.assert_allclose(ep.world_from_eef[:, :3, 3], want_p, atol=1e-12)
+        np.testing.assert_allclose(ep.world_from_eef[:, :3, :3], want_R, atol=1e-12)
+    assert read(path).extra["robomimic"]["frame"] == "world"
+    with pytest.raises(ConfigError, match="set together"):
+        RobomimicConfig(object_pos_key="cube_pos")
+    with pytest.raises(DemoError) as e:
+        read(path, RobomimicConfig(object_pos_key="cube_pos", object_quat_key="cube_rot"))
+    check_demo_error(e.value, path, episode="demo_0", key="obs/cube_rot")
+
+
 def test_no_flip_keeps_stored_rows(source):
     path, truths = source
     ds = read(path, RobomimicConfig(flip_images=False))

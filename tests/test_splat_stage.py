@@ -200,6 +200,26 @@ def test_pinhole_splat_records_no_lens(tiny_store: Path, tmp_path: Path) -> None
     assert "undistorted_from" not in splat.meta
 
 
+def test_background_from_frames_is_the_median_unmasked_colour(tiny_store: Path, tmp_path: Path) -> None:
+    """splat.background_from_frames: the background is the training frames' median colour outside the mask
+    (recomputed here from the store), recorded in the splat's header and metrics, and used by its renders."""
+    from pipeline.masks import MaskConfig, resolve_mask
+
+    ds = read_demo_store(tiny_store)
+    out = run(_tiny_cfg(tiny_store, tmp_path, background_from_frames=True))
+    m = _metrics(tmp_path)
+    train = ds.episode(ds.train[0])
+    frames = np.stack([train.images[t] for t in range(train.length) if t % 4 != 2])  # heldout_every 4
+    keep = ~resolve_mask(MaskConfig(), np.concatenate([e.images for e in ds.episodes]), ds.image_size)
+    want = np.median(frames[:, keep].reshape(-1, 3), axis=0) / 255.0
+    np.testing.assert_allclose(m["background"], want, atol=1e-4)
+    splat = load_ply(out / "splat.ply")
+    np.testing.assert_allclose(splat.meta["background"], want, atol=1e-6)
+    assert m["mask_source"] == "auto" and m["mask_pixels"] == int((~keep).sum())
+    default = run(_tiny_cfg(tiny_store, tmp_path))
+    assert load_ply(default / "splat.ply").meta["background"] == [0.0, 0.0, 0.0]
+
+
 @pytest.mark.slow
 def test_fisheye_meets_the_quality_targets(small_store: Path, tmp_path: Path) -> None:
     """The scaled-down default through a fisheye: the same held-out and novel-pose targets as the pinhole (novel

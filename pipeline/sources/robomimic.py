@@ -26,7 +26,10 @@ it normalized by the simulator's near/far planes, which the file does not record
 
 The "robot frame" of the demo store is then MuJoCo's world frame (in Lift the arm's base sits at about
 (-0.56, 0, 0.912) in it); `pipeline.robosuite_world` uses the same frame, so a safe set built from such demos
-applies to it directly.
+applies to it directly. With ``object_pos_key`` / ``object_quat_key`` (Lift: ``cube_pos`` / ``cube_quat``) the
+poses are instead stored in the task object's frame at each demo's first frame: robosuite places the object
+anew every episode, and only in its frame does the scene the camera sees stand still across demos (the splat
+reconstructs one static scene; the safe set is then a set of poses relative to the object).
 
 Convention: images are returned top row first (flipped on read when ``flip_images``), quaternions
 (x, y, z, w) as robosuite writes them; see :mod:`safeset.conventions`.
@@ -45,7 +48,7 @@ import numpy as np
 from pipeline.demo_store import DemoDataset, DemoError, Episode, validate_dataset
 from pipeline.io import hash_path
 from pipeline.sources.common import CameraConfig, intrinsics_from_fovy, natural_key, source_splits
-from safeset.conventions import normalize_quat, pose_from_pos_quat
+from safeset.conventions import invert_pose, normalize_quat, pose_from_pos_quat
 from safeset.errors import ConfigError
 
 # h5py raises these for truncated files, bad offsets and failed filters.
@@ -84,6 +87,13 @@ class RobomimicConfig:
     fovy_deg: float = 75.0
     """Vertical field of view used when ``demos.camera`` gives neither K nor fovy; 75 degrees is the
     fovy of robosuite's ``robot0_eye_in_hand`` camera."""
+    object_pos_key: str = ""
+    """Observation key of the task object's position [T, 3] (Lift: ``cube_pos``); with `object_quat_key`, each
+    demo's eef poses are stored in that object's frame at the demo's first frame instead of MuJoCo's world
+    frame. For tasks that place the object anew every episode: the object then stands still across demos, as
+    the splat and the safe set need. Empty: MuJoCo's world frame."""
+    object_quat_key: str = ""
+    """Observation key of the object's orientation [T, 4], (x, y, z, w) (Lift: ``cube_quat``)."""
 
     def __post_init__(self) -> None:
         if not self.camera_key:
@@ -94,6 +104,9 @@ class RobomimicConfig:
             raise ConfigError(f"robomimic.control_freq must be positive, got {self.control_freq}")
         if not 0.0 < self.fovy_deg < 180.0:
             raise ConfigError(f"robomimic.fovy_deg must be in (0, 180), got {self.fovy_deg}")
+        if bool(self.object_pos_key) != bool(self.object_quat_key):
+            raise ConfigError("robomimic.object_pos_key and object_quat_key are set together (the object's frame needs "
+                              f"both), got {self.object_pos_key!r} and {self.object_quat_key!r}")
 
 
 
@@ -167,6 +180,9 @@ def read_robomimic(path: Path, cfg: RobomimicConfig, camera: CameraConfig) -> De
             "control_freq": freq,
             "images_flipped": cfg.flip_images,
             "demos_in_file": len(all_demos),
+            # The frame the eef poses are stored in: MuJoCo's world, or the object's at each demo's first frame.
+            "frame": (f"object ({cfg.object_pos_key}, {cfg.object_quat_key} at the first frame)"
+                      if cfg.object_pos_key else "world"),
         }},
     )
     validate_dataset(ds, file=path, allow_unassigned=True)
@@ -308,14 +324,36 @@ def _read_demo(data: h5py.Group, name: str, cfg: RobomimicConfig, freq: float, p
     else:
         actions = np.zeros((T, 0), np.float32)
 
+    world_from_eef = pose_from_pos_quat(pos, quat)
+    if cfg.object_pos_key:
+        world_from_eef = invert_pose(_object_pose(demo, cfg, path, name, T)) @ world_from_eef
+
     return Episode(
         name=name,
         images=images,
-        world_from_eef=pose_from_pos_quat(pos, quat),
+        world_from_eef=world_from_eef,
         gripper=gripper,
         actions=actions,
         timestamps=np.arange(T, dtype=np.float64) / freq,
     )
+
+
+def _object_pose(demo: h5py.Group, cfg: RobomimicConfig, path: Path, name: str, T: int) -> np.ndarray:
+    """The object's pose [4, 4] in MuJoCo's world frame at the demo's first frame."""
+    pos_key, quat_key = f"obs/{cfg.object_pos_key}", f"obs/{cfg.object_quat_key}"
+    pos = _read_array(demo, pos_key, path, name)
+    quat = _read_array(demo, quat_key, path, name)
+    for arr, key, width in ((pos, pos_key, 3), (quat, quat_key, 4)):
+        if arr.ndim != 2 or arr.shape[1] != width:
+            raise DemoError(f"expected shape [T, {width}], got {arr.shape}", file=path, episode=name, key=key)
+        _check_length(arr, T, f"obs/{cfg.pos_key}", key, path, name)
+        if not np.all(np.isfinite(arr[0])):
+            raise DemoError("the first frame contains NaN or inf", file=path, episode=name, key=key)
+    try:
+        q = normalize_quat(quat[:1])
+    except ValueError as exc:
+        raise DemoError(str(exc), file=path, episode=name, key=quat_key) from exc
+    return pose_from_pos_quat(pos[0], q[0])
 
 
 def _check_length(arr: np.ndarray, T: int, ref_key: str, key: str, path: Path, episode: str) -> None:
