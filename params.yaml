@@ -407,6 +407,7 @@ evaluate:
     ik_max_iters: 200
     ik_damping: 0.001
     control: kinematic
+    frame: world
   conditions:
   - clean
   - cluttered

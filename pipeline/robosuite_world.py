@@ -49,6 +49,7 @@ from safeset.errors import ConfigError
 
 QUAT_KEYS = ("robot0_eef_quat", "robot0_eef_quat_site")
 CONTROLS = ("kinematic", "osc")
+FRAMES = ("world", "object")
 GRIPPER_OPEN_CMD = -1.0  # robomimic's gripper action: -1 open, +1 closed
 _IK_STEP_M, _IK_STEP_RAD = 0.03, 0.15  # largest task-space step of one IK iteration
 _OOD_TRIES = 20
@@ -102,8 +103,14 @@ class RobosuiteConfig:
     control: str = "kinematic"
     """"osc": robosuite's OSC_POSE controller and physics, robomimic's actions, the env's own success check;
     "kinematic": the eef follows the twist exactly (IK, no physics), success is reaching the grasp pose."""
+    frame: str = "world"
+    """The frame poses and twists are spoken in: "world" (MuJoCo's, as the robomimic reader stores poses by
+    default) or "object" (the cube's pose when the episode starts, as the reader stores them with
+    ``demos.robomimic.object_pos_key: cube_pos`` / ``object_quat_key: cube_quat``)."""
 
     def __post_init__(self) -> None:
+        if self.frame not in FRAMES:
+            raise ConfigError(f"robosuite.frame must be one of {list(FRAMES)}, got {self.frame!r}")
         if self.control not in CONTROLS:
             raise ConfigError(f"robosuite.control must be one of {list(CONTROLS)}, got {self.control!r}")
         if self.quat_key not in QUAT_KEYS:
@@ -121,6 +128,13 @@ class RobosuiteConfig:
 
 class RobosuiteWorld:
     """robosuite Lift with a kinematic eef: the :class:`pipeline.world.World` interface.
+
+    Frame ``object`` (:attr:`RobosuiteConfig.frame`): every pose in and out (starts, :attr:`world_from_eef`,
+    :attr:`grasp`, :meth:`reset`) is relative to the cube's pose F when the episode starts (robosuite places the
+    cube anew at each reset), and every twist (:meth:`step`, :meth:`policy_action`, :attr:`u_box`, pushes) is
+    in F's axes: a twist (v, w) in F is (R_F v, R_F w) in the world, which integrates to the same successor.
+    :attr:`u_box` is then the largest box in F's axes whose every twist stays inside the world's box, so the
+    world never clips what the filter returns.
 
     Attributes:
         grasp: [4, 4] this episode's grasp pose: the eef frame at the cube centre, the home (gripper down)
@@ -182,12 +196,31 @@ class RobosuiteWorld:
         self._home_q = np.asarray(robot.init_qpos, float)
         self._set_q(self._home_q)
         self._home_R = self._eef()[:3, :3]
-        self.grasp = np.eye(4)
+        self._F = np.eye(4)  # world_from_frame: the identity, or the cube's pose at the episode's start
+        self._grasp_w = np.eye(4)
         self.ik_error, self.max_ik_error = (0.0, 0.0), (0.0, 0.0)
-        self.world_from_eef = self._eef()
+        self._pose_w = self._eef()
         self._new_grasp()
 
     # --- state ---------------------------------------------------------------------------------------------
+
+    @property
+    def world_from_eef(self) -> np.ndarray:
+        """The eef pose [4, 4] in the world's frame (:attr:`RobosuiteConfig.frame`)."""
+        return np.linalg.inv(self._F) @ self._pose_w
+
+    @property
+    def grasp(self) -> np.ndarray:
+        """This episode's grasp pose [4, 4] in the world's frame (see the class docstring)."""
+        return np.linalg.inv(self._F) @ self._grasp_w
+
+    def _to_world(self, twist: np.ndarray) -> np.ndarray:
+        R = self._F[:3, :3]
+        return np.concatenate([R @ twist[:3], R @ twist[3:6]])
+
+    def _to_frame(self, twist: np.ndarray) -> np.ndarray:
+        R = self._F[:3, :3]
+        return np.concatenate([R.T @ twist[:3], R.T @ twist[3:6]])
 
     def _joint_range(self, qpos_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper) limits of the joints at qpos addresses ``qpos_idx``."""
@@ -208,7 +241,9 @@ class RobosuiteWorld:
         """The grasp pose of the cube where robosuite placed it (see the class docstring)."""
         cube = self.env.cube_body_id
         cube_R = np.asarray(self.d.xmat[cube], float).reshape(3, 3)
-        self.grasp = make_pose(grasp_orientation(self._home_R, cube_R), np.asarray(self.d.xpos[cube], float))
+        self._grasp_w = make_pose(grasp_orientation(self._home_R, cube_R), np.asarray(self.d.xpos[cube], float))
+        if self.rs_cfg.frame == "object":
+            self._F = make_pose(cube_R, np.asarray(self.d.xpos[cube], float))
 
     def _solve_ik(self, target: np.ndarray) -> None:
         """Set the arm joints so that the eef reaches ``target`` [4, 4] (damped least squares, joint limits)."""
@@ -235,7 +270,7 @@ class RobosuiteWorld:
         d, ang = pose_error(cur, target)
         self.ik_error = d, float(np.deg2rad(ang))
         self.max_ik_error = tuple(max(a, b) for a, b in zip(self.max_ik_error, self.ik_error, strict=True))
-        self.world_from_eef = cur
+        self._pose_w = cur
 
     # --- the World interface -------------------------------------------------------------------------------
 
@@ -245,7 +280,7 @@ class RobosuiteWorld:
         Returns the start ``world_from_eef`` [4, 4]: the robot's randomized home, or for ``ood`` that pose
         moved by :attr:`RobosuiteConfig.ood_start_offset` in a random upward direction and turned by
         ``ood_start_rotation_deg`` about a random axis, resampled until the arm can reach it (IK
-        converges). Also sets :attr:`grasp` for the new cube.
+        converges). Also sets :attr:`grasp` for the new cube and, in the object frame, the frame itself.
         """
         # robosuite's placement sampler and joint noise share env.rng: reseed it in place.
         self.env.rng.bit_generator.state = np.random.default_rng(rng.integers(2**63)).bit_generator.state
@@ -253,7 +288,7 @@ class RobosuiteWorld:
         self._new_grasp()
         start = self._eef()
         if not ood:
-            return start
+            return np.linalg.inv(self._F) @ start
         home_q = self.d.qpos[self._qpos].copy()
         for _ in range(_OOD_TRIES):  # only starts the arm can reach: IK must converge to them
             direction = rng.normal(size=3)
@@ -266,7 +301,7 @@ class RobosuiteWorld:
             cand = make_pose(rot @ start[:3, :3], start[:3, 3] + offset)
             self._solve_ik(cand)
             if self._converged():
-                return cand
+                return np.linalg.inv(self._F) @ cand
             self._set_q(home_q)
         raise RuntimeError(f"robosuite: no reachable OOD start in {_OOD_TRIES} tries; lower "
                            f"robosuite.ood_start_offset {self.rs_cfg.ood_start_offset}")
@@ -278,7 +313,7 @@ class RobosuiteWorld:
         """Start a rollout at ``world_from_eef`` [4, 4] (IK from the current joints, at rest; the cube stays)."""
         self.max_ik_error = (0.0, 0.0)
         self._grip_cmd, self.tracking_error = GRIPPER_OPEN_CMD, (0.0, 0.0)
-        self._solve_ik(np.asarray(world_from_eef, float))
+        self._solve_ik(self._F @ np.asarray(world_from_eef, float))
         self.max_ik_error = (0.0, 0.0)  # the start's own residual is reported by ik_error, not the rollout's
 
     def observe(self) -> np.ndarray:
@@ -289,8 +324,13 @@ class RobosuiteWorld:
 
     @property
     def u_box(self) -> np.ndarray:
-        """The per-axis twist limits [6]: the world's, and in osc also OSC's largest step per period."""
-        return np.minimum(self.cfg.u_max, self.out_max / self.dt)
+        """The per-axis twist limits [6]: the world's, and in osc also OSC's largest step per period; in the
+        object frame the largest box in its axes that the world's box contains (the class docstring)."""
+        box = np.minimum(self.cfg.u_max, self.out_max / self.dt)
+        if self.rs_cfg.frame == "world":
+            return box
+        A = np.abs(self._F[:3, :3])  # |R_F| b <= a, axis by axis, for every twist of the frame's box b
+        return np.concatenate([np.full(3, np.min(box[:3] / A.sum(axis=1))), np.full(3, np.min(box[3:] / A.sum(axis=1)))])
 
     def policy_action(self, action: np.ndarray) -> np.ndarray:
         """The world twist [6] and gripper command of a policy action as the demos recorded it: osc, robomimic's
@@ -298,7 +338,8 @@ class RobosuiteWorld:
         a = np.asarray(action, float)
         if self.rs_cfg.control != "osc":
             return a
-        return np.concatenate([a[:6] * self.out_max / self.dt, a[6:]])
+        # robomimic's deltas are in the robot's base (the world's axes): into the frame's axes.
+        return np.concatenate([self._to_frame(a[:6] * self.out_max / self.dt), a[6:]])
 
     def gripper_state(self, command: np.ndarray) -> np.ndarray:
         """What the policy observes of the gripper: osc, the finger joints (``robot0_gripper_qpos``);
@@ -316,14 +357,15 @@ class RobosuiteWorld:
         :attr:`tracking_error` is then the realized pose's distance from the commanded successor.
         """
         u = np.clip(np.asarray(twist, float)[:6], -self.u_box, self.u_box)
-        target = step_pose(self.world_from_eef, u, self.dt)
+        u_w = self._to_world(u)
+        target = step_pose(self._pose_w, u_w, self.dt)
         if self.rs_cfg.control == "osc":
             if gripper is not None:
                 self._grip_cmd = float(np.clip(np.asarray(gripper, float).ravel()[0], -1.0, 1.0))
-            self.env.step(np.concatenate([u * self.dt / self.out_max, [self._grip_cmd]]))
+            self.env.step(np.concatenate([u_w * self.dt / self.out_max, [self._grip_cmd]]))
             self._mj.mj_kinematics(self.m, self.d)  # robosuite's last physics step leaves xpos one step behind
-            self.world_from_eef = self._eef()
-            d, ang = pose_error(self.world_from_eef, target)
+            self._pose_w = self._eef()
+            d, ang = pose_error(self._pose_w, target)
             self.tracking_error = d, float(np.deg2rad(ang))
             return u
         self._solve_ik(target)
@@ -334,15 +376,17 @@ class RobosuiteWorld:
         return u
 
     def push(self, dp: np.ndarray, drot: np.ndarray) -> None:
-        """An external disturbance: translate by dp [3] and rotate by the world rotation vector drot [3]."""
-        self._solve_ik(push_pose(self.world_from_eef, dp, drot))
+        """An external disturbance: translate by dp [3] and rotate by the rotation vector drot [3] (the frame's
+        axes)."""
+        R = self._F[:3, :3]
+        self._solve_ik(push_pose(self._pose_w, R @ np.asarray(dp, float), R @ np.asarray(drot, float)))
 
     def success(self) -> bool:
         """osc: the environment's own success check (the cube lifted); kinematic: the eef within the position
         and orientation tolerances of the grasp pose."""
         if self.rs_cfg.control == "osc":
             return bool(self.env._check_success())
-        return self.cfg.reached(self.world_from_eef, self.grasp)
+        return self.cfg.reached(self._pose_w, self._grasp_w)
 
     def eef_from_cam(self) -> np.ndarray:
         """The camera mount [4, 4] in OpenCV axes (MuJoCo cameras look along -z with y up)."""

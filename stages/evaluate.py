@@ -775,12 +775,15 @@ def _robosuite_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
     if bad:
         raise ConfigError(f"evaluate.conditions {bad} need clutter, which the robosuite Lift backend does not "
                           "place; use conditions [clean, ood1] with backend robosuite")
-    frame = ds.extra.get("robomimic", {}).get("frame", "world")
-    if frame != "world":
-        raise ConfigError(f"{cfg.demos}: the demos' poses are in the task object's frame ({frame}), but the robosuite "
-                          "backend runs in MuJoCo's world frame: a safe set relative to the object cannot be "
-                          "evaluated there yet; build the demos in the world frame (clear "
-                          "demos.robomimic.object_pos_key / object_quat_key) to evaluate with backend robosuite")
+    # The safe set's poses are the demo store's: the world must speak the same frame.
+    frame = (getattr(ds, "extra", None) or {}).get("robomimic", {}).get("frame", "world")  # (no store: the world)
+    want = "world" if frame == "world" else "object"
+    if cfg.robosuite.frame != want:
+        raise ConfigError(f"{cfg.demos}: the demos' poses are in the {frame} frame but evaluate.robosuite.frame is "
+                          f"{cfg.robosuite.frame!r}: set evaluate.robosuite.frame: {want}")
+    if want == "object" and not frame.startswith("object (cube_pos, cube_quat"):
+        raise ConfigError(f"{cfg.demos}: the demos' poses are in the {frame} frame; the robosuite world's object frame "
+                          "is the cube's (demos.robomimic.object_pos_key: cube_pos, object_quat_key: cube_quat)")
     world = RobosuiteWorld(cfg.robosuite, cfg.world)
 
     def episode(cond: str, seed: int) -> Episode:

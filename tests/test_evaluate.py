@@ -637,11 +637,3 @@ def test_robosuite_lift_world_with_filter(tmp_path) -> None:
     with pytest.raises(ConfigError, match="clutter"):
         evaluate.run(replace(cfg, conditions=("clean", "cluttered")), policy=Descend(), safe_set=Floor())
 
-
-def test_robosuite_backend_refuses_demos_in_the_objects_frame() -> None:
-    """A safe set built from demos stored relative to the cube (demos.robomimic.object_*_key) is not evaluated in
-    MuJoCo's world frame as if it were: one clear error before any simulator starts."""
-    ds = SimpleNamespace(extra={"robomimic": {"frame": "object (cube_pos, cube_quat at the first frame)"}})
-    cfg = evaluate.EvaluateConfig(backend="robosuite", conditions=("clean",))
-    with pytest.raises(ConfigError, match=r"object.s frame .*\(clear demos.robomimic.object_pos_key"):
-        evaluate._robosuite_backend(cfg, ds)

@@ -173,3 +173,62 @@ def test_the_evaluate_stage_runs_the_physics_world(tmp_path) -> None:
         safe = m[cond]["safe"]
         assert safe["violation_rate"] == 0.0  # h_tol 3 mm: the measured tracking margin
         assert 0 < safe["tracking_error_m_p95"] < 0.02  # OSC lags the commanded 12.5 mm steps
+
+
+def test_the_object_frame_world_speaks_the_cubes_frame() -> None:
+    """robosuite.frame object: starts, poses and the grasp are the world frame's seen from the cube's pose F at
+    the episode's start (the same seed places the same cube), a twist in F's axes moves the eef as (R_F v, R_F w)
+    does in the world, and every twist of the frame's u_box stays inside the world's box (nothing is clipped)."""
+    import itertools
+
+    require_sim()
+    from dataclasses import replace
+
+    from pipeline.robosuite_world import RobosuiteConfig, RobosuiteWorld
+    from safeset.conventions import make_pose
+
+    rs = RobosuiteConfig(width=32, height=32)
+    ww, wo = RobosuiteWorld(rs, WorldConfig(horizon=10)), RobosuiteWorld(replace(rs, frame="object"), WorldConfig())
+    try:
+        s_w, s_o = ww.sample_start(np.random.default_rng(1)), wo.sample_start(np.random.default_rng(1))
+        cube = ww.env.cube_body_id
+        F = make_pose(np.asarray(ww.d.xmat[cube], float).reshape(3, 3), np.asarray(ww.d.xpos[cube], float))
+        assert np.linalg.norm(F[:3, 3]) > 0.5  # MuJoCo's world: the table is far from the origin, the cube is not
+        Fi = np.linalg.inv(F)
+        np.testing.assert_allclose(s_o, Fi @ s_w, atol=1e-9)
+        np.testing.assert_allclose(wo.grasp, Fi @ ww.grasp, atol=1e-9)
+        np.testing.assert_allclose(wo.grasp[:3, 3], 0.0, atol=1e-9)  # the grasp sits at the cube's centre
+        ww.reset(s_w)
+        wo.reset(s_o)
+        np.testing.assert_allclose(wo.world_from_eef, Fi @ ww.world_from_eef, atol=1e-9)
+        u = np.array([0.05, -0.03, 0.02, 0.1, -0.2, 0.3])
+        R = F[:3, :3]
+        for _ in range(3):
+            np.testing.assert_allclose(wo.step(u), u)
+            ww.step(np.concatenate([R @ u[:3], R @ u[3:]]))
+        np.testing.assert_allclose(F @ wo.world_from_eef, ww.world_from_eef, atol=1e-6)
+        b, a = wo.u_box, ww.u_box
+        corners = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
+        for part in (slice(0, 3), slice(3, 6)):
+            assert np.all(np.abs(corners * b[part] @ R.T) <= a[part] + 1e-12)
+            assert b[part].min() >= a[part].min() / np.sqrt(2) - 1e-12  # a turn about the vertical costs <= sqrt 2
+    finally:
+        ww.close()
+        wo.close()
+
+
+def test_evaluate_needs_the_demos_frame() -> None:
+    """evaluate.robosuite.frame must be the demo store's: object-frame demos in a world-frame world (or the other
+    way round, or another object's frame) are one clear error before any simulator starts."""
+    obj = SimpleNamespace(extra={"robomimic": {"frame": "object (cube_pos, cube_quat at the first frame)"}})
+    cfg = evaluate.EvaluateConfig(backend="robosuite", conditions=("clean",))
+    with pytest.raises(ConfigError, match="set evaluate.robosuite.frame: object"):
+        evaluate._robosuite_backend(cfg, obj)
+    from dataclasses import replace
+
+    world_demos = SimpleNamespace(extra={"robomimic": {"frame": "world"}})
+    with pytest.raises(ConfigError, match="set evaluate.robosuite.frame: world"):
+        evaluate._robosuite_backend(replace(cfg, robosuite=replace(cfg.robosuite, frame="object")), world_demos)
+    other = SimpleNamespace(extra={"robomimic": {"frame": "object (peg_pos, peg_quat at the first frame)"}})
+    with pytest.raises(ConfigError, match="the cube's"):
+        evaluate._robosuite_backend(replace(cfg, robosuite=replace(cfg.robosuite, frame="object")), other)
