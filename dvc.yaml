@@ -87,6 +87,8 @@ stages:
       - artifacts/splat/splat.ply
       - pipeline/lerobot_policy.py
       - pipeline/state_layout.py
+      - pipeline/masks.py
+      - ${embed.static_mask_file}
     params:
       - embed
     outs:

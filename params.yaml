@@ -224,6 +224,7 @@ embed:
   anchor_quantile: 0.95
   composite_static: true
   static_std_max: 3.0
+  static_mask_file: inputs/none
   render_stride: 1
   n_perturbed: 200
   perturb_rotation_deg:

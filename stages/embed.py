@@ -27,7 +27,8 @@ from typing import Literal
 import numpy as np
 
 from pipeline.alignment import resolve_eef_from_cam
-from pipeline.io import atomic_folder, write_json
+from pipeline.io import atomic_folder, outside_input, write_json
+from pipeline.masks import load_mask
 from pipeline.recog import METHODS, Method
 from safeset.errors import ConfigError, MissingInputError, SafesetInputError
 from stages.common import main
@@ -64,6 +65,12 @@ class EmbedConfig:
     lack them; the score stage gets the same via `Recog.load_encoder()`."""
     static_std_max: float = 3.0
     """A pixel is static if its std over the training frames (0-255 units, every channel) is at most this."""
+    static_mask_file: str = "inputs/none"
+    """A PNG of the image size, white = the robot's own pixels (in the recorded frames' pixels), pasted into renders
+    instead of the detected static pixels: for grippers that open and close, which no static-pixel test finds, e.g.
+    the ``<demos>.mask.png`` that ``python -m stages.robosuite_demos`` writes (the same file as `sfm.mask.path`).
+    The pasted colour is the training frames' per-pixel median (the gripper as it looks in most frames).
+    `inputs/none`: detect them (`static_std_max`)."""
     render_stride: int = 1
     """Render every k-th demo frame (k = 1: all of them)."""
     n_perturbed: int = 200
@@ -122,6 +129,8 @@ class EmbedConfig:
             raise ConfigError(f"embed.min_auroc_far must be in [0, 1] (0 = off), got {self.min_auroc_far}")
         if self.max_rendering_gap < 0:
             raise ConfigError(f"embed.max_rendering_gap must be >= 0 (0 = off), got {self.max_rendering_gap}")
+        if outside_input(self.static_mask_file) is not None and not self.composite_static:
+            raise ConfigError(f"embed.static_mask_file {self.static_mask_file} is given but composite_static is false")
 
 
 class EmbedQualityError(SafesetInputError):
@@ -253,6 +262,9 @@ def run(cfg: EmbedConfig) -> Path:
 
     static = static_pixels(real_imgs_a[is_train], cfg.static_std_max) if cfg.composite_static else None
     mask, fill = static if static is not None else (None, None)
+    mask_file = outside_input(cfg.static_mask_file)
+    if mask_file is not None and fill is not None:
+        mask = load_mask(mask_file, ds.image_size)  # the robot's pixels; the fill stays the frames' median
     recog = Recog(stats=stats, calibration=calibrate(np.ones(2), "paper"), encoder=encoder.info(),
                   static_mask=mask, static_fill=fill)
 
@@ -345,6 +357,7 @@ def run(cfg: EmbedConfig) -> Path:
         "shrinkage": round(stats.shrinkage, 6),
         "method": cfg.method,
         "static_mask_fraction": round(float(mask.mean()), 4) if mask is not None else 0.0,
+        "static_mask_source": "none" if mask is None else "file" if mask_file is not None else "detected",
         "d2_median": {k: round(v, 3) for k, v in med.items()},
         # The rendering gap on the test split: how much less familiar a render at a demo pose looks than the frame.
         "rendering_gap": round(med["test_render"] / max(med["test_real"], 1e-12), 4),

@@ -187,3 +187,34 @@ def test_embed_renders_a_fisheye_store_through_its_lens(small_pipeline, tmp_path
     assert np.abs(enc.embed(flat) - emb["render"][:4]).max() > 1e-3
     pinhole_gap = json.loads((cfg.out_dir / "metrics.json").read_text())["rendering_gap"]
     assert metrics["rendering_gap"] <= max(1.5, 1.5 * pinhole_gap), (metrics["rendering_gap"], pinhole_gap)
+
+
+def test_a_static_mask_file_replaces_the_detected_pixels(small_pipeline, tmp_path: Path) -> None:
+    """embed.static_mask_file (the robot's pixels, e.g. robosuite_demos' mask): those pixels are what renders get
+    pasted into, filled with the training frames' per-pixel median; without it the detected static pixels."""
+    import dataclasses
+
+    from PIL import Image
+
+    from pipeline.demo_store import read_demo_store
+    from pipeline.recog import load_recog, static_pixels
+    from stages.embed import EmbedConfig, run
+
+    cfg, recog_path = small_pipeline
+    ds = read_demo_store(cfg.demos)
+    W, H = ds.image_size
+    want = np.zeros((H, W), bool)
+    want[-H // 4:, W // 4: 3 * W // 4] = True  # a gripper-like block at the bottom
+    Image.fromarray(want.astype(np.uint8) * 255).save(tmp_path / "robot.png")
+    out = run(dataclasses.replace(cfg, out_dir=tmp_path / "embed", static_mask_file=str(tmp_path / "robot.png"),
+                                  render_stride=5, min_auroc_far=0.0, max_rendering_gap=0.0))
+    recog = load_recog(out / "recog.npz")
+    np.testing.assert_array_equal(recog.static_mask, want)
+    train = np.concatenate([np.asarray(ds.episode(n).images) for n in ds.train])
+    np.testing.assert_array_equal(recog.static_fill, static_pixels(train, cfg.static_std_max)[1])
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["static_mask_source"] == "file" and m["static_mask_fraction"] == round(float(want.mean()), 4)
+    assert json.loads((cfg.out_dir / "metrics.json").read_text())["static_mask_source"] == "detected"
+    assert not np.array_equal(load_recog(recog_path).static_mask, want)
+    with pytest.raises(ConfigError, match="composite_static is false"):
+        EmbedConfig(static_mask_file=str(tmp_path / "robot.png"), composite_static=False)
