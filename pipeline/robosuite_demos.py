@@ -106,6 +106,7 @@ class LiftDemosConfig:
     """Give up (an error) after ``n_demos * max_attempts_factor`` attempts."""
 
     def __post_init__(self) -> None:
+        self.out = Path(self.out)
         if self.n_demos < 1 or self.width < 8 or self.height < 8 or not self.control_freq > 0:
             raise ConfigError(f"robosuite_demos: n_demos >= 1, width and height >= 8 and control_freq > 0 needed, "
                               f"got {self.n_demos}, {self.width}x{self.height}, {self.control_freq}")

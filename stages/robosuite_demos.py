@@ -29,6 +29,9 @@ class RobosuiteDemosConfig:
     report_dir: Path = Path("artifacts/robosuite_demos")
     """Where metrics.json goes."""
 
+    def __post_init__(self) -> None:
+        self.report_dir = Path(self.report_dir)
+
 
 def run(cfg: RobosuiteDemosConfig) -> Path:
     summary = collect(cfg.demos)

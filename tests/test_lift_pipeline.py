@@ -1,0 +1,139 @@
+"""docs/pipelines/lift.dvc.yaml + lift.params.yaml, the robosuite Lift pipeline (issue 17), as documented.
+
+DVC parses the pipeline (in a scratch repository holding the two files as `lift/dvc.yaml` and `lift/params.yaml`,
+as the README says); every stage's command parses with that stage's own command line and lift/params.yaml; the
+stages chain (each reads what an upstream stage writes, or an input the first stage writes); and the params differ
+from the root params.yaml exactly where :data:`OVERRIDES` says (so a new root parameter reaches Lift, and every
+Lift setting is one the README explains).
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+PIPELINE, PARAMS = ROOT / "docs" / "pipelines" / "lift.dvc.yaml", ROOT / "docs" / "pipelines" / "lift.params.yaml"
+STAGES = ("robosuite_demos", "demos", "sfm", "splat", "policy", "embed", "score", "grid", "evaluate")
+
+# Where lift.params.yaml departs from the root params.yaml (dotted keys), and why (README "robosuite Lift").
+OVERRIDES = {
+    "robosuite_demos.demos.out": "inputs/lift.hdf5",  # collected by the first stage
+    "robosuite_demos.demos.n_demos": 12,
+    "demos.source": "robomimic",
+    "demos.path": "inputs/lift.hdf5",
+    "demos.camera.file": "inputs/lift.hdf5.truth.json",  # the simulator's K and mount: what a robosuite user has
+    "demos.robomimic.object_pos_key": "cube_pos",  # robosuite places the cube anew every episode
+    "demos.robomimic.object_quat_key": "cube_quat",
+    "sfm.mode": "known_poses",  # the mount is given and the check trusts it (ratio 1.5)
+    "sfm.mask.source": "file",  # the robot's pixels: the fingers close, the table is textureless
+    "sfm.mask.path": "inputs/lift.hdf5.mask.png",
+    "sfm.min_registration_rate": 0.3,  # poses are known; the table has no points to see
+    "splat.background_from_frames": True,  # the white table behind the Gaussians
+    "embed.static_mask_file": "inputs/lift.hdf5.mask.png",
+    "score.scoring.max_renders": 20000,
+    "score.scoring.false_inside_target": 0.05,  # issue 14's lattice limit: 0.02 has no tau (as the fisheye variant)
+    "evaluate.backend": "robosuite",
+    "evaluate.robosuite.control": "osc",  # robosuite's OSC_POSE and physics
+    "evaluate.robosuite.frame": "object",  # the demos' frame
+    "evaluate.robosuite.width": 128,
+    "evaluate.robosuite.height": 128,
+    "evaluate.conditions": ["clean", "ood1"],  # the robosuite backend places no clutter yet
+    "evaluate.modes": ["raw", "safe"],
+    "evaluate.rollouts": 10,
+}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def lift_params() -> dict:
+    """The root params.yaml with :data:`OVERRIDES` applied and the robosuite_demos section added: what
+    lift.params.yaml must hold (``python tests/test_lift_pipeline.py`` rewrites it from this)."""
+    import dataclasses
+
+    from scripts.dump_params import to_plain
+    from stages.robosuite_demos import RobosuiteDemosConfig
+
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    params = {"robosuite_demos": to_plain(RobosuiteDemosConfig()), **params}
+    for key, value in OVERRIDES.items():
+        *path, last = key.split(".")
+        node = params
+        for p in path:
+            node = node[p]
+        assert last in node, f"{key} is not a parameter"
+        node[last] = value
+    assert dataclasses.is_dataclass(RobosuiteDemosConfig)
+    return params
+
+
+def test_lift_params_are_the_root_params_with_the_documented_overrides() -> None:
+    got = _flat(yaml.safe_load(PARAMS.read_text()))
+    want = _flat(lift_params())
+    assert got == want, {k: (got.get(k), want.get(k)) for k in set(got) | set(want) if got.get(k) != want.get(k)}
+
+
+@pytest.fixture(scope="module")
+def stages(tmp_path_factory) -> dict[str, dict]:
+    """name -> {cmd, deps, outs} of every stage DVC reads from the example (in a scratch repository)."""
+    dvc = shutil.which("dvc") or str(Path(sys.executable).parent / "dvc")
+    repo = tmp_path_factory.mktemp("repo")
+    subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
+    subprocess.run([dvc, "init", "-q"], cwd=repo, check=True)
+    (repo / "lift").mkdir()
+    shutil.copy(PIPELINE, repo / "lift" / "dvc.yaml")
+    shutil.copy(PARAMS, repo / "lift" / "params.yaml")
+    out = subprocess.run([dvc, "stage", "list", "--all", "--name-only"], cwd=repo, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert sorted(line.split(":")[-1] for line in out.stdout.split()) == sorted(STAGES)
+    return yaml.safe_load(PIPELINE.read_text())["stages"]
+
+
+def test_every_command_parses_and_the_stages_chain(stages, tmp_path, monkeypatch) -> None:
+    """Each command, run in lift/ with lift/params.yaml, parses to its stage's config; every dep that is not project
+    code is written by an upstream stage."""
+    import importlib
+    import json
+
+    import numpy as np
+
+    from stages.common import cli
+
+    shutil.copy(PARAMS, tmp_path / "params.yaml")
+    (tmp_path / "inputs").mkdir()
+    # demos.camera.file is read when the config is built: the first stage's truth file, here a stand-in.
+    (tmp_path / "inputs" / "lift.hdf5.truth.json").write_text(json.dumps({"K": np.eye(3).tolist()}))
+    monkeypatch.chdir(tmp_path)
+    params = yaml.safe_load(PARAMS.read_text())
+    written: set[str] = set()
+    for name in STAGES:
+        st = stages[name]
+        assert st["cmd"] == f"python -m stages.{name}" and st["params"] == [name] and name in params
+        mod = importlib.import_module(f"stages.{name}")
+        cls = next(v for k, v in vars(mod).items() if k.endswith("Config") and getattr(v, "__module__", "") == mod.__name__
+                   and k.lower().startswith(name.replace("_", "")))
+        cli(cls, name, "", [])  # lift/params.yaml gives every default, and they make a valid config
+        for dep in st["deps"]:
+            if not dep.startswith("../"):
+                assert any(dep == w or dep.startswith(w + "/") for w in written), f"{name}: {dep} is not written upstream"
+        for out in st["outs"] + st.get("metrics", []):
+            written.add(next(iter(out)) if isinstance(out, dict) else out)
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    header = "".join(line for line in PARAMS.read_text().splitlines(keepends=True) if line.startswith("#"))
+    PARAMS.write_text(header + yaml.safe_dump(lift_params(), sort_keys=False, width=100))
