@@ -775,10 +775,10 @@ def _robosuite_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
     if bad:
         raise ConfigError(f"evaluate.conditions {bad} need clutter, which the robosuite Lift backend does not "
                           "place; use conditions [clean, ood1] with backend robosuite")
-    # The safe set's poses are the demo store's: the world must speak the same frame.
-    frame = (getattr(ds, "extra", None) or {}).get("robomimic", {}).get("frame", "world")  # (no store: the world)
+    # The safe set's poses are the demo store's: the world must speak the same frame (no store: nothing to check).
+    frame = (getattr(ds, "extra", None) or {}).get("robomimic", {}).get("frame", "world")
     want = "world" if frame == "world" else "object"
-    if cfg.robosuite.frame != want:
+    if ds is not None and cfg.robosuite.frame != want:
         raise ConfigError(f"{cfg.demos}: the demos' poses are in the {frame} frame but evaluate.robosuite.frame is "
                           f"{cfg.robosuite.frame!r}: set evaluate.robosuite.frame: {want}")
     if want == "object" and not frame.startswith("object (cube_pos, cube_quat"):
@@ -978,6 +978,10 @@ class Rollouts:
             from pipeline.demo_store import read_demo_store
 
             ds = read_demo_store(cfg.demos)
+        elif Path(cfg.demos).exists():
+            from pipeline.demo_store import read_demo_store
+
+            ds = read_demo_store(cfg.demos, load_images=False)  # the robosuite world checks the demos' frame
         self.backend = _tabletop_backend(cfg, ds) if cfg.backend == "tabletop" else _robosuite_backend(cfg, ds)
         own_policy = policy is None
         if policy is None:

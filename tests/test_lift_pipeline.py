@@ -46,6 +46,7 @@ OVERRIDES = {
     "evaluate.conditions": ["clean", "ood1"],  # the robosuite backend places no clutter yet
     "evaluate.modes": ["raw", "safe"],
     "evaluate.rollouts": 10,
+    "evaluate.world.horizon": 200,  # the scripted demos take 127 to 189 steps to lift the cube
 }
 
 

@@ -446,7 +446,7 @@ evaluate:
     gpus_per_worker: -1.0
     max_retries: 3
   world:
-    horizon: 50
+    horizon: 200
     v_max: 0.25
     w_max: 1.0
     success_pos_tol: 0.03
