@@ -1,9 +1,10 @@
 """Stage `robosuite_demos`: scripted robosuite Lift demos (physics, OSC_POSE) as a robomimic HDF5 file.
 
-The first stage of the robosuite Lift pipeline (`lift/dvc.yaml`); see `pipeline/robosuite_demos.py` for the
-scripted expert and the layout. Writes `out` (the robomimic file), `<out>.truth.json` (the simulator's K and
-camera mount, for checking and for `demos.camera.file`) and `report_dir/metrics.json` (demos, attempts,
-frames, the median rotation span, wall time).
+The first stage of the robosuite Lift pipeline (`docs/pipelines/lift.dvc.yaml`, copied to `lift/dvc.yaml`); see
+`pipeline/robosuite_demos.py` for the scripted expert and the layout. Writes `out` (the robomimic file),
+`<out>.truth.json` (the simulator's K and camera mount, for checking and for `demos.camera.file`),
+`<out>.mask.png` (the robot's pixels, for `sfm.mask.path` and `embed.static_mask_file`) and
+`report_dir/metrics.json` (demos, attempts, frames, the median rotation span, wall time).
 """
 
 from __future__ import annotations
