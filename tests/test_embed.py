@@ -207,7 +207,8 @@ def test_a_static_mask_file_replaces_the_detected_pixels(small_pipeline, tmp_pat
     want[-H // 4:, W // 4: 3 * W // 4] = True  # a gripper-like block at the bottom
     Image.fromarray(want.astype(np.uint8) * 255).save(tmp_path / "robot.png")
     out = run(dataclasses.replace(cfg, out_dir=tmp_path / "embed", static_mask_file=str(tmp_path / "robot.png"),
-                                  render_stride=5, min_auroc_far=0.0, max_rendering_gap=0.0))
+                                  render_stride=5, n_perturbed=10, n_step_views=10, min_auroc_far=0.0,
+                                  max_rendering_gap=0.0))
     recog = load_recog(out / "recog.npz")
     np.testing.assert_array_equal(recog.static_mask, want)
     train = np.concatenate([np.asarray(ds.episode(n).images) for n in ds.train])
