@@ -118,12 +118,17 @@ def quality_gate(res: SfmResult, cfg: SfmConfig, world_from_eef: dict[str, np.nd
     rate = res.registration_rate
     if rate < cfg.min_registration_rate:
         what = ("images observe triangulated points" if res.mode == "known_poses" else "images registered")
+        # Mapping without the mount needs views that share texture; with it, known_poses needs no registration.
+        instead = ("; or give the camera mount (demos.camera.eef_from_cam, or a demos.camera.file such as "
+                   "robosuite_demos' <out>.truth.json) and run sfm.mode known_poses, which triangulates from the "
+                   "robot's poses and registers nothing" if res.mode == "incremental" else "")
         raise SfmError(
             f"quality gate: only {rate:.0%} of {res.num_images} {what} (min_registration_rate = "
             f"{cfg.min_registration_rate:.0%}, mode {res.mode}). Try: features.upscale higher or "
             "features.peak_threshold lower (more keypoints), matching.pose_prior_neighbors higher or "
             "matching.method=exhaustive (more pairs), mapper.abs_pose_min_num_inliers lower, a smaller "
-            "frame_stride; or check that the frames share texture (textureless or blank views cannot register)")
+            f"frame_stride; or check that the frames share texture (textureless or blank views cannot register)"
+            f"{instead}")
     if res.mode == "incremental":
         # Inliers, RMSE (both scaled to the scene depth) and the hand-eye cross-check with OpenCV.
         model_from_cam = sfm_from_cam_poses(res.reconstruction)  # robot frame after the alignment

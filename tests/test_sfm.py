@@ -376,6 +376,22 @@ def test_unregistrable_frames_fail_quality_gate(sfm_demos: DemoDataset, tmp_path
     assert not (tmp_path / "sfm").exists()
 
 
+def test_an_unregistered_incremental_run_says_to_give_the_mount() -> None:
+    """Incremental mapping (no mount) that registers too few views names the way round it, known_poses with the
+    mount; a known_poses run that sees too little does not."""
+    from types import SimpleNamespace
+
+    from stages.sfm import quality_gate
+
+    res = SimpleNamespace(registration_rate=0.05, num_images=1327, mode="incremental")
+    with pytest.raises(SfmError, match=r"only 5% of 1327 images registered .*give the camera mount .*known_poses"):
+        quality_gate(res, SfmConfig(min_registration_rate=0.3), {})
+    res.mode = "known_poses"
+    with pytest.raises(SfmError, match="images observe triangulated points") as err:
+        quality_gate(res, SfmConfig(min_registration_rate=0.3), {})
+    assert "give the camera mount" not in str(err.value)
+
+
 def test_known_poses_needs_calibration(sfm_demos: DemoDataset, tmp_path: Path) -> None:
     store = _store(sfm_demos, tmp_path, eef_from_cam=None)
     with pytest.raises(SfmError, match="known_poses needs eef_from_cam"):
