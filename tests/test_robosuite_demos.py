@@ -80,7 +80,7 @@ def test_the_truth_is_the_worlds_camera_mount(lift_file) -> None:
 
 def test_the_robot_mask_covers_the_fingers_and_not_the_cube(lift_file) -> None:
     """<out>.mask.png: the robot's pixels in any frame, top row first. Checked against the frames themselves: the
-    hand's dark grey pixels are in it, the cube's red pixels before the grasp
+    hand's dark grey pixels are in it, the cube's red pixels in the first frames
     and the table's far pixels are not; sfm's mask reader takes the file."""
     from pipeline.masks import load_mask
     from pipeline.sources.common import CameraConfig
@@ -99,9 +99,11 @@ def test_the_robot_mask_covers_the_fingers_and_not_the_cube(lift_file) -> None:
         dark = (img[0].max(-1) < 90) & (np.ptp(img[0], axis=-1) < 25)
         dark[: 2 * cfg.height // 3] = False
         assert dark.sum() > 0.05 * dark.size and mask[dark].mean() > 0.9
-        before = img[: closed - 10]
-        red = (before[..., 0] > 120) & (before[..., 1] < 80) & (before[..., 2] < 80)  # the cube
-        assert red.any() and mask[red.any(0)].mean() < 0.05
+        # The cube in the first frames, far below the open fingers (near the grasp it sits where the closed
+        # fingers of later frames are, which the union mask rightly holds).
+        early = img[: min(10, closed)]
+        red = (early[..., 0] > 120) & (early[..., 1] < 80) & (early[..., 2] < 80)
+        assert red.any() and mask[red.any(0)].mean() < 0.02
     assert not mask[: cfg.height // 4].any()  # the far table, at the top of the image
 
 
