@@ -282,11 +282,25 @@ def static_pixels(images: np.ndarray, std_max: float = 3.0, min_frames: int = 10
     images = np.asarray(images)
     if images.shape[0] < min_frames:
         return None
-    # A strided subset keeps memory small; the gripper is static in every frame anyway.
-    sub = images[:: max(1, images.shape[0] // 200)].astype(np.float32)
+    sub = _frame_subset(images)
     mask = sub.std(axis=0).max(axis=-1) <= std_max
-    fill = np.median(sub, axis=0).round().clip(0, 255).astype(np.uint8)
-    return mask, fill
+    return mask, _median(sub)
+
+
+def median_fill(images: np.ndarray, min_frames: int = 10) -> np.ndarray | None:
+    """The per-pixel median [H, W, 3] uint8 of a moving camera's frames [N, H, W, 3] (what :func:`static_pixels`
+    fills its mask with); None when there are fewer than ``min_frames`` frames."""
+    images = np.asarray(images)
+    return None if images.shape[0] < min_frames else _median(_frame_subset(images))
+
+
+def _frame_subset(images: np.ndarray) -> np.ndarray:
+    # A strided subset keeps memory small; the gripper is static in every frame anyway.
+    return images[:: max(1, images.shape[0] // 200)].astype(np.float32)
+
+
+def _median(sub: np.ndarray) -> np.ndarray:
+    return np.median(sub, axis=0).round().clip(0, 255).astype(np.uint8)
 
 
 class RenderedViewEncoder:

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.world import WorldConfig, pose_error, push_pose, step_pose
-from safeset.conventions import make_pose, so3_exp, so3_log
+from safeset.conventions import invert_pose, make_pose, so3_exp, so3_log
 from safeset.errors import ConfigError
 
 QUAT_KEYS = ("robot0_eef_quat", "robot0_eef_quat_site")
@@ -197,6 +197,7 @@ class RobosuiteWorld:
         self._set_q(self._home_q)
         self._home_R = self._eef()[:3, :3]
         self._F = np.eye(4)  # world_from_frame: the identity, or the cube's pose at the episode's start
+        self._F_inv = np.eye(4)  # its inverse, set with it (read every step)
         self._grasp_w = np.eye(4)
         self.ik_error, self.max_ik_error = (0.0, 0.0), (0.0, 0.0)
         self._pose_w = self._eef()
@@ -207,12 +208,12 @@ class RobosuiteWorld:
     @property
     def world_from_eef(self) -> np.ndarray:
         """The eef pose [4, 4] in the world's frame (:attr:`RobosuiteConfig.frame`)."""
-        return np.linalg.inv(self._F) @ self._pose_w
+        return self._F_inv @ self._pose_w
 
     @property
     def grasp(self) -> np.ndarray:
         """This episode's grasp pose [4, 4] in the world's frame (see the class docstring)."""
-        return np.linalg.inv(self._F) @ self._grasp_w
+        return self._F_inv @ self._grasp_w
 
     def _to_world(self, twist: np.ndarray) -> np.ndarray:
         R = self._F[:3, :3]
@@ -244,6 +245,7 @@ class RobosuiteWorld:
         self._grasp_w = make_pose(grasp_orientation(self._home_R, cube_R), np.asarray(self.d.xpos[cube], float))
         if self.rs_cfg.frame == "object":
             self._F = make_pose(cube_R, np.asarray(self.d.xpos[cube], float))
+            self._F_inv = invert_pose(self._F)
 
     def _solve_ik(self, target: np.ndarray) -> None:
         """Set the arm joints so that the eef reaches ``target`` [4, 4] (damped least squares, joint limits)."""
@@ -288,7 +290,7 @@ class RobosuiteWorld:
         self._new_grasp()
         start = self._eef()
         if not ood:
-            return np.linalg.inv(self._F) @ start
+            return self._F_inv @ start
         home_q = self.d.qpos[self._qpos].copy()
         for _ in range(_OOD_TRIES):  # only starts the arm can reach: IK must converge to them
             direction = rng.normal(size=3)
@@ -301,7 +303,7 @@ class RobosuiteWorld:
             cand = make_pose(rot @ start[:3, :3], start[:3, 3] + offset)
             self._solve_ik(cand)
             if self._converged():
-                return np.linalg.inv(self._F) @ cand
+                return self._F_inv @ cand
             self._set_q(home_q)
         raise RuntimeError(f"robosuite: no reachable OOD start in {_OOD_TRIES} tries; lower "
                            f"robosuite.ood_start_offset {self.rs_cfg.ood_start_offset}")
@@ -391,7 +393,7 @@ class RobosuiteWorld:
     def eef_from_cam(self) -> np.ndarray:
         """The camera mount [4, 4] in OpenCV axes (MuJoCo cameras look along -z with y up)."""
         self._mj.mj_forward(self.m, self.d)
-        return np.linalg.inv(self._eef()) @ world_from_camera(self.d, self._cam)
+        return invert_pose(self._eef()) @ world_from_camera(self.d, self._cam)
 
     def close(self) -> None:
         """Free the renderer."""

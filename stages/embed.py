@@ -210,6 +210,7 @@ def make_renderer(cfg: EmbedConfig, ds):
 
 
 SPLIT_CODES = {"train": 0, "calib": 1, "test": 2}
+MIN_FILL_FRAMES = 10  # train frames the static pixels' test and fill need (fewer: nothing is pasted)
 
 
 def run(cfg: EmbedConfig) -> Path:
@@ -225,6 +226,7 @@ def run(cfg: EmbedConfig) -> Path:
         calibrate,
         fit_gaussian,
         lattice_step_poses,
+        median_fill,
         perturbed_poses,
         static_pixels,
     )
@@ -260,11 +262,16 @@ def run(cfg: EmbedConfig) -> Path:
     log.info("fitted %d-d Gaussian on %d train frames (Ledoit-Wolf shrinkage %.3f)", stats.mean.size, stats.n,
              stats.shrinkage)
 
-    static = static_pixels(real_imgs_a[is_train], cfg.static_std_max) if cfg.composite_static else None
-    mask, fill = static if static is not None else (None, None)
     mask_file = outside_input(cfg.static_mask_file)
-    if mask_file is not None and fill is not None:
-        mask = load_mask(mask_file, ds.image_size)  # the robot's pixels; the fill stays the frames' median
+    if mask_file is not None:  # the robot's pixels, filled with the frames' median
+        mask, fill = load_mask(mask_file, ds.image_size), median_fill(real_imgs_a[is_train], MIN_FILL_FRAMES)
+        if fill is None:
+            raise ConfigError(f"embed.static_mask_file {mask_file}: the {int(is_train.sum())} train frames are too few "
+                              f"for its fill (the frames' per-pixel median needs >= {MIN_FILL_FRAMES})")
+    else:
+        static = static_pixels(real_imgs_a[is_train], cfg.static_std_max, MIN_FILL_FRAMES) if cfg.composite_static \
+            else None
+        mask, fill = static if static is not None else (None, None)
     recog = Recog(stats=stats, calibration=calibrate(np.ones(2), "paper"), encoder=encoder.info(),
                   static_mask=mask, static_fill=fill)
 

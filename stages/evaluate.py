@@ -776,12 +776,13 @@ def _robosuite_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
         raise ConfigError(f"evaluate.conditions {bad} need clutter, which the robosuite Lift backend does not "
                           "place; use conditions [clean, ood1] with backend robosuite")
     # The safe set's poses are the demo store's: the world must speak the same frame (no store: nothing to check).
-    frame = (getattr(ds, "extra", None) or {}).get("robomimic", {}).get("frame", "world")
+    rm = (getattr(ds, "extra", None) or {}).get("robomimic", {})
+    frame = rm.get("frame", "world")
     want = "world" if frame == "world" else "object"
     if ds is not None and cfg.robosuite.frame != want:
         raise ConfigError(f"{cfg.demos}: the demos' poses are in the {frame} frame but evaluate.robosuite.frame is "
                           f"{cfg.robosuite.frame!r}: set evaluate.robosuite.frame: {want}")
-    if want == "object" and not frame.startswith("object (cube_pos, cube_quat"):
+    if want == "object" and (rm.get("object_pos_key"), rm.get("object_quat_key")) != ("cube_pos", "cube_quat"):
         raise ConfigError(f"{cfg.demos}: the demos' poses are in the {frame} frame; the robosuite world's object frame "
                           "is the cube's (demos.robomimic.object_pos_key: cube_pos, object_quat_key: cube_quat)")
     world = RobosuiteWorld(cfg.robosuite, cfg.world)

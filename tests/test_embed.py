@@ -213,9 +213,33 @@ def test_a_static_mask_file_replaces_the_detected_pixels(small_pipeline, tmp_pat
     np.testing.assert_array_equal(recog.static_mask, want)
     train = np.concatenate([np.asarray(ds.episode(n).images) for n in ds.train])
     np.testing.assert_array_equal(recog.static_fill, static_pixels(train, cfg.static_std_max)[1])
+    sub = train[:: max(1, len(train) // 200)].astype(np.float32)  # the documented strided subset's median
+    np.testing.assert_array_equal(recog.static_fill, np.median(sub, axis=0).round().astype(np.uint8))
     m = json.loads((out / "metrics.json").read_text())
     assert m["static_mask_source"] == "file" and m["static_mask_fraction"] == round(float(want.mean()), 4)
     assert json.loads((cfg.out_dir / "metrics.json").read_text())["static_mask_source"] == "detected"
     assert not np.array_equal(load_recog(recog_path).static_mask, want)
     with pytest.raises(ConfigError, match="composite_static is false"):
         EmbedConfig(static_mask_file=str(tmp_path / "robot.png"), composite_static=False)
+
+
+def test_a_static_mask_file_with_too_few_frames_for_its_fill_is_an_error(small_pipeline, tmp_path: Path,
+                                                                          monkeypatch) -> None:
+    """A given mask is never silently dropped: too few train frames for the median fill is one error naming the
+    file and the counts, and nothing is written."""
+    import dataclasses
+
+    from PIL import Image
+
+    import stages.embed as embed
+    from pipeline.demo_store import read_demo_store
+    from pipeline.recog import median_fill
+
+    cfg, _ = small_pipeline
+    W, H = read_demo_store(cfg.demos).image_size
+    Image.fromarray(np.full((H, W), 255, np.uint8)).save(tmp_path / "robot.png")
+    monkeypatch.setattr(embed, "MIN_FILL_FRAMES", 10**6)
+    with pytest.raises(ConfigError, match=r"robot.png: the \d+ train frames are too few .* >= 1000000"):
+        embed.run(dataclasses.replace(cfg, out_dir=tmp_path / "embed", static_mask_file=str(tmp_path / "robot.png")))
+    assert not (tmp_path / "embed").exists()
+    assert median_fill(np.zeros((9, 4, 4, 3), np.uint8)) is None and median_fill(np.zeros((10, 4, 4, 3))).shape == (4, 4, 3)

@@ -220,7 +220,8 @@ def test_the_object_frame_world_speaks_the_cubes_frame() -> None:
 def test_evaluate_needs_the_demos_frame() -> None:
     """evaluate.robosuite.frame must be the demo store's: object-frame demos in a world-frame world (or the other
     way round, or another object's frame) are one clear error before any simulator starts."""
-    obj = SimpleNamespace(extra={"robomimic": {"frame": "object (cube_pos, cube_quat at the first frame)"}})
+    obj = SimpleNamespace(extra={"robomimic": {"frame": "object (cube_pos, cube_quat at the first frame)",
+                                               "object_pos_key": "cube_pos", "object_quat_key": "cube_quat"}})
     cfg = evaluate.EvaluateConfig(backend="robosuite", conditions=("clean",))
     with pytest.raises(ConfigError, match="set evaluate.robosuite.frame: object"):
         evaluate._robosuite_backend(cfg, obj)
@@ -229,6 +230,7 @@ def test_evaluate_needs_the_demos_frame() -> None:
     world_demos = SimpleNamespace(extra={"robomimic": {"frame": "world"}})
     with pytest.raises(ConfigError, match="set evaluate.robosuite.frame: world"):
         evaluate._robosuite_backend(replace(cfg, robosuite=replace(cfg.robosuite, frame="object")), world_demos)
-    other = SimpleNamespace(extra={"robomimic": {"frame": "object (peg_pos, peg_quat at the first frame)"}})
+    other = SimpleNamespace(extra={"robomimic": {"frame": "object (peg_pos, peg_quat at the first frame)",
+                                                 "object_pos_key": "peg_pos", "object_quat_key": "peg_quat"}})
     with pytest.raises(ConfigError, match="the cube's"):
         evaluate._robosuite_backend(replace(cfg, robosuite=replace(cfg.robosuite, frame="object")), other)

@@ -96,6 +96,7 @@ def test_object_frame_puts_each_demos_poses_relative_to_its_object(source):
             placed[name] = (pos[0], Rotation.from_quat(quat[0]))
     ds = read(path, RobomimicConfig(object_pos_key="cube_pos", object_quat_key="cube_quat"))
     assert ds.extra["robomimic"]["frame"].startswith("object (cube_pos, cube_quat")
+    assert (ds.extra["robomimic"]["object_pos_key"], ds.extra["robomimic"]["object_quat_key"]) == ("cube_pos", "cube_quat")
     for ep in ds.episodes:
         tr, (p0, R0) = truths[ep.name], placed[ep.name]
         want_p = R0.inv().apply(tr.pos - p0)

@@ -183,6 +183,9 @@ def read_robomimic(path: Path, cfg: RobomimicConfig, camera: CameraConfig) -> De
             # The frame the eef poses are stored in: MuJoCo's world, or the object's at each demo's first frame.
             "frame": (f"object ({cfg.object_pos_key}, {cfg.object_quat_key} at the first frame)"
                       if cfg.object_pos_key else "world"),
+            # The same, as data (for readers of the store; empty in the world frame).
+            "object_pos_key": cfg.object_pos_key,
+            "object_quat_key": cfg.object_quat_key,
         }},
     )
     validate_dataset(ds, file=path, allow_unassigned=True)
