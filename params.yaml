@@ -93,6 +93,7 @@ demos:
     fovy_deg: 75.0
     object_pos_key: ''
     object_quat_key: ''
+    object_frame_actions: false
   lerobot:
     image_key: ''
     state_key: observation.state
@@ -409,6 +410,12 @@ evaluate:
     ik_damping: 0.001
     control: kinematic
     frame: world
+    actions_frame: as_recorded
+    clutter:
+    - cube
+    novel_objects:
+    - can
+    - lemon
   conditions:
   - clean
   - cluttered

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.robosuite_objects import check_distractors, make_lift, render
 from pipeline.world import WorldConfig, pose_error, push_pose, step_pose
 from safeset.conventions import invert_pose, make_pose, so3_exp, so3_log
 from safeset.errors import ConfigError
@@ -107,10 +108,23 @@ class RobosuiteConfig:
     """The frame poses and twists are spoken in: "world" (MuJoCo's, as the robomimic reader stores poses by
     default) or "object" (the cube's pose when the episode starts, as the reader stores them with
     ``demos.robomimic.object_pos_key: cube_pos`` / ``object_quat_key: cube_quat``)."""
+    actions_frame: str = "as_recorded"
+    """osc: the axes of the policy's delta-pose actions: "as_recorded" (the robot base's, as robomimic records
+    them) or "object" (the frame's, as the reader stores them with ``demos.robomimic.object_frame_actions``)."""
+    clutter: tuple[str, ...] = ("cube",)
+    """The cluttered condition's distractors (:data:`pipeline.robosuite_objects.DISTRACTORS`): a second cube."""
+    novel_objects: tuple[str, ...] = ("can", "lemon")
+    """OOD-II and OOD-III's distractors: objects no demo showed."""
 
     def __post_init__(self) -> None:
         if self.frame not in FRAMES:
             raise ConfigError(f"robosuite.frame must be one of {list(FRAMES)}, got {self.frame!r}")
+        if self.actions_frame not in ("as_recorded", "object"):
+            raise ConfigError(f"robosuite.actions_frame must be as_recorded or object, got {self.actions_frame!r}")
+        if self.actions_frame == "object" and self.frame != "object":
+            raise ConfigError("robosuite.actions_frame 'object' needs robosuite.frame 'object'")
+        self.clutter = check_distractors(self.clutter, "robosuite.clutter")
+        self.novel_objects = check_distractors(self.novel_objects, "robosuite.novel_objects")
         if self.control not in CONTROLS:
             raise ConfigError(f"robosuite.control must be one of {list(CONTROLS)}, got {self.control!r}")
         if self.quat_key not in QUAT_KEYS:
@@ -142,7 +156,7 @@ class RobosuiteWorld:
         ik_error: (m, rad) residual of the last IK solve; ``max_ik_error`` the largest since :meth:`reset`.
     """
 
-    def __init__(self, cfg: RobosuiteConfig, world_cfg: WorldConfig):
+    def __init__(self, cfg: RobosuiteConfig, world_cfg: WorldConfig, distractors: tuple[str, ...] = ()):
         os.environ.setdefault("MUJOCO_GL", "egl")
         try:
             import mujoco
@@ -158,10 +172,14 @@ class RobosuiteWorld:
             from robosuite.controllers import load_composite_controller_config
 
             extra["controller_configs"] = load_composite_controller_config(controller="BASIC", robot=cfg.robot)
-        self.env: Any = robosuite.make(
-            cfg.env_name, robots=cfg.robot, has_renderer=False, has_offscreen_renderer=True, use_camera_obs=False,
-            camera_names=cfg.camera, camera_heights=cfg.height, camera_widths=cfg.width,
-            control_freq=cfg.control_freq, hard_reset=False, seed=cfg.env_seed, **extra)
+        kwargs = dict(robots=cfg.robot, has_renderer=False, has_offscreen_renderer=True, use_camera_obs=False,
+                      camera_names=cfg.camera, camera_heights=cfg.height, camera_widths=cfg.width,
+                      control_freq=cfg.control_freq, hard_reset=False, seed=cfg.env_seed, **extra)
+        self.distractors = check_distractors(distractors, "robosuite world")
+        if self.distractors and cfg.env_name != "Lift":
+            raise ConfigError(f"robosuite: distractors {list(self.distractors)} are placed in Lift only, not "
+                              f"{cfg.env_name}")
+        self.env: Any = make_lift(self.distractors, **kwargs) if self.distractors else robosuite.make(cfg.env_name, **kwargs)
         self.env.reset()
         robot = self.env.robots[0]
         arm = robot.arms[0]
@@ -321,7 +339,7 @@ class RobosuiteWorld:
     def observe(self) -> np.ndarray:
         """The eye-in-hand image, uint8 [H, W, 3], top row first (robosuite renders bottom row first)."""
         self._mj.mj_forward(self.m, self.d)
-        img = self.env.sim.render(width=self.rs_cfg.width, height=self.rs_cfg.height, camera_name=self.rs_cfg.camera)
+        img = render(self.env, width=self.rs_cfg.width, height=self.rs_cfg.height, camera_name=self.rs_cfg.camera)
         return np.ascontiguousarray(img[::-1])
 
     @property
@@ -340,8 +358,11 @@ class RobosuiteWorld:
         a = np.asarray(action, float)
         if self.rs_cfg.control != "osc":
             return a
+        u = a[:6] * self.out_max / self.dt
+        if self.rs_cfg.actions_frame == "object":  # already in the frame's axes
+            return np.concatenate([u, a[6:]])
         # robomimic's deltas are in the robot's base (the world's axes): into the frame's axes.
-        return np.concatenate([self._to_frame(a[:6] * self.out_max / self.dt), a[6:]])
+        return np.concatenate([self._to_frame(u), a[6:]])
 
     def gripper_state(self, command: np.ndarray) -> np.ndarray:
         """What the policy observes of the gripper: osc, the finger joints (``robot0_gripper_qpos``);

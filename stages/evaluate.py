@@ -3,9 +3,11 @@
 World (``backend``): "tabletop", the embedded synthetic tabletop with a kinematic eef and the wrist camera
 rendered each step (:mod:`pipeline.world`; ray cast through the demo store's lens, a fisheye's rays for a fisheye
 camera, so the policy sees the images it was trained on); or "robosuite", the optional robosuite Lift backend
-(:mod:`pipeline.robosuite_world`, the ``sim`` extra) with the same kinematic twist semantics. Conditions:
+(:mod:`pipeline.robosuite_world`, the ``sim`` extra; kinematic twists or robosuite's OSC and physics). Conditions:
 clean; cluttered (a distractor cube of the same shape and another colour); OOD-I (starts outside the
-demos' start distribution plus a mid-trajectory push); OOD-II (novel distractor objects); OOD-III (both).
+demos' start distribution plus a mid-trajectory push); OOD-II (novel distractor objects); OOD-III (both). In
+robosuite the distractors are robosuite objects on a ring around the cube (:mod:`pipeline.robosuite_objects`:
+a green cube; a can and a lemon).
 
 Modes (``modes``), on the same start seeds: ``raw`` (the policy alone); ``monitor`` (the image-monitor
 baseline of :mod:`pipeline.monitor`: the robot stops, zero twist, while the Mahalanobis D^2 of the live
@@ -771,10 +773,6 @@ def _tabletop_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
 def _robosuite_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
     from pipeline.robosuite_world import RobosuiteWorld
 
-    bad = sorted(set(cfg.conditions) - {"clean", "ood1"})
-    if bad:
-        raise ConfigError(f"evaluate.conditions {bad} need clutter, which the robosuite Lift backend does not "
-                          "place; use conditions [clean, ood1] with backend robosuite")
     # The safe set's poses are the demo store's: the world must speak the same frame (no store: nothing to check).
     rm = (getattr(ds, "extra", None) or {}).get("robomimic", {})
     frame = rm.get("frame", "world")
@@ -785,14 +783,29 @@ def _robosuite_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
     if want == "object" and (rm.get("object_pos_key"), rm.get("object_quat_key")) != ("cube_pos", "cube_quat"):
         raise ConfigError(f"{cfg.demos}: the demos' poses are in the {frame} frame; the robosuite world's object frame "
                           "is the cube's (demos.robomimic.object_pos_key: cube_pos, object_quat_key: cube_quat)")
-    world = RobosuiteWorld(cfg.robosuite, cfg.world)
+    actions_frame = rm.get("actions_frame", "as_recorded")
+    if ds is not None and cfg.robosuite.actions_frame != actions_frame:
+        raise ConfigError(f"{cfg.demos}: the demos' actions are in the {actions_frame!r} axes but "
+                          f"evaluate.robosuite.actions_frame is {cfg.robosuite.actions_frame!r}: set it to "
+                          f"{actions_frame!r}")
+    # One world per set of distractors (robosuite builds its model once): clean and OOD-I share the plain Lift.
+    distractors = {"clean": (), "ood1": (), "cluttered": cfg.robosuite.clutter, "ood2": cfg.robosuite.novel_objects,
+                   "ood3": cfg.robosuite.novel_objects}
+    worlds: dict[tuple[str, ...], RobosuiteWorld] = {}
+
+    def world_for(cond: str) -> RobosuiteWorld:
+        key = distractors[cond]
+        if key not in worlds:
+            worlds[key] = RobosuiteWorld(cfg.robosuite, cfg.world, distractors=key)
+        return worlds[key]
 
     def episode(cond: str, seed: int) -> Episode:
         r_start, _, r_push = _streams(seed)
-        start = world.sample_start(r_start, ood=cond == "ood1")
-        return Episode(seed, world, start, _push(r_push, cfg) if cond == "ood1" else None)
+        world, ood = world_for(cond), cond in ("ood1", "ood3")
+        start = world.sample_start(r_start, ood=ood)
+        return Episode(seed, world, start, _push(r_push, cfg) if ood else None)
 
-    return Backend(episode, world.dt, False, None)
+    return Backend(episode, world_for(cfg.conditions[0]).dt, False, None)
 
 
 def invariance(runs: list[dict], ss: Any, direct_states: int, scorer: Any, seed: int) -> dict:

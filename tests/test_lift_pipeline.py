@@ -30,6 +30,7 @@ OVERRIDES = {
     "demos.camera.file": "inputs/lift.hdf5.truth.json",  # the simulator's K and mount: what a robosuite user has
     "demos.robomimic.object_pos_key": "cube_pos",  # robosuite places the cube anew every episode
     "demos.robomimic.object_quat_key": "cube_quat",
+    "demos.robomimic.object_frame_actions": True,  # the actions in the poses' frame: the cube's yaw is random
     "sfm.mode": "known_poses",  # the mount is given and the check trusts it (ratio 1.5)
     "sfm.mask.source": "file",  # the robot's pixels: the fingers close, the table is textureless
     "sfm.mask.path": "inputs/lift.hdf5.mask.png",
@@ -41,9 +42,10 @@ OVERRIDES = {
     "evaluate.backend": "robosuite",
     "evaluate.robosuite.control": "osc",  # robosuite's OSC_POSE and physics
     "evaluate.robosuite.frame": "object",  # the demos' frame
+    "evaluate.robosuite.actions_frame": "object",  # and their actions'
+    "evaluate.executor": "ray",  # both cores: one robosuite world per worker
     "evaluate.robosuite.width": 128,
     "evaluate.robosuite.height": 128,
-    "evaluate.conditions": ["clean", "ood1"],  # the robosuite backend places no clutter yet
     "evaluate.modes": ["raw", "safe"],
     "evaluate.rollouts": 10,
     "evaluate.world.horizon": 200,  # the scripted demos take 127 to 189 steps to lift the cube

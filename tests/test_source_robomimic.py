@@ -104,6 +104,22 @@ def test_object_frame_puts_each_demos_poses_relative_to_its_object(source):
         np.testing.assert_allclose(ep.world_from_eef[:, :3, 3], want_p, atol=1e-12)
         np.testing.assert_allclose(ep.world_from_eef[:, :3, :3], want_R, atol=1e-12)
     assert read(path).extra["robomimic"]["frame"] == "world"
+    assert ds.extra["robomimic"]["actions_frame"] == "as_recorded"
+    # object_frame_actions: OSC_POSE's delta position and rotation vector turned into the object's axes (R0^T a);
+    # the gripper and any later entries as recorded.
+    turned = read(path, RobomimicConfig(object_pos_key="cube_pos", object_quat_key="cube_quat", object_frame_actions=True))
+    assert turned.extra["robomimic"]["actions_frame"] == "object"
+    for ep, ep0 in zip(turned.episodes, ds.episodes):
+        a, (_, R0) = truths[ep.name].actions, placed[ep.name]
+        assert a.shape[1] > 6
+        np.testing.assert_allclose(ep.actions[:, :3], R0.inv().apply(a[:, :3]), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(ep.actions[:, 3:6], R0.inv().apply(a[:, 3:6]), rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(ep.actions[:, 6:], ep0.actions[:, 6:])
+        np.testing.assert_array_equal(ep.world_from_eef, ep0.world_from_eef)
+    with pytest.raises(ConfigError, match="needs the object's frame"):
+        RobomimicConfig(object_frame_actions=True)
+    with pytest.raises(ConfigError, match="needs the actions"):
+        RobomimicConfig(object_pos_key="cube_pos", object_quat_key="cube_quat", object_frame_actions=True, action_key="")
     with pytest.raises(ConfigError, match="set together"):
         RobomimicConfig(object_pos_key="cube_pos")
     with pytest.raises(DemoError) as e:

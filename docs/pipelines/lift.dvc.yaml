@@ -15,7 +15,8 @@
 stages:
   robosuite_demos:
     cmd: python -m stages.robosuite_demos
-    deps: [../stages/robosuite_demos.py, ../pipeline/robosuite_demos.py, ../pipeline/robosuite_world.py]
+    deps: [../stages/robosuite_demos.py, ../pipeline/robosuite_demos.py, ../pipeline/robosuite_world.py,
+           ../pipeline/robosuite_objects.py]
     params: [robosuite_demos]
     outs:
       - inputs/lift.hdf5

@@ -116,6 +116,7 @@ demos:
     fovy_deg: 75.0
     object_pos_key: cube_pos
     object_quat_key: cube_quat
+    object_frame_actions: true
   lerobot:
     image_key: ''
     state_key: observation.state
@@ -426,9 +427,18 @@ evaluate:
     ik_damping: 0.001
     control: osc
     frame: object
+    actions_frame: object
+    clutter:
+    - cube
+    novel_objects:
+    - can
+    - lemon
   conditions:
   - clean
+  - cluttered
   - ood1
+  - ood2
+  - ood3
   modes:
   - raw
   - safe
@@ -437,7 +447,7 @@ evaluate:
   batched: true
   batch_size: 32
   render_ahead: true
-  executor: local
+  executor: ray
   ray:
     address: ''
     num_cpus: 0

@@ -94,6 +94,11 @@ class RobomimicConfig:
     the splat and the safe set need. Empty: MuJoCo's world frame."""
     object_quat_key: str = ""
     """Observation key of the object's orientation [T, 4], (x, y, z, w) (Lift: ``cube_quat``)."""
+    object_frame_actions: bool = False
+    """With the object's frame: also turn each action's first six entries, robomimic's OSC_POSE delta (position,
+    then rotation vector, in the robot base's axes, which are the world's in robosuite), into the object frame's
+    axes, so that actions and poses speak one frame (a policy trained on them then acts in the object's axes;
+    evaluate's robosuite world turns them back). The store records it (``extra.robomimic.actions_frame``)."""
 
     def __post_init__(self) -> None:
         if not self.camera_key:
@@ -107,6 +112,10 @@ class RobomimicConfig:
         if bool(self.object_pos_key) != bool(self.object_quat_key):
             raise ConfigError("robomimic.object_pos_key and object_quat_key are set together (the object's frame needs "
                               f"both), got {self.object_pos_key!r} and {self.object_quat_key!r}")
+        if self.object_frame_actions and not self.object_pos_key:
+            raise ConfigError("robomimic.object_frame_actions needs the object's frame (object_pos_key, object_quat_key)")
+        if self.object_frame_actions and not self.action_key:
+            raise ConfigError("robomimic.object_frame_actions needs the actions (action_key is empty)")
 
 
 
@@ -186,6 +195,8 @@ def read_robomimic(path: Path, cfg: RobomimicConfig, camera: CameraConfig) -> De
             # The same, as data (for readers of the store; empty in the world frame).
             "object_pos_key": cfg.object_pos_key,
             "object_quat_key": cfg.object_quat_key,
+            # The axes of the actions' delta pose: as recorded (the robot base's), or the object frame's.
+            "actions_frame": "object" if cfg.object_frame_actions else "as_recorded",
         }},
     )
     validate_dataset(ds, file=path, allow_unassigned=True)
@@ -329,7 +340,16 @@ def _read_demo(data: h5py.Group, name: str, cfg: RobomimicConfig, freq: float, p
 
     world_from_eef = pose_from_pos_quat(pos, quat)
     if cfg.object_pos_key:
-        world_from_eef = invert_pose(_object_pose(demo, cfg, path, name, T)) @ world_from_eef
+        world_from_object = _object_pose(demo, cfg, path, name, T)
+        world_from_eef = invert_pose(world_from_object) @ world_from_eef
+        if cfg.object_frame_actions:
+            if actions.shape[1] < 6:
+                raise DemoError(f"object_frame_actions turns OSC_POSE's 6-D delta pose, but the actions have "
+                                f"{actions.shape[1]} entries", file=path, episode=name, key=cfg.action_key)
+            R = world_from_object[:3, :3]
+            actions = actions.copy()
+            actions[:, :3] = actions[:, :3] @ R  # R^T a, row by row
+            actions[:, 3:6] = actions[:, 3:6] @ R
 
     return Episode(
         name=name,
