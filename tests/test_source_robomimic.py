@@ -125,6 +125,10 @@ def test_object_frame_puts_each_demos_poses_relative_to_its_object(source):
     with pytest.raises(DemoError) as e:
         read(path, RobomimicConfig(object_pos_key="cube_pos", object_quat_key="cube_rot"))
     check_demo_error(e.value, path, episode="demo_0", key="obs/cube_rot")
+    edit(path, lambda f: replace(f, "data/demo_2/actions", truths["demo_2"].actions[:, :4]))  # not a delta pose
+    with pytest.raises(DemoError, match="the actions have 4 entries") as e:
+        read(path, RobomimicConfig(object_pos_key="cube_pos", object_quat_key="cube_quat", object_frame_actions=True))
+    check_demo_error(e.value, path, episode="demo_2", key="actions")
 
 
 def test_no_flip_keeps_stored_rows(source):
