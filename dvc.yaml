@@ -242,6 +242,7 @@ stages:
       - pipeline/images.py
       - pipeline/world.py
       - pipeline/robosuite_world.py
+      - pipeline/robosuite_objects.py
       - pipeline/synthetic.py
       - pipeline/policy.py
       - pipeline/lerobot_policy.py
