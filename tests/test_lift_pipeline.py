@@ -24,7 +24,7 @@ STAGES = ("robosuite_demos", "demos", "sfm", "splat", "policy", "embed", "score"
 # Where lift.params.yaml departs from the root params.yaml (dotted keys), and why (README "robosuite Lift").
 OVERRIDES = {
     "robosuite_demos.demos.out": "inputs/lift.hdf5",  # collected by the first stage
-    "robosuite_demos.demos.n_demos": 12,
+    "robosuite_demos.demos.n_demos": 40,  # the BC policy needs them (12: validation loss 0.887, it never lifts)
     "demos.source": "robomimic",
     "demos.path": "inputs/lift.hdf5",
     "demos.camera.file": "inputs/lift.hdf5.truth.json",  # the simulator's K and mount: what a robosuite user has
@@ -37,6 +37,9 @@ OVERRIDES = {
     "sfm.min_registration_rate": 0.3,  # poses are known; the table has no points to see
     "splat.background_from_frames": True,  # the white table behind the Gaussians
     "embed.static_mask_file": "inputs/lift.hdf5.mask.png",
+    "policy.train.steps": 1500,  # 30 min on one core: validation loss 0.62 end to end
+    "policy.train.head_steps": 1000,
+    "policy.train.log_every": 100,
     "score.scoring.max_renders": 20000,
     "score.scoring.false_inside_target": 0.05,  # issue 14's lattice limit: 0.02 has no tau (as the fisheye variant)
     "evaluate.backend": "robosuite",

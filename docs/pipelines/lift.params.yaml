@@ -4,7 +4,7 @@
 robosuite_demos:
   demos:
     out: inputs/lift.hdf5
-    n_demos: 12
+    n_demos: 40
     width: 128
     height: 128
     control_freq: 20.0
@@ -224,14 +224,14 @@ policy:
     - rotation
     - gripper
   train:
-    steps: 200
+    steps: 1500
     batch_size: 32
     lr: 0.0003
-    head_steps: 100
+    head_steps: 1000
     head_batch_size: 128
     head_lr: 0.0003
     weight_decay: 0.0001
-    log_every: 20
+    log_every: 100
     seed: 0
     threads: 1
 embed:
