@@ -41,7 +41,7 @@ OVERRIDES = {
     "policy.train.head_steps": 1000,
     "policy.train.log_every": 100,
     "score.scoring.max_renders": 20000,
-    "score.scoring.false_inside_target": 0.05,  # issue 14's lattice limit: 0.02 has no tau (as the fisheye variant)
+    "score.scoring.false_inside_target": 0.1,  # issue 14's lattice limit: no tau at 0.05 on these 40 demos (12: none at 0.02)
     "evaluate.backend": "robosuite",
     "evaluate.robosuite.control": "osc",  # robosuite's OSC_POSE and physics
     "evaluate.robosuite.frame": "object",  # the demos' frame

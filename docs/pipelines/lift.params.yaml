@@ -371,7 +371,7 @@ score:
     seed: 0
     n_probes: 3000
     probe_band: 0.15
-    false_inside_target: 0.05
+    false_inside_target: 0.1
     boundary_band: 0.05
     max_margin: 0.3
   backend: local
