@@ -363,7 +363,7 @@ score:
     coarse_radius: 1
     refine_band: 0.3
     max_refine_rounds: 20
-    max_renders: 20000
+    max_renders: 45000
     unresolved: outside
     chunk_size: 64
     n_verify: 200
