@@ -634,6 +634,5 @@ def test_robosuite_lift_world_with_filter(tmp_path) -> None:
         for r in rec["rollouts"][cond]["safe"]:
             h = np.asarray(r["h"])
             assert np.all(h[np.asarray(r["counted"], bool)] >= -IK_TOL)
-    with pytest.raises(ConfigError, match="clutter"):
-        evaluate.run(replace(cfg, conditions=("clean", "cluttered")), policy=Descend(), safe_set=Floor())
+    # The cluttered and novel-object conditions run in worlds of their own (tests/test_robosuite_objects.py).
 
