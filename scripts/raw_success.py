@@ -1,0 +1,80 @@
+"""Closed-loop success of the trained policy alone (mode raw), before any safe set: what the evaluate stage's raw
+column would say, for a pipeline whose score stage stops at its gate.
+
+The evaluate stage needs the safe-set artifact even for its raw column (it records every state's h). When the score
+stage refuses to ship one (issue 14's lattice limit), this runs the same rollouts without it: the evaluate config of
+``params.yaml`` (world, robosuite settings, conditions, seed set, rollouts), the policy in ``evaluate.policy``, the
+demo store's frame check, :func:`stages.evaluate.rollout` in mode raw, and the stage's Wilson intervals. h is not
+recorded (NaN). Conditions split over ``--workers`` processes (robosuite: one simulator per process).
+
+Usage, in the pipeline's folder (e.g. ``lift/`` after ``dvc repro lift/dvc.yaml:policy``):
+    python ../scripts/raw_success.py [--workers 2] [--out artifacts/eval_raw.json]
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from stages import evaluate
+from stages.common import load_params, setup_logging
+
+
+@dataclass
+class RawSuccessConfig:
+    workers: int = 2
+    """Processes; each runs whole conditions."""
+    out: Path = Path("artifacts/eval_raw.json")
+    """Where the per-condition successes, intervals and wall times go."""
+
+
+class _NoSafeSet:
+    """Stands in for the artifact in mode raw: h is not known (NaN)."""
+
+    def h(self, pos: np.ndarray, quat: np.ndarray) -> float:
+        return float("nan")
+
+
+def _condition(cond: str) -> dict:
+    cfg = load_params(evaluate.EvaluateConfig, "evaluate")
+    from pipeline.demo_store import read_demo_store
+
+    ds = read_demo_store(cfg.demos, load_images=False)
+    backend = (evaluate._robosuite_backend(cfg, ds) if cfg.backend == "robosuite"
+               else evaluate._tabletop_backend(cfg, ds))
+    agent = evaluate.Agent(evaluate.load_policy(cfg.policy))
+    t0, wins = time.perf_counter(), []
+    for seed in cfg.seeds:
+        ep = backend.episode(cond, seed)
+        r = evaluate.rollout(ep.world, agent, _NoSafeSet(), ep.start, "raw", None, ep.push, cfg.recovery_steps)
+        wins.append(bool(r["success"]))
+    lo, hi = evaluate.wilson_interval(sum(wins), len(wins))
+    return {"condition": cond, "successes": int(sum(wins)), "n": len(wins), "ci95": [lo, hi],
+            "seeds": [cfg.seeds[0], cfg.seeds[-1]], "success_by_seed": wins,
+            "wall_time_s": round(time.perf_counter() - t0, 1)}
+
+
+def main(rc: RawSuccessConfig) -> None:
+    setup_logging()
+    cfg = load_params(evaluate.EvaluateConfig, "evaluate")
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=rc.workers) as pool:
+        rows = list(pool.map(_condition, cfg.conditions))
+    out = {"policy": str(cfg.policy), "backend": cfg.backend, "rows": rows,
+           "wall_time_s": round(time.perf_counter() - t0, 1), "workers": rc.workers}
+    rc.out.parent.mkdir(parents=True, exist_ok=True)
+    rc.out.write_text(json.dumps(out, indent=2))
+    for r in rows:
+        print(f"{r['condition']}: {r['successes']}/{r['n']} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] "
+              f"({r['wall_time_s']} s)")
+    print(f"wall time {out['wall_time_s']} s on {rc.workers} processes")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(RawSuccessConfig, description=__doc__.splitlines()[0]))
