@@ -53,7 +53,7 @@ def test_distractors_sit_on_the_ring_in_view_and_stay_put(kinds) -> None:
             for _ in range(20):
                 env.step(np.zeros(7))
             xy = [_xyz(env, d)[:2] for d in env.distractors]
-            for d, p in zip(env.distractors, xy):
+            for d, p in zip(env.distractors, xy, strict=True):
                 assert RING[0] - 0.005 <= np.linalg.norm(p - cube[:2]) <= RING[1] + 0.005, (d.name, p, cube)
                 assert _xyz(env, d)[2] > env.table_offset[2]  # on the table, not through it
                 assert _visible(env, d) > 0, (seed, d.name)
@@ -77,7 +77,7 @@ def test_the_distractor_cube_is_the_task_cubes_shape_and_lifting_it_is_no_succes
         env.reset()
         (other,) = env.distractors
         size = env.sim.model.geom_size[env.sim.model.geom_name2id(other.contact_geoms[0])]
-        assert np.all((0.020 <= size) & (size <= 0.022))
+        assert np.all((size >= 0.020) & (size <= 0.022))
         assert other.material.tex_attrib["file"] != env.cube.material.tex_attrib["file"]  # green wood, not red
         q = env.sim.data.get_joint_qpos(other.joints[0]).copy()
         q[2] += 0.1

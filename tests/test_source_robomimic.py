@@ -109,7 +109,7 @@ def test_object_frame_puts_each_demos_poses_relative_to_its_object(source):
     # the gripper and any later entries as recorded.
     turned = read(path, RobomimicConfig(object_pos_key="cube_pos", object_quat_key="cube_quat", object_frame_actions=True))
     assert turned.extra["robomimic"]["actions_frame"] == "object"
-    for ep, ep0 in zip(turned.episodes, ds.episodes):
+    for ep, ep0 in zip(turned.episodes, ds.episodes, strict=True):
         a, (_, R0) = truths[ep.name].actions, placed[ep.name]
         assert a.shape[1] > 6
         np.testing.assert_allclose(ep.actions[:, :3], R0.inv().apply(a[:, :3]), rtol=1e-5, atol=1e-6)
