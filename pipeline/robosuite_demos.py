@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.io import atomic_output, to_jsonable
+from pipeline.robosuite_objects import make_current, render
 from pipeline.robosuite_world import grasp_orientation, world_from_camera
 from pipeline.sources.common import intrinsics_from_fovy
 from safeset.conventions import make_pose, pose_from_pos_quat, so3_exp, so3_log
@@ -250,7 +251,7 @@ def robot_pixels(env: Any, width: int, height: int) -> np.ndarray:
     import mujoco
 
     m = env.sim.model._model
-    seg = env.sim.render(width=width, height=height, camera_name=CAMERA, segmentation=True)[::-1]
+    seg = render(env, width=width, height=height, camera_name=CAMERA, segmentation=True)[::-1]
     kind, ident = seg[..., 0], seg[..., 1]
     geom = (kind == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ident >= 0) & (ident < m.ngeom)
     root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, env.robots[0].robot_model.root_body)
@@ -261,11 +262,13 @@ def robot_pixels(env: Any, width: int, height: int) -> np.ndarray:
 def _rollout(env: Any, cfg: LiftDemosConfig, rng: np.random.Generator, out_max: np.ndarray) -> dict | None:
     """One scripted demo from a fresh reset (env.rng reseeded from ``rng``); None if it does not succeed."""
     env.rng.bit_generator.state = np.random.default_rng(rng.integers(2**63)).bit_generator.state
+    make_current(env)
     obs = env.reset()
     # robosuite resets the fingers half open; they open during the first steps and would move in the image
     # while the camera moves (SfM's static-pixel mask expects them still). Settle them first, unrecorded.
     for _ in range(cfg.settle_steps):
         before = np.asarray(obs["robot0_gripper_qpos"], float)
+        make_current(env)
         obs, _, _, _ = env.step(np.concatenate([np.zeros(6), [GRIPPER_OPEN]]))
         if np.abs(np.asarray(obs["robot0_gripper_qpos"], float) - before).max() < 1e-4:
             break
@@ -281,6 +284,7 @@ def _rollout(env: Any, cfg: LiftDemosConfig, rng: np.random.Generator, out_max: 
             rec[k].append(np.asarray(obs[k], float))
         rec["image"].append(np.asarray(obs[f"{CAMERA}_image"], np.uint8))
         rec["states"].append(np.asarray(env.sim.get_state().flatten(), float))
+        make_current(env)  # robosuite renders the camera observation in the step
         obs, reward, _, _ = env.step(action)
         success = bool(env._check_success())
         held = held + 1 if success else 0

@@ -115,7 +115,13 @@ def render(env: Any, **kwargs: Any) -> np.ndarray:
     """``env.sim.render(**kwargs)`` in ``env``'s own GL context. robosuite makes an offscreen context current only
     when it creates it, so with several environments in one process (evaluate's worlds, one per set of
     distractors) a render would otherwise draw the last-created environment's scene."""
+    make_current(env)
+    return env.sim.render(**kwargs)
+
+
+def make_current(env: Any) -> None:
+    """Make ``env``'s offscreen GL context current (before robosuite renders its camera observations in a step or a
+    reset): another environment's context, or none after another environment freed its own, may be current."""
     ctx = getattr(env.sim, "_render_context_offscreen", None)
     if ctx is not None:
         ctx.gl_ctx.make_current()
-    return env.sim.render(**kwargs)
