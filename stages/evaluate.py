@@ -122,6 +122,8 @@ from stages.common import main
 log = logging.getLogger("safeset.evaluate")
 
 CONDITIONS = ("clean", "cluttered", "ood1", "ood2", "ood3")
+OOD_START = ("ood1", "ood3")  # conditions that start off the demos' starts and push mid-trajectory
+NOVEL_OBJECTS = ("ood2", "ood3")  # conditions with objects no demo showed
 CONDITION_NAMES = {"clean": "Clean", "cluttered": "Cluttered", "ood1": "OOD-I (start + push)",
                    "ood2": "OOD-II (novel objects)", "ood3": "OOD-III (both)"}
 MODES = ("raw", "monitor", "safe", "safe_monitor")
@@ -753,12 +755,12 @@ def _tabletop_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
 
     def episode(cond: str, seed: int) -> Episode:
         r_start, r_clutter, r_push = _streams(seed)
-        boxes = _novel_boxes(r_clutter, world_from_goal[:3, 3], cfg.novel_objects) if cond in ("ood2", "ood3") else None
+        boxes = _novel_boxes(r_clutter, world_from_goal[:3, 3], cfg.novel_objects) if cond in NOVEL_OBJECTS else None
         distractor = cond == "cluttered" or scene_cfg.distractor
         world = TabletopWorld(replace(scene_cfg, distractor=distractor), ds.eef_from_cam, ds.K, ds.image_size, grasp, dt,
                               cfg.world, gripper_in_view=gripper_in_view, extra_boxes=boxes, base=base(distractor),
                               camera=lens)
-        ood = cond in ("ood1", "ood3")
+        ood = cond in OOD_START
         start = ood_start(r_start) if ood else start_pose(r_start, syn_cfg, world_from_goal)
         return Episode(seed, world, start, _push(r_push, cfg) if ood else None)
 
@@ -801,7 +803,7 @@ def _robosuite_backend(cfg: EvaluateConfig, ds: Any) -> Backend:
 
     def episode(cond: str, seed: int) -> Episode:
         r_start, _, r_push = _streams(seed)
-        world, ood = world_for(cond), cond in ("ood1", "ood3")
+        world, ood = world_for(cond), cond in OOD_START
         start = world.sample_start(r_start, ood=ood)
         return Episode(seed, world, start, _push(r_push, cfg) if ood else None)
 
