@@ -13,6 +13,7 @@ Convention: pixel coordinates put the first pixel's top-left corner at (0, 0) (s
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -201,6 +202,22 @@ class DistortingRenderer:
         depth = as_numpy(out.depth).reshape(len(rgb), self.pinhole.height, self.pinhole.width)
         return _Render(rgb=_remap(rgb, self._mx, self._my, nearest=False),
                        depth=_remap(depth.astype(np.float32), self._mx, self._my, nearest=True))
+
+    @property
+    def depth_toward(self) -> Callable[..., np.ndarray] | None:
+        """The pinhole renderer's ``depth_toward`` (the first surface on each camera's ray through a point),
+        asked through the covering pinhole: the ray is the same through any lens. None when it has none."""
+        inner = getattr(self.renderer, "depth_toward", None)
+        if inner is None:
+            return None
+        pin = self.pinhole
+
+        def toward(world_from_cam: np.ndarray, point: np.ndarray, K: np.ndarray | None = None,
+                   width: int | None = None, height: int | None = None) -> np.ndarray:
+            self.camera.check(K, width, height, where="DistortingRenderer.depth_toward")
+            return inner(world_from_cam, point, pin.K, pin.width, pin.height)
+
+        return toward
 
     def render_uint8(self, world_from_cam: np.ndarray, K: np.ndarray | None = None, width: int | None = None,
                      height: int | None = None) -> np.ndarray:

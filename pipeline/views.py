@@ -3,7 +3,10 @@
 A renderer is anything with ``render(world_from_cam [B, 4, 4], K, W, H)`` returning an object with
 ``rgb`` ([B, H, W, 3], uint8 or float in [0, 1], numpy or torch) and ``depth`` ([B, H, W]): the splat
 (`pipeline.splat.SplatRenderer`, what the pipeline uses) and the ground-truth ray caster
-(`pipeline.synthetic.TabletopScene`, for checks) both are.
+(`pipeline.synthetic.TabletopScene`, for checks) both are. The occlusion test needs the depth of the
+first surface toward the goal: a renderer that has ``depth_toward(world_from_cam, point, K, W, H)`` [B]
+gives it (the splat: its median depth, which faint floaters do not pull forward); for the others it is
+the rendered depth at the goal's pixel (the ray caster's is exact).
 
 The ``ray`` backend of the score stage (:class:`RayViewPool`) builds the view scorer once per worker
 process, from a :class:`ViewScorerSpec` (file paths and camera, small and picklable), and sends it chunks of
@@ -33,12 +36,18 @@ class Renderer(Protocol):
     def render(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> Any: ...
 
 
+def in_image(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """[B] bool: pixel coordinates uv [B, 2] fall in a width x height image (NaN does not)."""
+    u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+    return np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+
+
 def depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """depth [B, H, W] sampled at pixel coordinates uv [B, 2] (nearest pixel); inf outside the image."""
     B, H, W = depth.shape
     u = np.floor(uv[:, 0])
     v = np.floor(uv[:, 1])
-    inside = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    inside = in_image(uv, W, H)
     out = np.full(B, np.inf)
     b = np.flatnonzero(inside)
     out[b] = depth[b, v[b].astype(int), u[b].astype(int)]
@@ -79,22 +88,27 @@ def make_view_scorer(renderer: Renderer, embed: Callable[[np.ndarray], np.ndarra
         embed: uint8 images [B, H, W, 3] -> embeddings [B, D] (the policy's frozen encoder).
         recog: embeddings [B, D] -> calibrated RECOG [B] in (0, 1].
         K, width, height: the policy camera's intrinsics and image size.
-        goal: [3] goal point; its pixel's rendered depth tells occlusion.
+        goal: [3] goal point; the first surface toward it tells occlusion (see the module docstring).
         camera: the policy camera's lens (K and size ``K``, ``width``, ``height``): views are rendered through
             it (:func:`through_lens`) and the goal's pixel is projected through it. None: a pinhole.
     """
     if camera is not None:
         camera.check(K, width, height, where="make_view_scorer")
     renderer = through_lens(renderer, camera)
+    depth_toward = getattr(renderer, "depth_toward", None)
 
     def scorer(world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         out = renderer.render(world_from_cam, K, width, height)
         rgb = to_uint8(out.rgb)
         if rgb.ndim == 3:
             rgb = rgb[None]
-        depth = as_numpy(out.depth).reshape(len(rgb), height, width)
         uv = goal_pixel(world_from_cam, goal, K, camera)
-        return np.asarray(recog(embed(rgb)), np.float64), depth_at(depth, uv)
+        if depth_toward is None:
+            depth = depth_at(as_numpy(out.depth).reshape(len(rgb), height, width), uv)
+        else:  # where the goal's pixel is off the image, inf as depth_at gives
+            depth = np.where(in_image(uv, width, height), depth_toward(world_from_cam, goal, K, width, height),
+                             np.inf)
+        return np.asarray(recog(embed(rgb)), np.float64), depth
 
     return scorer
 

@@ -1,6 +1,6 @@
 """Stage `score`: sample candidate poses around the demos and score the grid nodes they support.
 
-FOV (goal projection, occlusion from the splat's depth), RECOG (splat render -> frozen policy encoder ->
+FOV (goal projection, occlusion from the splat's first surface toward the goal), RECOG (splat render -> frozen policy encoder ->
 calibrated recognizability) and the low-dimensional margins. Candidates come from the train split; the
 node-level tau (gating) from direct renders at the calib split's demo states; then probes off the nodes
 calibrate tau and the off-node margin against the h the runtime evaluates (:mod:`pipeline.calibration`),
@@ -154,9 +154,15 @@ def _spec(cfg: ScoreConfig, K: np.ndarray, size: tuple[int, int], goal: np.ndarr
                           workdir=str(Path.cwd()), camera=lens)
 
 
+OCCLUSION_DEPTH = "surface"
+"""What the splat scorer's goal depth is (part of the view cache's key): the first surface toward the goal
+(``SplatRenderer.depth_toward``). Views cached with another meaning are scored again."""
+
+
 def _identity(cfg: ScoreConfig, encoder: Any) -> dict:
     return {"encoder_id": encoder.encoder_id, "encoder_hash": encoder.weights_hash,
-            "splat_hash": hash_path(cfg.splat), "recog_hash": hash_path(cfg.recog)}
+            "splat_hash": hash_path(cfg.splat), "recog_hash": hash_path(cfg.recog),
+            "occlusion_depth": OCCLUSION_DEPTH}
 
 
 def _direct(poses: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, ds: Any, constraints: Any,

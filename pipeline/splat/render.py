@@ -25,12 +25,14 @@ import torch
 from torch import Tensor
 
 from pipeline.splat.model import GaussianSplat
-from pipeline.splat.rasterize import ALPHA_MAX, EPS2D, rasterize
+from pipeline.splat.rasterize import ALPHA_MAX, ALPHA_MIN, EPS2D, project, rasterize
 
 Backend = Literal["auto", "cpu", "cuda"]
 
 DEPTH_MIN_ALPHA = 0.5
 """Pixels with less accumulated opacity than this get depth = inf ("the splat has nothing here")."""
+SURFACE_OPACITY = 0.5
+""":func:`surface_depth_toward`: the surface along a ray is where its accumulated opacity reaches this."""
 
 
 @dataclass
@@ -187,6 +189,49 @@ def render(splat: GaussianSplat,
                        confidence=confidence(splat, w2c, alpha))
 
 
+@torch.no_grad()
+def surface_depth_toward(splat: GaussianSplat,
+                         world_from_cam: np.ndarray | Tensor,  # [B, 4, 4]
+                         point: np.ndarray,  # [3] world point
+                         K: np.ndarray,  # [3, 3] pinhole intrinsics: the pixel footprint
+                         width: int, height: int, near: float = 0.01) -> np.ndarray:
+    """Camera z [B] of the splat's first surface on each camera's ray through ``point``: the depth of the
+    Gaussian at which the opacity accumulated front to back at the point's pixel reaches
+    :data:`SURFACE_OPACITY` (the median depth); inf where it never does or the point is not in front.
+
+    The expected depth a render gives (Σ wᵢzᵢ / Σ wᵢ) is pulled towards the camera by faint floaters,
+    which a textureless scene leaves in front of everything; a surface needs half the pixel's opacity.
+    Each Gaussian's alpha at the pixel is the rasterizer's (EWA projection, ``min(ALPHA_MAX, o·exp(-σ))``,
+    skipped below ALPHA_MIN), evaluated at the centre of the pixel the point falls in.
+    """
+    device = splat.means.device
+    w2c = torch.as_tensor(np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4), dtype=torch.float32,
+                          device=device)
+    cam_from_world = torch.linalg.inv(w2c)
+    Ks = torch.as_tensor(np.asarray(K, np.float64), dtype=torch.float32, device=device).expand(len(w2c), 3, 3)
+    pt = torch.as_tensor(np.asarray(point, np.float64), dtype=torch.float32, device=device)
+    pc = torch.einsum("bij,j->bi", cam_from_world[:, :3, :3], pt) + cam_from_world[:, :3, 3]  # [B, 3]
+    z = pc[:, 2]
+    ok = z > near
+    zs = torch.where(ok, z, torch.ones_like(z))
+    pix = torch.stack([Ks[:, 0, 0] * pc[:, 0] / zs + Ks[:, 0, 2], Ks[:, 1, 1] * pc[:, 1] / zs + Ks[:, 1, 2]], -1)
+    centre = torch.floor(pix) + 0.5  # [B, 2]
+    proj = project(splat.means, splat.quats, splat.scales, splat.opacities, cam_from_world, Ks, width, height,
+                   EPS2D, near)
+    d = centre[:, None, :] - proj.means2d  # [B, N, 2]
+    a, b, c = proj.conics.unbind(-1)
+    sigma = 0.5 * (a * d[..., 0] ** 2 + c * d[..., 1] ** 2) + b * d[..., 0] * d[..., 1]
+    alpha = (splat.opacities[None] * torch.exp(-sigma)).clamp(max=ALPHA_MAX)
+    alpha = torch.where((proj.radii.amax(-1) > 0) & (sigma >= 0) & (alpha >= ALPHA_MIN), alpha,
+                        torch.zeros_like(alpha))
+    depths, order = torch.sort(torch.where(alpha > 0, proj.depths, torch.full_like(alpha, math.inf)), dim=-1)
+    opacity = 1.0 - torch.cumprod(1.0 - torch.gather(alpha, 1, order), dim=-1)  # accumulated, front to back
+    reached = opacity >= SURFACE_OPACITY
+    first = reached.float().argmax(-1)
+    out = torch.where(reached.any(-1) & ok, depths.gather(1, first[:, None])[:, 0], torch.full_like(z, math.inf))
+    return out.double().cpu().numpy()
+
+
 class SplatRenderer:
     """A loaded splat plus rendering defaults, for the embed and score stages.
 
@@ -260,6 +305,16 @@ class SplatRenderer:
             alpha=torch.cat([p.alpha for p in parts]),
             confidence=SplatConfidence(*(torch.cat([getattr(p.confidence, k) for p in parts])
                                          for k in ("coverage", "camera_distance", "camera_angle_deg"))))
+
+    def depth_toward(self, world_from_cam: np.ndarray, point: np.ndarray, K: np.ndarray | None = None,
+                     width: int | None = None, height: int | None = None) -> np.ndarray:
+        """:func:`surface_depth_toward` [B] in batches of ``max_batch``: the depth of the first surface on
+        each camera's ray through ``point`` (the score stage's occlusion test)."""
+        K, width, height = self._defaults(K, width, height)
+        poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
+        return np.concatenate([surface_depth_toward(self.splat, poses[i:i + self.max_batch], point, np.asarray(K),
+                                                    width, height)
+                               for i in range(0, len(poses), self.max_batch)]) if len(poses) else np.zeros(0)
 
     def render_uint8(self, world_from_cam: np.ndarray | Tensor,  # [B, 4, 4]
                      K: np.ndarray | Tensor | None = None, width: int | None = None, height: int | None = None
