@@ -343,7 +343,8 @@ class ScoreParams:
     """Unrendered nodes rendered afterwards to check that gating and prediction changed no sign of h:
     three quarters drawn from the predicted nodes, the rest from the gated ones."""
     occlusion_tol: float = 0.05
-    """The goal counts as occluded where the rendered depth at its pixel is nearer by more than this (m)."""
+    """The goal counts as occluded where the splat's first surface toward it is nearer by more than this (m);
+    ``.inf``: never (a scene where nothing can come between the camera and the goal)."""
     seed: int = 0
     """Seed of the verification subset."""
     n_probes: int = 3000
@@ -391,6 +392,20 @@ class PoseScores:
 
     def h(self, tau: float, kappa: float) -> np.ndarray:
         return combine_h(self.s, 1.0, self.m_low, tau, kappa)
+
+    def breakdown(self, tau: float) -> dict[str, float]:
+        """Fractions of the poses that pass each term of h at tau: what keeps them out of S."""
+        return {"fov": float(np.mean(self.fov >= tau)), "visible": float(np.mean(self.visible)),
+                "recog": float(np.mean(self.recog >= tau)), "m_low": float(np.mean(self.m_low >= 0)),
+                "inside": float(np.mean(self.h(tau, 1.0) >= 0))}
+
+    def explain(self, tau: float, what: str) -> str:
+        """One sentence: of the poses (``what``), how many pass each term of h at tau."""
+        b = self.breakdown(tau)
+        return (f"of the {len(self.fov)} {what}, {100 * b['inside']:.1f}% are inside at tau {tau:.3f}: the goal in "
+                f"view (FOV >= tau) at {100 * b['fov']:.1f}%, not occluded in the splat at {100 * b['visible']:.1f}%, "
+                f"RECOG >= tau at {100 * b['recog']:.1f}%, within the low-dimensional margins at "
+                f"{100 * b['m_low']:.1f}%")
 
 
 class NodeStatus(enum.IntEnum):

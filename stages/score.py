@@ -171,6 +171,19 @@ def _direct(poses: np.ndarray, eef_from_cam: np.ndarray, goal: np.ndarray, ds: A
                        bar.update, camera=ds.camera)
 
 
+def _diagnose(calib: PoseScores, tau: float, p: ScoreParams) -> str:
+    """Why the calib demo states fall outside S (for the calibration's error), and what to change where the
+    splat's geometry is what keeps them out."""
+    msg = calib.explain(tau, "calib demo states")
+    occluded = 1.0 - float(np.mean(calib.visible))
+    if occluded > 1.0 - p.inside_fraction:
+        msg += (f". The splat puts a surface in front of the goal at {100 * occluded:.1f}% of the demo states, from "
+                "which the demo frames saw it: its geometry is poor there (floaters; see the splat metrics). Train "
+                "the splat longer, or, where nothing in the scene can hide the goal from the camera, set "
+                "score.scoring.occlusion_tol: .inf")
+    return msg
+
+
 def run(cfg: ScoreConfig, scorer: ViewScorer | None = None, identity: dict | None = None) -> Path:
     """Score the support of the grid spanned by candidates around the training demos, then calibrate tau and
     the off-node margin on the calib split (and probes) against the h the runtime evaluates.
@@ -236,6 +249,7 @@ def _score(cfg: ScoreConfig, ds: DemoDataset, eef_from_cam: np.ndarray, goal: Go
         # The node-level tau (gating and refinement) from direct renders at the calib split's demo states.
         calib = _direct(calib_poses, eef_from_cam, goal.position, ds, constraints, scorer, cfg, cache, bar)
         tau_gate = calibrate_tau(calib.s, p.inside_fraction, p.tau_min)
+        log.info("direct scoring: %s", calib.explain(tau_gate, "calib demo states"))
         nodes = NodeGeometry(node_xi=lambda i: node_xi(i, axes), xi_to_cam=xi_to_cam, goal=goal.position, K=ds.K,
                              image_size=ds.image_size, constraints=constraints, camera=ds.camera)
         scores = score_support(idx, nodes=nodes, tau_gate=tau_gate, scorer=scorer, params=p, cache=cache,
@@ -262,7 +276,10 @@ def _score(cfg: ScoreConfig, ds: DemoDataset, eef_from_cam: np.ndarray, goal: Go
             probe_renders += len(probe_xi)
             probe_split = (rng.permutation(len(probe_xi)) % 2).astype(np.uint8)  # 0 calib, 1 test
             is_cal = probe_split == 0
-            cal = calibrate(calib_terms, _subset(terms(probe_xi), is_cal), _subset(probe, is_cal), p)
+            try:
+                cal = calibrate(calib_terms, _subset(terms(probe_xi), is_cal), _subset(probe, is_cal), p)
+            except CalibrationError as e:
+                raise CalibrationError(f"{e}. Direct scoring, {_diagnose(calib, tau_gate, p)}") from None
             if cal.tau_grid >= tau_probe - p.probe_band - 1e-9:
                 break
             log.info("tau_grid %.3f is below the probes' cover (%.3f - %.2f): drawing probes again there",
@@ -323,6 +340,7 @@ def _score(cfg: ScoreConfig, ds: DemoDataset, eef_from_cam: np.ndarray, goal: Go
             "verify_sign_changes": scores.verify_sign_changes,
             "verify_unsafe_sign_changes": scores.verify_unsafe_sign_changes,
             "tau_gate": round(tau_gate, 4),
+            "calib_direct_terms": {k: round(v, 4) for k, v in calib.breakdown(tau_gate).items()},
             "tau": round(cal.tau, 4),
             "offnode_margin": round(cal.margin, 4),
             "tau_grid": round(cal.tau_grid, 4),

@@ -363,3 +363,35 @@ def test_recog_variation_of_a_linear_field() -> None:
     assert d.shape == (6, 3, 20)
     expect = np.abs(slope)[:, None, None] * fr[None, :, None] * step[:, None, None]
     np.testing.assert_allclose(d, np.broadcast_to(expect, d.shape), atol=1e-9)
+
+
+def test_breakdown_names_what_keeps_demo_states_out(split_synthetic) -> None:
+    """A splat with a surface in front of the goal at every view: the breakdown and the stage's diagnosis
+    say occlusion is what keeps the demo states out; occlusion_tol inf turns the test off."""
+    from stages.score import _diagnose
+
+    _, ds = split_synthetic
+    params = ScoreParams()
+    goal, analytic = _analytic_world(ds, params)
+
+    def occluded(world_from_cam):
+        recog, _ = analytic(world_from_cam)
+        return recog, np.full(len(world_from_cam), 0.01)  # a surface 1 cm in front of the camera
+
+    calib = np.concatenate([ds.episode(n).world_from_eef for n in ds.calib])
+    constraints = fit_low_dim(calib, goal.position)
+
+    def direct(scorer, p):
+        return score_poses(calib, ds.eef_from_cam, goal.position, ds.K, ds.image_size, constraints, scorer, p,
+                           ChunkCache(None, ""))
+
+    clear, hidden = direct(analytic, params), direct(occluded, params)
+    b_clear, b_hidden = clear.breakdown(0.1), hidden.breakdown(0.1)
+    assert b_clear["visible"] == 1.0 and b_hidden["visible"] == 0.0 and b_hidden["inside"] == 0.0
+    assert b_hidden["fov"] == b_clear["fov"] and b_hidden["recog"] == b_clear["recog"] > 0.5
+    assert b_clear["inside"] == pytest.approx(np.mean(clear.h(0.1, 1.0) >= 0))
+    msg = _diagnose(hidden, 0.1, params)
+    assert "not occluded in the splat at 0.0%" in msg and "occlusion_tol: .inf" in msg
+    assert "occlusion_tol" not in _diagnose(clear, 0.1, params)
+    never = direct(occluded, replace(params, occlusion_tol=np.inf))
+    np.testing.assert_array_equal(never.s, clear.s)
