@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.io import atomic_output, to_jsonable
-from pipeline.robosuite_objects import make_current, render
+from pipeline.robosuite_objects import close, make_current, render
 from pipeline.robosuite_world import grasp_orientation, world_from_camera
 from pipeline.sources.common import intrinsics_from_fovy
 from safeset.conventions import make_pose, pose_from_pos_quat, so3_exp, so3_log
@@ -134,7 +134,11 @@ def make_env(cfg: LiftDemosConfig, seed: int) -> tuple[Any, dict]:
     kwargs = {"robots": "Panda", "controller_configs": controller, "has_renderer": False,
               "has_offscreen_renderer": True, "use_camera_obs": True, "use_object_obs": True,
               "camera_names": CAMERA, "camera_heights": cfg.height, "camera_widths": cfg.width,
-              "control_freq": cfg.control_freq, "reward_shaping": False, "ignore_done": True}
+              "control_freq": cfg.control_freq, "reward_shaping": False, "ignore_done": True,
+              # A hard reset builds a new simulator and GL context and leaves the old one to the garbage
+              # collector, which frees its GL objects in the new, current context: the rest of that demo's
+              # frames came out garbage (demo_0 of 40, from its 4th frame). One context for the whole run.
+              "hard_reset": False}
     env = robosuite.make("Lift", **kwargs, seed=seed)
     return env, kwargs
 
@@ -310,7 +314,7 @@ def collect(cfg: LiftDemosConfig) -> dict:
     demos, attempts, t0 = [], 0, time.perf_counter()
     while len(demos) < cfg.n_demos:
         if attempts >= cfg.n_demos * cfg.max_attempts_factor:
-            env.close()
+            close(env)
             raise ConfigError(f"robosuite_demos: only {len(demos)} of {attempts} scripted demos lifted the cube; "
                                f"raise max_steps ({cfg.max_steps}) or lower max_speed ({cfg.max_speed})")
         attempts += 1
@@ -318,7 +322,7 @@ def collect(cfg: LiftDemosConfig) -> dict:
         if demo is not None:
             demos.append(demo)
             log.info("demo %d: %d steps (attempt %d)", len(demos) - 1, len(demo["actions"]), attempts)
-    env.close()
+    close(env)
     n_valid = int(round(cfg.valid_fraction * cfg.n_demos))
     names = [f"demo_{i}" for i in range(cfg.n_demos)]
     valid = [names[(2 * k + 1) * cfg.n_demos // (2 * n_valid)] for k in range(n_valid)]  # the middles of n_valid bins

@@ -119,6 +119,14 @@ def render(env: Any, **kwargs: Any) -> np.ndarray:
     return env.sim.render(**kwargs)
 
 
+def close(env: Any) -> None:
+    """``env.close()`` with its own GL context current. MuJoCo frees a rendering context's GL objects in whichever
+    context is current, so freeing one while another environment's is current deletes that one's buffers, and it
+    renders garbage from then on."""
+    make_current(env)
+    env.close()
+
+
 def make_current(env: Any) -> None:
     """Make ``env``'s offscreen GL context current (before robosuite renders its camera observations in a step or a
     reset): another environment's context, or none after another environment freed its own, may be current."""

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.robosuite_objects import check_distractors, make_lift, render
+from pipeline.robosuite_objects import check_distractors, close, make_lift, render
 from pipeline.world import WorldConfig, pose_error, push_pose, step_pose
 from safeset.conventions import invert_pose, make_pose, so3_exp, so3_log
 from safeset.errors import ConfigError
@@ -417,5 +417,5 @@ class RobosuiteWorld:
         return invert_pose(self._eef()) @ world_from_camera(self.d, self._cam)
 
     def close(self) -> None:
-        """Free the renderer."""
-        self.env.close()
+        """Free the renderer (in its own GL context: :func:`pipeline.robosuite_objects.close`)."""
+        close(self.env)

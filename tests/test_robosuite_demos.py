@@ -61,6 +61,34 @@ def test_demos_lift_the_cube_and_read_back_through_the_robomimic_source(lift_fil
     assert summary["demos"] == 4 and summary["frames"] == sum(e.length for e in ds.episodes)
 
 
+def test_every_frame_is_the_render_of_its_recorded_state(lift_file) -> None:
+    """Each recorded image is what the camera sees at the recorded simulator state, in every demo: a fresh world
+    set to the state renders it again (up to the one step that MuJoCo's kinematics lag the state after a step).
+    A hard reset's orphaned GL context once turned the rest of demo_0 into garbage (mean error about 115 grey
+    levels)."""
+    import h5py
+
+    from pipeline.robosuite_demos import CAMERA, make_env
+    from pipeline.robosuite_objects import close, render
+
+    path, _, cfg = lift_file
+    env, _ = make_env(cfg, 0)
+    env.reset()
+    try:
+        with h5py.File(path) as f:
+            for name in sorted(f["data"]):
+                g = f["data"][name]
+                states, images = g["states"][:], g[f"obs/{CAMERA}_image"]
+                for t in sorted({0, 1, 4, len(states) // 2, len(states) - 1}):
+                    env.sim.set_state_from_flattened(states[t])
+                    env.sim.forward()
+                    again = render(env, width=cfg.width, height=cfg.height, camera_name=CAMERA)
+                    err = float(np.abs(again.astype(float) - images[t]).mean())
+                    assert err < 3.0, f"{name} frame {t}: {err:.1f} grey levels from a render of its state"
+    finally:
+        close(env)
+
+
 def test_the_truth_is_the_worlds_camera_mount(lift_file) -> None:
     """The sidecar's K and eef_from_cam are what the evaluate stage's robosuite world computes on its own."""
     from pipeline.robosuite_world import RobosuiteConfig, RobosuiteWorld
