@@ -177,3 +177,28 @@ def test_a_bad_calibration_file_is_one_clear_error(tmp_path: Path) -> None:
     given = [[50.0, 0, 16], [0, 50.0, 16], [0, 0, 1]]
     bad.write_text(json.dumps({"K": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1]]}))
     assert given == CameraConfig(file=str(bad), K=given).K  # an explicit value wins over the file
+
+
+def test_one_gl_context_per_world_and_closing_one_spares_another() -> None:
+    """The two ways a world's renders turned to garbage: a hard reset orphaning its GL context (make_env keeps
+    one context across resets), and another world freed while this one's context is current (robosuite's own
+    close did that: 203 grey levels off; :func:`close` frees each in its own context: identical renders)."""
+    require_sim()
+    from pipeline.robosuite_demos import CAMERA, make_env
+    from pipeline.robosuite_objects import close, make_current, render
+
+    cfg = LiftDemosConfig(width=48, height=48)
+    a, _ = make_env(cfg, 0)
+    b, _ = make_env(cfg, 1)
+    try:
+        context = b.sim._render_context_offscreen
+        b.reset()
+        b.reset()
+        assert b.sim._render_context_offscreen is context
+        a.reset()
+        before = render(b, width=48, height=48, camera_name=CAMERA)
+        make_current(b)
+        close(a)
+        np.testing.assert_array_equal(render(b, width=48, height=48, camera_name=CAMERA), before)
+    finally:
+        close(b)
