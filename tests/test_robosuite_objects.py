@@ -39,7 +39,7 @@ def test_distractors_sit_on_the_ring_in_view_and_stay_put(kinds) -> None:
     require_sim()
     import robosuite
 
-    from pipeline.robosuite_objects import MIN_SEPARATION, RING, make_lift
+    from pipeline.robosuite_objects import MIN_SEPARATION, RING, close, make_lift
 
     env, plain = make_lift(kinds, **KW), robosuite.make("Lift", **KW)
     try:
@@ -62,15 +62,15 @@ def test_distractors_sit_on_the_ring_in_view_and_stay_put(kinds) -> None:
                     assert np.linalg.norm(xy[i] - xy[j]) >= MIN_SEPARATION - 0.005
             assert not env._check_success()
     finally:
-        env.close()
-        plain.close()
+        close(env)
+        close(plain)
 
 
 def test_the_distractor_cube_is_the_task_cubes_shape_and_lifting_it_is_no_success() -> None:
     """cluttered: a second cube of the task cube's size range in another colour; success stays the task cube
     lifted (the distractor lifted is a failure)."""
     require_sim()
-    from pipeline.robosuite_objects import make_lift
+    from pipeline.robosuite_objects import close, make_lift
 
     env = make_lift(("cube",), **KW)
     try:
@@ -90,7 +90,7 @@ def test_the_distractor_cube_is_the_task_cubes_shape_and_lifting_it_is_no_succes
         env.sim.forward()
         assert env._check_success()
     finally:
-        env.close()
+        close(env)
     with pytest.raises(ConfigError, match="unknown distractor"):
         make_lift(("teapot",), **KW)
 
