@@ -36,7 +36,6 @@ OVERRIDES = {
     "sfm.mask.path": "inputs/lift.hdf5.mask.png",
     "sfm.min_registration_rate": 0.3,  # poses are known; the table has no points to see
     "splat.background_from_frames": True,  # the white table behind the Gaussians
-    "splat.train.iterations": 3000,  # 4 084 training frames (the default's 560): 1000 gave held-out 18.1 dB < 20
     "embed.static_mask_file": "inputs/lift.hdf5.mask.png",
     "policy.train.steps": 1500,  # 30 min on one core: validation loss 0.62 end to end
     "policy.train.head_steps": 1000,

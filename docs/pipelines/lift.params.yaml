@@ -525,7 +525,7 @@ splat:
   min_heldout_ssim: 0.6
   min_test_episode_psnr: 18.0
   train:
-    iterations: 3000
+    iterations: 1000
     batch_views: 1
     ssim_lambda: 0.2
     lr_means: 0.00016
