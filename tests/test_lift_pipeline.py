@@ -40,6 +40,7 @@ OVERRIDES = {
     "policy.train.steps": 1500,  # 30 min on one core: validation loss 0.62 end to end
     "policy.train.head_steps": 1000,
     "policy.train.log_every": 100,
+    "score.backend": "ray",  # both cores: 45 000 renders
     "score.scoring.max_renders": 45000,  # 40 demos span 52 658 support nodes: at 20 000 no tau covers the calib states
     "score.scoring.false_inside_target": 0.1,  # issue 14's lattice limit: no tau at 0.05 on these 40 demos (12: none at 0.02)
     "evaluate.backend": "robosuite",

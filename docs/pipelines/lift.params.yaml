@@ -374,7 +374,7 @@ score:
     false_inside_target: 0.1
     boundary_band: 0.05
     max_margin: 0.3
-  backend: local
+  backend: ray
   ray:
     address: ''
     num_cpus: 0
