@@ -41,6 +41,10 @@ OVERRIDES = {
     "policy.train.head_steps": 1000,
     "policy.train.log_every": 100,
     "score.backend": "ray",  # both cores: 45 000 renders
+    # Nothing in Lift's scene can come between the camera and the cube (the robot's own pixels are masked); over
+    # the textureless table the splat still calls 7 % of the calib demo states occluded (surface depth; mean
+    # depth: 29 %), where the frames see the cube. The safe set is the training scene's, as in the paper.
+    "score.scoring.occlusion_tol": float("inf"),
     "score.scoring.max_renders": 45000,  # 40 demos span 52 658 support nodes: at 20 000 no tau covers the calib states
     "score.scoring.false_inside_target": 0.1,  # issue 14's lattice limit: no tau at 0.05 on these 40 demos (12: none at 0.02)
     "evaluate.backend": "robosuite",

@@ -367,7 +367,7 @@ score:
     unresolved: outside
     chunk_size: 64
     n_verify: 200
-    occlusion_tol: 0.05
+    occlusion_tol: .inf
     seed: 0
     n_probes: 3000
     probe_band: 0.15
