@@ -1,7 +1,7 @@
 """Stage `score`: sample candidate poses around the demos and score the grid nodes they support.
 
-FOV (goal projection, occlusion from the splat's first surface toward the goal), RECOG (splat render -> frozen policy encoder ->
-calibrated recognizability) and the low-dimensional margins. Candidates come from the train split; the
+FOV (goal projection, occlusion from the splat's first surface toward the goal), RECOG (splat render ->
+frozen policy encoder -> calibrated recognizability) and the low-dimensional margins. Candidates come from the train split; the
 node-level tau (gating) from direct renders at the calib split's demo states; then probes off the nodes
 calibrate tau and the off-node margin against the h the runtime evaluates (:mod:`pipeline.calibration`),
 and the test split's states and probes are scored for the grid stage's report. Renders only where the
