@@ -44,6 +44,9 @@ class _NoSafeSet:
 def _condition(cond: str) -> dict:
     cfg = load_params(evaluate.EvaluateConfig, "evaluate")
     from pipeline.demo_store import read_demo_store
+    from stages.score import _set_threads
+
+    _set_threads(cfg.threads)  # torch's threads per process, as the evaluate stage sets them (default 1)
 
     ds = read_demo_store(cfg.demos, load_images=False)
     backend = (evaluate._robosuite_backend(cfg, ds) if cfg.backend == "robosuite"
