@@ -11,8 +11,10 @@ every demo pose). Renders come from the splat
 (`artifacts/splat/splat.ply`) when it exists, else (synthetic demos only) from the ground-truth scene, through
 the demo store's camera model (a fisheye's renders are a fisheye's, as its frames are).
 Writes `artifacts/embed/recog.npz` (see `pipeline.recog.load_recog`), `embeddings.npz`, `metrics.json`
-and `d2_hist.png`. A quality gate (the rendering gap and `auroc_far`) fails the stage, writing nothing, rather
-than calibrating RECOG on renders the encoder does not recognise or on an encoder that does not separate views.
+and `d2_hist.png`. A quality gate (the rendering gap and `auroc_far_in_view`) fails the stage, writing nothing,
+rather than calibrating RECOG on renders the encoder does not recognise or on an encoder that does not separate views.
+The far views the gate counts are those that see the goal: where it does not project into the image FOV is zero,
+so h < 0 whatever RECOG says (`auroc_far` over every far view is reported beside it).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from pipeline.alignment import resolve_eef_from_cam
 from pipeline.io import atomic_folder, outside_input, write_json
 from pipeline.masks import load_mask
 from pipeline.recog import METHODS, Method
+from safeset import geometry
 from safeset.errors import ConfigError, MissingInputError, SafesetInputError
 from stages.common import main
 
@@ -96,8 +99,9 @@ class EmbedConfig:
     threads: int = 1
     """torch CPU threads (0: torch's default); one is fastest when other processes share the cores."""
     min_auroc_far: float = 0.75
-    """Quality gate: fail, writing nothing, when `auroc_far` (test renders vs far views; 0.5 = chance) is below
-    this (0 = off)."""
+    """Quality gate: fail, writing nothing, when `auroc_far_in_view` (test renders vs the far views whose goal
+    projects into the image; 0.5 = chance) is below this (0 = off). Views that do not see the goal have FOV = 0,
+    so RECOG does not decide them."""
     max_rendering_gap: float = 3.0
     """Quality gate: fail when `rendering_gap` (median D^2 of the test renders / of the real test frames at the
     same poses) is above this (0 = off)."""
@@ -150,13 +154,13 @@ def quality_gate(metrics: dict, cfg: EmbedConfig) -> None:
         tries.append("a better splat (artifacts/splat/metrics.json: test_episode_psnr, heldout_psnr; more "
                      "splat.train.iterations, a better SfM init, a gripper mask), the right camera mount "
                      "(eef_from_cam), embed.composite_static=true when the gripper is in view")
-    auc = metrics["auroc_far"]
+    auc = metrics["auroc_far_in_view"]
     if cfg.min_auroc_far > 0 and auc is not None and auc < cfg.min_auroc_far:
-        failed.append(f"auroc_far {auc:g} < embed.min_auroc_far = {cfg.min_auroc_far:g} (0.5 = chance; median D^2 "
-                      f"{med['test_render']:g} of the test renders vs {med['far']:g} of views >= "
-                      f"{cfg.perturb_rotation_deg[0]:g} deg / {cfg.perturb_translation_m[0]:g} m from every demo "
-                      "pose: RECOG does not tell demo views from far ones, so the safe set would not end near "
-                      "the demos)")
+        failed.append(f"auroc_far_in_view {auc:g} < embed.min_auroc_far = {cfg.min_auroc_far:g} (0.5 = chance; "
+                      f"median D^2 {med['test_render']:g} of the test renders vs {med['far_in_view']:g} of the "
+                      f"{metrics['far_in_view']} views >= {cfg.perturb_rotation_deg[0]:g} deg / "
+                      f"{cfg.perturb_translation_m[0]:g} m from every demo pose that see the goal: RECOG does not "
+                      "tell demo views from far ones, so the safe set would not end near the demos)")
         tries.append("more and more varied demos, a policy encoder trained longer (policy.train), embed.tap=pooled, "
                      "and a better splat if the renders are poor")
     if failed:
@@ -288,7 +292,8 @@ def run(cfg: EmbedConfig) -> Path:
                                         cfg.perturb_translation_m, min_z=min_z, eef_from_cam=eef_from_cam)
     if len(far_eef) < 2:
         raise ConfigError("could not sample far poses away from every demo pose; widen embed.perturb_*")
-    R_ref = estimate_goal(ds, ds.train).R_ref  # the score stage's grid axes
+    goal = estimate_goal(ds, ds.train)
+    R_ref = goal.R_ref  # the score stage's grid axes
     step_eef, step_kind, step_count = [], [], []
     for k in (1, 2):
         T, kind = lattice_step_poses(rng, test_poses, R_ref, cfg.n_step_views, k, cfg.lattice_pos_step,
@@ -316,6 +321,9 @@ def run(cfg: EmbedConfig) -> Path:
     d2_render = recog.d2(render_emb)
     d2_far = recog.d2(far_emb)
     d2_step = recog.d2(step_emb)
+    # FOV is zero where the goal does not project into the image, so h < 0 there whatever RECOG says: the far
+    # views that decide whether S ends near the demos are those that see the goal (the gate's auroc_far_in_view).
+    far_in_view = geometry.fov(far_eef @ eef_from_cam, goal.position, K, W, H, 1.0, camera=ds.camera)[0] > 0
     d2_cal = d2_render[render_split == SPLIT_CODES["calib"]]
     d2_test = d2_render[render_split == SPLIT_CODES["test"]]
     recog.calibration = calibrate(d2_cal, cfg.method, cfg.anchor_quantile)
@@ -326,8 +334,8 @@ def run(cfg: EmbedConfig) -> Path:
         "train_real": d2_real[is_train], "calib_real": d2_real[is_calib], "test_real": d2_real[is_test],
         "train_render": d2_render[render_split == SPLIT_CODES["train"]], "calib_render": d2_cal,
         "test_render": d2_test, "1step": d2_step[step_count_a == 1], "2step": d2_step[step_count_a == 2],
-        "far": d2_far}
-    med = {k: float(np.median(v)) for k, v in groups.items()}
+        "far": d2_far, "far_in_view": d2_far[far_in_view]}
+    med = {k: float(np.median(v)) if v.size else None for k, v in groups.items()}
     score = recog.calibration.score
 
     def auc(neg: np.ndarray) -> float | None:
@@ -359,13 +367,14 @@ def run(cfg: EmbedConfig) -> Path:
         "far_views": int(len(far_emb)),
         "far_rotated": int((far_kind == 0).sum()),
         "far_moved": int((far_kind == 1).sum()),
+        "far_in_view": int(far_in_view.sum()),
         "lattice_pos_step": cfg.lattice_pos_step,
         "lattice_rot_step_deg": cfg.lattice_rot_step_deg,
         "shrinkage": round(stats.shrinkage, 6),
         "method": cfg.method,
         "static_mask_fraction": round(float(mask.mean()), 4) if mask is not None else 0.0,
         "static_mask_source": "none" if mask is None else "file" if mask_file is not None else "detected",
-        "d2_median": {k: round(v, 3) for k, v in med.items()},
+        "d2_median": {k: None if v is None else round(v, 3) for k, v in med.items()},
         # The rendering gap on the test split: how much less familiar a render at a demo pose looks than the frame.
         "rendering_gap": round(med["test_render"] / max(med["test_real"], 1e-12), 4),
         "rendering_gap_d2": round(med["test_render"] - med["test_real"], 3),
@@ -384,6 +393,8 @@ def run(cfg: EmbedConfig) -> Path:
         "auroc_far": auc(d2_far),
         "auroc_far_rotated": auc(d2_far[far_kind == 0]),
         "auroc_far_moved": auc(d2_far[far_kind == 1]),
+        "auroc_far_in_view": auc(d2_far[far_in_view]),
+        "auroc_far_out_of_view": auc(d2_far[~far_in_view]),
         "auroc_far_real": round(auroc(d2_real[is_test], d2_far), 4),
         "calibration": recog.calibration.params,
     }

@@ -62,7 +62,8 @@ def test_embed_outputs_and_auroc(small_pipeline) -> None:
     # The ground-truth renders pass the default quality gates (they ran: the stage wrote its outputs).
     from stages.embed import EmbedConfig
 
-    assert metrics["rendering_gap"] <= EmbedConfig.max_rendering_gap and metrics["auroc_far"] >= cfg.min_auroc_far
+    assert metrics["rendering_gap"] <= EmbedConfig.max_rendering_gap
+    assert metrics["auroc_far_in_view"] >= cfg.min_auroc_far
     assert metrics["auroc_1step"] >= AUROC_1STEP_MIN, metrics
     assert 0.0 <= metrics["auroc_2step"] <= 1.0 and metrics["recog_test_render_median"] > 0.5, metrics
     assert (cfg.out_dir / "d2_hist.png").stat().st_size > 0
@@ -83,6 +84,32 @@ def test_embed_outputs_and_auroc(small_pipeline) -> None:
     # The statistics are the train frames' own.
     real_train = emb["real"][emb["real_split"] == 0]
     np.testing.assert_allclose(recog.stats.mean, real_train.mean(axis=0), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_embed_gates_on_the_far_views_that_see_the_goal(small_pipeline) -> None:
+    """`far_in_view` counts the far views whose goal projects into the image (FOV > 0), checked here with a plain
+    pinhole projection of the goal; `auroc_far_in_view` / `_out_of_view` split `auroc_far` by it."""
+    from pipeline.demo_store import read_demo_store
+    from pipeline.goal import estimate_goal
+    from pipeline.recog import auroc
+
+    cfg, _ = small_pipeline
+    metrics = json.loads((cfg.out_dir / "metrics.json").read_text())
+    emb = np.load(cfg.out_dir / "embeddings.npz")
+    ds = read_demo_store(cfg.demos, load_images=False)
+    goal = estimate_goal(ds, ds.train).position
+    cams = emb["far_world_from_eef"] @ np.asarray(ds.eef_from_cam, float)
+    p = np.einsum("nji,nj->ni", cams[:, :3, :3], goal - cams[:, :3, 3])  # R^T (g - t): the goal in each camera
+    uv = p[:, :2] / p[:, 2:] @ np.asarray(ds.K, float)[:2, :2].T + np.asarray(ds.K, float)[:2, 2]
+    W, H = ds.image_size
+    seen = (p[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    assert 0 < seen.sum() < seen.size  # both kinds occur, so the split is tested
+    assert metrics["far_in_view"] == int(seen.sum())
+    test = emb["render_d2"][emb["real_split"][emb["render_index"]] == 2]
+    assert metrics["auroc_far_in_view"] == round(auroc(test, emb["far_d2"][seen]), 4)
+    assert metrics["auroc_far_out_of_view"] == round(auroc(test, emb["far_d2"][~seen]), 4)
+    assert metrics["d2_median"]["far_in_view"] == round(float(np.median(emb["far_d2"][seen])), 3)
 
 
 @pytest.mark.slow

@@ -37,9 +37,10 @@ OVERRIDES = {
     "sfm.min_registration_rate": 0.3,  # poses are known; the table has no points to see
     "splat.background_from_frames": True,  # the white table behind the Gaussians
     "embed.static_mask_file": "inputs/lift.hdf5.mask.png",
-    "policy.train.steps": 1500,  # 30 min on one core: validation loss 0.62 end to end
-    "policy.train.head_steps": 1000,
-    "policy.train.log_every": 100,
+    # The paper's policy class. The BC policy's encoder (1 500 + 1 000 steps, 34 min) did not separate far views
+    # that see the goal from the demos' (AUROC 0.71 over every far view, session 31); DP's 1 500 steps (36 min on
+    # both cores) separate them (0.88).
+    "policy.kind": "diffusion",
     "score.backend": "ray",  # both cores: 45 000 renders
     # Nothing in Lift's scene can come between the camera and the cube (the robot's own pixels are masked); over
     # the textureless table the splat still calls 7 % of the calib demo states occluded (surface depth; mean

@@ -18,13 +18,20 @@ from stages.splat import quality_gate as splat_gate
 DEFAULT_SPLAT = {"heldout_psnr": 37.204, "heldout_ssim": 0.9619, "test_episode_psnr": 30.275,
                  "test_episode_ssim": 0.946, "gaussians": 37380, "iterations": 1000, "init": "sfm",
                  "eef_from_cam_source": "sfm"}
-DEFAULT_EMBED = {"renderer": "splat", "rendering_gap": 0.9815, "auroc_far": 0.9678,
-                 "d2_median": {"test_real": 36.658, "test_render": 35.979, "far": 469.818}}
+DEFAULT_EMBED = {"renderer": "splat", "rendering_gap": 1.001, "auroc_far": 0.9766, "auroc_far_in_view": 0.971,
+                 "far_in_view": 147, "d2_median": {"test_real": 36.055, "test_render": 36.093, "far": 520.953,
+                                                   "far_in_view": 499.802}}
 # Issue 17's robosuite Lift run that shipped a useless safe set.
 GARBAGE_SPLAT = {**DEFAULT_SPLAT, "heldout_psnr": 9.7, "heldout_ssim": 0.31, "test_episode_psnr": 9.1,
                  "test_episode_ssim": 0.25, "init": "random"}
-GARBAGE_EMBED = {"renderer": "splat", "rendering_gap": 51.33, "auroc_far": 0.56,
-                 "d2_median": {"test_real": 15.0, "test_render": 770.0, "far": 790.0}}
+GARBAGE_EMBED = {"renderer": "splat", "rendering_gap": 51.33, "auroc_far": 0.56, "auroc_far_in_view": 0.56,
+                 "far_in_view": 200, "d2_median": {"test_real": 15.0, "test_render": 770.0, "far": 790.0,
+                                                   "far_in_view": 790.0}}
+# Session 32's Lift run, Diffusion Policy's encoder: views that do not see the goal look familiar (a blank table puts
+# the spatial softmax's keypoints near their mean), but FOV is zero there; the views that see the goal separate.
+LIFT_DP_EMBED = {"renderer": "splat", "rendering_gap": 0.9612, "auroc_far": 0.7453, "auroc_far_in_view": 0.8813,
+                 "far_in_view": 145, "d2_median": {"test_real": 13.787, "test_render": 13.252, "far": 21.085,
+                                                   "far_in_view": 29.123}}
 
 
 def test_splat_gate_passes_the_default_and_stops_garbage_with_the_numbers() -> None:
@@ -60,7 +67,8 @@ def test_embed_gate_passes_the_default_and_stops_garbage_with_the_numbers() -> N
         embed_gate(GARBAGE_EMBED, cfg)
     msg = str(err.value)
     for part in ("rendering gap x51.33 > embed.max_rendering_gap = 3", "median D^2 770 of the test splat renders "
-                 "against 15 of the real test frames", "auroc_far 0.56 < embed.min_auroc_far = 0.75",
+                 "against 15 of the real test frames", "auroc_far_in_view 0.56 < embed.min_auroc_far = 0.75",
+                 "of the 200 views",
                  "splat.train.iterations", "embed.tap=pooled", "Nothing was written"):
         assert part in msg, msg
     # Each gate alone, and both off.
@@ -68,8 +76,12 @@ def test_embed_gate_passes_the_default_and_stops_garbage_with_the_numbers() -> N
         embed_gate({**DEFAULT_EMBED, "rendering_gap": 3.5}, cfg)
     assert "auroc_far" not in str(err.value)
     with pytest.raises(EmbedQualityError, match="min_auroc_far") as err:
-        embed_gate({**DEFAULT_EMBED, "auroc_far": 0.7}, cfg)
+        embed_gate({**DEFAULT_EMBED, "auroc_far_in_view": 0.7}, cfg)
     assert "rendering gap" not in str(err.value)
+    # The gate reads the views that see the goal: Lift's DP encoder passes at 0.88 with 0.75 over every far view.
+    embed_gate(LIFT_DP_EMBED, cfg)
+    with pytest.raises(EmbedQualityError, match="auroc_far_in_view 0.7 < embed.min_auroc_far"):
+        embed_gate({**LIFT_DP_EMBED, "auroc_far": 0.9, "auroc_far_in_view": 0.7}, cfg)
     embed_gate(GARBAGE_EMBED, EmbedConfig(min_auroc_far=0, max_rendering_gap=0))
 
 

@@ -154,7 +154,7 @@ demos:
 policy:
   demos: artifacts/demos.zarr
   out_dir: artifacts/policy
-  kind: bc
+  kind: diffusion
   checkpoint: inputs/none
   checkpoint_kind: lerobot
   checkpoint_options:
@@ -224,14 +224,14 @@ policy:
     - rotation
     - gripper
   train:
-    steps: 1500
+    steps: 200
     batch_size: 32
     lr: 0.0003
-    head_steps: 1000
+    head_steps: 100
     head_batch_size: 128
     head_lr: 0.0003
     weight_decay: 0.0001
-    log_every: 100
+    log_every: 20
     seed: 0
     threads: 1
 embed:
