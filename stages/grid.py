@@ -156,7 +156,7 @@ def run(cfg: GridStageConfig) -> Path:
             encoder_id=ident.get("encoder_id", ""), encoder_hash=ident.get("encoder_hash", ""),
             input_hashes={k: v for k, v in ident.items() if k.endswith("_hash") and not k.startswith("encoder")}
             | {"scores": hash_path(cfg.scores / SCORES_FILE)},
-            params={"score": art.params, "grid": asdict(cfg)},
+            params=_recordable({"score": art.params, "grid": asdict(cfg)}),
             provenance={"stage": "grid", "goal_source": art.goal_source, "tau_direct": tau, "offnode_margin": margin,
                         "tau_gate": art.tau_gate, "train_episodes": art.train_episodes,
                         "calib_episodes": art.calib_episodes, "test_episodes": art.test_episodes}),
@@ -236,6 +236,19 @@ def run(cfg: GridStageConfig) -> Path:
              _pct(test_fid["offnode_false_inside_rate"]), test_fid["offnode_inside_probes"],
              _pct(test_fid["boundary_sign_agreement"]), test_fid["boundary_probes"])
     return cfg.out
+
+
+def _recordable(x):
+    """The stages' parameters as the artifact's attributes record them. JSON has no inf or NaN, so a non-finite
+    number (e.g. Lift's `score.scoring.occlusion_tol: .inf`) is recorded as params.yaml spells it: `.inf`,
+    `-.inf`, `.nan`."""
+    if isinstance(x, dict):
+        return {k: _recordable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_recordable(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return ".nan" if np.isnan(x) else ".inf" if x > 0 else "-.inf"
+    return x
 
 
 def _pct(x: float | None) -> str:

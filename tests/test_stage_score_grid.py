@@ -286,6 +286,28 @@ def test_grid_gate_failure_keeps_the_previous_artifact(built, tmp_path, layout) 
     assert safeset.load(good).attrs["tau"] > 0
 
 
+def test_grid_records_non_finite_parameters_as_params_yaml_spells_them(built, tmp_path) -> None:
+    """Lift's `score.scoring.occlusion_tol: .inf` reaches the artifact's attributes (JSON has no inf) as `.inf`."""
+    import copy
+    import dataclasses
+    import shutil
+
+    from pipeline.scoring import ScoreArtifact
+
+    tmp, _ = built
+    art = ScoreArtifact.load(tmp / "score")
+    params = copy.deepcopy(art.params)
+    params["scoring"]["occlusion_tol"] = float("inf")
+    params["scoring"]["tau_min"] = float("-inf")
+    shutil.copytree(tmp / "score", tmp_path / "score_inf")
+    dataclasses.replace(art, params=params).save(tmp_path / "score_inf")
+    out = grid.run(grid.GridStageConfig(scores=tmp_path / "score_inf", out=tmp_path / "safeset.zarr",
+                                        report_dir=tmp_path / "grid", extra_layouts=[]))
+    recorded = safeset.load(out).attrs["params"]["score"]["scoring"]
+    assert (recorded["occlusion_tol"], recorded["tau_min"]) == (".inf", "-.inf")
+    assert recorded["kappa"] == art.params["scoring"]["kappa"]  # finite numbers stay numbers
+
+
 FISHEYE_D = (0.08, -0.04, 0.01, -0.002)
 
 
