@@ -10,7 +10,10 @@ open / +1 closed). Each demo:
 0. **settle** (not recorded): hold still while the gripper opens fully (robosuite resets it half open);
 1. **turn**: from robosuite's randomized start (cube placement, joint noise), move by a random offset and
    turn by ``start_rotation_deg`` about a random axis: scripted reaches otherwise barely rotate, and SfM and
-   hand-eye calibration need rotation between views;
+   hand-eye calibration need rotation between views. The turn goes to a random target, so no policy can
+   predict it from what it observes; ``start_rotation_deg: 0`` with ``start_offset_m: [0, 0]`` records no turn,
+   and every recorded action is then a function of the eef pose relative to the cube and the gripper (what a
+   policy that observes them can learn);
 2. **approach** above the cube (``pregrasp_height``) with the grasp orientation (the start's gripper-down
    orientation turned about the vertical to the nearest pair of cube faces);
 3. **descend** to the cube, **close** the gripper, **lift** until the environment's own success check (cube
@@ -85,7 +88,8 @@ class LiftDemosConfig:
     valid_fraction: float = 0.2
     """Fraction of the demos listed in ``mask/valid`` (the rest in ``mask/train``)."""
     start_rotation_deg: float = 25.0
-    """The turn phase rotates the gripper by this much about a random axis."""
+    """The turn phase rotates the gripper by this much about a random axis (0, with ``start_offset_m`` [0, 0]:
+    no turn phase)."""
     start_offset_m: tuple[float, float] = (0.03, 0.08)
     """The turn phase moves the gripper by a distance in this range, in a random upward direction."""
     pregrasp_height: float = 0.08
@@ -168,7 +172,8 @@ class _Expert:
         self.turn = make_pose(turn_R, start[:3, 3] + rng.uniform(*cfg.start_offset_m) * direction)
         # Gripper down: the start's orientation with its approach (z) axis set to point straight down.
         self.R_down = _down(start[:3, :3])
-        self.phase, self.count = "turn", 0
+        turns = cfg.start_rotation_deg != 0 or cfg.start_offset_m[1] > 0
+        self.phase, self.count = ("turn" if turns else "approach"), 0
 
     @staticmethod
     def _pose(obs: dict) -> np.ndarray:

@@ -25,6 +25,9 @@ STAGES = ("robosuite_demos", "demos", "sfm", "splat", "policy", "embed", "score"
 OVERRIDES = {
     "robosuite_demos.demos.out": "inputs/lift.hdf5",  # collected by the first stage
     "robosuite_demos.demos.n_demos": 40,  # the BC policy needs them (12: validation loss 0.887, it never lifts)
+    # No turn phase: its random target is what no policy can predict from what it observes (session 33)
+    "robosuite_demos.demos.start_rotation_deg": 0.0,
+    "robosuite_demos.demos.start_offset_m": [0.0, 0.0],
     "demos.source": "robomimic",
     "demos.path": "inputs/lift.hdf5",
     "demos.camera.file": "inputs/lift.hdf5.truth.json",  # the simulator's K and mount: what a robosuite user has
@@ -37,10 +40,11 @@ OVERRIDES = {
     "sfm.min_registration_rate": 0.3,  # poses are known; the table has no points to see
     "splat.background_from_frames": True,  # the white table behind the Gaussians
     "embed.static_mask_file": "inputs/lift.hdf5.mask.png",
-    # The paper's policy class. The BC policy's encoder (1 500 + 1 000 steps, 34 min) did not separate far views
-    # that see the goal from the demos' (AUROC 0.71 over every far view, session 31); DP's 1 500 steps (36 min on
-    # both cores) separate them (0.88).
-    "policy.kind": "diffusion",
+    # BC: the CPU Diffusion Policy (1 500 steps, 36 min on both cores) predicted the calib demos' actions no better
+    # than their spread and lifted 0 of 100 (session 32); BC's 1 500 + 1 000 steps take 34 min on one core.
+    "policy.train.steps": 1500,
+    "policy.train.head_steps": 1000,
+    "policy.train.log_every": 100,
     "score.backend": "ray",  # both cores: 45 000 renders
     # Nothing in Lift's scene can come between the camera and the cube (the robot's own pixels are masked); over
     # the textureless table the splat still calls 7 % of the calib demo states occluded (surface depth; mean

@@ -10,10 +10,10 @@ robosuite_demos:
     control_freq: 20.0
     seed: 0
     valid_fraction: 0.2
-    start_rotation_deg: 25.0
+    start_rotation_deg: 0.0
     start_offset_m:
-    - 0.03
-    - 0.08
+    - 0.0
+    - 0.0
     pregrasp_height: 0.08
     max_speed: 0.25
     max_angular_speed: 1.0
@@ -154,7 +154,7 @@ demos:
 policy:
   demos: artifacts/demos.zarr
   out_dir: artifacts/policy
-  kind: diffusion
+  kind: bc
   checkpoint: inputs/none
   checkpoint_kind: lerobot
   checkpoint_options:
@@ -224,14 +224,14 @@ policy:
     - rotation
     - gripper
   train:
-    steps: 200
+    steps: 1500
     batch_size: 32
     lr: 0.0003
-    head_steps: 100
+    head_steps: 1000
     head_batch_size: 128
     head_lr: 0.0003
     weight_decay: 0.0001
-    log_every: 20
+    log_every: 100
     seed: 0
     threads: 1
 embed:
