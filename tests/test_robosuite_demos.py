@@ -61,6 +61,34 @@ def test_demos_lift_the_cube_and_read_back_through_the_robomimic_source(lift_fil
     assert summary["demos"] == 4 and summary["frames"] == sum(e.length for e in ds.episodes)
 
 
+def _first_step_heading(path: Path, pregrasp_height: float) -> list[float]:
+    """Per demo, the cosine between the first recorded action's translation and the way to the approach target
+    (pregrasp_height above the cube), from the recorded observations."""
+    import h5py
+
+    out = []
+    with h5py.File(path) as f:
+        for name in sorted(f["data"]):
+            g = f["data"][name]
+            way = g["obs/cube_pos"][0] + [0.0, 0.0, pregrasp_height] - g["obs/robot0_eef_pos"][0]
+            step = g["actions"][0, :3]
+            out.append(float(step @ way / (np.linalg.norm(step) * np.linalg.norm(way))))
+    return out
+
+
+def test_without_the_turn_every_demo_heads_for_the_cube_from_its_first_step(tmp_path, lift_file) -> None:
+    """start_rotation_deg 0 and start_offset_m (0, 0) record no turn phase: the first action already goes to the
+    approach target, which the eef pose and the cube give (a policy observing them can predict it). With the turn,
+    the first actions head for a random target instead."""
+    require_sim()
+    cfg = LiftDemosConfig(out=tmp_path / "lift.hdf5", n_demos=1, width=32, height=32, valid_fraction=0.0, seed=3,
+                          start_rotation_deg=0.0, start_offset_m=(0.0, 0.0))
+    collect(cfg)
+    assert min(_first_step_heading(cfg.out, cfg.pregrasp_height)) > 0.99
+    path, _, turned = lift_file
+    assert min(_first_step_heading(path, turned.pregrasp_height)) < 0.9
+
+
 def test_every_frame_is_the_render_of_its_recorded_state(lift_file) -> None:
     """Each recorded image is what the camera sees at the recorded simulator state, in every demo: a fresh world
     set to the state renders it again (up to the one step that MuJoCo's kinematics lag the state after a step).
