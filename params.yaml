@@ -416,6 +416,7 @@ evaluate:
     novel_objects:
     - can
     - lemon
+    settle_steps: 40
   conditions:
   - clean
   - cluttered

@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.io import atomic_output, to_jsonable
-from pipeline.robosuite_objects import close, make_current, render
+from pipeline.robosuite_objects import GRIPPER_OPEN, SETTLE_STEPS, close, make_current, render, settle_gripper
 from pipeline.robosuite_world import grasp_orientation, world_from_camera
 from pipeline.sources.common import intrinsics_from_fovy
 from safeset.conventions import make_pose, pose_from_pos_quat, so3_exp, so3_log
@@ -66,7 +66,7 @@ log = logging.getLogger("safeset.robosuite_demos")
 CAMERA = "robot0_eye_in_hand"
 OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_eef_quat_site", "robot0_gripper_qpos", "cube_pos",
             "cube_quat")
-GRIPPER_OPEN, GRIPPER_CLOSED = -1.0, 1.0
+GRIPPER_CLOSED = 1.0
 
 
 @dataclass
@@ -102,7 +102,7 @@ class LiftDemosConfig:
     """Steps the gripper closes for before lifting."""
     hold_steps: int = 5
     """Steps the environment's success check must hold before the demo ends."""
-    settle_steps: int = 40
+    settle_steps: int = SETTLE_STEPS
     """Before recording, the arm holds still with the gripper opening for up to this many steps, until the
     fingers stop moving (robosuite resets them half open)."""
     max_steps: int = 300
@@ -275,12 +275,7 @@ def _rollout(env: Any, cfg: LiftDemosConfig, rng: np.random.Generator, out_max: 
     obs = env.reset()
     # robosuite resets the fingers half open; they open during the first steps and would move in the image
     # while the camera moves (SfM's static-pixel mask expects them still). Settle them first, unrecorded.
-    for _ in range(cfg.settle_steps):
-        before = np.asarray(obs["robot0_gripper_qpos"], float)
-        make_current(env)
-        obs, _, _, _ = env.step(np.concatenate([np.zeros(6), [GRIPPER_OPEN]]))
-        if np.abs(np.asarray(obs["robot0_gripper_qpos"], float) - before).max() < 1e-4:
-            break
+    obs = settle_gripper(env, obs, cfg.settle_steps)
     expert = _Expert(cfg, obs, rng, out_max)
     rec: dict[str, list] = {k: [] for k in (*OBS_KEYS, "image", "actions", "rewards", "dones", "states")}
     held = 0

@@ -28,6 +28,24 @@ DISTRACTORS = ("cube", "can", "lemon", "bottle")
 ENV_NAME = "LiftWithDistractors"
 
 
+GRIPPER_OPEN = -1.0  # robomimic's gripper action: -1 open, +1 closed
+SETTLE_STEPS = 40  # control steps at most that the fingers take to open from robosuite's reset (about 25)
+
+
+def settle_gripper(env: Any, obs: dict, max_steps: int = SETTLE_STEPS) -> dict:
+    """Hold the arm still (zero OSC_POSE delta) with the gripper opening until the finger joints stop moving, at
+    most ``max_steps`` control steps; returns the last observation (``obs`` if no step was taken). robosuite resets
+    the fingers half open, about where they stop when they close on Lift's cube, so a policy observing the finger
+    joints would take the start for a grasp: the demos and evaluate's starts both settle first."""
+    for _ in range(max_steps):
+        before = np.asarray(obs["robot0_gripper_qpos"], float)
+        make_current(env)
+        obs, _, _, _ = env.step(np.concatenate([np.zeros(6), [GRIPPER_OPEN]]))
+        if np.abs(np.asarray(obs["robot0_gripper_qpos"], float) - before).max() < 1e-4:
+            break
+    return obs
+
+
 def check_distractors(names: tuple[str, ...] | list[str], where: str) -> tuple[str, ...]:
     """The names as a tuple, or one ConfigError naming ``where`` and the unknown name."""
     bad = [n for n in names if n not in DISTRACTORS]

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.robosuite_objects import check_distractors, close, make_lift, render
+from pipeline.robosuite_objects import SETTLE_STEPS, check_distractors, close, make_lift, render, settle_gripper
 from pipeline.world import WorldConfig, pose_error, push_pose, step_pose
 from safeset.conventions import invert_pose, make_pose, so3_exp, so3_log
 from safeset.errors import ConfigError
@@ -115,6 +115,10 @@ class RobosuiteConfig:
     """The cluttered condition's distractors (:data:`pipeline.robosuite_objects.DISTRACTORS`): a second cube."""
     novel_objects: tuple[str, ...] = ("can", "lemon")
     """OOD-II and OOD-III's distractors: objects no demo showed."""
+    settle_steps: int = SETTLE_STEPS
+    """osc: at every start the arm holds still with the gripper opening for up to this many control steps, until
+    the fingers stop moving, as the robosuite demos do before they record (``robosuite_demos.settle_steps``).
+    robosuite resets the fingers half open, where they stop when they close on the cube."""
 
     def __post_init__(self) -> None:
         if self.frame not in FRAMES:
@@ -129,6 +133,8 @@ class RobosuiteConfig:
             raise ConfigError(f"robosuite.control must be one of {list(CONTROLS)}, got {self.control!r}")
         if self.quat_key not in QUAT_KEYS:
             raise ConfigError(f"robosuite.quat_key must be one of {list(QUAT_KEYS)}, got {self.quat_key!r}")
+        if self.settle_steps < 0:
+            raise ConfigError(f"robosuite.settle_steps must be >= 0, got {self.settle_steps}")
         if self.width < 1 or self.height < 1 or self.control_freq <= 0:
             raise ConfigError(f"robosuite: width, height and control_freq must be > 0, got {self.width}, "
                               f"{self.height}, {self.control_freq}")
@@ -295,7 +301,8 @@ class RobosuiteWorld:
     # --- the World interface -------------------------------------------------------------------------------
 
     def sample_start(self, rng: np.random.Generator, ood: bool = False) -> np.ndarray:
-        """A new episode: robosuite's randomized reset (cube placement, joint noise) from ``rng``.
+        """A new episode: robosuite's randomized reset (cube placement, joint noise) from ``rng``; osc: then the
+        fingers open (:attr:`RobosuiteConfig.settle_steps`).
 
         Returns the start ``world_from_eef`` [4, 4]: the robot's randomized home, or for ``ood`` that pose
         moved by :attr:`RobosuiteConfig.ood_start_offset` in a random upward direction and turned by
@@ -304,7 +311,10 @@ class RobosuiteWorld:
         """
         # robosuite's placement sampler and joint noise share env.rng: reseed it in place.
         self.env.rng.bit_generator.state = np.random.default_rng(rng.integers(2**63)).bit_generator.state
-        self.env.reset()
+        obs = self.env.reset()
+        if self.rs_cfg.control == "osc":  # the fingers open as in the demos (robosuite resets them half open)
+            settle_gripper(self.env, obs, self.rs_cfg.settle_steps)
+            self._mj.mj_kinematics(self.m, self.d)
         self._new_grasp()
         start = self._eef()
         if not ood:

@@ -72,6 +72,27 @@ class Ceiling:
         return SimpleNamespace(u=u, h=h, intervened=not np.array_equal(u, u_nominal), status=status)
 
 
+def test_every_start_opens_the_fingers_as_the_demos_do(world) -> None:
+    """robosuite resets the fingers half open, about where they stop on Lift's cube; the demos open them before they
+    record (fully open: above 0.035 m, tests/test_robosuite_demos.py), and so must evaluate's starts, or a policy
+    observing the finger joints takes every start for a grasp."""
+    settle = world.rs_cfg.settle_steps
+    try:
+        world.rs_cfg.settle_steps = 0
+        world.sample_start(np.random.default_rng(0))
+        half = world.gripper_state(world.gripper_open)
+        world.rs_cfg.settle_steps = settle
+        world.sample_start(np.random.default_rng(0))
+        fingers = world.gripper_state(world.gripper_open)
+    finally:
+        world.rs_cfg.settle_steps = settle
+    assert half[0] < 0.03 and fingers[0] > 0.035 and fingers[1] < -0.035
+    # Still: another open step moves them by less than the settle's threshold.
+    world.reset(world.world_from_eef)
+    world.step(np.zeros(6), world.gripper_open)
+    assert np.abs(world.gripper_state(world.gripper_open) - fingers).max() < 1e-3
+
+
 def test_osc_holds_still_and_reports_how_far_it_lags_the_command(world) -> None:
     start = world.sample_start(np.random.default_rng(0))
     world.reset(start)

@@ -433,6 +433,7 @@ evaluate:
     novel_objects:
     - can
     - lemon
+    settle_steps: 40
   conditions:
   - clean
   - cluttered
