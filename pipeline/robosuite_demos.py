@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.io import atomic_output, to_jsonable
-from pipeline.robosuite_objects import GRIPPER_OPEN, SETTLE_STEPS, close, make_current, render, settle_gripper
+from pipeline.robosuite_objects import GRIPPER_OPEN_CMD, SETTLE_STEPS, close, make_current, render, settle_gripper
 from pipeline.robosuite_world import grasp_orientation, world_from_camera
 from pipeline.sources.common import intrinsics_from_fovy
 from safeset.conventions import make_pose, pose_from_pos_quat, so3_exp, so3_log
@@ -194,18 +194,18 @@ class _Expert:
         grasp_R = grasp_orientation(self.R_down, pose_from_pos_quat(np.zeros(3), obs["cube_quat"])[:3, :3])
         self.count += 1
         if self.phase == "turn":
-            action, done = self._toward(cur, self.turn, GRIPPER_OPEN)
+            action, done = self._toward(cur, self.turn, GRIPPER_OPEN_CMD)
             if done or self.count > 40:
                 self.phase, self.count = "approach", 0
             return action
         if self.phase == "approach":
-            action, done = self._toward(cur, make_pose(grasp_R, cube + [0, 0, self.cfg.pregrasp_height]), GRIPPER_OPEN)
+            action, done = self._toward(cur, make_pose(grasp_R, cube + [0, 0, self.cfg.pregrasp_height]), GRIPPER_OPEN_CMD)
             if done or self.count > 100:
                 self.phase, self.count = "descend", 0
             return action
         if self.phase == "descend":
             target = make_pose(grasp_R, cube)
-            action, _ = self._toward(cur, target, GRIPPER_OPEN)
+            action, _ = self._toward(cur, target, GRIPPER_OPEN_CMD)
             if np.linalg.norm(target[:3, 3] - cur[:3, 3]) < 0.006 or self.count > 60:
                 self.phase, self.count = "close", 0
             return action

@@ -28,8 +28,8 @@ DISTRACTORS = ("cube", "can", "lemon", "bottle")
 ENV_NAME = "LiftWithDistractors"
 
 
-GRIPPER_OPEN = -1.0  # robomimic's gripper action: -1 open, +1 closed
-SETTLE_STEPS = 40  # control steps at most that the fingers take to open from robosuite's reset (about 25)
+GRIPPER_OPEN_CMD = -1.0  # robomimic's gripper action: -1 open, +1 closed
+SETTLE_STEPS = 40  # control steps at most for the fingers to open from robosuite's reset
 
 
 def settle_gripper(env: Any, obs: dict, max_steps: int = SETTLE_STEPS) -> dict:
@@ -40,7 +40,7 @@ def settle_gripper(env: Any, obs: dict, max_steps: int = SETTLE_STEPS) -> dict:
     for _ in range(max_steps):
         before = np.asarray(obs["robot0_gripper_qpos"], float)
         make_current(env)
-        obs, _, _, _ = env.step(np.concatenate([np.zeros(6), [GRIPPER_OPEN]]))
+        obs, _, _, _ = env.step(np.concatenate([np.zeros(6), [GRIPPER_OPEN_CMD]]))
         if np.abs(np.asarray(obs["robot0_gripper_qpos"], float) - before).max() < 1e-4:
             break
     return obs

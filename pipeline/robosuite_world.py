@@ -43,7 +43,15 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.robosuite_objects import SETTLE_STEPS, check_distractors, close, make_lift, render, settle_gripper
+from pipeline.robosuite_objects import (
+    GRIPPER_OPEN_CMD,
+    SETTLE_STEPS,
+    check_distractors,
+    close,
+    make_lift,
+    render,
+    settle_gripper,
+)
 from pipeline.world import WorldConfig, pose_error, push_pose, step_pose
 from safeset.conventions import invert_pose, make_pose, so3_exp, so3_log
 from safeset.errors import ConfigError
@@ -51,7 +59,6 @@ from safeset.errors import ConfigError
 QUAT_KEYS = ("robot0_eef_quat", "robot0_eef_quat_site")
 CONTROLS = ("kinematic", "osc")
 FRAMES = ("world", "object")
-GRIPPER_OPEN_CMD = -1.0  # robomimic's gripper action: -1 open, +1 closed
 _IK_STEP_M, _IK_STEP_RAD = 0.03, 0.15  # largest task-space step of one IK iteration
 _OOD_TRIES = 20
 
