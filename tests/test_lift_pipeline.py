@@ -61,7 +61,7 @@ OVERRIDES = {
     "evaluate.robosuite.width": 128,
     "evaluate.robosuite.height": 128,
     "evaluate.modes": ["raw", "safe"],
-    "evaluate.rollouts": 10,
+    "evaluate.rollouts": 50,  # as the paper: 500 rollouts, about 70 min on both cores
     "evaluate.world.horizon": 200,  # the scripted demos take 127 to 189 steps to lift the cube
 }
 

@@ -443,7 +443,7 @@ evaluate:
   modes:
   - raw
   - safe
-  rollouts: 10
+  rollouts: 50
   seed_set: report
   batched: true
   batch_size: 32
