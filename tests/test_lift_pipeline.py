@@ -41,9 +41,11 @@ OVERRIDES = {
     "splat.background_from_frames": True,  # the white table behind the Gaussians
     "embed.static_mask_file": "inputs/lift.hdf5.mask.png",
     # BC: the CPU Diffusion Policy (1 500 steps, 36 min on both cores) predicted the calib demos' actions no better
-    # than their spread and lifted 0 of 100 (session 32). 3 000 + 1 000 steps, 50 min on one core: at 1 500 embed's
-    # gate stopped it (AUROC far in view 0.742 < 0.75), at 3 000 it passes (0.838), as its error suggests.
-    "policy.train.steps": 3000,
+    # than their spread and lifted 0 of 100 (session 32). Embed's gate (AUROC far in view >= 0.75) on the BC encoder:
+    # 1 500 steps 0.742, 3 000 steps 0.838 (session 33) and, the same recipe and seed on a fresh machine, 0.684
+    # (session 34). 6 000 steps, as the gate's error suggests, on both cores (the stage runs alone).
+    "policy.train.steps": 6000,
+    "policy.train.threads": 2,
     "policy.train.head_steps": 1000,
     "policy.train.log_every": 100,
     "score.backend": "ray",  # both cores: 45 000 renders

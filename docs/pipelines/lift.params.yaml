@@ -224,7 +224,7 @@ policy:
     - rotation
     - gripper
   train:
-    steps: 3000
+    steps: 6000
     batch_size: 32
     lr: 0.0003
     head_steps: 1000
@@ -233,7 +233,7 @@ policy:
     weight_decay: 0.0001
     log_every: 100
     seed: 0
-    threads: 1
+    threads: 2
 embed:
   demos: artifacts/demos.zarr
   policy: artifacts/policy/model
