@@ -233,7 +233,7 @@ policy:
     weight_decay: 0.0001
     log_every: 100
     seed: 0
-    threads: 2
+    threads: 1
 embed:
   demos: artifacts/demos.zarr
   policy: artifacts/policy/model
