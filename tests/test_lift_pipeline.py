@@ -43,8 +43,8 @@ OVERRIDES = {
     # BC: the CPU Diffusion Policy (1 500 steps, 36 min on both cores) predicted the calib demos' actions no better
     # than their spread and lifted 0 of 100 (session 32). Embed's gate (AUROC far in view >= 0.75) on the BC encoder:
     # 1 500 steps 0.742, 3 000 steps 0.838 (session 33) and, the same recipe and seed on a fresh machine, 0.684
-    # (session 34). 6 000 steps, as the gate's error suggests (one thread: 2.8 steps/s; two: 2.5 on this machine).
-    "policy.train.steps": 6000,
+    # (session 34; README "robosuite Lift"). 3 000 stays the recipe until a longer one has been run through the gate.
+    "policy.train.steps": 3000,
     "policy.train.head_steps": 1000,
     "policy.train.log_every": 100,
     "score.backend": "ray",  # both cores: 45 000 renders

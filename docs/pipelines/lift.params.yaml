@@ -224,7 +224,7 @@ policy:
     - rotation
     - gripper
   train:
-    steps: 6000
+    steps: 3000
     batch_size: 32
     lr: 0.0003
     head_steps: 1000
