@@ -14,8 +14,9 @@ Usage, in the pipeline's folder (e.g. ``lift/`` after ``dvc repro lift/dvc.yaml:
 from __future__ import annotations
 
 import json
+import logging
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,8 @@ import tyro
 
 from stages import evaluate
 from stages.common import load_params, setup_logging
+
+log = logging.getLogger("safeset.raw_success")
 
 
 @dataclass
@@ -68,7 +71,11 @@ def main(rc: RawSuccessConfig) -> None:
     cfg = load_params(evaluate.EvaluateConfig, "evaluate")
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=rc.workers) as pool:
-        rows = list(pool.map(_condition, cfg.conditions))
+        futures = {pool.submit(_condition, cond): cond for cond in cfg.conditions}
+        for fut in as_completed(futures):  # a line per finished condition: a 50-rollout cell takes minutes
+            r = fut.result()
+            log.info("%s: %d/%d (%.1f s)", r["condition"], r["successes"], r["n"], r["wall_time_s"])
+        rows = [fut.result() for fut in futures]  # in the params' order
     out = {"policy": str(cfg.policy), "backend": cfg.backend, "rows": rows,
            "wall_time_s": round(time.perf_counter() - t0, 1), "workers": rc.workers}
     rc.out.parent.mkdir(parents=True, exist_ok=True)
