@@ -71,7 +71,7 @@ def main(rc: RawSuccessConfig) -> None:
     cfg = load_params(evaluate.EvaluateConfig, "evaluate")
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=rc.workers) as pool:
-        futures = {pool.submit(_condition, cond): cond for cond in cfg.conditions}
+        futures = [pool.submit(_condition, cond) for cond in cfg.conditions]
         for fut in as_completed(futures):  # a line per finished condition: a 50-rollout cell takes minutes
             r = fut.result()
             log.info("%s: %d/%d (%.1f s)", r["condition"], r["successes"], r["n"], r["wall_time_s"])
