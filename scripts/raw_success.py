@@ -4,7 +4,8 @@ column would say, for a pipeline whose score stage stops at its gate.
 The evaluate stage needs the safe-set artifact even for its raw column (it records every state's h). When the score
 stage refuses to ship one (issue 14's lattice limit), this runs the same rollouts without it: the evaluate config of
 ``params.yaml`` (world, robosuite settings, conditions, seed set, rollouts), the policy in ``evaluate.policy``, the
-demo store's frame check, :func:`stages.evaluate.rollout` in mode raw, and the stage's Wilson intervals. h is not
+demo store's frame check, :func:`stages.evaluate.rollout` in mode raw, and the stage's Wilson intervals; conditions
+that share Clean's starts are compared with it by the stage's exact McNemar test, paired by seed. h is not
 recorded (NaN). Conditions split over ``--workers`` processes (robosuite: one simulator per process).
 
 Usage, in the pipeline's folder (e.g. ``lift/`` after ``dvc repro lift/dvc.yaml:policy``):
@@ -66,6 +67,16 @@ def _condition(cond: str) -> dict:
             "wall_time_s": round(time.perf_counter() - t0, 1)}
 
 
+def against_clean(rows: list[dict]) -> dict[str, dict]:
+    """Exact McNemar of each condition that starts as Clean does (not in ``evaluate.OOD_START``: the same seed gives
+    the same start and cube, the distractors aside) against Clean, paired by seed; {} without a Clean row."""
+    by_cond = {r["condition"]: r["success_by_seed"] for r in rows}
+    if "clean" not in by_cond:
+        return {}
+    return {cond: evaluate.mcnemar_exact(by_cond["clean"], wins) for cond, wins in by_cond.items()
+            if cond != "clean" and cond not in evaluate.OOD_START}
+
+
 def main(rc: RawSuccessConfig) -> None:
     setup_logging()
     cfg = load_params(evaluate.EvaluateConfig, "evaluate")
@@ -76,13 +87,15 @@ def main(rc: RawSuccessConfig) -> None:
             r = fut.result()
             log.info("%s: %d/%d (%.1f s)", r["condition"], r["successes"], r["n"], r["wall_time_s"])
         rows = [fut.result() for fut in futures]  # in the params' order
-    out = {"policy": str(cfg.policy), "backend": cfg.backend, "rows": rows,
+    out = {"policy": str(cfg.policy), "backend": cfg.backend, "rows": rows, "against_clean": against_clean(rows),
            "wall_time_s": round(time.perf_counter() - t0, 1), "workers": rc.workers}
     rc.out.parent.mkdir(parents=True, exist_ok=True)
     rc.out.write_text(json.dumps(out, indent=2))
     for r in rows:
         print(f"{r['condition']}: {r['successes']}/{r['n']} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] "
               f"({r['wall_time_s']} s)")
+    for cond, m in out["against_clean"].items():
+        print(f"{cond} against clean: {m['losses']} lost, {m['gains']} gained, exact McNemar p = {m['p_value']:.3g}")
     print(f"wall time {out['wall_time_s']} s on {rc.workers} processes")
 
 
