@@ -20,6 +20,8 @@ import numpy as np
 import tyro
 from scipy.stats import fisher_exact
 
+from stages.evaluate import mcnemar_exact
+
 
 @dataclass
 class LeaveSConfig:
@@ -46,10 +48,10 @@ def condition_summary(raw: list[dict], safe: list[dict] | None, h_tol: float) ->
         by_seed = {r["seed"]: bool(r["success"]) for r in safe}
         if sorted(by_seed) != sorted(r["seed"] for r in raw):
             raise ValueError("the raw and safe rollouts are not the same seeds")
+        safe_ok = np.array([by_seed[r["seed"]] for r in raw])
         for name, mask in (("left", left), ("stayed", ~left)):
-            pairs = [(bool(r["success"]), by_seed[r["seed"]]) for r, m in zip(raw, mask, strict=True) if m]
-            out[f"{name}_raw_to_safe"] = {"gained": sum(not a and b for a, b in pairs),
-                                          "lost": sum(a and not b for a, b in pairs)}
+            m = mcnemar_exact(ok[mask], safe_ok[mask])
+            out[f"{name}_raw_to_safe"] = {"gained": m["gains"], "lost": m["losses"]}
     return out
 
 
