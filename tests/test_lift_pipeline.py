@@ -44,6 +44,9 @@ OVERRIDES = {
     # than their spread and lifted 0 of 100 (session 32). Embed's gate (AUROC far in view >= 0.75) on the BC encoder:
     # 1 500 steps 0.742, 3 000 steps 0.838 (session 33) and, the same recipe and seed on a fresh machine, 0.684
     # (session 34; README "robosuite Lift"). 3 000 stays the recipe until a longer one has been run through the gate.
+    # The seed: scripts/select_policy.py's choice between seeds 0 and 1 on the calib episodes alone (session 35:
+    # 0.656 and 0.853 far in view). Training does not repeat across machines: on a new one, train both and rerun it.
+    "policy.train.seed": 1,
     "policy.train.steps": 3000,
     "policy.train.head_steps": 1000,
     "policy.train.log_every": 100,

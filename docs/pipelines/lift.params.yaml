@@ -232,7 +232,7 @@ policy:
     head_lr: 0.0003
     weight_decay: 0.0001
     log_every: 100
-    seed: 0
+    seed: 1
     threads: 1
 embed:
   demos: artifacts/demos.zarr
