@@ -14,7 +14,6 @@ Usage, in the pipeline's folder (e.g. ``lift/`` after ``dvc repro lift/dvc.yaml:
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from pipeline.io import write_json
 from stages import evaluate
 from stages.common import load_params, setup_logging
 
@@ -89,8 +89,7 @@ def main(rc: RawSuccessConfig) -> None:
         rows = [fut.result() for fut in futures]  # in the params' order
     out = {"policy": str(cfg.policy), "backend": cfg.backend, "rows": rows, "against_clean": against_clean(rows),
            "wall_time_s": round(time.perf_counter() - t0, 1), "workers": rc.workers}
-    rc.out.parent.mkdir(parents=True, exist_ok=True)
-    rc.out.write_text(json.dumps(out, indent=2))
+    write_json(rc.out, out)
     for r in rows:
         print(f"{r['condition']}: {r['successes']}/{r['n']} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] "
               f"({r['wall_time_s']} s)")
