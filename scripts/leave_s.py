@@ -20,6 +20,7 @@ import numpy as np
 import tyro
 from scipy.stats import fisher_exact
 
+from pipeline.io import write_json
 from stages.evaluate import mcnemar_exact
 
 
@@ -74,7 +75,7 @@ def main(cfg: LeaveSConfig) -> dict:
         print(f"| {cond} | {s['left']}/{s['n']} | {s['left_success']}/{s['left']} | {s['stayed_success']}/{stayed} "
               f"| {p} | {pair['left_raw_to_safe']} | {pair['stayed_raw_to_safe']} |")
     if cfg.out is not None:
-        cfg.out.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(cfg.out, result)
     return result
 
 
