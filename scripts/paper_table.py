@@ -3,7 +3,8 @@
 The paper (Diffusion Policy on robomimic Lift) reports success for Clean and for OOD-I and OOD-II together. This
 pools the rollouts of the named conditions the same way: each (condition, start seed) is one pair of a raw and a safe
 rollout, so the pooled cell has Wilson 95 % intervals and an exact McNemar test over every pair of its conditions
-(the evaluate stage's ``wilson_interval`` and ``mcnemar_exact``).
+(the evaluate stage's ``wilson_interval`` and ``mcnemar_exact``). A last row pools every condition in the file: one
+test of the filter over all of them, where the per-condition tests are five.
 
 Usage, in the pipeline's folder (e.g. ``lift/`` after ``dvc repro lift/dvc.yaml:evaluate``):
     python ../scripts/paper_table.py [--rollouts artifacts/eval/rollouts.json] [--out artifacts/eval/paper_table.json]
@@ -68,13 +69,16 @@ def main(cfg: PaperTableConfig) -> dict:
     rows = {}
     for name, (conditions, paper_raw, paper_safe) in PAPER.items():
         rows[name] = {**pooled_row(rollouts, conditions), "paper": {"raw": paper_raw, "safe": paper_safe}}
+    # Every condition of the file together (the paper has no such row): one test instead of one per condition.
+    rows["Every condition"] = {**pooled_row(rollouts, tuple(rollouts)), "paper": {"raw": None, "safe": None}}
     print("| conditions | paper raw | paper safe | here raw [Wilson 95 %] | here safe | safe vs raw (exact McNemar) |")
     print("|---|---|---|---|---|---|")
     for name, r in rows.items():
         cell = {m: f"{r[m]['successes']}/{r['n']} = {r[m]['rate']:.2f} [{r[m]['ci95'][0]:.2f}, {r[m]['ci95'][1]:.2f}]"
                 for m in ("raw", "safe")}
         t = r["safe_vs_raw"]
-        print(f"| {name} | {r['paper']['raw']:.2f} | {r['paper']['safe']:.2f} | {cell['raw']} | {cell['safe']} | "
+        paper = {m: "–" if r["paper"][m] is None else f"{r['paper'][m]:.2f}" for m in ("raw", "safe")}
+        print(f"| {name} | {paper['raw']} | {paper['safe']} | {cell['raw']} | {cell['safe']} | "
               f"{t['gains']} gained, {t['losses']} lost, p = {t['p_value']:.2g} |")
     if cfg.out is not None:
         write_json(cfg.out, rows)

@@ -51,5 +51,9 @@ def test_main_prints_the_paper_beside_the_run(tmp_path, capsys):
     assert rows["Clean"]["paper"] == {"raw": 0.70, "safe": 0.99}
     assert (rows["Clean"]["safe_vs_raw"]["gains"], rows["Clean"]["safe_vs_raw"]["losses"]) == (2, 1)
     assert json.loads((tmp_path / "paper_table.json").read_text()) == json.loads(json.dumps(rows))
+    every = rows["Every condition"]  # 19 pairs; safe gains 2 + 5 + 1 + 2 and loses 1
+    assert every["n"] == 19 and (every["safe_vs_raw"]["gains"], every["safe_vs_raw"]["losses"]) == (10, 1)
+    assert every["paper"] == {"raw": None, "safe": None}
     out = capsys.readouterr().out
+    assert "| Every condition | – | – | 4/19" in out
     assert "| Clean | 0.70 | 0.99 | 3/5 = 0.60" in out and "| OOD-I + II | 0.35 | 0.89 | 1/9 = 0.11" in out
