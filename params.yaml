@@ -212,6 +212,8 @@ policy:
     log_every: 20
     seed: 0
     threads: 1
+    color_jitter: 0.0
+    blur_sigma: 0.0
 
 embed:
   demos: artifacts/demos.zarr

@@ -6,8 +6,9 @@ state (eef position, 6-D rotation = first two columns of R, gripper) -> MLP -> n
 (the synthetic demos' world twist v [m/s], omega [rad/s] and gripper command).
 
 Training has two phases so that the default fits a few CPU minutes: end to end (random crops, as
-Diffusion Policy), then the head alone on cached centre-crop features of the now frozen encoder. The
-encoder after phase 1 is the one the ``embed`` stage freezes.
+Diffusion Policy, and optionally LeRobot-style photometric jitter and blur), then the head alone on cached
+centre-crop features of the now frozen encoder. The encoder after phase 1 is the one the ``embed`` stage
+freezes.
 
 Checkpoint folder: ``config.json`` (architecture, preprocessing, state/action layout) and
 ``model.safetensors`` (weights and normalisation statistics). ``BCPolicy.load(dir)``.
@@ -96,11 +97,22 @@ class BCTrainConfig:
     threads: int = 1
     """torch CPU threads; 0 keeps torch's default. One thread is much faster when other processes share the
     cores (OpenMP workers spin-wait for each other), and about as fast as two otherwise."""
+    color_jitter: float = 0.0
+    """End-to-end phase only: each frame's brightness, contrast and saturation are scaled by factors drawn
+    uniformly from [1 - c, 1 + c] (as LeRobot's image transforms); 0 turns it off."""
+    blur_sigma: float = 0.0
+    """End-to-end phase only: each frame is blurred by a Gaussian of sigma drawn uniformly from [0, b] pixels
+    (of the stored frame); 0 turns it off. An encoder trained on blurred frames is less moved by a splat's
+    smoother renders."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "head_batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"policy.train.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.color_jitter < 1.0:
+            raise ConfigError(f"policy.train.color_jitter must be in [0, 1), got {self.color_jitter}")
+        if self.blur_sigma < 0:
+            raise ConfigError(f"policy.train.blur_sigma must be >= 0, got {self.blur_sigma}")
         for name in ("steps", "head_steps", "threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"policy.train.{name} must be >= 0, got {getattr(self, name)}")
@@ -250,6 +262,37 @@ def frames_of(ds: Any, names: list[str], parts: tuple[str, ...]) -> FrameSet:
     )
 
 
+def augment(images: Tensor, color_jitter: float, blur_sigma: float,
+            generator: torch.Generator | None = None) -> Tensor:
+    """Photometric training augmentation, drawn independently per frame: [B, H, W, 3] uint8 -> the same.
+
+    Brightness, contrast and saturation factors from U[1 - c, 1 + c], then a Gaussian blur of sigma from
+    U[0, b] pixels; see :func:`jitter_and_blur`.
+    """
+    if color_jitter == 0 and blur_sigma == 0:
+        return images
+    n = images.shape[0]
+    factors = 1.0 + color_jitter * (2.0 * torch.rand(n, 3, generator=generator) - 1.0)
+    sigmas = blur_sigma * torch.rand(n, generator=generator)
+    return jitter_and_blur(images, factors, sigmas)
+
+
+def jitter_and_blur(images: Tensor, factors: Tensor, sigmas: Tensor) -> Tensor:
+    """Frame i scaled in brightness, contrast and saturation by ``factors[i]`` [3], then blurred by a Gaussian
+    of sigma ``sigmas[i]`` px (radius ceil(3 sigma), reflected borders; below 0.05 px no blur), with
+    torchvision's functional ops: [B, H, W, 3] uint8 -> the same."""
+    import torchvision.transforms.v2.functional as F
+
+    out = []
+    for img, (b, c, s), sigma in zip(images.permute(0, 3, 1, 2), factors.tolist(), sigmas.tolist(), strict=True):
+        img = F.adjust_saturation(F.adjust_contrast(F.adjust_brightness(img, b), c), s)
+        if sigma >= 0.05:
+            k = 2 * math.ceil(3 * sigma) + 1
+            img = F.gaussian_blur(img, [k, k], [sigma, sigma])
+        out.append(img)
+    return torch.stack(out).permute(0, 2, 3, 1).contiguous()
+
+
 def _cosine(step: int, total: int, lr: float) -> float:
     return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(step, total) / max(total, 1))))
 
@@ -300,7 +343,8 @@ def train_bc(train: FrameSet, val: FrameSet, model: BCModelConfig, cfg: BCTrainC
         for g in opt.param_groups:
             g["lr"] = _cosine(step, cfg.steps, cfg.lr)
         idx = torch.from_numpy(rng.choice(len(train), size=min(cfg.batch_size, len(train)), replace=False))
-        pred = net.head_forward(net.features(images_t[idx], random_crop=True, generator=gen), state_t[idx])
+        batch = augment(images_t[idx], cfg.color_jitter, cfg.blur_sigma, gen)
+        pred = net.head_forward(net.features(batch, random_crop=True, generator=gen), state_t[idx])
         loss = torch.mean((pred - norm_action[idx]) ** 2)
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -12,7 +12,16 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from pipeline.encoders import EncoderSpec, load_encoder  # noqa: E402
-from pipeline.policy import BCModelConfig, BCPolicy, BCTrainConfig, frames_of, state_vector, train_bc  # noqa: E402
+from pipeline.policy import (  # noqa: E402
+    BCModelConfig,
+    BCPolicy,
+    BCTrainConfig,
+    augment,
+    frames_of,
+    jitter_and_blur,
+    state_vector,
+    train_bc,
+)
 from safeset.errors import ConfigError  # noqa: E402
 
 SMALL = BCModelConfig(resize=None, crop=(40, 40), num_keypoints=8, feature_dim=16, hidden=(32,))
@@ -82,6 +91,62 @@ def test_bad_config_and_checkpoint(tmp_path: Path) -> None:
         BCTrainConfig(steps=-1)
     with pytest.raises(FileNotFoundError, match="config.json"):
         BCPolicy.load(tmp_path)
+
+
+def _gray(x: np.ndarray) -> np.ndarray:  # ITU-R 601 luma, as torchvision's rgb_to_grayscale
+    return 0.2989 * x[..., 0] + 0.587 * x[..., 1] + 0.114 * x[..., 2]
+
+
+def test_jitter_and_blur_against_references() -> None:
+    """Each op against its definition: brightness scales, contrast blends with the mean grey, saturation with the
+    pixel's grey, and the blur is scipy's Gaussian filter (radius ceil(3 sigma), mirrored borders)."""
+    from scipy.ndimage import gaussian_filter
+
+    x = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (1, 20, 24, 3), dtype=np.uint8))
+    g = x[0].numpy().astype(float)
+    ones, no_blur = torch.ones(1, 3), torch.zeros(1)
+
+    def run(factors, sigma=0.0):
+        y = jitter_and_blur(x, torch.tensor([factors], dtype=torch.float32), torch.tensor([sigma]))
+        assert y.dtype == torch.uint8 and y.shape == x.shape
+        return y[0].numpy().astype(float)
+
+    np.testing.assert_array_equal(jitter_and_blur(x, ones, no_blur), x)
+    assert np.abs(run([1.3, 1, 1]) - np.clip(1.3 * g, 0, 255)).max() <= 1
+    assert np.abs(run([0.7, 1, 1]) - 0.7 * g).max() <= 1
+    assert np.abs(run([1, 0.5, 1]) - np.clip(0.5 * g + 0.5 * _gray(g).mean(), 0, 255)).max() <= 1.5
+    assert np.abs(run([1, 1, 0.5]) - (0.5 * g + 0.5 * _gray(g)[..., None])).max() <= 1
+    ref = np.stack([gaussian_filter(g[..., c], 1.3, radius=4, mode="mirror") for c in range(3)], -1)
+    assert np.abs(run([1, 1, 1], 1.3) - ref).max() <= 1
+
+
+def test_augment_draws_per_frame_and_is_seeded() -> None:
+    x = torch.from_numpy(np.random.default_rng(1).integers(0, 256, (1, 16, 16, 3), dtype=np.uint8)).repeat(4, 1, 1, 1)
+    assert augment(x, 0.0, 0.0) is x  # off: the frames as they are, and no random numbers drawn
+    a = augment(x, 0.2, 1.5, torch.Generator().manual_seed(3))
+    b = augment(x, 0.2, 1.5, torch.Generator().manual_seed(3))
+    np.testing.assert_array_equal(a, b)
+    assert len({a[i].numpy().tobytes() for i in range(4)}) == 4  # four equal frames, four different draws
+    assert not torch.equal(a, x) and a.dtype == torch.uint8 and a.shape == x.shape
+
+
+def test_augmented_training_differs_and_is_recorded(tiny_synthetic) -> None:
+    _, ds = tiny_synthetic
+    names = [e.name for e in ds.episodes]
+    train, val = frames_of(ds, names[:2], SMALL.state), frames_of(ds, names[2:], SMALL.state)
+    base = BCTrainConfig(steps=3, batch_size=4, head_steps=2, log_every=3, threads=1)
+    plain, _ = train_bc(train, val, SMALL, base, progress=False)
+    again, _ = train_bc(train, val, SMALL, base, progress=False)
+    aug_cfg = dataclasses.replace(base, color_jitter=0.2, blur_sigma=1.5)
+    aug, _ = train_bc(train, val, SMALL, aug_cfg, progress=False)
+    w = "encoder.backbone.0.weight"  # the first convolution: what the augmented frames reach first
+    assert torch.equal(plain.net.state_dict()[w], again.net.state_dict()[w])
+    assert not torch.equal(plain.net.state_dict()[w], aug.net.state_dict()[w])
+    assert aug.config["train"]["color_jitter"] == 0.2 and aug.config["train"]["blur_sigma"] == 1.5
+    with pytest.raises(ConfigError, match="color_jitter"):
+        BCTrainConfig(color_jitter=1.0)
+    with pytest.raises(ConfigError, match="blur_sigma"):
+        BCTrainConfig(blur_sigma=-0.5)
 
 
 def test_policy_stage(tiny_synthetic, tmp_path: Path) -> None:

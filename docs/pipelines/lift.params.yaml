@@ -234,6 +234,8 @@ policy:
     log_every: 100
     seed: 1
     threads: 1
+    color_jitter: 0.0
+    blur_sigma: 0.0
 embed:
   demos: artifacts/demos.zarr
   policy: artifacts/policy/model
