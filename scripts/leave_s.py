@@ -21,7 +21,7 @@ import tyro
 from scipy.stats import fisher_exact
 
 from pipeline.io import write_json
-from stages.evaluate import mcnemar_exact
+from stages.evaluate import mcnemar_exact, paired_by_seed
 
 
 @dataclass
@@ -40,16 +40,14 @@ def left_s(record: dict, h_tol: float) -> bool:
 
 def condition_summary(raw: list[dict], safe: list[dict] | None, h_tol: float) -> dict:
     """Success by leaving S (raw), Fisher's p, and the raw -> safe outcomes split by it (paired by seed)."""
+    raw = sorted(raw, key=lambda r: r["seed"])  # the order of paired_by_seed's successes
     left = np.array([left_s(r, h_tol) for r in raw])
     ok = np.array([bool(r["success"]) for r in raw])
     table = [[int(np.sum(left & ok)), int(np.sum(left & ~ok))], [int(np.sum(~left & ok)), int(np.sum(~left & ~ok))]]
     out = {"n": len(raw), "left": int(left.sum()), "left_success": table[0][0], "stayed_success": table[1][0],
            "fisher_p": float(fisher_exact(table).pvalue) if 0 < left.sum() < len(raw) else None}
     if safe is not None:
-        by_seed = {r["seed"]: bool(r["success"]) for r in safe}
-        if sorted(by_seed) != sorted(r["seed"] for r in raw):
-            raise ValueError("the raw and safe rollouts are not the same seeds")
-        safe_ok = np.array([by_seed[r["seed"]] for r in raw])
+        _, safe_ok = paired_by_seed(raw, safe)
         for name, mask in (("left", left), ("stayed", ~left)):
             m = mcnemar_exact(ok[mask], safe_ok[mask])
             out[f"{name}_raw_to_safe"] = {"gained": m["gains"], "lost": m["losses"]}

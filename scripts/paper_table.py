@@ -19,7 +19,7 @@ from pathlib import Path
 import tyro
 
 from pipeline.io import write_json
-from stages.evaluate import mcnemar_exact, wilson_interval
+from stages.evaluate import mcnemar_exact, paired_by_seed, wilson_interval
 
 # The paper's Table 2, Diffusion Policy on Lift: success rate raw -> with the filter, per row of conditions.
 PAPER = {"Clean": (("clean",), 0.70, 0.99), "OOD-I + II": (("ood1", "ood2"), 0.35, 0.89)}
@@ -36,15 +36,11 @@ class PaperTableConfig:
 def paired_wins(by_mode: dict, condition: str) -> tuple[list[bool], list[bool]]:
     """(raw, safe) successes of ``condition``, ordered by start seed; ValueError unless both modes ran the same
     seeds."""
-    seeds, wins = {}, {}
     for mode in ("raw", "safe"):
         if mode not in by_mode:
             raise ValueError(f"condition {condition!r} has no {mode} rollouts")
-        recs = sorted(by_mode[mode], key=lambda r: r["seed"])
-        seeds[mode], wins[mode] = [r["seed"] for r in recs], [bool(r["success"]) for r in recs]
-    if seeds["raw"] != seeds["safe"]:
-        raise ValueError(f"condition {condition!r}: the raw and safe rollouts ran different start seeds")
-    return wins["raw"], wins["safe"]
+    raw, safe = paired_by_seed(by_mode["raw"], by_mode["safe"], context=f"condition {condition!r}: ")
+    return raw.tolist(), safe.tolist()
 
 
 def pooled_row(rollouts: dict, conditions: tuple[str, ...]) -> dict:

@@ -670,17 +670,23 @@ def summarize(runs: list[dict], dt: float, recovery: int, h_tol: float = 0.0) ->
     }
 
 
+def paired_by_seed(base: list[dict], treat: list[dict], names: tuple[str, str] = ("raw", "safe"),
+                   context: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """The successes (bool [n] each) of two modes' rollouts of one condition, ordered by start seed: the pairs
+    McNemar's test compares. ValueError, naming ``names`` and ``context``, unless both ran the same seeds once."""
+    seeds = [sorted(r["seed"] for r in recs) for recs in (base, treat)]
+    if seeds[0] != seeds[1] or len(set(seeds[0])) != len(seeds[0]):
+        raise ValueError(f"{context}{names[0]} and {names[1]} rollouts are not paired by seed: {names[0]} ran "
+                         f"{len(base)} rollouts of {len(set(seeds[0]))} seeds, {names[1]} {len(treat)} of "
+                         f"{len(set(seeds[1]))}, {len(set(seeds[0]) ^ set(seeds[1]))} seeds in one only")
+    return tuple(np.array([bool(r["success"]) for r in sorted(recs, key=lambda r: r["seed"])])  # type: ignore[return-value]
+                 for recs in (base, treat))
+
+
 def paired(runs: dict[str, list[dict]]) -> dict[str, dict]:
-    """The McNemar comparisons of :data:`PAIRS` among the modes in ``runs`` (rollout lists in seed order)."""
-    out = {}
-    for base, treat in PAIRS:
-        if base in runs and treat in runs:
-            seeds_a, seeds_b = [r["seed"] for r in runs[base]], [r["seed"] for r in runs[treat]]
-            if seeds_a != seeds_b:
-                raise ValueError(f"{base} and {treat} rollouts are not paired by seed")
-            out[f"{treat}_vs_{base}"] = mcnemar_exact(np.array([r["success"] for r in runs[base]]),
-                                                      np.array([r["success"] for r in runs[treat]]))
-    return out
+    """The McNemar comparisons of :data:`PAIRS` among the modes in ``runs`` (rollout lists of one condition)."""
+    return {f"{treat}_vs_{base}": mcnemar_exact(*paired_by_seed(runs[base], runs[treat], (base, treat)))
+            for base, treat in PAIRS if base in runs and treat in runs}
 
 
 def return_steps(h: np.ndarray, push_step: int, h_tol: float = 0.0) -> int | None:

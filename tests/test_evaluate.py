@@ -349,6 +349,19 @@ def test_wilson_and_mcnemar_against_hand_values() -> None:
     assert evaluate.mcnemar_exact(base, base)["p_value"] == 1.0
 
 
+def test_rollouts_pair_by_seed_in_any_order() -> None:
+    recs = lambda wins, seeds: [{"seed": s, "success": w} for w, s in zip(wins, seeds, strict=True)]  # noqa: E731
+    raw = recs([True, False, False], [5, 3, 9])
+    safe = recs([True, True, False], [9, 5, 3])  # seed 9: raw failed, safe lifted; seeds 3 and 5 agree
+    a, b = evaluate.paired_by_seed(raw, safe)
+    assert a.tolist() == [False, True, False] and b.tolist() == [False, True, True]  # seeds 3, 5, 9
+    assert evaluate.paired({"raw": raw, "safe": safe})["safe_vs_raw"]["gains"] == 1
+    with pytest.raises(ValueError, match=r"ctx: raw and safe rollouts are not paired by seed.*1 seeds in one only"):
+        evaluate.paired_by_seed(raw, safe[:2], context="ctx: ")
+    with pytest.raises(ValueError, match="3 rollouts of 2 seeds"):  # a seed twice is not a pair
+        evaluate.paired_by_seed(recs([True] * 3, [1, 1, 2]), recs([True] * 3, [1, 2, 2]))
+
+
 def test_ood_starts_are_outside_the_demo_start_ranges(demo_store) -> None:
     """OOD-I starts lie in the OOD ranges, outside the demos' (distance and |azimuth| both disjoint), on both
     sides; an overlapping range is refused before any rollout."""

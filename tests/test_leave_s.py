@@ -40,7 +40,7 @@ def test_no_test_when_every_rollout_is_on_one_side():
 
 
 def test_unpaired_seeds_are_refused():
-    with pytest.raises(ValueError, match="not the same seeds"):
+    with pytest.raises(ValueError, match="not paired by seed"):
         condition_summary([_rec(0, True, [0.1])], [_rec(1, True, [0.1])], H_TOL)
 
 

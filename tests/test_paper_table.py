@@ -36,7 +36,7 @@ def test_the_pooled_row_counts_every_pair_of_its_conditions():
 def test_pairs_are_matched_by_seed_and_must_match():
     by_mode = {"raw": _recs([True, False]), "safe": list(reversed(_recs([False, True])))}
     assert paired_wins(by_mode, "clean") == ([True, False], [False, True])
-    with pytest.raises(ValueError, match="different start seeds"):
+    with pytest.raises(ValueError, match="condition .clean.: raw and safe rollouts are not paired by seed"):
         paired_wins({"raw": _recs([True]), "safe": _recs([True], first_seed=7)}, "clean")
     with pytest.raises(ValueError, match="no safe rollouts"):
         paired_wins({"raw": _recs([True])}, "clean")
