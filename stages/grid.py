@@ -20,7 +20,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -238,7 +238,7 @@ def run(cfg: GridStageConfig) -> Path:
     return cfg.out
 
 
-def _recordable(x):
+def _recordable(x: Any) -> Any:
     """The stages' parameters as the artifact's attributes record them. JSON has no inf or NaN, so a non-finite
     number (e.g. Lift's `score.scoring.occlusion_tol: .inf`) is recorded as params.yaml spells it: `.inf`,
     `-.inf`, `.nan`."""
