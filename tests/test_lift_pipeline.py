@@ -44,13 +44,13 @@ OVERRIDES = {
     # than their spread and lifted 0 of 100 (session 32). Embed's gate (AUROC far in view >= 0.75) on the BC encoder:
     # 1 500 steps 0.742, 3 000 steps 0.838 (session 33) and, the same recipe and seed on a fresh machine, 0.684
     # (session 34; README "robosuite Lift"). 3 000 stays the recipe until a longer one has been run through the gate.
-    # Without augmentation, whether a run passed depended on the run (0.84, 0.68, 0.82 on the test episodes), so
-    # session 35 chose seed 1 with scripts/select_policy.py on the calib episodes (seeds 0 / 1: 0.656 / 0.853, gap
-    # x2.26 / x1.28). Colour jitter and blur in the end-to-end phase (strengths fixed before any run was measured)
-    # passed with both seeds (session 36, select_policy's numbers: 0.815 / 0.830, gap x1.16 / x1.32), so the recipe
-    # takes the default seed and needs no choice.
-    "policy.train.color_jitter": 0.2,  # brightness, contrast, saturation x U[0.8, 1.2], as LeRobot's transforms
-    "policy.train.blur_sigma": 1.5,  # a Gaussian of sigma U[0, 1.5] px: the splat's renders are smoother
+    # The seed: scripts/select_policy.py's choice between seeds 0 and 1 on the calib episodes alone (session 35:
+    # 0.656 and 0.853 far in view). Training does not repeat across machines: on a new one, train both and rerun it.
+    # Colour jitter and blur (policy.train.color_jitter 0.2, blur_sigma 1.5) passed embed's gate with both seeds
+    # (session 36: 0.815 / 0.830), but seed 0's safe set then cost Clean 17 rollouts of 50 against 3 gained
+    # (p = 0.003, the report seeds), so the recipe stays session 35's; README "robosuite Lift" says how that
+    # choice was made.
+    "policy.train.seed": 1,
     "policy.train.steps": 3000,
     "policy.train.head_steps": 1000,
     "policy.train.log_every": 100,

@@ -232,10 +232,10 @@ policy:
     head_lr: 0.0003
     weight_decay: 0.0001
     log_every: 100
-    seed: 0
+    seed: 1
     threads: 1
-    color_jitter: 0.2
-    blur_sigma: 1.5
+    color_jitter: 0.0
+    blur_sigma: 0.0
 embed:
   demos: artifacts/demos.zarr
   policy: artifacts/policy/model
