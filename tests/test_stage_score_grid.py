@@ -370,3 +370,52 @@ def test_unseen_poses_put_the_goal_just_beyond_the_border(lens) -> None:
     np.testing.assert_allclose(np.where(u > 16, u - (32 + border), -border - u), 0.0, atol=1e-6)
     if lens == "pinhole":  # the closed form, as before lenses
         np.testing.assert_array_equal(turned, grid.unseen_poses(E, eef_from_cam, goal, K, 32, border))
+
+
+def _frames(ranges: str) -> list[int]:
+    out: list[int] = []
+    for part in filter(None, ranges.split(", ")):
+        a, _, b = part.partition("-")
+        out += list(range(int(a), int(b or a) + 1))
+    return out
+
+
+def test_demo_coverage_breaks_the_grid_stages_numbers_down_per_episode(built) -> None:
+    from scripts import demo_coverage
+
+    tmp, ds = built
+    res = demo_coverage.coverage(demo_coverage.DemoCoverageConfig(
+        scores=tmp / "score", safeset=tmp / "safeset.zarr", demos=tmp / "demos.zarr", sweep=True))
+    m = json.loads((tmp / "grid" / "metrics.json").read_text())
+    for split, names, key in (("calib", ds.calib, "demo_inside_fraction_calib"), ("test", ds.test, "demo_inside_fraction")):
+        rows = [r for r in res["episodes"] if r["split"] == split]
+        assert [r["episode"] for r in rows] == list(names)
+        assert [r["states"] for r in rows] == [ds.episode(n).length for n in names]
+        n = sum(r["states"] for r in rows)
+        # The grid stage's own numbers, measured with the same runtime on the same artifact.
+        assert sum(r["inside_grid"] for r in rows) / n == pytest.approx(m[key], abs=1e-12)
+        for r in rows:  # each state the grid leaves out is listed once, as out of S or kept out by the grid alone
+            out_s, grid_only, in_grid_out_s = _frames(r["outside_S"]), _frames(r["grid_only"]), \
+                _frames(r["inside_grid_outside_S"])
+            assert len(out_s) + len(grid_only) == r["states"] - r["inside_grid"]
+            assert not set(out_s) & set(grid_only)
+            assert r["inside_S"] == r["states"] - len(out_s) - len(in_grid_out_s)
+    test_rows = [r for r in res["episodes"] if r["split"] == "test"]
+    assert sum(r["inside_S"] for r in test_rows) / sum(r["states"] for r in test_rows) == pytest.approx(
+        m["demo_inside_direct_fraction"], abs=1e-12)
+    # The sweep replays the score stage's calibration on its stored probes: its rule (the largest tau whose grid
+    # keeps inside_fraction of the calib states) lands on the tau and margin the stage shipped.
+    sm = json.loads((tmp / "score" / "metrics.json").read_text())
+    first = next(r for r in res["sweep"] if r["margin"] is not None and r["calib_inside"] >= SCORING.inside_fraction)
+    assert first["tau"] == pytest.approx(res["tau"], abs=1e-12) and first["margin"] == pytest.approx(res["margin"])
+    assert first["calib_inside"] == pytest.approx(sm["calib_demo_inside_fraction"], abs=1e-4)
+
+
+def test_demo_coverage_frame_ranges_and_a_changed_store() -> None:
+    from safeset.errors import SafesetInputError
+    from scripts import demo_coverage
+
+    assert demo_coverage.frame_ranges(np.array([0, 1, 2, 5, 7, 8])) == "0-2, 5, 7-8"
+    assert demo_coverage.frame_ranges(np.array([3])) == "3" and demo_coverage.frame_ranges(np.array([], int)) == ""
+    with pytest.raises(SafesetInputError, match=r"the test episodes \['a', 'b'\] have 5 states .* scored 6"):
+        demo_coverage.episode_rows("test", ["a", "b"], [2, 3], np.zeros(6), np.zeros(6))
