@@ -27,9 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.candidates import xi_to_pose
 from pipeline.scoring import (
     LowDimConstraints,
     PoseScores,
+    ScoreArtifact,
     ScoreParams,
     combine_h,
     fov_score,
@@ -37,6 +39,7 @@ from pipeline.scoring import (
     low_dim_margin,
 )
 from safeset.camera import CameraModel
+from safeset.conventions import matrix_to_quat
 from safeset.errors import SafesetInputError
 
 log = logging.getLogger("safeset.calibration")
@@ -66,6 +69,21 @@ def grid_terms(rho: np.ndarray, lower: np.ndarray, step: np.ndarray, xi: np.ndar
     W, H = image_size
     fov, _, _ = fov_score(world_from_eef @ eef_from_cam, goal, K, W, H, fov_sigma, camera=camera)
     return GridTerms(fov, interpolate(rho, lower, step, xi, 0.0), low_dim_margin(world_from_eef, goal, constraints))
+
+
+def artifact_grid_terms(art: ScoreArtifact, rho: np.ndarray, xi: np.ndarray) -> GridTerms:
+    """:func:`grid_terms` at xi [N, 6] with the score stage's stored geometry; ``rho`` is the dense node rho
+    (``dense_rho(art.shape, art.scores)``, or a variant of it)."""
+    return grid_terms(rho, art.lower, art.step, xi, xi_to_pose(xi, art.world_from_ref[:3, :3]), art.eef_from_cam,
+                      art.goal_position, art.K, (art.width, art.height), art.fov_sigma, art.constraints,
+                      camera=art.lens)
+
+
+def runtime_h(safe_set, xi: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
+    """The shipped h [N] as the robot evaluates it (``safe_set.h_batch``, a loaded :class:`safeset.SafeSet`) at
+    lattice coordinates xi [N, 6] (frame ``R_ref``)."""
+    T = xi_to_pose(xi, R_ref)
+    return safe_set.h_batch(T[:, :3, 3], matrix_to_quat(T[:, :3, :3]))
 
 
 def candidate_cells(rho: np.ndarray, rho_min: float) -> np.ndarray:
@@ -120,11 +138,22 @@ class Calibration:
         return self.tau + self.margin
 
 
-def smallest_margin(grid: GridTerms, direct: PoseScores, tau: float, kappa: float, target: float,
+def tau_candidates(tau_min: float, n_tau: int = 200) -> np.ndarray:
+    """The taus :func:`calibrate` tries, largest first: ``n_tau`` evenly spaced in [tau_min, 1]."""
+    return np.linspace(tau_min, 1.0, n_tau)[::-1]
+
+
+def margin_candidates(max_margin: float) -> np.ndarray:
+    """The off-node margins :func:`calibrate` tries, ascending: 0 to ``max_margin`` in steps of 0.0025."""
+    return np.arange(0.0, max_margin + 1e-12, 0.0025)
+
+
+def smallest_margin(grid: GridTerms, h_direct: np.ndarray, tau: float, kappa: float, target: float,
                     margins: np.ndarray) -> tuple[float, int, int] | None:
     """The smallest margin in ``margins`` (ascending) with (k + 1) / (n + 1) <= target on these probes,
-    n inside the grid at tau + margin, k of them with h_direct < 0; with (n, k); None if none does."""
-    truly_out = direct.h(tau, kappa) < 0
+    n inside the grid at tau + margin, k of them with ``h_direct`` (the directly scored h at this tau) < 0;
+    with (n, k); None if none does."""
+    truly_out = h_direct < 0
     # min(F rho - tau - margin, kappa m_low) >= 0 <=> both terms are
     inside = (grid.fov * grid.rho - tau)[None, :] - margins[:, None] >= 0
     inside &= (kappa * grid.m_low >= 0)[None, :]
@@ -145,11 +174,11 @@ def calibrate(demo_grid: GridTerms, probe_grid: GridTerms, probe_direct: PoseSco
     The probes must cover the shipped set: drawn where h_grid(tau_probe) >= -band, they do whenever the
     result's tau_grid >= tau_probe - band (the caller checks and redraws)."""
     p = params
-    margins = np.arange(0.0, p.max_margin + 1e-12, 0.0025)
-    taus = np.linspace(p.tau_min, 1.0, n_tau)[::-1]
+    margins = margin_candidates(p.max_margin)
     best: tuple[float, float] | None = None  # (coverage, tau) of the best failing tau, for the message
-    for tau in taus:
-        got = smallest_margin(probe_grid, probe_direct, float(tau), p.kappa, p.false_inside_target, margins)
+    for tau in tau_candidates(p.tau_min, n_tau):
+        got = smallest_margin(probe_grid, probe_direct.h(float(tau), p.kappa), float(tau), p.kappa,
+                              p.false_inside_target, margins)
         if got is None:
             continue
         margin, n, k = got

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.alignment import resolve_eef_from_cam
-from pipeline.calibration import CalibrationError, GridTerms, calibrate, fidelity, grid_terms
+from pipeline.calibration import CalibrationError, GridTerms, artifact_grid_terms, calibrate, fidelity
 from pipeline.candidates import xi_to_pose
 from pipeline.demo_store import read_demo_store
 from pipeline.goal import estimate_goal
@@ -98,10 +98,6 @@ def run(cfg: CornerConfig, score_cfg: ScoreConfig) -> dict:
     full = rho.copy()
     full[tuple(todo.T)] = direct.recog * direct.visible
 
-    def terms(r: np.ndarray, xi: np.ndarray) -> GridTerms:
-        return grid_terms(r, lower, step, xi, xi_to_pose(xi, R_ref), art.eef_from_cam, art.goal_position, art.K,
-                          (art.width, art.height), art.fov_sigma, art.constraints, camera=art.lens)
-
     def subset(t: GridTerms | PoseScores, m: np.ndarray):
         return type(t)(**{k: v[m] for k, v in t.__dict__.items()})
 
@@ -112,7 +108,7 @@ def run(cfg: CornerConfig, score_cfg: ScoreConfig) -> dict:
                         (status[tuple((_cell(art.probe.xi, lower, step, shape)[:, None] + CORNERS[None])
                                       .transpose(2, 0, 1))] == NodeStatus.RENDERED).all(1))), 4)}
     for name, r in (("stored", rho), ("every_corner_rendered", full)):
-        tp = terms(r, art.probe.xi)
+        tp = artifact_grid_terms(art, r, art.probe.xi)
         seen = tp.fov > 0.3  # rho = s / FOV is ill-conditioned where the goal is barely in view
         rho_direct = art.probe.s[seen] / tp.fov[seen]
         nearest = np.clip(np.round((art.probe.xi - lower) / step).astype(int), 0, np.array(shape) - 1)
@@ -122,7 +118,7 @@ def run(cfg: CornerConfig, score_cfg: ScoreConfig) -> dict:
             "nearest_node": _bias(r[tuple(nearest.T)][seen], rho_direct)}}
         result[name] = out
         try:
-            cal = calibrate(terms(r, art.calib.xi), subset(tp, is_cal), subset(probe, is_cal), p)
+            cal = calibrate(artifact_grid_terms(art, r, art.calib.xi), subset(tp, is_cal), subset(probe, is_cal), p)
         except CalibrationError as e:  # the score stage would stop here: report it and go on
             out["calibration_error"] = str(e)
             continue
@@ -132,7 +128,7 @@ def run(cfg: CornerConfig, score_cfg: ScoreConfig) -> dict:
         out.update({
             "tau": round(cal.tau, 4), "margin": round(cal.margin, 4),
             "calib_demo_inside": round(cal.calib_demo_inside, 4),
-            "test_demo_inside": round(float(np.mean(terms(r, art.test.xi).h(cal.tau_grid, p.kappa) >= 0)), 4),
+            "test_demo_inside": round(float(np.mean(artifact_grid_terms(art, r, art.test.xi).h(cal.tau_grid, p.kappa) >= 0)), 4),
             "test_probes": test,
             "boundary_sign_agreement_at_tau_grid": alike["boundary_sign_agreement"]})
     print(json.dumps(result, indent=1))

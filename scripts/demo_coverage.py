@@ -26,12 +26,17 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from pipeline.calibration import GridTerms, grid_terms, smallest_margin
-from pipeline.candidates import xi_to_pose
+from pipeline.calibration import (
+    GridTerms,
+    artifact_grid_terms,
+    margin_candidates,
+    runtime_h,
+    smallest_margin,
+    tau_candidates,
+)
 from pipeline.demo_store import read_demo_store
 from pipeline.io import write_json
-from pipeline.scoring import PoseScores, ScoreArtifact, combine_h, dense_rho
-from safeset.conventions import matrix_to_quat
+from pipeline.scoring import ScoreArtifact, combine_h, dense_rho
 from safeset.errors import SafesetInputError
 from stages.common import setup_logging
 
@@ -87,12 +92,11 @@ def tau_sweep(art: ScoreArtifact, calib_grid: GridTerms, probe_grid: GridTerms, 
     p = art.params["scoring"]
     cal = art.probe_split == 0
     probes = GridTerms(probe_grid.fov[cal], probe_grid.rho[cal], probe_grid.m_low[cal])
-    n = int(cal.sum())  # the stored s = FOV * RECOG * visible, as one term
-    direct = PoseScores(fov=np.ones(n), visible=np.ones(n, bool), recog=art.probe.s[cal], m_low=art.probe.m_low[cal])
-    margins = np.arange(0.0, p["max_margin"] + 1e-12, 0.0025)
+    margins = margin_candidates(p["max_margin"])
     rows = []
-    for tau in np.linspace(p["tau_min"], 1.0, n_tau)[::-1]:
-        got = smallest_margin(probes, direct, float(tau), art.kappa, p["false_inside_target"], margins)
+    for tau in tau_candidates(p["tau_min"], n_tau):
+        h_direct = combine_h(art.probe.s[cal], 1.0, art.probe.m_low[cal], float(tau), art.kappa)
+        got = smallest_margin(probes, h_direct, float(tau), art.kappa, p["false_inside_target"], margins)
         if got is None:
             rows.append({"tau": float(tau), "margin": None, "tau_grid": None, "calib_inside": None})
             continue
@@ -114,25 +118,15 @@ def coverage(cfg: DemoCoverageConfig) -> dict:
                                 f"{art.tau_grid}: the grid stage has not run on these scores (dvc repro grid)")
     ds = read_demo_store(cfg.demos, load_images=False)
     R_ref = art.world_from_ref[:3, :3]
-
-    def h_runtime(xi: np.ndarray) -> np.ndarray:
-        T = xi_to_pose(xi, R_ref)
-        return ss.h_batch(T[:, :3, 3], matrix_to_quat(T[:, :3, :3]))
-
     rows = []
     for split, states, names in (("calib", art.calib, art.calib_episodes), ("test", art.test, art.test_episodes)):
-        rows += episode_rows(split, names, [ds.episode(n).length for n in names], h_runtime(states.xi),
+        rows += episode_rows(split, names, [ds.episode(n).length for n in names], runtime_h(ss, states.xi, R_ref),
                              combine_h(states.s, 1.0, states.m_low, art.tau, art.kappa))
     out: dict = {"tau": art.tau, "margin": art.margin, "tau_grid": art.tau_grid, "episodes": rows}
     if cfg.sweep:
         rho, _ = dense_rho(art.shape, art.scores)
-
-        def terms(xi: np.ndarray) -> GridTerms:
-            return grid_terms(rho, art.lower, art.step, xi, xi_to_pose(xi, R_ref), art.eef_from_cam,
-                              art.goal_position, art.K, (art.width, art.height), art.fov_sigma, art.constraints,
-                              camera=art.lens)
-
-        out["sweep"] = tau_sweep(art, terms(art.calib.xi), terms(art.probe.xi))
+        out["sweep"] = tau_sweep(art, artifact_grid_terms(art, rho, art.calib.xi),
+                                 artifact_grid_terms(art, rho, art.probe.xi))
     return out
 
 

@@ -32,9 +32,9 @@ def main() -> None:
     import zarr
 
     import safeset
+    from pipeline.calibration import runtime_h
     from pipeline.candidates import xi_to_pose
     from pipeline.scoring import ChunkCache, LowDimConstraints, fov_score, low_dim_margin, score_views
-    from safeset.conventions import matrix_to_quat
     from stages.common import load_params
     from stages.score import ScoreConfig, build_view_scorer
 
@@ -54,7 +54,7 @@ def main() -> None:
     xi = lower + (pick + rng.random(pick.shape)) * step
     R_ref = np.asarray(meta["world_from_ref"])[:3, :3]
     T = xi_to_pose(xi, R_ref)
-    h_grid = ss.h_batch(T[:, :3, 3], matrix_to_quat(T[:, :3, :3]))
+    h_grid = runtime_h(ss, xi, R_ref)
 
     cfg = load_params(ScoreConfig, "score")
     from pipeline.demo_store import read_demo_store

@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from pipeline.calibration import fidelity
+from pipeline.calibration import fidelity, runtime_h
 from pipeline.candidates import xi_to_pose
 from pipeline.io import atomic_output, hash_path, write_json
 from pipeline.scoring import SCORES_FILE, ScoreArtifact, combine_h, dense_components, dense_rho
@@ -166,10 +166,6 @@ def run(cfg: GridStageConfig) -> Path:
     R_ref = art.world_from_ref[:3, :3]
     probe_test = art.probe_split == 1
 
-    def h_at(ss: safeset.SafeSet, xi: np.ndarray) -> np.ndarray:
-        T = xi_to_pose(xi, R_ref)
-        return ss.h_batch(T[:, :3, 3], matrix_to_quat(T[:, :3, :3]))
-
     def direct_h(s: np.ndarray, m: np.ndarray) -> np.ndarray:
         return combine_h(s, 1.0, m, tau, kappa)
 
@@ -178,9 +174,9 @@ def run(cfg: GridStageConfig) -> Path:
     with atomic_output(cfg.out) as candidate:
         write_safeset(candidate, storage=StorageOptions(layout=cfg.layout), **common)
         ss = safeset.load(candidate)
-        h_test_demo = h_at(ss, art.test.xi)
-        h_calib_demo = h_at(ss, art.calib.xi)
-        h_probe = h_at(ss, art.probe.xi)
+        h_test_demo = runtime_h(ss, art.test.xi, R_ref)
+        h_calib_demo = runtime_h(ss, art.calib.xi, R_ref)
+        h_probe = runtime_h(ss, art.probe.xi, R_ref)
         h_probe_direct = direct_h(art.probe.s, art.probe.m_low)
         test_fid = fidelity(h_probe[probe_test], h_probe_direct[probe_test], art.boundary_band)
         calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], art.boundary_band)
