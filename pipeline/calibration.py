@@ -148,6 +148,13 @@ def margin_candidates(max_margin: float) -> np.ndarray:
     return np.arange(0.0, max_margin + 1e-12, 0.0025)
 
 
+def probe_floor(target: float) -> int:
+    """The calib probes that must lie inside the shipped grid before (k + 1) / (n + 1) <= target can hold at all
+    (with k = 0 of them truly outside). With not many more than that inside, the margin is set by the probe count
+    as much as by the grid's errors."""
+    return int(np.ceil(1.0 / target - 1.0 - 1e-9))
+
+
 def smallest_margin(grid: GridTerms, h_direct: np.ndarray, tau: float, kappa: float, target: float,
                     margins: np.ndarray) -> tuple[float, int, int] | None:
     """The smallest margin in ``margins`` (ascending) with (k + 1) / (n + 1) <= target on these probes,
