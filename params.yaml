@@ -238,7 +238,7 @@ embed:
   - 0.25
   n_step_views: 200
   lattice_pos_step: 0.05
-  lattice_rot_step_deg: 20.0
+  lattice_rot_step_deg: 15.0
   gt_supersample: 1
   batch_size: 64
   seed: 0
@@ -326,7 +326,7 @@ score:
     seed: 0
   lattice:
     pos_step: 0.05
-    rot_step_deg: 20.0
+    rot_step_deg: 15.0
     margin_nodes: 2
     support_dilation: 0
   low_dim:
@@ -346,13 +346,13 @@ score:
     coarse_radius: 1
     refine_band: 0.3
     max_refine_rounds: 20
-    max_renders: 8000
+    max_renders: 12000
     unresolved: outside
     chunk_size: 64
     n_verify: 200
     occlusion_tol: 0.05
     seed: 0
-    n_probes: 3000
+    n_probes: 8000
     probe_band: 0.15
     false_inside_target: 0.02
     boundary_band: 0.05

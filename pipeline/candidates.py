@@ -109,8 +109,9 @@ class LatticeConfig:
 
     pos_step: float = 0.05
     """Node spacing of the position axes (m)."""
-    rot_step_deg: float = 20.0
-    """Node spacing of the rotation-vector axes (degrees)."""
+    rot_step_deg: float = 15.0
+    """Node spacing of the rotation-vector axes (degrees). At 20 degrees the embedded default cannot be
+    calibrated once 8 000 probes measure the off-node error (session 38; README)."""
     margin_nodes: int = 2
     """Nodes added beyond the candidates' extent on each side of each axis."""
     support_dilation: int = 0

@@ -328,7 +328,7 @@ class ScoreParams:
     narrower bands (0.05, 0.1, 0.2) leave 20, 9, 3 predicted nodes of 10 000 with the wrong sign."""
     max_refine_rounds: int = 20
     """Rounds of refinement near the zero level set."""
-    max_renders: int = 8000
+    max_renders: int = 12000
     """Render budget of the grid (cover + refinement + the final renders of predicted nodes that could be
     inside); past it the nodes nearest the zero level set are rendered first and what is left follows
     ``unresolved`` (reported)."""
@@ -347,9 +347,11 @@ class ScoreParams:
     ``.inf``: never (a scene where nothing can come between the camera and the goal)."""
     seed: int = 0
     """Seed of the verification subset."""
-    n_probes: int = 3000
+    n_probes: int = 8000
     """Off-node probes: poses drawn uniformly inside grid cells near S and scored directly (render + encoder);
-    half (the calib probes) set the off-node margin, the other half (test probes) measure fidelity."""
+    half (the calib probes) set the off-node margin, the other half (test probes) measure fidelity. Enough of
+    the calib half must land inside the shipped grid for the false-inside target to allow any false one
+    (``pipeline.calibration.probe_floor``: 49 at 2 %); the stage warns when fewer than 3x that do."""
     probe_band: float = 0.15
     """Probes are drawn where the grid's h at the node-level tau is >= -probe_band: an exact superset of
     the shipped S and its boundary band as long as the final tau + margin stays above node-level tau - band

@@ -88,7 +88,7 @@ class EmbedConfig:
     (half moved along a position axis, half turned about a rotation axis of the grid)."""
     lattice_pos_step: float = 0.05
     """One lattice step in position (m); the score stage's `score.lattice.pos_step`."""
-    lattice_rot_step_deg: float = 20.0
+    lattice_rot_step_deg: float = 15.0
     """One lattice step in rotation (degrees); the score stage's `score.lattice.rot_step_deg`."""
     gt_supersample: int = 1
     """Rays per pixel side of the ground-truth renderer."""

@@ -54,7 +54,12 @@ OVERRIDES = {
     "policy.train.steps": 3000,
     "policy.train.head_steps": 1000,
     "policy.train.log_every": 100,
+    "embed.lattice_rot_step_deg": 20.0,  # one step of Lift's lattice (below)
     "score.backend": "ray",  # both cores: 45 000 renders
+    # Session 35's table was built on the 20-degree lattice with 3 000 probes (the root went to 15 degrees and
+    # 8 000 probes in session 38). Lift's calibration is not short of probes: 1 344 calib probes inside.
+    "score.lattice.rot_step_deg": 20.0,
+    "score.scoring.n_probes": 3000,
     # Nothing in Lift's scene can come between the camera and the cube (the robot's own pixels are masked); over
     # the textureless table the splat still calls 7 % of the calib demo states occluded (surface depth; mean
     # depth: 29 %), where the frames see the cube. The safe set is the training scene's, as in the paper.
