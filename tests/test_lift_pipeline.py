@@ -24,7 +24,9 @@ STAGES = ("robosuite_demos", "demos", "sfm", "splat", "policy", "embed", "score"
 # Where lift.params.yaml departs from the root params.yaml (dotted keys), and why (README "robosuite Lift").
 OVERRIDES = {
     "robosuite_demos.demos.out": "inputs/lift.hdf5",  # collected by the first stage
-    "robosuite_demos.demos.n_demos": 40,  # the BC policy needs them (12: validation loss 0.887, it never lifts)
+    # The BC policy needs many (12: validation loss 0.887, it never lifts); 40 until session 38, 80 since (with the
+    # augmentation below, every training run has passed embed's gate).
+    "robosuite_demos.demos.n_demos": 80,
     # No turn phase: its random target is what no policy can predict from what it observes (session 33)
     "robosuite_demos.demos.start_rotation_deg": 0.0,
     "robosuite_demos.demos.start_offset_m": [0.0, 0.0],
@@ -44,27 +46,28 @@ OVERRIDES = {
     # than their spread and lifted 0 of 100 (session 32). Embed's gate (AUROC far in view >= 0.75) on the BC encoder:
     # 1 500 steps 0.742, 3 000 steps 0.838 (session 33) and, the same recipe and seed on a fresh machine, 0.684
     # (session 34; README "robosuite Lift"). 3 000 stays the recipe until a longer one has been run through the gate.
-    # The seed: scripts/select_policy.py's choice between seeds 0 and 1 on the calib episodes alone (session 35:
-    # 0.656 and 0.853 far in view). Training does not repeat across machines: on a new one, train both and rerun it.
-    # Colour jitter and blur (policy.train.color_jitter 0.2, blur_sigma 1.5) passed embed's gate with both seeds
-    # (session 36: 0.815 / 0.830), but seed 0's safe set then cost Clean 17 rollouts of 50 against 3 gained
-    # (p = 0.003, the report seeds), so the recipe stays session 35's; README "robosuite Lift" says how that
-    # choice was made.
-    "policy.train.seed": 1,
+    # Without augmentation passing the gate is a matter of the training run (1 of 4 runs on 40 and 80 demos passed
+    # scripts/select_policy.py's test on the calib episodes); with colour jitter and blur (0.2, 1.5 px, strengths
+    # fixed before any run) 3 of 3 did (sessions 36-37). Session 36's augmented safe set on 40 demos and the 5 cm / 20
+    # degree lattice cost Clean (p = 0.003, the report seeds); on 80 demos and the finer lattice below the
+    # augmented one cost nothing on the tune seeds (session 38: 5 gained, 7 lost of 60). README "robosuite Lift".
+    "policy.train.color_jitter": 0.2,
+    "policy.train.blur_sigma": 1.5,
     "policy.train.steps": 3000,
     "policy.train.head_steps": 1000,
     "policy.train.log_every": 100,
-    "embed.lattice_rot_step_deg": 20.0,  # one step of Lift's lattice (below)
-    "score.backend": "ray",  # both cores: 45 000 renders
-    # Session 35's table was built on the 20-degree lattice with 3 000 probes (the root went to 15 degrees and
-    # 8 000 probes in session 38). Lift's calibration is not short of probes: 1 344 calib probes inside.
-    "score.lattice.rot_step_deg": 20.0,
-    "score.scoring.n_probes": 3000,
+    # embed's "one step" AUROC as session 37 measured this recipe (5 cm / 20 degrees, the lattice it had then)
+    "embed.lattice_rot_step_deg": 20.0,
+    "score.backend": "ray",  # both cores: 65 594 renders
+    # 80 demos on 5 cm / 20 degrees could not be calibrated (session 37: best 82.3 % of the calib states inside);
+    # 3.5 cm / 15 degrees: 90 389 support nodes, 65 594 renders, 96.9 % inside (session 38).
+    "score.lattice.pos_step": 0.035,
+    "score.scoring.n_probes": 3000,  # not short of probes: 1 065 calib probes inside at the 10 % target below
     # Nothing in Lift's scene can come between the camera and the cube (the robot's own pixels are masked); over
     # the textureless table the splat still calls 7 % of the calib demo states occluded (surface depth; mean
     # depth: 29 %), where the frames see the cube. The safe set is the training scene's, as in the paper.
     "score.scoring.occlusion_tol": float("inf"),
-    "score.scoring.max_renders": 45000,  # 40 demos span 52 658 support nodes: at 20 000 no tau covers the calib states
+    "score.scoring.max_renders": 100000,  # 40 demos on 5 cm / 20 degrees needed 45 000; 80 on 3.5 cm / 15, 65 594
     "score.scoring.false_inside_target": 0.1,  # issue 14's lattice limit: no tau at 0.05 on these 40 demos (12: none at 0.02)
     "evaluate.backend": "robosuite",
     "evaluate.robosuite.control": "osc",  # robosuite's OSC_POSE and physics

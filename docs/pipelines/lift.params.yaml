@@ -4,7 +4,7 @@
 robosuite_demos:
   demos:
     out: inputs/lift.hdf5
-    n_demos: 40
+    n_demos: 80
     width: 128
     height: 128
     control_freq: 20.0
@@ -232,10 +232,10 @@ policy:
     head_lr: 0.0003
     weight_decay: 0.0001
     log_every: 100
-    seed: 1
+    seed: 0
     threads: 1
-    color_jitter: 0.0
-    blur_sigma: 0.0
+    color_jitter: 0.2
+    blur_sigma: 1.5
 embed:
   demos: artifacts/demos.zarr
   policy: artifacts/policy/model
@@ -344,8 +344,8 @@ score:
     cube_ramp: 0.25
     seed: 0
   lattice:
-    pos_step: 0.05
-    rot_step_deg: 20.0
+    pos_step: 0.035
+    rot_step_deg: 15.0
     margin_nodes: 2
     support_dilation: 0
   low_dim:
@@ -365,7 +365,7 @@ score:
     coarse_radius: 1
     refine_band: 0.3
     max_refine_rounds: 20
-    max_renders: 45000
+    max_renders: 100000
     unresolved: outside
     chunk_size: 64
     n_verify: 200
