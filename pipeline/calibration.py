@@ -155,6 +155,18 @@ def probe_floor(target: float) -> int:
     return int(np.ceil(1.0 / target - 1.0 - 1e-9))
 
 
+def probe_shortfall(cal: Calibration, target: float) -> str | None:
+    """A warning when fewer than 3x :func:`probe_floor` calib probes lie inside the shipped grid (None otherwise):
+    the margin is then set by the probe count as much as by the grid's errors."""
+    floor = probe_floor(target)
+    if cal.calib_probes_inside >= 3 * floor:
+        return None
+    return (f"only {cal.calib_probes_inside} calib probes lie inside the shipped grid, fewer than 3 x the {floor} "
+            f"that a {100 * target:.1f}% false-inside target needs with none of them truly outside: the off-node "
+            f"margin ({cal.margin:.4f}) is set by the probe count as much as by the grid's errors; raise "
+            "score.scoring.n_probes")
+
+
 def smallest_margin(grid: GridTerms, h_direct: np.ndarray, tau: float, kappa: float, target: float,
                     margins: np.ndarray) -> tuple[float, int, int] | None:
     """The smallest margin in ``margins`` (ascending) with (k + 1) / (n + 1) <= target on these probes,

@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.alignment import resolve_eef_from_cam
-from pipeline.calibration import CalibrationError, GridTerms, calibrate, grid_terms, probe_floor, sample_probes
+from pipeline.calibration import CalibrationError, GridTerms, calibrate, grid_terms, probe_shortfall, sample_probes
 from pipeline.candidates import (
     CandidateConfig,
     LatticeConfig,
@@ -295,12 +295,8 @@ def _score(cfg: ScoreConfig, ds: DemoDataset, eef_from_cam: np.ndarray, goal: Go
     log.info("tau %.4f (node-level %.4f) + off-node margin %.4f = %.4f on the grid: %.1f%% of the calib demo "
              "states inside; %d of %d calib probes inside the grid are truly outside", cal.tau, tau_gate,
              cal.margin, cal.tau_grid, 100 * cal.calib_demo_inside, cal.calib_false_inside, cal.calib_probes_inside)
-    floor = probe_floor(p.false_inside_target)
-    if cal.calib_probes_inside < 3 * floor:
-        log.warning("only %d calib probes lie inside the shipped grid, fewer than 3 x the %d that a %.1f%% "
-                    "false-inside target needs with none of them truly outside: the off-node margin (%.4f) is set "
-                    "by the probe count as much as by the grid's errors; raise score.scoring.n_probes",
-                    cal.calib_probes_inside, floor, 100 * p.false_inside_target, cal.margin)
+    if (shortfall := probe_shortfall(cal, p.false_inside_target)) is not None:
+        log.warning("%s", shortfall)
     res = lattice_resolution(axes.shape, scores.support_idx, scores.h(p.kappa, cal.tau_grid), scores.upper)
     log.info("the safe set is %s nodes thick along (x, y, z, phi_x, phi_y, phi_z); %d support nodes lie next "
              "to its zero level set (refinement can reach at most %.1fx fewer renders); %.0f%% of its nodes "

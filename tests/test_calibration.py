@@ -14,6 +14,7 @@ from pipeline.calibration import (
     calibrate,
     margin_candidates,
     probe_floor,
+    probe_shortfall,
     smallest_margin,
     tau_candidates,
 )
@@ -100,6 +101,11 @@ def test_too_few_probes_inside_set_the_margin():
     assert few.calib_false_inside == 0 and few.calib_probes_inside < 3 * probe_floor(0.02)
     assert many.calib_false_inside > 0 and many.calib_probes_inside > 3 * probe_floor(0.02)
     assert many.tau_grid < few.tau_grid  # more probes: a larger shipped set for the same target
+    # the score stage warns for the first and not for the second, naming the counts and the parameter
+    msg = probe_shortfall(few, 0.02)
+    assert msg is not None and f"only {few.calib_probes_inside} calib probes" in msg and "the 49 " in msg
+    assert "score.scoring.n_probes" in msg and f"({few.margin:.4f})" in msg
+    assert probe_shortfall(many, 0.02) is None
 
 
 def _demos_last(probes, direct, demos):
