@@ -92,10 +92,11 @@ def tau_sweep(art: ScoreArtifact, calib_grid: GridTerms, probe_grid: GridTerms, 
     p = art.params["scoring"]
     cal = art.probe_split == 0
     probes = GridTerms(probe_grid.fov[cal], probe_grid.rho[cal], probe_grid.m_low[cal])
+    s, m_low = art.probe.s[cal], art.probe.m_low[cal]  # the stored s = FOV * RECOG * visible, as one term
     margins = margin_candidates(p["max_margin"])
     rows = []
     for tau in tau_candidates(p["tau_min"], n_tau):
-        h_direct = combine_h(art.probe.s[cal], 1.0, art.probe.m_low[cal], float(tau), art.kappa)
+        h_direct = combine_h(s, 1.0, m_low, float(tau), art.kappa)
         got = smallest_margin(probes, h_direct, float(tau), art.kappa, p["false_inside_target"], margins)
         if got is None:
             rows.append({"tau": float(tau), "margin": None, "tau_grid": None, "calib_inside": None})
