@@ -740,6 +740,14 @@ class ScoredStates:
     s: np.ndarray  # [N] FOV * RECOG * visible
     m_low: np.ndarray  # [N] low-dimensional margin
 
+    def h(self, tau: float, kappa: float) -> np.ndarray:
+        """h [N] scored directly at the states: min(s - tau, kappa * m_low), s being FOV * RECOG * visible."""
+        return combine_h(self.s, 1.0, self.m_low, tau, kappa)
+
+    def select(self, mask: np.ndarray) -> ScoredStates:
+        """The states where ``mask`` [N] (bool or indices) holds."""
+        return ScoredStates(xi=self.xi[mask], s=self.s[mask], m_low=self.m_low[mask])
+
 
 @dataclass(kw_only=True)
 class ScoreArtifact:

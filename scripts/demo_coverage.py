@@ -36,7 +36,7 @@ from pipeline.calibration import (
 )
 from pipeline.demo_store import read_demo_store
 from pipeline.io import write_json
-from pipeline.scoring import ScoreArtifact, combine_h, dense_rho
+from pipeline.scoring import ScoreArtifact, dense_rho
 from safeset.errors import SafesetInputError
 from stages.common import setup_logging
 
@@ -92,11 +92,11 @@ def tau_sweep(art: ScoreArtifact, calib_grid: GridTerms, probe_grid: GridTerms, 
     p = art.params["scoring"]
     cal = art.probe_split == 0
     probes = GridTerms(probe_grid.fov[cal], probe_grid.rho[cal], probe_grid.m_low[cal])
-    s, m_low = art.probe.s[cal], art.probe.m_low[cal]  # the stored s = FOV * RECOG * visible, as one term
+    probe_states = art.probe.select(cal)
     margins = margin_candidates(p["max_margin"])
     rows = []
     for tau in tau_candidates(p["tau_min"], n_tau):
-        h_direct = combine_h(s, 1.0, m_low, float(tau), art.kappa)
+        h_direct = probe_states.h(float(tau), art.kappa)
         got = smallest_margin(probes, h_direct, float(tau), art.kappa, p["false_inside_target"], margins)
         if got is None:
             rows.append({"tau": float(tau), "margin": None, "tau_grid": None, "calib_inside": None})
@@ -122,7 +122,7 @@ def coverage(cfg: DemoCoverageConfig) -> dict:
     rows = []
     for split, states, names in (("calib", art.calib, art.calib_episodes), ("test", art.test, art.test_episodes)):
         rows += episode_rows(split, names, [ds.episode(n).length for n in names], runtime_h(ss, states.xi, R_ref),
-                             combine_h(states.s, 1.0, states.m_low, art.tau, art.kappa))
+                             states.h(art.tau, art.kappa))
     out: dict = {"tau": art.tau, "margin": art.margin, "tau_grid": art.tau_grid, "episodes": rows}
     if cfg.sweep:
         rho, _ = dense_rho(art.shape, art.scores)

@@ -34,7 +34,7 @@ def main() -> None:
     import safeset
     from pipeline.calibration import runtime_h
     from pipeline.candidates import xi_to_pose
-    from pipeline.scoring import ChunkCache, LowDimConstraints, fov_score, low_dim_margin, score_views
+    from pipeline.scoring import ChunkCache, LowDimConstraints, combine_h, fov_score, low_dim_margin, score_views
     from stages.common import load_params
     from stages.score import ScoreConfig, build_view_scorer
 
@@ -69,7 +69,7 @@ def main() -> None:
     fov, _, z = fov_score(cams, goal, ds.K, W, H, cfg.scoring.fov_sigma, camera=ds.camera)
     fov = np.where(np.isfinite(depth) & (depth < z - cfg.scoring.occlusion_tol), 0.0, fov)
     m_low = low_dim_margin(T, goal, LowDimConstraints(**meta["constraints"]))
-    h_direct = np.minimum(fov * recog - tau, kappa * m_low)
+    h_direct = combine_h(fov, recog, m_low, tau, kappa)
     inside, near = h_grid >= 0, np.abs(h_grid) < args.boundary
     res = {
         "artifact_schema_version": a.get("schema_version"), "probes": int(args.n), "tau_direct": tau,

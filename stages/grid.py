@@ -27,7 +27,7 @@ import numpy as np
 from pipeline.calibration import fidelity, runtime_h
 from pipeline.candidates import xi_to_pose
 from pipeline.io import atomic_output, hash_path, write_json
-from pipeline.scoring import SCORES_FILE, ScoreArtifact, combine_h, dense_components, dense_rho
+from pipeline.scoring import SCORES_FILE, ScoreArtifact, dense_components, dense_rho
 from safeset.camera import CameraModel
 from safeset.conventions import invert_pose, matrix_to_quat, so3_exp
 from safeset.errors import ConfigError, SafesetInputError
@@ -166,9 +166,6 @@ def run(cfg: GridStageConfig) -> Path:
     R_ref = art.world_from_ref[:3, :3]
     probe_test = art.probe_split == 1
 
-    def direct_h(s: np.ndarray, m: np.ndarray) -> np.ndarray:
-        return combine_h(s, 1.0, m, tau, kappa)
-
     # Written beside `out` and measured there (pipeline.io.atomic_output): only an artifact that passes the
     # test-coverage gate replaces the old one; a failed run leaves the previous artifact as it was.
     with atomic_output(cfg.out) as candidate:
@@ -177,7 +174,7 @@ def run(cfg: GridStageConfig) -> Path:
         h_test_demo = runtime_h(ss, art.test.xi, R_ref)
         h_calib_demo = runtime_h(ss, art.calib.xi, R_ref)
         h_probe = runtime_h(ss, art.probe.xi, R_ref)
-        h_probe_direct = direct_h(art.probe.s, art.probe.m_low)
+        h_probe_direct = art.probe.h(tau, kappa)
         test_fid = fidelity(h_probe[probe_test], h_probe_direct[probe_test], art.boundary_band)
         calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], art.boundary_band)
         demo_inside = float(np.mean(h_test_demo >= 0))
@@ -206,7 +203,7 @@ def run(cfg: GridStageConfig) -> Path:
                 "grid_shape": list(shape),
                 "demo_inside_fraction": demo_inside,
                 "demo_inside_fraction_calib": float(np.mean(h_calib_demo >= 0)),
-                "demo_inside_direct_fraction": float(np.mean(direct_h(art.test.s, art.test.m_low) >= 0)),
+                "demo_inside_direct_fraction": float(np.mean(art.test.h(tau, kappa) >= 0)),
                 "unseen_outside_fraction": float(np.mean(h_unseen < 0)),
                 **test_fid,
                 "calib_probes": calib_fid,

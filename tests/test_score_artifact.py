@@ -179,3 +179,13 @@ def test_atomic_folder_creates_a_missing_parent(tmp_path) -> None:
     with atomic_folder(tmp_path / "a" / "b") as tmp:
         (tmp / "x").write_text("x")
     assert (tmp_path / "a" / "b" / "x").read_text() == "x"
+
+
+def test_scored_states_h_and_select() -> None:
+    """h of directly scored states is min(s - tau, kappa * m_low), by hand; select keeps the chosen rows whole."""
+    states = ScoredStates(xi=np.arange(18.0).reshape(3, 6), s=np.array([0.5, 0.1, 0.9]),
+                          m_low=np.array([1.0, 1.0, -0.2]))
+    np.testing.assert_allclose(states.h(0.2, 0.5), [0.3, -0.1, -0.1])
+    picked = states.select(np.array([False, True, True]))
+    np.testing.assert_array_equal(picked.xi, states.xi[1:])
+    np.testing.assert_array_equal(picked.h(0.2, 0.5), states.h(0.2, 0.5)[1:])
