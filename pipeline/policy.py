@@ -285,7 +285,8 @@ def jitter_and_blur(images: Tensor, factors: Tensor, sigmas: Tensor) -> Tensor:
 
     out = []
     for img, (b, c, s), sigma in zip(images.permute(0, 3, 1, 2), factors.tolist(), sigmas.tolist(), strict=True):
-        img = F.adjust_saturation(F.adjust_contrast(F.adjust_brightness(img, b), c), s)
+        if (b, c, s) != (1.0, 1.0, 1.0):  # factors of 1 leave the frame as it is (blur alone)
+            img = F.adjust_saturation(F.adjust_contrast(F.adjust_brightness(img, b), c), s)
         if sigma >= 0.05:
             k = 2 * math.ceil(3 * sigma) + 1
             img = F.gaussian_blur(img, [k, k], [sigma, sigma])

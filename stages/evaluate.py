@@ -674,13 +674,13 @@ def paired_by_seed(base: list[dict], treat: list[dict], names: tuple[str, str] =
                    context: str = "") -> tuple[np.ndarray, np.ndarray]:
     """The successes (bool [n] each) of two modes' rollouts of one condition, ordered by start seed: the pairs
     McNemar's test compares. ValueError, naming ``names`` and ``context``, unless both ran the same seeds once."""
-    seeds = [sorted(r["seed"] for r in recs) for recs in (base, treat)]
+    ordered = [sorted(recs, key=lambda r: r["seed"]) for recs in (base, treat)]
+    seeds = [[r["seed"] for r in recs] for recs in ordered]
     if seeds[0] != seeds[1] or len(set(seeds[0])) != len(seeds[0]):
         raise ValueError(f"{context}{names[0]} and {names[1]} rollouts are not paired by seed: {names[0]} ran "
                          f"{len(base)} rollouts of {len(set(seeds[0]))} seeds, {names[1]} {len(treat)} of "
                          f"{len(set(seeds[1]))}, {len(set(seeds[0]) ^ set(seeds[1]))} seeds in one only")
-    return tuple(np.array([bool(r["success"]) for r in sorted(recs, key=lambda r: r["seed"])])  # type: ignore[return-value]
-                 for recs in (base, treat))
+    return tuple(np.array([bool(r["success"]) for r in recs]) for recs in ordered)  # type: ignore[return-value]
 
 
 def paired(runs: dict[str, list[dict]]) -> dict[str, dict]:
