@@ -14,6 +14,7 @@ import numpy as np
 from safeset.conventions import invert_pose, make_pose, so3_exp, so3_log
 
 __all__ = [
+    "AXIS_SPREAD_MIN",
     "CV2_HAND_EYE_METHODS",
     "HandEyeResult",
     "HandEyeScaleError",
@@ -27,7 +28,9 @@ __all__ = [
     "ransac_sim3",
     "refine_hand_eye",
     "rotation_angle_deg",
+    "rotation_problem",
     "umeyama",
+    "wrist_rotation_problem",
 ]
 
 
@@ -239,6 +242,40 @@ def _motion_pairs(n: int, max_pairs: int, rng: np.random.Generator) -> tuple[np.
     return pairs[:, 0], pairs[:, 1]
 
 
+AXIS_SPREAD_MIN = 0.05
+"""Smallest rotation-axis spread (second / first singular value of the rotating pairs' unit axes) hand-eye accepts:
+below it every wrist rotation is about (nearly) one axis, and the mount offset along that axis is not observable."""
+
+
+def rotation_problem(a: np.ndarray, min_rotation_deg: float) -> str | None:
+    """What keeps robot motion pairs with rotation vectors ``a`` [P, 3] (rad) from fixing the mount, or None.
+
+    Hand-eye needs at least 3 pairs rotating >= ``min_rotation_deg`` and rotation axes spread over two
+    directions (:data:`AXIS_SPREAD_MIN`); the robot's poses alone decide both, before any image is used.
+    """
+    ang = np.degrees(np.linalg.norm(a, axis=1))
+    rot = a[ang >= min_rotation_deg]
+    if len(rot) < 3:
+        return (f"hand-eye needs at least 3 motion pairs rotating >= {min_rotation_deg} deg, got {len(rot)} of "
+                f"{len(a)} (largest {ang.max(initial=0.0):.1f} deg): the demos must turn the wrist")
+    sv = np.linalg.svd(rot / np.linalg.norm(rot, axis=1, keepdims=True), compute_uv=False)
+    if sv[1] < AXIS_SPREAD_MIN * sv[0]:
+        return ("all wrist rotations are about (nearly) one axis: the camera offset along it is not observable "
+                f"(axis spread {sv[1] / sv[0]:.3f} of 1, min {AXIS_SPREAD_MIN}, over {len(rot)} motion pairs "
+                f"rotating >= {min_rotation_deg} deg); demos must rotate about two axes")
+    return None
+
+
+def wrist_rotation_problem(world_from_eef: np.ndarray, max_pairs: int = 3000, min_rotation_deg: float = 5.0,
+                           seed: int = 0) -> str | None:
+    """:func:`rotation_problem` of the motion pairs :func:`hand_eye_scaled` would draw from ``world_from_eef``
+    [N, 4, 4]: a check on the robot poses alone, so a run that cannot estimate the mount stops before SfM."""
+    world_from_eef = np.asarray(world_from_eef, np.float64)
+    i, j = _motion_pairs(world_from_eef.shape[0], max_pairs, np.random.default_rng(seed))
+    A = invert_pose(world_from_eef[i]) @ world_from_eef[j]
+    return rotation_problem(so3_log(A[:, :3, :3]), min_rotation_deg)
+
+
 def hand_eye_scaled(world_from_eef: np.ndarray, sfm_from_cam: np.ndarray, max_pairs: int = 3000,
                     min_rotation_deg: float = 5.0, outlier_factor: float = 4.0, seed: int = 0) -> HandEyeResult:
     """Solve AX = XB for ``X = eef_from_cam`` when the camera motions B are known only up to scale.
@@ -270,15 +307,12 @@ def hand_eye_scaled(world_from_eef: np.ndarray, sfm_from_cam: np.ndarray, max_pa
     A = invert_pose(world_from_eef[i]) @ world_from_eef[j]
     B = invert_pose(sfm_from_cam[i]) @ sfm_from_cam[j]
     a, b = so3_log(A[:, :3, :3]), so3_log(B[:, :3, :3])
+    problem = rotation_problem(a, min_rotation_deg)
+    if problem is not None:
+        raise ValueError(problem)
     keep = np.degrees(np.linalg.norm(a, axis=1)) >= min_rotation_deg
     A, B, a, b = A[keep], B[keep], a[keep], b[keep]
-    if len(A) < 3:
-        raise ValueError(f"hand-eye needs at least 3 motion pairs rotating >= {min_rotation_deg} deg, got {len(A)}: "
-                         "the demos must turn the wrist")
     sv = np.linalg.svd(a / np.linalg.norm(a, axis=1, keepdims=True), compute_uv=False)
-    if sv[1] < 0.05 * sv[0]:
-        raise ValueError("all wrist rotations are about (nearly) one axis: the camera offset along it is not "
-                         f"observable (axis spread {sv[1] / sv[0]:.3f}); demos must rotate about two axes")
     inl = np.ones(len(A), bool)
     for _ in range(2):
         R_X = umeyama(b[inl], a[inl], with_scale=False).rotation if inl.sum() >= 3 else np.eye(3)

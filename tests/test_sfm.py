@@ -449,3 +449,40 @@ def test_mask_path_placeholder_names_no_file() -> None:
     assert auto[8:, :4].all() and not auto[:6].any()
     np.testing.assert_array_equal(auto, resolve_mask(MaskConfig(path=""), images, (16, 12)))
     assert not resolve_mask(MaskConfig(source="none"), images, (16, 12)).any()
+
+
+def _one_axis_frames(sfm_demos: DemoDataset) -> Frames:
+    """The demos' frames with every wrist orientation turned about world z only (up to +-60 deg)."""
+    fr = collect_frames(sfm_demos.episodes, stride=2)
+    yaw = np.linspace(-np.pi / 3, np.pi / 3, len(fr))
+    poses = fr.world_from_eef.copy()
+    poses[:, :3, :3] = so3_exp(yaw[:, None] * np.array([0.0, 0.0, 1.0])) @ fr.world_from_eef[0, :3, :3]
+    return Frames(fr.names, fr.images, poses, fr.episode, fr.frame)
+
+
+def test_hand_eye_preflight_stops_before_sfm(sfm_demos: DemoDataset, tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """Robot poses that turn about one axis only cannot fix the mount: the stage says so before extracting a
+    single feature, with the measured spread and the ways out; a given, trusted mount needs no such check."""
+    import importlib
+
+    from pipeline.sim3 import wrist_rotation_problem
+
+    rc = importlib.import_module("pipeline.sfm.reconstruct")  # the module (the package exports its function)
+
+    fr = _one_axis_frames(sfm_demos)
+    assert wrist_rotation_problem(collect_frames(sfm_demos.episodes, stride=2).world_from_eef) is None
+
+    def no_sfm(*args, **kwargs):
+        raise AssertionError("features extracted before the hand-eye check")
+
+    monkeypatch.setattr(rc, "extract_features", no_sfm)
+    opts = SfmOptions(mode="auto")
+    with pytest.raises(SfmError, match=r"(?s)checked before SfM: all wrist rotations are about \(nearly\) one axis: "
+                                       r".*axis spread 0\.0\d\d of 1.*demos\.camera\.eef_from_cam"):
+        rc.reconstruct(fr, sfm_demos.K, sfm_demos.image_size, None, tmp_path / "work", opts)
+    with pytest.raises(SfmError, match="sfm.trust_calibration true"):
+        rc.reconstruct(fr, sfm_demos.K, sfm_demos.image_size, sfm_demos.eef_from_cam, tmp_path / "work",
+                       SfmOptions(mode="auto", trust_calibration=False))
+    with pytest.raises(AssertionError, match="features extracted"):  # the trusted mount goes on to SfM
+        rc.reconstruct(fr, sfm_demos.K, sfm_demos.image_size, sfm_demos.eef_from_cam, tmp_path / "work", opts)

@@ -214,3 +214,22 @@ def test_align_to_robot_counts_the_inliers_the_gate_counts(refine: bool, mount_k
         assert res.inliers == 55
     assert check.inlier_threshold_m == pytest.approx(res.inlier_threshold_m, rel=1e-9)
     assert check.camera_center_rmse_m == pytest.approx(res.camera_center_rmse_m, rel=1e-6)
+
+
+def test_wrist_rotation_problem_is_hand_eyes_own_check() -> None:
+    """The robot-only check gives hand_eye_scaled's own verdict on the same poses: None where it solves,
+    its error message where it refuses (one axis; too few rotating pairs)."""
+    from pipeline.sim3 import wrist_rotation_problem
+
+    rng = np.random.default_rng(3)
+    X = make_pose(so3_exp(np.array([0.1, -0.2, 0.05])), [0.02, 0.0, 0.1])
+    two_axes = make_pose(so3_exp(rng.uniform(-0.6, 0.6, size=(30, 3))), rng.normal(size=(30, 3)))
+    assert wrist_rotation_problem(two_axes) is None
+    np.testing.assert_allclose(hand_eye_scaled(two_axes, two_axes @ X).eef_from_cam, X, atol=1e-6)
+    one_axis = make_pose(so3_exp(rng.uniform(-1, 1, size=(30, 1)) * np.array([0.0, 0.0, 1.0])),
+                         rng.normal(size=(30, 3)))
+    for poses, kwargs in ((one_axis, {}), (two_axes, {"min_rotation_deg": 1e3})):
+        problem = wrist_rotation_problem(poses, **kwargs)
+        with pytest.raises(ValueError) as err:
+            hand_eye_scaled(poses, poses @ X, **kwargs)
+        assert problem is not None and str(err.value) == problem

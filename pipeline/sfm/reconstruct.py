@@ -29,7 +29,7 @@ from pipeline.sfm.mapping import (
 )
 from pipeline.sfm.options import Mode, SfmOptions
 from pipeline.sfm.pairs import MatchStats, match
-from pipeline.sim3 import HandEyeResult, Sim3, rotation_angle_deg
+from pipeline.sim3 import HandEyeResult, Sim3, rotation_angle_deg, wrist_rotation_problem
 
 log = logging.getLogger("safeset.sfm")
 
@@ -159,6 +159,18 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
     if mode == "known_poses" and eef_from_cam is None:
         raise SfmError("mode=known_poses needs eef_from_cam, and the demo store has none: use mode=auto or "
                        "incremental (hand-eye is then estimated), or give demos.camera.eef_from_cam")
+    estimate_mount = eef_from_cam is None or (mode == "auto" and not trust_calibration)
+    if estimate_mount:
+        # Hand-eye's conditions on the robot poses alone, checked on every frame before the long SfM run (the
+        # registered frames after it can only be fewer).
+        problem = wrist_rotation_problem(frames.world_from_eef, options.handeye_pairs,
+                                         options.handeye_min_rotation_deg, seed)
+        if problem is not None:
+            give = ("set sfm.trust_calibration true to use the given demos.camera.eef_from_cam"
+                    if eef_from_cam is not None else "give the mount as demos.camera.eef_from_cam")
+            raise SfmError(f"the camera mount cannot be estimated by hand-eye from these {len(frames)} frames' robot "
+                           f"poses, checked before SfM: {problem}; or {give} (a pair counts as rotating from "
+                           f"sfm.handeye_min_rotation_deg = {options.handeye_min_rotation_deg:g} deg)")
     features, matching, mapper = options.features, options.matching, options.mapper
     work_dir = Path(work_dir)
     image_dir, database = work_dir / "images", work_dir / "database.db"
