@@ -21,6 +21,7 @@ Model of h (DESIGN.md corrections 1, 6-8)::
 
     h(pose) = min(FOV(pose) * rho(xi) - tau, kappa * m_low(pose))   on the grid and the support
             = h_out                                                 elsewhere
+    (minus a margin, 0 unless the runtime shrinks S: SafeSet.with_margin)
 
 FOV and m_low are computed in closed form at the pose (the same formulas as the pipeline's scorer), rho
 (RECOG x goal-not-occluded) is interpolated multilinearly from the 64 corners of the grid cell. A pose is
@@ -50,7 +51,8 @@ DMIN, DMAX, ZMIN, THMAX, TSCALE, NEAR = 143, 144, 145, 146, 147, 148
 TOL, QTOL = 149, 150  # grid-boundary tolerance (cells), quaternion-norm tolerance
 RSV, RSW = 151, 152  # recovery speed: linear (m/s), angular (rad/s)
 LENS = 153  # [NLENS] the lens (see lens_xy): model id, 8 distortion coefficients, max_radius
-NMODEL = 163
+MARGIN = 163  # the level the runtime subtracts from h (SafeSet.with_margin): S shrunk to {h >= margin}
+NMODEL = 164
 
 NLENS = 10  # a lens block: id (LENS_IDS), k1, k2, p1, p2, k3, k4, k5, k6 (opencv) or k1..k4 (fisheye), max_radius
 LENS_IDS = {"pinhole": 0, "opencv": 1, "fisheye": 2}  # model name -> the id stored in a lens block
@@ -513,7 +515,7 @@ def pose_eval(px, py, pz, qx, qy, qz, qw, x3, x4, x5, m, t, w, grad):  # type: i
     ml, gm0, gm1, gm2, gm3, gm4, gm5 = mlow_cols(r02, r12, r22, px, py, pz, m, grad)
     h1 = fov * rho - m[TAU]
     h2 = m[KAPPA] * ml
-    h = where(inside, fmin(h1, h2), m[H_OUT])
+    h = where(inside, fmin(h1, h2), m[H_OUT]) - m[MARGIN]
     if not grad:
         return on_grid, on_sup, h, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     kp = m[KAPPA]

@@ -94,7 +94,7 @@ class FilterStatus(enum.StrEnum):
 @dataclass(frozen=True, kw_only=True)
 class HComponents:
     """The terms of h at N poses (:meth:`SafeSet.components_batch`): h = min(fov * rho - tau, kappa * m_low)
-    on the grid's support, h_out elsewhere."""
+    on the grid's support, h_out elsewhere (each minus the margin of :meth:`SafeSet.with_margin`)."""
 
     h: NDArray[np.float64]  # [N] as SafeSet.h_batch
     fov: NDArray[np.float64]  # [N] FOV at the pose (closed form)
@@ -276,8 +276,8 @@ class SafeSet:
             sigma=self.fov_sigma, eef_from_cam=self.camera["eef_from_cam"], constraints=self.constraints,
             recovery_speed=self.recovery_speed, boundary_tol=_BOUNDARY_TOL, quat_tol=QUAT_NORM_TOL,
             lens=self.lens.lens_block)
-        self._ml = _k.ModelList(self._m.tolist())  # the model as Python floats, for the reference path
-        self._ml.offs = self._m[_k.OFF:_k.OFF + 64].astype(np.int64)
+        self.margin = 0.0  # subtracted from h (with_margin)
+        self._ml = self._model_list()
         self._w_default, self._lo_default, self._hi_default = np.ones(6), np.full(6, -math.inf), np.full(6, math.inf)
         self._prm_default = np.array([self.alpha, self.dt, self.gamma, 0.0])  # the control loop's call
         self._nb: Any = None
@@ -320,6 +320,29 @@ class SafeSet:
         self.h_and_grad_batch(p, q)
         self.h_xi_batch(np.asarray(self.axes.lower, dtype=np.float64)[None])
 
+    def _model_list(self) -> Any:
+        ml = _k.ModelList(self._m.tolist())  # the model as Python floats, for the reference path
+        ml.offs = self._m[_k.OFF:_k.OFF + 64].astype(np.int64)
+        return ml
+
+    def with_margin(self, margin: float) -> SafeSet:
+        """A view of this safe set (sharing its grid) whose h is the shipped h minus ``margin``: S shrunk to
+        {h >= margin}, and everything (h, its gradient, the filter and its certificate) on that level.
+
+        For a controller that does not reach the pose it is commanded (a compliant OSC): the filter certifies
+        the commanded successor, and the margin absorbs how far h drops from there to the realized pose
+        (measure it; ``evaluate.filter_margin`` reports that drop). ``margin`` >= 0, finite; 0 is the shipped set.
+        """
+        margin = float(margin)
+        if not (math.isfinite(margin) and margin >= 0.0):
+            raise ValueError(f"margin must be finite and >= 0, got {margin!r}")
+        other = copy.copy(self)
+        other._m = self._m.copy()
+        other._m[_k.MARGIN] = margin
+        other.margin = margin
+        other._ml = other._model_list()
+        return other
+
     def with_backend(self, backend: Backend) -> SafeSet:
         """A view of this safe set (sharing its arrays) that evaluates with ``backend``."""
         other = copy.copy(self)
@@ -337,7 +360,7 @@ class SafeSet:
     def __repr__(self) -> str:
         return (f"SafeSet(path={str(self.path)!r}, shape={self.axes.shape}, tau={self.tau:.4g}, "
                 f"h_out={self.h_out:.4g}, alpha={self.alpha:.4g}, dt={self.dt:.4g}, gamma={self.gamma:.4g}, "
-                f"backend={self.backend!r})")
+                f"{f'margin={self.margin:.4g}, ' if self.margin else ''}backend={self.backend!r})")
 
     # ------------------------------------------------------------------------------------------------------
     # Single pose

@@ -82,6 +82,13 @@ success tolerances) and records h(x_t) at each. Metrics per condition and mode (
   state t_p + recovery_steps; None when no push left S).
 - ``intervention_rate`` (actions the CBF constraint changed / actions; clipping to the action limits alone
   does not count), ``time_to_success_s``.
+- Safe modes with a certifying filter (:data:`CERTIFIED_KEYS`): ``certified_drop_median`` / ``_p95`` /
+  ``_p99`` (how far h falls from the successor h the filter certified to the h of the state reached, over
+  ``certified_steps`` steps, a push's step left out: 0 for a world that integrates the command, the
+  controller's tracking error under robosuite's OSC) and ``certified_inside_then_outside_rate`` (of the
+  steps certified h >= 0, the fraction that landed at h < -h_tol). ``filter_margin`` filters on
+  {h >= margin} to absorb that drop; these numbers and every h above stay on the shipped h.
+- Robosuite's OSC: ``tracking_error_*`` (the realized pose's distance from the commanded successor).
 - Monitor (None without one): ``alarm_frame_rate`` (observed frames over the threshold, in every mode:
   for raw it is the rate the monitor would alarm at), ``alarm_rollout_rate`` (rollouts with an alarm),
   ``stop_rate`` (actions replaced by the stop; 0 outside the monitor modes).
@@ -89,7 +96,8 @@ success tolerances) and records h(x_t) at each. Metrics per condition and mode (
 ``metrics.json`` also holds per condition ``paired`` (the McNemar comparisons), ``monitor`` (its
 threshold and calibration), ``seeds`` and the ``invariance`` block (issue 14: the clean safe rollouts).
 ``rollouts.json`` keeps every rollout's seed, per-state h and eef position (``path``, played back by
-``python -m pipeline.inspect``), counted mask, filter status, monitor D^2 and stops, so that each number above
+``python -m pipeline.inspect``), counted mask, filter status and certified h (null where none), monitor D^2
+and stops, so that each number above
 can be recomputed.
 """
 
@@ -130,6 +138,7 @@ MODES = ("raw", "monitor", "safe", "safe_monitor")
 MODE_NAMES = {"raw": "raw", "monitor": "monitor", "safe": "safe", "safe_monitor": "safe + monitor"}
 SAFE_MODES = ("safe", "safe_monitor")
 MONITOR_MODES = ("monitor", "safe_monitor")
+CERTIFIED = ("ok", "intervened", "backoff")  # the filter statuses whose successor h is certified
 # Paired comparisons (baseline, treatment) reported when both modes ran.
 PAIRS = (("raw", "safe"), ("raw", "monitor"), ("raw", "safe_monitor"), ("monitor", "safe"))
 WorldBackend = Literal["tabletop", "robosuite"]
@@ -144,6 +153,8 @@ METRIC_KEYS = ("n", "successes", "success_rate", "success_ci95_low", "success_ci
                "push_exit_rate", "push_return_rate", "push_return_time_s_median", "push_return_time_s_max",
                "push_returned_fraction", "time_to_success_s", "alarm_frame_rate", "alarm_rollout_rate",
                "stop_rate", "rollouts")
+CERTIFIED_KEYS = ("certified_drop_median", "certified_drop_p95", "certified_drop_p99", "certified_steps",
+                  "certified_inside_then_outside_rate")  # where the filter certified steps (certified_drops)
 
 
 @dataclass
@@ -208,6 +219,11 @@ class EvaluateConfig:
     """States from a push on (the push step included) that violation_rate does not count."""
     h_tol: float = 1e-6
     """violation_rate counts h < -h_tol (rounding on S's boundary is not a violation); 0 = strict."""
+    filter_margin: float = 0.0
+    """The safe modes filter on S shrunk to {h >= filter_margin} (``SafeSet.with_margin``), for a controller that
+    does not reach the commanded pose (robosuite's OSC); every reported h and violation stays on the shipped h.
+    Measure it first: ``certified_drop_*`` in the metrics is how far h falls from the certified successor to
+    the pose the robot reached."""
     novel_objects: int = 3
     """OOD-II/III: novel boxes of random size and colour placed around the goal."""
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
@@ -242,6 +258,8 @@ class EvaluateConfig:
                               "is evaluate.backend)")
         if not self.h_tol >= 0:
             raise ConfigError(f"evaluate.h_tol must be >= 0, got {self.h_tol}")
+        if not (math.isfinite(self.filter_margin) and self.filter_margin >= 0):
+            raise ConfigError(f"evaluate.filter_margin must be finite and >= 0, got {self.filter_margin}")
         if self.recovery_steps < 0:
             raise ConfigError(f"evaluate.recovery_steps must be >= 0, got {self.recovery_steps}")
         if not 0.0 <= self.push_at < 1.0:
@@ -420,8 +438,12 @@ def _act_and_embed(policy: Any, images: np.ndarray, world_from_eef: np.ndarray, 
 
 def _control(action: np.ndarray, d2: float | None, monitor: Monitor | None, ss: Any, pos: np.ndarray,
              quat: np.ndarray, mode: str, alpha: float | None, u_max: np.ndarray, dt: float,
-             gripper: np.ndarray, action_model: str = "twist") -> tuple[np.ndarray, np.ndarray, str, bool, bool, bool]:
-    """One step's command: (twist u [6], gripper [G], status, intervened, alarm, stopped).
+             gripper: np.ndarray, action_model: str = "twist"
+             ) -> tuple[np.ndarray, np.ndarray, str, bool, bool, bool, float]:
+    """One step's command: (twist u [6], gripper [G], status, intervened, alarm, stopped, certified h).
+
+    The certified h is the filter's h at the commanded successor on the shipped level (``ss.margin`` added
+    back), NaN where the filter certified nothing (raw modes, recovering, outside, infeasible).
 
     The monitor modes replace the policy's action by the stop (zero twist, gripper held) while the monitor
     alarms; the safe modes then filter the command: as a twist, or with ``action_model`` "delta_pose" (the
@@ -440,11 +462,13 @@ def _control(action: np.ndarray, d2: float | None, monitor: Monitor | None, ss: 
         # Clipping to the limits alone ("ok") is not an intervention: the world clips raw actions too.
         changed = bool(res.intervened) and res.status != "ok"
         u = np.asarray(res.u, float) / scale
+        h_next = float(getattr(res, "h_next", math.nan))  # a safe set without a certificate: NaN
+        certified = h_next + getattr(ss, "margin", 0.0) if status in CERTIFIED else math.nan
     else:
-        status, changed = ("stop" if stop else "raw"), False
+        status, changed, certified = ("stop" if stop else "raw"), False, math.nan
     if not stop and len(action) > 6:
         gripper = np.asarray(action, float)[6:7]
-    return u, gripper, status, changed, alarm, stop
+    return u, gripper, status, changed, alarm, stop, certified
 
 
 class _Record:
@@ -459,6 +483,7 @@ class _Record:
         self.d2: list[float] = []
         self.alarm: list[bool] = []
         self.stopped: list[bool] = []
+        self.certified: list[float] = []  # the filter's certified h of the commanded successor (NaN: none)
         self.tracking: list[tuple[float, float]] = []  # (m, rad) realized vs commanded, where the world measures it
         self.success_step: int | None = None
 
@@ -469,8 +494,10 @@ class _Record:
         self.h.append(ss.h(pos, quat))
         return pos, quat
 
-    def action(self, d2: float | None, status: str, changed: bool, alarm: bool, stop: bool) -> None:
+    def action(self, d2: float | None, status: str, changed: bool, alarm: bool, stop: bool,
+               certified: float = math.nan) -> None:
         self.status.append(status)
+        self.certified.append(certified)
         self.changed.append(changed)
         self.alarm.append(alarm)
         self.stopped.append(stop)
@@ -485,13 +512,15 @@ class _Record:
                 "intervened": np.asarray(self.changed, bool), "push_step": push_step,
                 "counted": counted_mask(h, push_step, recovery, h_tol), "time_to_success": self.success_step,
                 "d2": np.asarray(self.d2) if monitored else None, "alarm": np.asarray(self.alarm, bool),
-                "stopped": np.asarray(self.stopped, bool),
+                "stopped": np.asarray(self.stopped, bool), "certified": np.asarray(self.certified, float),
                 "tracking": np.asarray(self.tracking, float).reshape(-1, 2)}
 
 
 def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, alpha: float | None,
-            push: Push | None, recovery: int, h_tol: float = 0.0) -> dict:
+            push: Push | None, recovery: int, h_tol: float = 0.0, shield: Any = None) -> dict:
     """One episode from ``start`` [4, 4] in ``mode``, one step at a time (the reference loop).
+
+    ``ss`` measures h at every state; ``shield`` (default ``ss``, e.g. ``ss.with_margin(m)``) filters.
 
     ``push`` is (step, dp [3], drot [3]): the disturbance acts just before state ``step`` is measured.
     Returns per-state h, path and poses, per-action filter status, interventions, monitor D^2 and stops,
@@ -522,9 +551,10 @@ def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, a
         actions, d2 = agent(world.observe()[None], T[None], seen[None])
         d2_t = None if d2 is None else float(d2[0])
         action = actions[0] if to_twist is None else to_twist(actions[0])
-        u, gripper, status, changed, alarm, stop = _control(action, d2_t, agent.monitor, ss, pos, quat, mode,
-                                                            alpha, u_max, world.dt, gripper, action_model)
-        rec.action(d2_t, status, changed, alarm, stop)
+        u, gripper, status, changed, alarm, stop, cert = _control(action, d2_t, agent.monitor, shield or ss, pos,
+                                                                  quat, mode, alpha, u_max, world.dt, gripper,
+                                                                  action_model)
+        rec.action(d2_t, status, changed, alarm, stop, cert)
         world.step(u, gripper=gripper)
         if hasattr(world, "tracking_error"):
             rec.tracking.append(world.tracking_error)
@@ -533,7 +563,7 @@ def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, a
 
 def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: Any, alpha: float | None,
                   recovery: int, h_tol: float = 0.0, batch_size: int = 32, render_ahead: bool = True,
-                  on_done: Callable[[], None] | None = None) -> list[dict]:
+                  on_done: Callable[[], None] | None = None, shield: Any = None) -> list[dict]:
     """Episode k in ``modes[k]``, all together: :func:`rollout`'s results for tabletop worlds, batched.
 
     Per step: pushes, h and success for every live episode; one batched render
@@ -614,9 +644,10 @@ def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: A
             for i in active:
                 action, d2_t = cache[keys[i]]
                 pos, quat = states[i]
-                u, grip[i], status, changed, alarm, stop = _control(action, d2_t, agent.monitor, ss, pos, quat, modes[i],
-                                                                    alpha, u_max, dt, grip[i])
-                recs[i].action(d2_t, status, changed, alarm, stop)
+                u, grip[i], status, changed, alarm, stop, cert = _control(action, d2_t, agent.monitor, shield or ss,
+                                                                          pos, quat, modes[i], alpha, u_max, dt,
+                                                                          grip[i])
+                recs[i].action(d2_t, status, changed, alarm, stop, cert)
                 T[i], _ = kinematic_step(T[i], u, dt, cfg)
     return [r.result(ep.push, recovery, h_tol, agent.monitor is not None)
             for r, ep in zip(recs, episodes, strict=True)]
@@ -641,13 +672,18 @@ def summarize(runs: list[dict], dt: float, recovery: int, h_tol: float = 0.0) ->
     lo, hi = wilson_interval(k, n)
     monitored = all(r.get("d2") is not None for r in flat)
     frames = sum(len(r["alarm"]) for r in flat) if monitored else 0
+    drop, cert_in = certified_drops(flat, h_tol)
+    certified = {} if not len(drop) else {
+        "certified_drop_median": float(np.median(drop)), "certified_drop_p95": float(np.quantile(drop, 0.95)),
+        "certified_drop_p99": float(np.quantile(drop, 0.99)), "certified_steps": int(len(drop)),
+        "certified_inside_then_outside_rate": float(np.mean(cert_in)) if len(cert_in) else None}
     track = np.concatenate([r.get("tracking", np.zeros((0, 2))) for r in flat])
     # Worlds that do not track the command exactly (robosuite's OSC control) report by how much they miss.
     tracking = {} if not len(track) else {
         "tracking_error_m_median": float(np.median(track[:, 0])), "tracking_error_m_p95": float(
             np.quantile(track[:, 0], 0.95)), "tracking_error_m_max": float(track[:, 0].max()),
         "tracking_error_deg_p95": float(np.rad2deg(np.quantile(track[:, 1], 0.95)))}
-    return {**tracking,
+    return {**tracking, **certified,
         "n": n, "successes": k, "success_rate": k / n, "success_ci95_low": lo, "success_ci95_high": hi,
         "intervention_rate": changed / max(actions, 1),
         "violation_rate": float(np.sum((h < -h_tol) & counted) / max(int(np.sum(counted)), 1)),
@@ -668,6 +704,27 @@ def summarize(runs: list[dict], dt: float, recovery: int, h_tol: float = 0.0) ->
         "stop_rate": sum(int(np.sum(r["stopped"])) for r in flat) / max(actions, 1) if monitored else None,
         "rollouts": n,
     }
+
+
+def certified_drops(runs: list[dict], h_tol: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """How far h fell from what the filter certified to where the robot went: (drop [K], outside [J]).
+
+    drop: certified h of the commanded successor minus the stored h of the state reached, over every step the
+    filter certified (NaN-free ``certified``), a push's step left out (the push, not the controller, moved
+    the arm); 0 for a world that integrates the command as the filter does. outside: for the steps that
+    certified h >= 0, whether the state reached has h < -h_tol (a violation the controller made).
+    """
+    drops, outs = [], []
+    for r in runs:
+        cert = np.asarray(r.get("certified", []), float)
+        h = np.asarray(r["h"], float)
+        t = np.flatnonzero(np.isfinite(cert[: len(h) - 1]))
+        if r.get("push_step") is not None:
+            t = t[t + 1 != r["push_step"]]
+        drops.append(cert[t] - h[t + 1])
+        inside = t[cert[t] >= 0]
+        outs.append(h[inside + 1] < -h_tol)
+    return (np.concatenate(drops) if drops else np.zeros(0)), (np.concatenate(outs) if outs else np.zeros(0, bool))
 
 
 def paired_by_seed(base: list[dict], treat: list[dict], names: tuple[str, str] = ("raw", "safe"),
@@ -994,6 +1051,7 @@ class Rollouts:
 
         self.cfg = cfg
         self.ss = safeset.load(cfg.safeset) if safe_set is None else safe_set
+        self.shield = self.ss.with_margin(cfg.filter_margin) if cfg.filter_margin else self.ss  # what filters
         monitored = any(m in MONITOR_MODES for m in cfg.modes)
         ds = None
         if cfg.backend == "tabletop" or (monitored and monitor is None):
@@ -1036,12 +1094,14 @@ class Rollouts:
             eps = [backend.episode(unit.cond, s) for s in cfg.seeds]
             jobs = [(mode, ep) for mode in cfg.modes for ep in eps]
             res = rollout_batch([ep for _, ep in jobs], [m for m, _ in jobs], self.agent, ss, cfg.alpha,
-                                cfg.recovery_steps, cfg.h_tol, cfg.batch_size, cfg.render_ahead, on_done=on_done)
+                                cfg.recovery_steps, cfg.h_tol, cfg.batch_size, cfg.render_ahead, on_done=on_done,
+                                shield=self.shield)
             for r, (_, ep) in zip(res, jobs, strict=True):
                 _tag(r, ep)
             return res, eps[-1].world.grasp
         ep = backend.episode(unit.cond, unit.seed)  # right before its rollout: robosuite's one simulator
-        r = rollout(ep.world, self.agent, ss, ep.start, unit.mode, cfg.alpha, ep.push, cfg.recovery_steps, cfg.h_tol)
+        r = rollout(ep.world, self.agent, ss, ep.start, unit.mode, cfg.alpha, ep.push, cfg.recovery_steps, cfg.h_tol,
+                    shield=self.shield)
         if on_done is not None:
             on_done()
         return [_tag(r, ep)], ep.world.grasp
@@ -1190,8 +1250,9 @@ def _tag(r: dict, ep: Episode) -> dict:
 
 def _record(r: dict) -> dict:
     """The rollouts.json entry of a rollout."""
-    return {k: r[k] for k in ("seed", "success", "push_step", "push", "h", "counted", "status", "intervened", "d2",
-                              "alarm", "stopped", "path")}
+    out = {k: r[k] for k in ("seed", "success", "push_step", "push", "h", "counted", "status", "intervened", "d2",
+                             "alarm", "stopped", "path")}
+    return {**out, "certified": [float(c) if np.isfinite(c) else None for c in r["certified"]]}  # null: none
 
 
 def _cell(m: dict, test: dict | None) -> str:

@@ -78,7 +78,8 @@ class HalfSpace:
         if u[1] > bound:
             status = "intervened" if bound >= u_min[1] else "infeasible"
             u[1] = max(bound, u_min[1])
-        return SimpleNamespace(u=u, h=h, intervened=not np.array_equal(u, u_nominal), status=status)
+        return SimpleNamespace(u=u, h=h, intervened=not np.array_equal(u, u_nominal), status=status,
+                               h_next=Y_MAX - (pos[1] + u[1] * dt))  # the successor the world integrates
 
 
 def brightness(images: np.ndarray) -> np.ndarray:
@@ -143,7 +144,8 @@ def test_metrics_well_formed(evaluated) -> None:
         assert set(m[cond]) == set(evaluate.MODES) | {"paired"}
         for mode in evaluate.MODES:
             r = m[cond][mode]
-            assert set(r) == set(evaluate.METRIC_KEYS)
+            certified = set(evaluate.CERTIFIED_KEYS) if mode in evaluate.SAFE_MODES else set()
+            assert set(r) == set(evaluate.METRIC_KEYS) | certified, (cond, mode)
             assert r["n"] == r["rollouts"] == ROLLOUTS and r["success_rate"] == r["successes"] / ROLLOUTS
             assert r["success_ci95_low"] <= r["success_rate"] <= r["success_ci95_high"]
             for k in fractions:
@@ -192,6 +194,9 @@ def test_filter_keeps_h_nonnegative_outside_push_windows(evaluated) -> None:
                 assert len(r["status"]) == len(r["intervened"]) == len(h) - 1  # one action per state but the last
             safe = m[cond][mode]
             assert safe["violation_rate"] == 0.0
+            # The world integrates the command as the filter's certificate does: h falls by nothing from there.
+            assert abs(safe["certified_drop_p99"]) <= 1e-12 and safe["certified_inside_then_outside_rate"] == 0.0
+            assert safe["certified_steps"] > 0
             assert safe["push_return_rate"] in (None, 1.0)
             assert safe["entry_rate"] in (None, 1.0)
 
@@ -462,6 +467,18 @@ def test_summarize_against_hand_count() -> None:
     assert s["alarm_rollout_rate"] == pytest.approx(1 / 3)
 
 
+def test_certified_drops_against_hand_count() -> None:
+    """drop = certified h of step t minus h of state t + 1, over certified steps but the push's; outside: of those
+    certified >= 0, the ones that landed below -h_tol."""
+    nan = float("nan")
+    a = {"h": [0.3, 0.1, -0.02, 0.05], "certified": [0.12, 0.01, nan], "push_step": None}
+    b = {"h": [0.2, 0.2, -0.5, 0.1], "certified": [0.2, 0.15, -0.1], "push_step": 2}  # the push moves it at 2
+    drop, out = evaluate.certified_drops([a, b], h_tol=1e-6)
+    np.testing.assert_allclose(drop, [0.02, 0.03, 0.0, -0.2])
+    np.testing.assert_array_equal(out, [False, True, False])  # b's last step certified -0.1 < 0: not counted
+    assert evaluate.certified_drops([{"h": [0.1], "certified": [], "push_step": None}])[0].size == 0
+
+
 def test_rejects_bad_config(tmp_path) -> None:
     with pytest.raises(ConfigError, match="backend"):
         evaluate.EvaluateConfig(backend="gazebo")
@@ -469,6 +486,9 @@ def test_rejects_bad_config(tmp_path) -> None:
         evaluate.EvaluateConfig(recovery_steps=-1)
     with pytest.raises(ConfigError, match="h_tol"):
         evaluate.EvaluateConfig(h_tol=-1.0)
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(ConfigError, match="filter_margin"):
+            evaluate.EvaluateConfig(filter_margin=bad)
     with pytest.raises(ConfigError, match="ood9"):
         evaluate.EvaluateConfig(conditions=("clean", "ood9"))
     with pytest.raises(ConfigError, match="seed_set"):
@@ -581,6 +601,25 @@ def test_stage_on_a_v2_artifact_with_the_runtime_filter(demo_store, tmp_path) ->
     h_grid = ss.h_batch(poses[:, :3, 3], matrix_to_quat(poses[:, :3, :3]))
     np.testing.assert_allclose(evaluate.direct_h(ss, poses, scorer), h_grid, atol=1e-6)
 
+    # With a filter margin the safe rollouts hold {h >= margin} once there (the kinematic world integrates the
+    # command exactly), while every reported h is still the shipped one.
+    margin = 0.1
+    cm = replace(cfg, out_dir=tmp_path / "eval_margin", conditions=("clean",), filter_margin=margin, direct_states=0)
+    evaluate.run(cm, policy=BatchedDriftingGoToGrasp(grasp), scorer=scorer)
+    rec = json.loads((cm.out_dir / "rollouts.json").read_text())["rollouts"]["clean"]
+    assert [r["h"] for r in rec["raw"]] == [r["h"] for r in json.loads(
+        (cfg.out_dir / "rollouts.json").read_text())["rollouts"]["clean"]["raw"]]  # raw: no filter, same h
+    held = 0
+    for r in rec["safe"]:
+        h = np.asarray(r["h"])
+        above = np.flatnonzero(h >= margin)
+        if len(above):
+            assert np.all(h[above[0]:] >= margin - 1e-9), h
+            held += len(h) - above[0]
+    assert held > 10
+    mm = json.loads((cm.out_dir / "metrics.json").read_text())["clean"]["safe"]
+    assert abs(mm["certified_drop_p99"]) <= 1e-9 and mm["intervention_rate"] > clean["safe"]["intervention_rate"]
+
 
 class Descend:
     """A constant downward twist: the raw policy goes through the floor of S = {z >= Z_FLOOR}."""
@@ -609,7 +648,8 @@ class Floor(HalfSpace):
         status = "ok"
         if u[2] < -alpha * h:
             u[2], status = min(-alpha * h, u_max[2]), "intervened"
-        return SimpleNamespace(u=u, h=h, intervened=not np.array_equal(u, u_nominal), status=status)
+        return SimpleNamespace(u=u, h=h, intervened=not np.array_equal(u, u_nominal), status=status,
+                               h_next=pos[2] + u[2] * dt - Z_FLOOR)
 
 
 @pytest.mark.slow

@@ -391,3 +391,30 @@ def test_backends_agree(path: Path) -> None:
             assert ra.multiplier == pytest.approx(rb.multiplier, rel=1e-9, abs=1e-12)
             statuses.add(ra.status)
     assert {"ok", "intervened", "recovering", "outside"} <= statuses
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_with_margin_is_the_level_set_h_minus_margin(path: Path, backend: str) -> None:
+    """with_margin(d): h, gradient and the filter of the set {h >= d}: h - d everywhere (single, batch, the
+    filter's h and h_next), the same gradient, the certificate held on the shifted h, and the shipped set left
+    as it was. A negative or non-finite margin is refused."""
+    ss = safeset.load(path, backend=backend)
+    d = 0.05
+    sm = ss.with_margin(d)
+    assert sm.margin == d and ss.margin == 0.0 and "margin=0.05" in repr(sm)
+    pos, quat, h = _sample(ss, 400, 21)
+    np.testing.assert_allclose(sm.h_batch(pos, quat), h - d, atol=1e-12)
+    np.testing.assert_allclose(sm.grad_batch(pos, quat), ss.grad_batch(pos, quat), atol=1e-12)
+    np.testing.assert_allclose(ss.h_batch(pos, quat), h, atol=0)  # the shipped set is untouched
+    for i in range(0, 400, 40):
+        assert sm.h(pos[i], quat[i]) == pytest.approx(h[i] - d, abs=1e-12)
+    # Between the two levels the shipped set sees a pose inside, the shrunk one a pose to recover from.
+    band = np.flatnonzero((h >= 0) & (h < d) & (h > -1))
+    assert len(band) > 5
+    for i in band[:20]:
+        assert ss.filter(pos[i], quat[i], np.zeros(6)).status == "ok"
+        assert sm.filter(pos[i], quat[i], np.zeros(6)).status == "recovering"
+    _check_invariance(sm, N_PROPERTY_LENS[backend])  # the certificate on {h >= d}: h - d >= (1 - gamma)(h - d)
+    for bad in (-0.01, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="margin must be finite and >= 0"):
+            ss.with_margin(bad)
