@@ -79,6 +79,9 @@ OVERRIDES = {
     "evaluate.modes": ["raw", "safe"],
     "evaluate.rollouts": 50,  # as the paper: 500 rollouts, about 70 min on both cores
     "evaluate.world.horizon": 200,  # the scripted demos take 127 to 189 steps to lift the cube
+    # OSC lands beside the certified successor: the 95th percentile of that drop in h on the tune seeds
+    # (certified_drop_p95, session 39, a rule fixed before it was measured), so the filter holds {h >= 0.025}.
+    "evaluate.filter_margin": 0.025,
 }
 
 

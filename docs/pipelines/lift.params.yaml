@@ -482,7 +482,7 @@ evaluate:
   - 20.0
   recovery_steps: 5
   h_tol: 1.0e-06
-  filter_margin: 0.0
+  filter_margin: 0.025
   novel_objects: 3
   monitor:
     false_alarm_rate: 0.05
