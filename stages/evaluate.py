@@ -526,6 +526,7 @@ def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, a
     Returns per-state h, path and poses, per-action filter status, interventions, monitor D^2 and stops,
     the counted mask, success and its step.
     """
+    shield = ss if shield is None else shield
     world.reset(start)
     agent.reset()
     # A world may speak its own action convention (robosuite's OSC control: robomimic's delta-pose actions,
@@ -551,9 +552,8 @@ def rollout(world: World, agent: Agent, ss: Any, start: np.ndarray, mode: str, a
         actions, d2 = agent(world.observe()[None], T[None], seen[None])
         d2_t = None if d2 is None else float(d2[0])
         action = actions[0] if to_twist is None else to_twist(actions[0])
-        u, gripper, status, changed, alarm, stop, cert = _control(action, d2_t, agent.monitor, shield or ss, pos,
-                                                                  quat, mode, alpha, u_max, world.dt, gripper,
-                                                                  action_model)
+        u, gripper, status, changed, alarm, stop, cert = _control(action, d2_t, agent.monitor, shield, pos, quat,
+                                                                  mode, alpha, u_max, world.dt, gripper, action_model)
         rec.action(d2_t, status, changed, alarm, stop, cert)
         world.step(u, gripper=gripper)
         if hasattr(world, "tracking_error"):
@@ -577,6 +577,7 @@ def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: A
 
     if len(modes) != len(episodes):
         raise ValueError(f"rollout_batch: {len(modes)} modes for {len(episodes)} episodes")
+    shield = ss if shield is None else shield
     if not episodes:
         return []
     w0 = episodes[0].world
@@ -644,9 +645,8 @@ def rollout_batch(episodes: list[Episode], modes: list[str], agent: Agent, ss: A
             for i in active:
                 action, d2_t = cache[keys[i]]
                 pos, quat = states[i]
-                u, grip[i], status, changed, alarm, stop, cert = _control(action, d2_t, agent.monitor, shield or ss,
-                                                                          pos, quat, modes[i], alpha, u_max, dt,
-                                                                          grip[i])
+                u, grip[i], status, changed, alarm, stop, cert = _control(action, d2_t, agent.monitor, shield, pos,
+                                                                          quat, modes[i], alpha, u_max, dt, grip[i])
                 recs[i].action(d2_t, status, changed, alarm, stop, cert)
                 T[i], _ = kinematic_step(T[i], u, dt, cfg)
     return [r.result(ep.push, recovery, h_tol, agent.monitor is not None)
