@@ -159,8 +159,9 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
     if mode == "known_poses" and eef_from_cam is None:
         raise SfmError("mode=known_poses needs eef_from_cam, and the demo store has none: use mode=auto or "
                        "incremental (hand-eye is then estimated), or give demos.camera.eef_from_cam")
-    estimate_mount = eef_from_cam is None or (mode == "auto" and not trust_calibration)
-    if estimate_mount:
+    # The mount the alignment uses; None = estimate it by hand-eye (unknown, or given but not trusted in auto).
+    align_mount = None if mode == "auto" and not trust_calibration else eef_from_cam
+    if align_mount is None:
         # Hand-eye's conditions on the robot poses alone, checked on every frame before the long SfM run (the
         # registered frames after it can only be fewer).
         problem = wrist_rotation_problem(frames.world_from_eef, options.handeye_pairs,
@@ -193,15 +194,12 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
     world_from_eef = dict(zip(frames.names, frames.world_from_eef, strict=True))
     chosen: Mode = mode
     reason = f"mode={mode} requested"
-    # The mount the alignment uses; None = estimate it by hand-eye (unknown, or given but not trusted in auto).
-    align_mount = eef_from_cam
     if mode == "auto":
         if eef_from_cam is None:
             chosen, reason = "incremental", "eef_from_cam is unknown: incremental mapping, then hand-eye"
         elif not trust_calibration:
             chosen, reason = "incremental", ("trust_calibration is false: incremental mapping, then hand-eye "
                                              "(the given eef_from_cam is only compared)")
-            align_mount = None
         else:
             chosen, reason = "known_poses", "eef_from_cam is given and trusted: cameras fixed at robot poses"
 
