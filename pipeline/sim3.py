@@ -28,7 +28,8 @@ __all__ = [
     "ransac_sim3",
     "refine_hand_eye",
     "rotation_angle_deg",
-    "rotation_problem",
+    "RotationCheck",
+    "rotation_check",
     "umeyama",
     "wrist_rotation_problem",
 ]
@@ -247,33 +248,56 @@ AXIS_SPREAD_MIN = 0.05
 below it every wrist rotation is about (nearly) one axis, and the mount offset along that axis is not observable."""
 
 
-def rotation_problem(a: np.ndarray, min_rotation_deg: float) -> str | None:
-    """What keeps robot motion pairs with rotation vectors ``a`` [P, 3] (rad) from fixing the mount, or None.
+@dataclass(frozen=True)
+class RotationCheck:
+    """Which robot motion pairs rotate enough for hand-eye, how their axes spread, and what keeps them from
+    fixing the mount (None: nothing)."""
+
+    keep: np.ndarray  # [P] bool: the pair rotates by >= the minimum
+    angle_deg: np.ndarray  # [P] each pair's rotation angle
+    spread: float  # second / first singular value of the kept pairs' unit axes (nan with fewer than 3)
+    problem: str | None
+
+
+def rotation_check(a: np.ndarray, min_rotation_deg: float) -> RotationCheck:
+    """:class:`RotationCheck` of robot motion pairs with rotation vectors ``a`` [P, 3] (rad).
 
     Hand-eye needs at least 3 pairs rotating >= ``min_rotation_deg`` and rotation axes spread over two
     directions (:data:`AXIS_SPREAD_MIN`); the robot's poses alone decide both, before any image is used.
     """
     ang = np.degrees(np.linalg.norm(a, axis=1))
-    rot = a[ang >= min_rotation_deg]
+    keep = ang >= min_rotation_deg
+    rot = a[keep]
     if len(rot) < 3:
-        return (f"hand-eye needs at least 3 motion pairs rotating >= {min_rotation_deg} deg, got {len(rot)} of "
-                f"{len(a)} (largest {ang.max(initial=0.0):.1f} deg): the demos must turn the wrist")
+        return RotationCheck(keep, ang, float("nan"),
+                             f"hand-eye needs at least 3 motion pairs rotating >= {min_rotation_deg} deg, got "
+                             f"{len(rot)} of {len(a)} (largest {ang.max(initial=0.0):.1f} deg): the demos must turn "
+                             "the wrist")
     sv = np.linalg.svd(rot / np.linalg.norm(rot, axis=1, keepdims=True), compute_uv=False)
-    if sv[1] < AXIS_SPREAD_MIN * sv[0]:
-        return ("all wrist rotations are about (nearly) one axis: the camera offset along it is not observable "
-                f"(axis spread {sv[1] / sv[0]:.3f} of 1, min {AXIS_SPREAD_MIN}, over {len(rot)} motion pairs "
-                f"rotating >= {min_rotation_deg} deg); demos must rotate about two axes")
-    return None
+    spread = float(sv[1] / sv[0])
+    problem = None
+    if spread < AXIS_SPREAD_MIN:
+        problem = ("all wrist rotations are about (nearly) one axis: the camera offset along it is not observable "
+                   f"(axis spread {spread:.3f} of 1, min {AXIS_SPREAD_MIN}, over {len(rot)} motion pairs "
+                   f"rotating >= {min_rotation_deg} deg); demos must rotate about two axes")
+    return RotationCheck(keep, ang, spread, problem)
+
+
+def _robot_motions(world_from_eef: np.ndarray, max_pairs: int, seed: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The motion pairs (i, j) hand-eye draws from ``world_from_eef`` [N, 4, 4] and their robot motions
+    A = eef_i^-1 eef_j [P, 4, 4]."""
+    i, j = _motion_pairs(world_from_eef.shape[0], max_pairs, np.random.default_rng(seed))
+    return i, j, invert_pose(world_from_eef[i]) @ world_from_eef[j]
 
 
 def wrist_rotation_problem(world_from_eef: np.ndarray, max_pairs: int = 3000, min_rotation_deg: float = 5.0,
                            seed: int = 0) -> str | None:
-    """:func:`rotation_problem` of the motion pairs :func:`hand_eye_scaled` would draw from ``world_from_eef``
-    [N, 4, 4]: a check on the robot poses alone, so a run that cannot estimate the mount stops before SfM."""
-    world_from_eef = np.asarray(world_from_eef, np.float64)
-    i, j = _motion_pairs(world_from_eef.shape[0], max_pairs, np.random.default_rng(seed))
-    A = invert_pose(world_from_eef[i]) @ world_from_eef[j]
-    return rotation_problem(so3_log(A[:, :3, :3]), min_rotation_deg)
+    """:func:`rotation_check`'s problem with the motion pairs :func:`hand_eye_scaled` would draw from
+    ``world_from_eef`` [N, 4, 4]: a check on the robot poses alone, so a run that cannot estimate the mount stops
+    before SfM."""
+    _, _, A = _robot_motions(np.asarray(world_from_eef, np.float64), max_pairs, seed)
+    return rotation_check(so3_log(A[:, :3, :3]), min_rotation_deg).problem
 
 
 def hand_eye_scaled(world_from_eef: np.ndarray, sfm_from_cam: np.ndarray, max_pairs: int = 3000,
@@ -302,17 +326,14 @@ def hand_eye_scaled(world_from_eef: np.ndarray, sfm_from_cam: np.ndarray, max_pa
     sfm_from_cam = np.asarray(sfm_from_cam, np.float64)
     if world_from_eef.shape != sfm_from_cam.shape or world_from_eef.shape[1:] != (4, 4):
         raise ValueError(f"pose stacks must both be [N, 4, 4], got {world_from_eef.shape} and {sfm_from_cam.shape}")
-    rng = np.random.default_rng(seed)
-    i, j = _motion_pairs(world_from_eef.shape[0], max_pairs, rng)
-    A = invert_pose(world_from_eef[i]) @ world_from_eef[j]
+    i, j, A = _robot_motions(world_from_eef, max_pairs, seed)
     B = invert_pose(sfm_from_cam[i]) @ sfm_from_cam[j]
     a, b = so3_log(A[:, :3, :3]), so3_log(B[:, :3, :3])
-    problem = rotation_problem(a, min_rotation_deg)
-    if problem is not None:
-        raise ValueError(problem)
-    keep = np.degrees(np.linalg.norm(a, axis=1)) >= min_rotation_deg
+    check = rotation_check(a, min_rotation_deg)
+    if check.problem is not None:
+        raise ValueError(check.problem)
+    keep = check.keep
     A, B, a, b = A[keep], B[keep], a[keep], b[keep]
-    sv = np.linalg.svd(a / np.linalg.norm(a, axis=1, keepdims=True), compute_uv=False)
     inl = np.ones(len(A), bool)
     for _ in range(2):
         R_X = umeyama(b[inl], a[inl], with_scale=False).rotation if inl.sum() >= 3 else np.eye(3)
@@ -324,11 +345,11 @@ def hand_eye_scaled(world_from_eef: np.ndarray, sfm_from_cam: np.ndarray, max_pa
             break
         inl = new
     if s <= 0:
-        rot = np.degrees(np.linalg.norm(a, axis=1))
+        rot = check.angle_deg[keep]
         raise HandEyeScaleError(
             f"hand-eye gave a non-positive SfM scale ({s:.3g} m per SfM unit) from {len(A)} motion pairs rotating "
             f">= {min_rotation_deg} deg ({int(inl.sum())} inliers; median pair rotation {np.median(rot):.1f} deg, "
-            f"largest {rot.max():.1f} deg, rotation-axis spread {sv[1] / sv[0]:.2f} of 1): the SfM camera motions "
+            f"largest {rot.max():.1f} deg, rotation-axis spread {check.spread:.2f} of 1): the SfM camera motions "
             "contradict the robot's (too little wrist rotation to separate the mount offset from the scale, a "
             "deformed model from a wrong lens model or repetitive texture, or poses out of sync with the images). "
             "Give frames that turn the wrist by tens of degrees about two axes, more frames, or the mount as "

@@ -276,7 +276,6 @@ class SafeSet:
             sigma=self.fov_sigma, eef_from_cam=self.camera["eef_from_cam"], constraints=self.constraints,
             recovery_speed=self.recovery_speed, boundary_tol=_BOUNDARY_TOL, quat_tol=QUAT_NORM_TOL,
             lens=self.lens.lens_block)
-        self.margin = 0.0  # subtracted from h (with_margin)
         self._ml = self._model_list()
         self._w_default, self._lo_default, self._hi_default = np.ones(6), np.full(6, -math.inf), np.full(6, math.inf)
         self._prm_default = np.array([self.alpha, self.dt, self.gamma, 0.0])  # the control loop's call
@@ -339,7 +338,6 @@ class SafeSet:
         other = copy.copy(self)
         other._m = self._m.copy()
         other._m[_k.MARGIN] = margin
-        other.margin = margin
         other._ml = other._model_list()
         return other
 
@@ -351,6 +349,11 @@ class SafeSet:
 
     # ------------------------------------------------------------------------------------------------------
     # Properties
+
+    @property
+    def margin(self) -> float:
+        """What :meth:`with_margin` subtracts from the shipped h (0 for the shipped set itself)."""
+        return float(self._m[_k.MARGIN])
 
     @property
     def nbytes(self) -> int:
