@@ -36,7 +36,7 @@ from pipeline.calibration import (
 )
 from pipeline.demo_store import read_demo_store
 from pipeline.io import write_json
-from pipeline.scoring import ScoreArtifact, dense_rho
+from pipeline.scoring import ScoreArtifact, ScoredStates, dense_rho
 from safeset.errors import SafesetInputError
 from stages.common import setup_logging
 
@@ -67,8 +67,10 @@ def frame_ranges(idx: np.ndarray) -> str:
 
 
 def episode_rows(split: str, names: list[str], lengths: list[int], h_grid: np.ndarray,
-                 h_direct: np.ndarray) -> list[dict]:
-    """One row per episode: its states, how many the grid and S keep inside, and the frames each leaves out."""
+                 h_direct: np.ndarray, bias: np.ndarray | None = None) -> list[dict]:
+    """One row per episode: its states, how many the grid and S keep inside, the frames each leaves out, and with
+    ``bias`` [N] (interpolated minus direct FOV * rho at each state, NaN outside the low-dimensional margins) its
+    median (None where every state is NaN)."""
     if sum(lengths) != len(h_grid):
         raise SafesetInputError(f"the {split} episodes {names} have {sum(lengths)} states in the demo store but the "
                                 f"score artifact scored {len(h_grid)}: the demo store changed since the score stage "
@@ -83,6 +85,9 @@ def episode_rows(split: str, names: list[str], lengths: list[int], h_grid: np.nd
             "grid_only": frame_ranges(np.flatnonzero(~grid_in & direct_in)),
             "inside_grid_outside_S": frame_ranges(np.flatnonzero(grid_in & ~direct_in)),
         })
+        if bias is not None:
+            b_ep = bias[a:b][np.isfinite(bias[a:b])]
+            rows[-1]["rho_bias_median"] = float(np.median(b_ep)) if len(b_ep) else None
     return rows
 
 
@@ -108,6 +113,13 @@ def tau_sweep(art: ScoreArtifact, calib_grid: GridTerms, probe_grid: GridTerms, 
     return rows
 
 
+def rho_bias(art: ScoreArtifact, rho: np.ndarray, states: ScoredStates) -> np.ndarray:
+    """[N] FOV * rho interpolated from the nodes (``rho``: the dense node rho) minus FOV * RECOG * visible scored
+    directly, at ``states``; NaN where a state is outside the low-dimensional margins (m_low < 0)."""
+    g = artifact_grid_terms(art, rho, states.xi)
+    return np.where(states.m_low >= 0, g.fov * g.rho - states.s, np.nan)
+
+
 def coverage(cfg: DemoCoverageConfig) -> dict:
     """The per-episode rows of both splits and, with ``cfg.sweep``, the tau sweep."""
     import safeset
@@ -119,27 +131,31 @@ def coverage(cfg: DemoCoverageConfig) -> dict:
                                 f"{art.tau_grid}: the grid stage has not run on these scores (dvc repro grid)")
     ds = read_demo_store(cfg.demos, load_images=False)
     R_ref = art.world_from_ref[:3, :3]
+    rho, _ = dense_rho(art.shape, art.scores)
     rows = []
     for split, states, names in (("calib", art.calib, art.calib_episodes), ("test", art.test, art.test_episodes)):
         rows += episode_rows(split, names, [ds.episode(n).length for n in names], runtime_h(ss, states.xi, R_ref),
-                             states.h(art.tau, art.kappa))
+                             states.h(art.tau, art.kappa), rho_bias(art, rho, states))
     out: dict = {"tau": art.tau, "margin": art.margin, "tau_grid": art.tau_grid, "episodes": rows}
     if cfg.sweep:
-        rho, _ = dense_rho(art.shape, art.scores)
         out["sweep"] = tau_sweep(art, artifact_grid_terms(art, rho, art.calib.xi),
                                  artifact_grid_terms(art, rho, art.probe.xi))
     return out
 
 
+def _num(x: float | None) -> str:
+    return "" if x is None else f"{x:+.3f}"
+
+
 def markdown(result: dict) -> str:
     lines = [f"tau {result['tau']:.4f} + off-node margin {result['margin']:.4f} = tau_grid {result['tau_grid']:.4f}",
              "", "| split | episode | states | inside the grid | inside S | out of S (frames) | kept out by the grid "
-             "alone (frames) | inside the grid, out of S (frames) |", "|---|---|---|---|---|---|---|---|"]
+             "alone (frames) | inside the grid, out of S (frames) | rho bias (median) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in result["episodes"]:
         n = r["states"]
         lines.append(f"| {r['split']} | {r['episode']} | {n} | {r['inside_grid']} ({100 * r['inside_grid'] / n:.0f} %)"
                      f" | {r['inside_S']} ({100 * r['inside_S'] / n:.0f} %) | {r['outside_S']} | {r['grid_only']} | "
-                     f"{r['inside_grid_outside_S']} |")
+                     f"{r['inside_grid_outside_S']} | {_num(r.get('rho_bias_median'))} |")
     if "sweep" in result:
         lines += ["", "| tau | margin | tau_grid | calib states inside |", "|---|---|---|---|"]
         chosen = int(np.argmin([abs(r["tau"] - result["tau"]) for r in result["sweep"]]))

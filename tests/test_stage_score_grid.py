@@ -400,6 +400,25 @@ def test_demo_coverage_breaks_the_grid_stages_numbers_down_per_episode(built) ->
             assert len(out_s) + len(grid_only) == r["states"] - r["inside_grid"]
             assert not set(out_s) & set(grid_only)
             assert r["inside_S"] == r["states"] - len(out_s) - len(in_grid_out_s)
+    # The interpolation bias against the runtime: where the rho term binds both the shipped and the direct h,
+    # FOV * rho_grid - s = (h_grid + tau_grid) - (h_direct + tau).
+    import safeset
+    from pipeline.calibration import runtime_h
+    from pipeline.scoring import ScoreArtifact, dense_rho
+
+    art = ScoreArtifact.load(tmp / "score")
+    rho = dense_rho(art.shape, art.scores)[0]
+    st = art.probe  # many more states than the demos, and off the nodes
+    bias = demo_coverage.rho_bias(art, rho, st)
+    h_grid = runtime_h(safeset.load(tmp / "safeset.zarr"), st.xi, art.world_from_ref[:3, :3])
+    h_direct = st.h(art.tau, art.kappa)
+    low = art.kappa * st.m_low
+    binds = np.isfinite(bias) & (low > h_grid + 1e-6) & (low > h_direct + 1e-6)
+    assert binds.sum() > 10 and np.all(np.isnan(bias[st.m_low < 0]))
+    np.testing.assert_allclose(bias[binds], (h_grid + art.tau_grid - h_direct - art.tau)[binds], atol=1e-5)
+    rows = [r for r in res["episodes"] if r["split"] == "calib"]
+    first = demo_coverage.rho_bias(art, rho, art.calib)[:rows[0]["states"]]
+    assert rows[0]["rho_bias_median"] == pytest.approx(np.median(first[np.isfinite(first)]))
     test_rows = [r for r in res["episodes"] if r["split"] == "test"]
     assert sum(r["inside_S"] for r in test_rows) / sum(r["states"] for r in test_rows) == pytest.approx(
         m["demo_inside_direct_fraction"], abs=1e-12)
