@@ -32,6 +32,7 @@ from pipeline.scoring import (
     LowDimConstraints,
     PoseScores,
     ScoreArtifact,
+    ScoredStates,
     ScoreParams,
     combine_h,
     fov_score,
@@ -77,6 +78,21 @@ def artifact_grid_terms(art: ScoreArtifact, rho: np.ndarray, xi: np.ndarray) -> 
     return grid_terms(rho, art.lower, art.step, xi, xi_to_pose(xi, art.world_from_ref[:3, :3]), art.eef_from_cam,
                       art.goal_position, art.K, (art.width, art.height), art.fov_sigma, art.constraints,
                       camera=art.lens)
+
+
+def rho_bias(art: ScoreArtifact, rho: np.ndarray, states: ScoredStates) -> np.ndarray:
+    """The interpolation bias [N] at directly scored ``states``: FOV * rho interpolated from the nodes (``rho``,
+    the dense node rho) minus FOV * RECOG * visible scored at the state itself; NaN where a state is outside the
+    low-dimensional margins (m_low < 0), where the rho term cannot bind. Negative at the demo states when RECOG
+    peaks along the demos more narrowly than a lattice step (the lattice under-reads it there)."""
+    g = artifact_grid_terms(art, rho, states.xi)
+    return np.where(states.m_low >= 0, g.fov * g.rho - states.s, np.nan)
+
+
+def nan_median(x: np.ndarray) -> float | None:
+    """The median of the finite entries of ``x`` (None when there are none)."""
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if len(x) else None
 
 
 def runtime_h(safe_set, xi: np.ndarray, R_ref: np.ndarray) -> np.ndarray:

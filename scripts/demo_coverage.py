@@ -30,13 +30,15 @@ from pipeline.calibration import (
     GridTerms,
     artifact_grid_terms,
     margin_candidates,
+    nan_median,
+    rho_bias,
     runtime_h,
     smallest_margin,
     tau_candidates,
 )
 from pipeline.demo_store import read_demo_store
 from pipeline.io import write_json
-from pipeline.scoring import ScoreArtifact, ScoredStates, dense_rho
+from pipeline.scoring import ScoreArtifact, dense_rho
 from safeset.errors import SafesetInputError
 from stages.common import setup_logging
 
@@ -86,8 +88,7 @@ def episode_rows(split: str, names: list[str], lengths: list[int], h_grid: np.nd
             "inside_grid_outside_S": frame_ranges(np.flatnonzero(grid_in & ~direct_in)),
         })
         if bias is not None:
-            b_ep = bias[a:b][np.isfinite(bias[a:b])]
-            rows[-1]["rho_bias_median"] = float(np.median(b_ep)) if len(b_ep) else None
+            rows[-1]["rho_bias_median"] = nan_median(bias[a:b])
     return rows
 
 
@@ -111,13 +112,6 @@ def tau_sweep(art: ScoreArtifact, calib_grid: GridTerms, probe_grid: GridTerms, 
                      "calib_inside": float(np.mean(calib_grid.h(float(tau) + margin, art.kappa) >= 0)),
                      "probes_inside": got[1], "probes_false_inside": got[2]})
     return rows
-
-
-def rho_bias(art: ScoreArtifact, rho: np.ndarray, states: ScoredStates) -> np.ndarray:
-    """[N] FOV * rho interpolated from the nodes (``rho``: the dense node rho) minus FOV * RECOG * visible scored
-    directly, at ``states``; NaN where a state is outside the low-dimensional margins (m_low < 0)."""
-    g = artifact_grid_terms(art, rho, states.xi)
-    return np.where(states.m_low >= 0, g.fov * g.rho - states.s, np.nan)
 
 
 def coverage(cfg: DemoCoverageConfig) -> dict:

@@ -7,7 +7,9 @@ h = min(FOV * rho - tau_grid, kappa * m_low) with FOV (through the lens) and m_l
 pose. This stage then loads the artifact with the runtime and reports, on the *test* split only: how many
 test demo states are inside, and how faithful h is off the nodes (test probes scored directly by the score
 stage): ``offnode_false_inside_rate`` (probes the grid calls inside whose
-direct h < 0), ``boundary_sign_agreement`` (probes with |h_grid| < boundary_band), and the median errors.
+direct h < 0), ``boundary_sign_agreement`` (probes with |h_grid| < boundary_band), and the median errors; and
+``demo_rho_bias_median`` (``_calib`` beside it): how far FOV * rho interpolated from the nodes reads below (< 0) or
+above the direct score at the demo states (:func:`pipeline.calibration.rho_bias`).
 It stops when fewer than ``min_demo_inside`` of the test demo states are inside (a safe set that excludes
 the demos is not shipped). Plots: the zero level set of h in position slices at orientation offsets, with
 the test demo trajectories on top.
@@ -24,7 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from pipeline.calibration import fidelity, runtime_h
+from pipeline.calibration import fidelity, nan_median, rho_bias, runtime_h
 from pipeline.candidates import xi_to_pose
 from pipeline.io import atomic_output, hash_path, write_json
 from pipeline.scoring import SCORES_FILE, ScoreArtifact, dense_components, dense_rho
@@ -178,11 +180,15 @@ def run(cfg: GridStageConfig) -> Path:
         test_fid = fidelity(h_probe[probe_test], h_probe_direct[probe_test], art.boundary_band)
         calib_fid = fidelity(h_probe[~probe_test], h_probe_direct[~probe_test], art.boundary_band)
         demo_inside = float(np.mean(h_test_demo >= 0))
+        bias_test = nan_median(rho_bias(art, rho, art.test))
+        bias_calib = nan_median(rho_bias(art, rho, art.calib))
         if demo_inside < cfg.min_demo_inside:
+            bias = "" if bias_test is None else f", the nodes under-read FOV * rho there by {-bias_test:.3f} (median)"
             raise SafesetInputError(f"only {100 * demo_inside:.1f}% of the test demo states are inside the shipped "
                                     f"safe set (grid.min_demo_inside {100 * cfg.min_demo_inside:.0f}%; calib split "
-                                    f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}): the test "
-                                    "demos are not like the calib demos, or the lattice is too coarse (score.lattice)")
+                                    f"{100 * np.mean(h_calib_demo >= 0):.1f}%, off-node margin {margin:.3f}{bias}): "
+                                    "the test demos are not like the calib demos, or the lattice is too coarse "
+                                    "(score.lattice)")
         test_T = xi_to_pose(art.test.xi, R_ref)
         unseen = unseen_poses(test_T, art.eef_from_cam, art.goal_position, art.K, art.width, cfg.unseen_border_px,
                               camera=art.lens)
@@ -204,6 +210,8 @@ def run(cfg: GridStageConfig) -> Path:
                 "demo_inside_fraction": demo_inside,
                 "demo_inside_fraction_calib": float(np.mean(h_calib_demo >= 0)),
                 "demo_inside_direct_fraction": float(np.mean(art.test.h(tau, kappa) >= 0)),
+                "demo_rho_bias_median": bias_test,
+                "demo_rho_bias_median_calib": bias_calib,
                 "unseen_outside_fraction": float(np.mean(h_unseen < 0)),
                 **test_fid,
                 "calib_probes": calib_fid,

@@ -403,13 +403,13 @@ def test_demo_coverage_breaks_the_grid_stages_numbers_down_per_episode(built) ->
     # The interpolation bias against the runtime: where the rho term binds both the shipped and the direct h,
     # FOV * rho_grid - s = (h_grid + tau_grid) - (h_direct + tau).
     import safeset
-    from pipeline.calibration import runtime_h
+    from pipeline.calibration import rho_bias, runtime_h
     from pipeline.scoring import ScoreArtifact, dense_rho
 
     art = ScoreArtifact.load(tmp / "score")
     rho = dense_rho(art.shape, art.scores)[0]
     st = art.probe  # many more states than the demos, and off the nodes
-    bias = demo_coverage.rho_bias(art, rho, st)
+    bias = rho_bias(art, rho, st)
     h_grid = runtime_h(safeset.load(tmp / "safeset.zarr"), st.xi, art.world_from_ref[:3, :3])
     h_direct = st.h(art.tau, art.kappa)
     low = art.kappa * st.m_low
@@ -417,8 +417,10 @@ def test_demo_coverage_breaks_the_grid_stages_numbers_down_per_episode(built) ->
     assert binds.sum() > 10 and np.all(np.isnan(bias[st.m_low < 0]))
     np.testing.assert_allclose(bias[binds], (h_grid + art.tau_grid - h_direct - art.tau)[binds], atol=1e-5)
     rows = [r for r in res["episodes"] if r["split"] == "calib"]
-    first = demo_coverage.rho_bias(art, rho, art.calib)[:rows[0]["states"]]
+    first = rho_bias(art, rho, art.calib)[:rows[0]["states"]]
     assert rows[0]["rho_bias_median"] == pytest.approx(np.median(first[np.isfinite(first)]))
+    test_bias = rho_bias(art, rho, art.test)  # the grid stage reports its median on the test split
+    assert m["demo_rho_bias_median"] == pytest.approx(np.median(test_bias[np.isfinite(test_bias)]))
     test_rows = [r for r in res["episodes"] if r["split"] == "test"]
     assert sum(r["inside_S"] for r in test_rows) / sum(r["states"] for r in test_rows) == pytest.approx(
         m["demo_inside_direct_fraction"], abs=1e-12)
