@@ -9,6 +9,7 @@ stages:
       - pipeline/camera.py
       - pipeline/images.py
       - pipeline/demo_store.py
+      - pipeline/timing.py
       - pipeline/io.py
       - pipeline/synthetic.py
       - pipeline/sources
@@ -113,6 +114,7 @@ stages:
       - pipeline/sim3.py
       - pipeline/masks.py
       - pipeline/demo_store.py
+      - pipeline/timing.py
       - pipeline/io.py
       - pipeline/alignment.py
       - safeset

@@ -9,6 +9,9 @@ The camera's lens model (pinhole, OpenCV radial-tangential, fisheye: `safeset.ca
 `demos.camera.model` / `D` when set, else from the source (an MCAP file's CameraInfo), else a pinhole; images
 are stored as recorded, and the metrics and the log say which model the store holds.
 
+A camera-robot time offset (`demos.time_offset_s`, which the sfm stage measures and names) is applied here: the
+robot-side streams are resampled at the frames' times plus the offset (`pipeline.timing`).
+
 Every episode goes to exactly one of three disjoint, non-empty splits (DESIGN.md correction 9): `train`,
 `calib`, `test`. Sources with their own split keys (robomimic masks, LeRobot `info.json` splits) keep them
 (see `demos.robomimic.*_filter_key`, `demos.lerobot.*_split`); the others (synthetic, MCAP) get a seeded
@@ -34,6 +37,7 @@ from pipeline.sources.lerobot import LerobotConfig
 from pipeline.sources.mcap import McapConfig
 from pipeline.sources.robomimic import RobomimicConfig
 from pipeline.sources.synthetic import SyntheticConfig
+from pipeline.timing import resample_robot_streams
 from safeset.errors import ConfigError
 from stages.common import NO_INPUT, main, outside_input
 
@@ -89,6 +93,10 @@ class DemosConfig:
     """Where metrics.json, the preview plot and scene/ (calibration, synthetic ground truth) go."""
     camera: CameraConfig = field(default_factory=CameraConfig)
     """Camera calibration (intrinsics, lens model, mount) for sources that store none, or overriding theirs."""
+    time_offset_s: float = 0.0
+    """Camera-robot time offset (s): > 0 when the robot stream lags the images. The robot-side streams (eef pose,
+    gripper, actions) are resampled at each frame's time + this (`pipeline.timing`), and frames without a robot
+    record there are dropped. The sfm stage measures it when it maps incrementally and names the value to set."""
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     """Options of the `synthetic` source."""
     robomimic: RobomimicConfig = field(default_factory=RobomimicConfig)
@@ -103,6 +111,8 @@ class DemosConfig:
             raise ConfigError(f"demos.source must be one of {list(SOURCES)}, got {self.source!r}")
         if self.source != "synthetic" and outside_input(self.path) is None:
             raise ConfigError(f"demos.path must name the {self.source} file or folder")
+        if not np.isfinite(self.time_offset_s):
+            raise ConfigError(f"demos.time_offset_s must be a finite number of seconds, got {self.time_offset_s}")
         self.out, self.report_dir = Path(self.out), Path(self.report_dir)
 
 
@@ -161,6 +171,12 @@ def run(cfg: DemosConfig) -> Path:
     """Read the source, assign the train / calib / test splits, write the demo store, metrics and preview."""
     t0 = time.perf_counter()
     ds = assign_splits(read_source(cfg), cfg.split, cfg.source)
+    if cfg.time_offset_s != 0.0:
+        before = sum(e.length for e in ds.episodes)
+        ds.episodes = [resample_robot_streams(e, cfg.time_offset_s) for e in ds.episodes]
+        ds.extra = {**ds.extra, "time_offset_s": cfg.time_offset_s}
+        log.info("robot streams resampled %+.1f ms from the frames' times (demos.time_offset_s): %d of %d frames "
+                 "keep a robot record", 1000 * cfg.time_offset_s, sum(e.length for e in ds.episodes), before)
     write_demo_store(ds, cfg.out)
     cfg.report_dir.mkdir(parents=True, exist_ok=True)
     _write_scene(ds, cfg.report_dir / "scene")
@@ -180,6 +196,7 @@ def run(cfg: DemosConfig) -> Path:
         "camera_model": ds.camera_model,
         "camera_distorts": not ds.camera.is_pinhole,
         "eef_from_cam_known": ds.eef_from_cam is not None,
+        "time_offset_s": cfg.time_offset_s,
         "wall_time_s": round(time.perf_counter() - t0, 2),
     }
     write_json(cfg.report_dir / "metrics.json", metrics)

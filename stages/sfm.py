@@ -14,6 +14,12 @@ calibration check, hand-eye and the alignment errors all run on that pinhole. CO
 would work too, but one pinhole makes every later step (the splat trains in the same one) model-agnostic. The
 model's camera (`model/`) and `mask.png` are in that pinhole, which `metrics.json` records (`camera_model`: the
 lens of the recording, `sfm_camera`: the pinhole's K and size); a pinhole recording runs as it is.
+
+Time offsets: when it maps incrementally, the stage also measures the camera-robot time offset
+(`pipeline.sfm.time_offset`: the model re-aligned with the robot poses resampled at each frame's time + offset,
+up to `time_offset_max_s` either way). An offset beyond `max_time_offset_s` that explains the poses clearly
+better stops the stage with the numbers and the `demos.time_offset_s` that resamples the robot streams at the
+frames' times (`pipeline.timing`); `metrics.json` records the measurement (`time_offset`).
 """
 
 from __future__ import annotations
@@ -30,10 +36,11 @@ from tqdm import tqdm
 
 from pipeline.alignment import FILE_NAME as ALIGNMENT_FILE
 from pipeline.camera import undistort_images, undistorted_pinhole
-from pipeline.demo_store import DemoDataset, read_demo_store
+from pipeline.demo_store import DemoDataset, Episode, read_demo_store
 from pipeline.io import atomic_output, write_json
 from pipeline.masks import MaskConfig, resolve_mask, save_mask, undistort_mask
 from pipeline.sfm import (
+    Frames,
     SfmError,
     SfmOptions,
     SfmResult,
@@ -45,6 +52,7 @@ from pipeline.sfm import (
 )
 from pipeline.sfm.align import check_alignment, observed_points
 from pipeline.sfm.mapping import sfm_from_cam_poses
+from pipeline.sfm.time_offset import PoseTrack, TimeOffset, time_offset_search
 from pipeline.sim3 import rotation_angle_deg
 from safeset.camera import CameraModel
 from safeset.conventions import invert_pose
@@ -87,6 +95,12 @@ class SfmConfig(SfmOptions):
     SfM's camera positions are good to a fraction of the distance to what they see. 0 = the absolute limit only."""
     min_alignment_inlier_fraction: float = 0.8
     """Quality gate: fail when fewer registered cameras than this fraction are Sim(3) inliers (a deformed model)."""
+    time_offset_max_s: float = 0.3
+    """Incremental mapping: measure the camera-robot time offset over offsets up to this far either way (s), on
+    the registered frames with robot poses that far before and after them. 0 = do not measure."""
+    max_time_offset_s: float = 0.02
+    """Quality gate: stop when the measured offset is further from 0 than this (s) and the camera centres agree
+    with the resampled robot poses at least `TIME_OFFSET_MIN_GAIN` times better than with the recorded ones."""
     work_dir: str = ""
     """Keep the scratch folder (images, database, raw models) here for debugging; empty = a temporary folder."""
 
@@ -104,6 +118,9 @@ class SfmConfig(SfmOptions):
         if self.max_alignment_rmse_depth_fraction < 0:
             raise ConfigError(f"sfm.max_alignment_rmse_depth_fraction must be >= 0, got "
                               f"{self.max_alignment_rmse_depth_fraction}")
+        if self.time_offset_max_s < 0 or self.max_time_offset_s < 0:
+            raise ConfigError(f"sfm.time_offset_max_s and max_time_offset_s must be >= 0, got "
+                              f"{self.time_offset_max_s}, {self.max_time_offset_s}")
         if not 0.0 <= self.min_alignment_inlier_fraction <= 1.0:
             raise ConfigError(f"sfm.min_alignment_inlier_fraction must be in [0, 1], got "
                               f"{self.min_alignment_inlier_fraction}")
@@ -137,6 +154,47 @@ def quality_gate(res: SfmResult, cfg: SfmConfig, world_from_eef: dict[str, np.nd
                         max_rmse_depth_fraction=cfg.max_alignment_rmse_depth_fraction,
                         min_inlier_fraction=cfg.min_alignment_inlier_fraction,
                         points=observed_points(res.reconstruction))
+
+
+TIME_OFFSET_MIN_GAIN = 1.1
+"""An offset beyond `max_time_offset_s` stops the stage only when the median camera-centre residual as recorded is at
+least this factor above the one at the offset (a flat residual means the motion cannot tell)."""
+
+
+def measure_time_offset(res: SfmResult, frames: Frames, episodes: list[Episode], cfg: SfmConfig,
+                        eef_from_cam: np.ndarray | None) -> TimeOffset:
+    """The camera-robot time offset on ``res``'s registered frames (:func:`time_offset_search`), each
+    episode's full pose track resampled; grid step half the median frame period. ``eef_from_cam``: the mount
+    used, or None when it was estimated (then re-estimated at every offset)."""
+    tracks, periods = {}, []
+    for ep in episodes:
+        t = np.asarray(ep.timestamps, np.float64)
+        first = np.concatenate([[True], np.diff(t) > 0])  # a repeated stamp keeps its first pose
+        tracks[ep.name] = PoseTrack(t[first], np.asarray(ep.world_from_eef, np.float64)[first])
+        if first.sum() > 1:
+            periods.append(float(np.median(np.diff(t[first]))))
+    frame_times = {n: (episodes[e].name, float(episodes[e].timestamps[f]))
+                   for n, e, f in zip(frames.names, frames.episode, frames.frame, strict=True)}
+    step = min(0.5 * float(np.median(periods)) if periods else cfg.time_offset_max_s, cfg.time_offset_max_s)
+    return time_offset_search(sfm_from_cam_poses(res.reconstruction), frame_times, tracks, eef_from_cam, cfg,
+                              max_offset_s=cfg.time_offset_max_s, step_s=step)
+
+
+def time_offset_gate(offset: TimeOffset, cfg: SfmConfig, applied_s: float) -> None:
+    """Raise :class:`SfmError` when the robot poses agree with the images clearly better at an offset beyond
+    ``cfg.max_time_offset_s``; ``applied_s`` is the offset the demos stage already resampled with."""
+    if abs(offset.offset_s) <= cfg.max_time_offset_s or offset.residual_at_zero_m < TIME_OFFSET_MIN_GAIN * offset.residual_m:
+        return
+    which = "lags" if offset.offset_s > 0 else "leads"
+    raise SfmError(
+        f"time offset: the registered cameras agree with the robot poses best {1000 * offset.offset_s:+.0f} ms from "
+        f"their recorded times (median camera-centre residual {1000 * offset.residual_m:.2f} mm there, "
+        f"{1000 * offset.residual_at_zero_m:.2f} mm as recorded, over {offset.frames} frames): the robot stream "
+        f"{which} the camera by {1000 * abs(offset.offset_s):.0f} ms, which biases the mount and the alignment. Set "
+        f"demos.time_offset_s to {applied_s + offset.offset_s:.3f} (now {applied_s:g}) so the demos stage resamples "
+        f"the robot poses at the frames' times, or raise sfm.max_time_offset_s (now {cfg.max_time_offset_s:g}) to "
+        "accept it" + (f"; the best offset is the end of the range searched: the true one may be larger (raise "
+                       f"sfm.time_offset_max_s, now {offset.max_offset_s:g})" if offset.at_range_edge else ""))
 
 
 def _ground_truth(ds: DemoDataset, res: SfmResult, names_poses: dict[str, np.ndarray]) -> dict[str, Any] | None:
@@ -197,6 +255,13 @@ def run(cfg: SfmConfig) -> Path:
             res = reconstruct(frames, pinhole.K, pinhole.size, ds.eef_from_cam, work, cfg, mask=mask,
                               progress=step)
     log.info("sfm ran %s: %s", res.mode, res.mode_reason)
+    offset = None
+    if res.mode == "incremental" and cfg.time_offset_max_s > 0:
+        offset = measure_time_offset(res, frames, episodes, cfg, None if res.eef_from_cam_estimated else
+                                     res.eef_from_cam)
+        log.info("time offset: best %+.1f ms (median camera-centre residual %.2f mm; %.2f mm as recorded; %d frames)",
+                 1000 * offset.offset_s, 1000 * offset.residual_m, 1000 * offset.residual_at_zero_m, offset.frames)
+        time_offset_gate(offset, cfg, float(ds.extra.get("time_offset_s", 0.0)))
     quality_gate(res, cfg, dict(zip(frames.names, frames.world_from_eef, strict=True)))
 
     alignment = res.alignment(ds.eef_from_cam, _ground_truth(ds, res, dict(zip(frames.names, frames.world_from_eef,
@@ -221,6 +286,7 @@ def run(cfg: SfmConfig) -> Path:
         "camera_model": camera.model,
         "undistorted": not camera.is_pinhole,
         "sfm_camera": sfm_camera_record(pinhole),
+        **({} if offset is None else {"time_offset": offset.to_dict()}),
         "wall_time_s": 0.0,
     }
     with atomic_output(cfg.out_dir) as tmp:
