@@ -17,7 +17,8 @@ lens of the recording, `sfm_camera`: the pinhole's K and size); a pinhole record
 
 Time offsets: when it maps incrementally, the stage also measures the camera-robot time offset
 (`pipeline.sfm.time_offset`: the model re-aligned with the robot poses resampled at each frame's time + offset,
-up to `time_offset_max_s` either way). An offset beyond `max_time_offset_s` that explains the poses clearly
+up to `time_offset_max_s` either way; skipped with a warning when too few frames have robot poses that far around
+them). An offset beyond `max_time_offset_s` that explains the poses clearly
 better stops the stage with the numbers and the `demos.time_offset_s` that resamples the robot streams at the
 frames' times (`pipeline.timing`); `metrics.json` records the measurement (`time_offset`).
 """
@@ -257,11 +258,16 @@ def run(cfg: SfmConfig) -> Path:
     log.info("sfm ran %s: %s", res.mode, res.mode_reason)
     offset = None
     if res.mode == "incremental" and cfg.time_offset_max_s > 0:
-        offset = measure_time_offset(res, frames, episodes, cfg, None if res.eef_from_cam_estimated else
-                                     res.eef_from_cam)
-        log.info("time offset: best %+.1f ms (median camera-centre residual %.2f mm; %.2f mm as recorded; %d frames)",
-                 1000 * offset.offset_s, 1000 * offset.residual_m, 1000 * offset.residual_at_zero_m, offset.frames)
-        time_offset_gate(offset, cfg, float(ds.extra.get("time_offset_s", 0.0)))
+        try:
+            offset = measure_time_offset(res, frames, episodes, cfg, None if res.eef_from_cam_estimated else
+                                         res.eef_from_cam)
+        except SfmError as exc:  # too short to tell: the alignment's own gates still apply
+            log.warning("time offset not measured: %s", exc)
+        if offset is not None:
+            log.info("time offset: best %+.1f ms (median camera-centre residual %.2f mm; %.2f mm as recorded; %d "
+                     "frames)", 1000 * offset.offset_s, 1000 * offset.residual_m, 1000 * offset.residual_at_zero_m,
+                     offset.frames)
+            time_offset_gate(offset, cfg, float(ds.extra.get("time_offset_s", 0.0)))
     quality_gate(res, cfg, dict(zip(frames.names, frames.world_from_eef, strict=True)))
 
     alignment = res.alignment(ds.eef_from_cam, _ground_truth(ds, res, dict(zip(frames.names, frames.world_from_eef,

@@ -262,6 +262,9 @@ def test_incremental_aligns_to_robot_frame(sfm_demos: DemoDataset, tmp_path: Pat
     assert gt["camera_center_rmse_m"] <= CENTER_RMSE_TOL_M and gt["rotation_error_deg"] <= ROTATION_TOL_DEG
     S = np.asarray(align["robot_from_sfm"])
     assert np.linalg.det(S[:3, :3]) ** (1 / 3) == pytest.approx(align["scale"])
+    # Frames and poses share one clock here: the measured camera-robot time offset is within the gate.
+    offset = metrics["time_offset"]
+    assert abs(offset["offset_s"]) <= 0.02 and offset["frames"] >= 0.5 * metrics["images"]
     _check_artifacts(out, ds, metrics["images"])
 
 
