@@ -96,12 +96,6 @@ class SfmConfig(SfmOptions):
     SfM's camera positions are good to a fraction of the distance to what they see. 0 = the absolute limit only."""
     min_alignment_inlier_fraction: float = 0.8
     """Quality gate: fail when fewer registered cameras than this fraction are Sim(3) inliers (a deformed model)."""
-    time_offset_max_s: float = 0.3
-    """Incremental mapping: measure the camera-robot time offset over offsets up to this far either way (s), on
-    the registered frames with robot poses that far before and after them. 0 = do not measure."""
-    max_time_offset_s: float = 0.02
-    """Quality gate: stop when the measured offset is further from 0 than this (s) and the camera centres agree
-    with the resampled robot poses at least `TIME_OFFSET_MIN_GAIN` times better than with the recorded ones."""
     work_dir: str = ""
     """Keep the scratch folder (images, database, raw models) here for debugging; empty = a temporary folder."""
 
@@ -119,9 +113,6 @@ class SfmConfig(SfmOptions):
         if self.max_alignment_rmse_depth_fraction < 0:
             raise ConfigError(f"sfm.max_alignment_rmse_depth_fraction must be >= 0, got "
                               f"{self.max_alignment_rmse_depth_fraction}")
-        if self.time_offset_max_s < 0 or self.max_time_offset_s < 0:
-            raise ConfigError(f"sfm.time_offset_max_s and max_time_offset_s must be >= 0, got "
-                              f"{self.time_offset_max_s}, {self.max_time_offset_s}")
         if not 0.0 <= self.min_alignment_inlier_fraction <= 1.0:
             raise ConfigError(f"sfm.min_alignment_inlier_fraction must be in [0, 1], got "
                               f"{self.min_alignment_inlier_fraction}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 import typing
 from pathlib import Path
 
@@ -344,6 +345,7 @@ def test_a_wrong_given_calibration_is_flagged_but_never_replaced(sfm_demos: Demo
     _, _, used = _run(store, tmp_path / "given")
     assert used["mode"] == "known_poses" and "epipolar lines" in used["mode_reason"]
     assert used["calibration_check"]["ratio"] > 2.0 and used["eef_from_cam_estimated"] is False
+    assert "time offset" not in used["mode_reason"]  # no resampling explains a wrong mount
     np.testing.assert_allclose(used["eef_from_cam"], X_bad, atol=1e-12)
     _, metrics, align = _run(store, tmp_path / "estimated", trust_calibration=False)
     assert align["mode"] == "incremental" and "trust_calibration is false" in align["mode_reason"]
@@ -351,6 +353,25 @@ def test_a_wrong_given_calibration_is_flagged_but_never_replaced(sfm_demos: Demo
     X = np.asarray(align["eef_from_cam"])
     assert np.linalg.norm(X[:3, 3] - X_true[:3, 3]) <= EXTRINSIC_T_TOL_M
     assert align["hand_eye"]["given_translation_difference_m"] == pytest.approx(0.02, abs=EXTRINSIC_T_TOL_M)
+
+
+@pytest.mark.slow
+def test_a_time_offset_is_told_apart_from_a_wrong_mount(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+    """The right mount, but robot poses recorded 0.1 s late: the calibration check fails as for a wrong mount, and
+    its warning says that resampled poses explain the matches and which demos.time_offset_s to set."""
+    from pipeline.timing import resample_robot_streams
+
+    ds = copy.copy(sfm_demos)
+    fps = 1.0 / float(np.median(np.diff(ds.episodes[0].timestamps)))
+    lag = round(fps * 0.1) / fps  # a whole number of frames: no resampling error in the test's own data
+    ds.episodes = [resample_robot_streams(e, -lag) for e in ds.episodes]  # record(t) = true(t - lag)
+    _, _, used = _run(_store(ds, tmp_path), tmp_path / "given")
+    assert used["mode"] == "known_poses" and used["calibration_check"]["ratio"] > 2.0
+    hint = re.search(r"resampled ([+-]\d+) ms .*ratio ([\d.]+).*demos\.time_offset_s to about ([\d.-]+)",
+                     used["mode_reason"])
+    assert hint, used["mode_reason"]
+    assert abs(int(hint[1]) / 1000 - lag) <= 0.5 / fps and float(hint[2]) < 2.0
+    assert float(hint[3]) == pytest.approx(lag, abs=0.5 / fps)
 
 
 def test_textureless_frames_fail_cleanly(sfm_demos: DemoDataset, tmp_path: Path) -> None:

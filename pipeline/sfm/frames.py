@@ -20,6 +20,7 @@ class Frames:
     world_from_eef: np.ndarray  # [N, 4, 4]
     episode: np.ndarray  # [N] int, index of the episode
     frame: np.ndarray  # [N] int, frame index within the episode
+    time: np.ndarray | None = None  # [N] float, the frame's timestamp (s; None: not known)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -28,7 +29,7 @@ class Frames:
         """The frames at indices ``idx`` [K] (order kept)."""
         idx = np.asarray(idx, int)
         return Frames([self.names[i] for i in idx], self.images[idx], self.world_from_eef[idx], self.episode[idx],
-                      self.frame[idx])
+                      self.frame[idx], None if self.time is None else self.time[idx])
 
 
 def drop_stationary(frames: Frames, min_translation_m: float, min_rotation_deg: float) -> tuple[Frames, int]:
@@ -64,7 +65,7 @@ def collect_frames(episodes: list[Any], stride: int = 1) -> Frames:
     """Every ``stride``-th frame of ``episodes`` (:class:`pipeline.demo_store.Episode`), in time order."""
     if stride < 1:
         raise ValueError(f"frame stride must be >= 1, got {stride}")
-    names, imgs, poses, ep_idx, fr_idx = [], [], [], [], []
+    names, imgs, poses, ep_idx, fr_idx, times = [], [], [], [], [], []
     for e_i, ep in enumerate(episodes):
         idx = np.arange(0, ep.length, stride)
         imgs.append(np.asarray(ep.images[idx]))
@@ -72,8 +73,9 @@ def collect_frames(episodes: list[Any], stride: int = 1) -> Frames:
         names += [f"{ep.name}/{t:05d}.png" for t in idx]
         ep_idx.append(np.full(len(idx), e_i))
         fr_idx.append(idx)
+        times.append(np.asarray(ep.timestamps, np.float64)[idx])
     return Frames(names, np.concatenate(imgs), np.concatenate(poses), np.concatenate(ep_idx),
-                  np.concatenate(fr_idx))
+                  np.concatenate(fr_idx), np.concatenate(times))
 
 
 __all__ = ["Frames", "collect_frames", "drop_stationary"]

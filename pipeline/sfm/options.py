@@ -174,6 +174,12 @@ class SfmOptions:
     handeye_max_cv2_rotation_diff_deg: float = 2.0
     """Hand-eye: the quality gate fails when the estimated mount's rotation is further than this from
     cv2.calibrateHandEye's (Park, Tsai) on the same inlier frames (camera orientations that contradict the robot's)."""
+    time_offset_max_s: float = 0.3
+    """Incremental mapping: measure the camera-robot time offset over offsets up to this far either way (s), on
+    the registered frames with robot poses that far before and after them. 0 = do not measure."""
+    max_time_offset_s: float = 0.02
+    """Quality gate: stop when the measured offset is further from 0 than this (s) and the camera centres agree
+    with the resampled robot poses at least `TIME_OFFSET_MIN_GAIN` times better than with the recorded ones."""
     num_threads: int = -1
     """Threads of feature extraction and geometric verification (-1 = all cores); the artifacts do not depend
     on it. matching.num_threads and mapper.num_threads set those of matching and mapping (1: reproducible)."""
@@ -190,6 +196,9 @@ class SfmOptions:
         if self.sim3_max_error_depth_fraction < 0:
             raise ConfigError(f"sfm.sim3_max_error_depth_fraction must be >= 0, got "
                               f"{self.sim3_max_error_depth_fraction}")
+        if self.time_offset_max_s < 0 or self.max_time_offset_s < 0:
+            raise ConfigError(f"sfm.time_offset_max_s and max_time_offset_s must be >= 0, got "
+                              f"{self.time_offset_max_s}, {self.max_time_offset_s}")
         if self.handeye_max_cv2_rotation_diff_deg <= 0:
             raise ConfigError(f"sfm.handeye_max_cv2_rotation_diff_deg must be positive, got "
                               f"{self.handeye_max_cv2_rotation_diff_deg}")

@@ -29,6 +29,7 @@ from pipeline.sfm.mapping import (
 )
 from pipeline.sfm.options import Mode, SfmOptions
 from pipeline.sfm.pairs import MatchStats, match
+from pipeline.sfm.time_offset import epipolar_time_offset
 from pipeline.sim3 import HandEyeResult, Sim3, rotation_angle_deg, wrist_rotation_problem
 
 log = logging.getLogger("safeset.sfm")
@@ -131,6 +132,27 @@ def _registered_known(rec: Any, min_obs: int) -> int:
     return sum(1 for im in rec.images.values() if im.has_pose and im.num_points3D >= min_obs)
 
 
+def _time_offset_hint(database: Path, frames: Frames, eef_from_cam: np.ndarray, K: np.ndarray, upscale: int,
+                      options: SfmOptions, ratio: float) -> str:
+    """When a failed calibration check is a camera-robot time offset, not the mount: the words to add to its warning
+    (empty when no offset within ``options.time_offset_max_s`` brings the ratio under the check's bar)."""
+    periods = [np.median(np.diff(np.sort(frames.time[frames.episode == e]))) for e in np.unique(frames.episode)
+               if frames.time is not None and np.sum(frames.episode == e) > 1]
+    if not periods or options.time_offset_max_s <= 0:
+        return ""
+    step = min(0.5 * float(np.median(periods)), options.time_offset_max_s)
+    got = epipolar_time_offset(database, frames, eef_from_cam, K, upscale, max_offset_s=options.time_offset_max_s,
+                               step_s=step, seed=options.seed)
+    if got is None or got.offset_s == 0.0 or got.ratio > options.auto_max_epipolar_ratio:
+        return ""
+    log.info("calibration check at time offsets: best %+.0f ms, ratio %.2f (as recorded %.2f, %d frames)",
+             1000 * got.offset_s, got.ratio, got.ratio_at_zero, got.frames)
+    return (f"; with the robot poses resampled {1000 * got.offset_s:+.0f} ms from the frames' times they explain the "
+            f"matches (ratio {got.ratio:.2f}, as recorded {got.ratio_at_zero:.2f}, over {got.frames} frames): a "
+            f"camera-robot time offset rather than a wrong mount: set demos.time_offset_s to about "
+            f"{got.offset_s:.3f} (added to any offset already applied)")
+
+
 def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_from_cam: np.ndarray | None,
                 work_dir: Path, options: SfmOptions, *, mask: np.ndarray | None = None,
                 progress: Callable[[str], None] | None = None) -> SfmResult:
@@ -222,6 +244,9 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
                        f"{epi.robot_px:.2f} px off their epipolar lines, {epi.ratio:.1f}x the match noise of "
                        f"{epi.own_px:.2f} px (max {auto_max_epipolar_ratio}x; {epi.camera_fixed_fraction:.0%} of "
                        "the matches left out as fixed to the camera)")
+            timing = _time_offset_hint(database, frames, eef_from_cam, K, features.upscale, options, epi.ratio)
+            if timing:
+                warning += timing
             log.warning("%s: using it as given%s", warning, "; set sfm.trust_calibration false to estimate the "
                         "mount by hand-eye instead" if mode == "auto" else "")
             reason += f" ({warning})"

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from pipeline.sfm.align import align_to_robot
+from pipeline.sfm.epipolar import epipolar_check
 from pipeline.sfm.errors import SfmError
+from pipeline.sfm.frames import Frames
 from pipeline.sfm.options import SfmOptions
 from pipeline.timing import interpolate_poses
 
@@ -134,4 +137,58 @@ def time_offset_search(sfm_from_cam: dict[str, np.ndarray], frame_times: dict[st
                       frames=len(names), offsets_s=offsets, residuals_m=residuals, max_offset_s=max_offset_s)
 
 
-__all__ = ["PoseTrack", "TimeOffset", "centre_residual_m", "time_offset_search"]
+@dataclass(frozen=True)
+class EpipolarOffset:
+    """The offset at which the robot-frame poses explain the verified matches best (known-pose runs)."""
+
+    offset_s: float
+    ratio: float  # the calibration check's ratio (robot-frame Sampson over the match noise) there
+    ratio_at_zero: float  # and as recorded, on the same frames
+    frames: int
+
+
+def frame_tracks(frames: Frames) -> dict[str, PoseTrack]:
+    """Each episode's robot pose track from the frames themselves (strictly increasing times)."""
+    assert frames.time is not None
+    tracks = {}
+    for e in np.unique(frames.episode):
+        idx = np.flatnonzero(frames.episode == e)
+        idx = idx[np.argsort(frames.time[idx], kind="stable")]
+        t = frames.time[idx]
+        first = np.concatenate([[True], np.diff(t) > 0])
+        tracks[str(e)] = PoseTrack(t[first], frames.world_from_eef[idx][first])
+    return tracks
+
+
+def epipolar_time_offset(database: Path, frames: Frames, eef_from_cam: np.ndarray, K: np.ndarray, upscale: int,
+                         *, max_offset_s: float, step_s: float, seed: int = 0) -> EpipolarOffset | None:
+    """The calibration check (:func:`pipeline.sfm.epipolar.epipolar_check`) with the robot poses resampled at
+    frame time + offset, on a grid of ``step_s`` over [-max_offset_s, max_offset_s]: the offset whose poses leave
+    the verified matches closest to their epipolar lines. For a known-pose run whose check failed: a time offset
+    tilts the epipolar lines as a wrong mount does. None when the frames carry no times or too few (< 3) have a
+    robot record over the whole range."""
+    if frames.time is None or max_offset_s <= 0 or step_s <= 0:
+        return None
+    tracks = frame_tracks(frames)
+    keep = [i for i in range(len(frames))
+            if tracks[str(frames.episode[i])].times[0] <= frames.time[i] - max_offset_s
+            and frames.time[i] + max_offset_s <= tracks[str(frames.episode[i])].times[-1]]
+    if len(keep) < 3:
+        return None
+    n_side = max(1, int(np.ceil(max_offset_s / step_s - 1e-9)))
+    ratios = {}
+    for offset in np.clip(np.arange(-n_side, n_side + 1) * step_s, -max_offset_s, max_offset_s):
+        poses = {}
+        for e, track in tracks.items():
+            members = [i for i in keep if str(frames.episode[i]) == e]
+            if members:
+                at = frames.time[members] + offset
+                cams = interpolate_poses(track.times, track.world_from_eef, at) @ eef_from_cam
+                poses.update({frames.names[i]: T for i, T in zip(members, cams, strict=True)})
+        ratios[float(offset)] = epipolar_check(database, poses, K, upscale, seed=seed).ratio
+    best = min(ratios, key=ratios.__getitem__)
+    return EpipolarOffset(offset_s=best, ratio=ratios[best], ratio_at_zero=ratios[0.0], frames=len(keep))
+
+
+__all__ = ["EpipolarOffset", "PoseTrack", "TimeOffset", "centre_residual_m", "epipolar_time_offset", "frame_tracks",
+           "time_offset_search"]
