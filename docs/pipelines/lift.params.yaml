@@ -42,6 +42,7 @@ demos:
     model: ''
     D: null
     file: inputs/lift.hdf5.truth.json
+  time_offset_s: 0.0
   synthetic:
     n_demos: 24
     frames: 40
@@ -321,6 +322,8 @@ sfm:
   max_alignment_rmse_m: 0.01
   max_alignment_rmse_depth_fraction: 0.02
   min_alignment_inlier_fraction: 0.8
+  time_offset_max_s: 0.3
+  max_time_offset_s: 0.02
   num_threads: -1
   seed: 0
   work_dir: ''
