@@ -53,7 +53,7 @@ from pipeline.sfm import (
 )
 from pipeline.sfm.align import check_alignment, observed_points
 from pipeline.sfm.mapping import sfm_from_cam_poses
-from pipeline.sfm.time_offset import PoseTrack, TimeOffset, time_offset_search
+from pipeline.sfm.time_offset import PoseTrack, TimeOffset, offset_step, time_offset_search
 from pipeline.sim3 import rotation_angle_deg
 from safeset.camera import CameraModel
 from safeset.conventions import invert_pose
@@ -158,18 +158,15 @@ def measure_time_offset(res: SfmResult, frames: Frames, episodes: list[Episode],
     """The camera-robot time offset on ``res``'s registered frames (:func:`time_offset_search`), each
     episode's full pose track resampled; grid step half the median frame period. ``eef_from_cam``: the mount
     used, or None when it was estimated (then re-estimated at every offset)."""
-    tracks, periods = {}, []
+    tracks = {}
     for ep in episodes:
         t = np.asarray(ep.timestamps, np.float64)
         first = np.concatenate([[True], np.diff(t) > 0])  # a repeated stamp keeps its first pose
         tracks[ep.name] = PoseTrack(t[first], np.asarray(ep.world_from_eef, np.float64)[first])
-        if first.sum() > 1:
-            periods.append(float(np.median(np.diff(t[first]))))
     frame_times = {n: (episodes[e].name, float(episodes[e].timestamps[f]))
                    for n, e, f in zip(frames.names, frames.episode, frames.frame, strict=True)}
-    step = min(0.5 * float(np.median(periods)) if periods else cfg.time_offset_max_s, cfg.time_offset_max_s)
     return time_offset_search(sfm_from_cam_poses(res.reconstruction), frame_times, tracks, eef_from_cam, cfg,
-                              max_offset_s=cfg.time_offset_max_s, step_s=step)
+                              max_offset_s=cfg.time_offset_max_s, step_s=offset_step(tracks, cfg.time_offset_max_s))
 
 
 def time_offset_gate(offset: TimeOffset, cfg: SfmConfig, applied_s: float) -> None:

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.demo_store import DemoError, Episode, read_demo_store
 from pipeline.sfm import SfmError, SfmOptions
-from pipeline.sfm.time_offset import PoseTrack, TimeOffset, time_offset_search
+from pipeline.sfm.time_offset import PoseTrack, TimeOffset, offset_grid, offset_step, time_offset_search
 from pipeline.sim3 import Sim3, rotation_angle_deg
 from pipeline.timing import interpolate_poses, resample_robot_streams
 from safeset.conventions import make_pose, so3_exp
@@ -112,6 +112,15 @@ def test_the_search_recovers_the_offset(offset: float, mount_known: bool):
         assert got.residual_at_zero_m > 10 * got.residual_m
     assert not got.at_range_edge and got.max_offset_s == 0.3
     assert got.frames == 160 and np.all(np.diff(got.offsets_s) > 0) and len(got.offsets_s) == len(got.residuals_m)
+
+
+def test_the_grid_holds_zero_and_the_step_is_half_a_frame():
+    np.testing.assert_allclose(offset_grid(0.3, 0.05), np.round(np.arange(-6, 7) * 0.05, 12), atol=1e-12)
+    np.testing.assert_allclose(offset_grid(0.25, 0.1), [-0.25, -0.2, -0.1, 0.0, 0.1, 0.2, 0.25])
+    tracks = {"a": PoseTrack(np.arange(10) * 0.1, np.zeros((10, 4, 4))),
+              "b": PoseTrack(np.arange(5) * 0.1, np.zeros((5, 4, 4)))}
+    assert offset_step(tracks, 0.3) == pytest.approx(0.05)
+    assert offset_step(tracks, 0.02) == 0.02 and offset_step({}, 0.3) == 0.3
 
 
 def test_the_search_needs_frames_with_robot_records_around_them():

@@ -136,13 +136,8 @@ def _time_offset_hint(database: Path, frames: Frames, eef_from_cam: np.ndarray, 
                       options: SfmOptions, ratio: float) -> str:
     """When a failed calibration check is a camera-robot time offset, not the mount: the words to add to its warning
     (empty when no offset within ``options.time_offset_max_s`` brings the ratio under the check's bar)."""
-    periods = [np.median(np.diff(np.sort(frames.time[frames.episode == e]))) for e in np.unique(frames.episode)
-               if frames.time is not None and np.sum(frames.episode == e) > 1]
-    if not periods or options.time_offset_max_s <= 0:
-        return ""
-    step = min(0.5 * float(np.median(periods)), options.time_offset_max_s)
     got = epipolar_time_offset(database, frames, eef_from_cam, K, upscale, max_offset_s=options.time_offset_max_s,
-                               step_s=step, seed=options.seed)
+                               seed=options.seed)
     if got is None or got.offset_s == 0.0 or got.ratio > options.auto_max_epipolar_ratio:
         return ""
     log.info("calibration check at time offsets: best %+.0f ms, ratio %.2f (as recorded %.2f, %d frames)",

@@ -57,6 +57,18 @@ class TimeOffset:
                 "residual_at_zero_mm": round(1000 * self.residual_at_zero_m, 4), "frames": self.frames}
 
 
+def offset_grid(max_offset_s: float, step_s: float) -> np.ndarray:
+    """The offsets [K] a search tries first: -max_offset_s to max_offset_s in steps of ``step_s``, 0 among them."""
+    n_side = max(1, int(np.ceil(max_offset_s / step_s - 1e-9)))
+    return np.clip(np.arange(-n_side, n_side + 1) * step_s, -max_offset_s, max_offset_s)
+
+
+def offset_step(tracks: dict[str, PoseTrack], max_offset_s: float) -> float:
+    """The grid step: half the tracks' median frame period, at most ``max_offset_s``."""
+    periods = [float(np.median(np.diff(tr.times))) for tr in tracks.values() if len(tr.times) > 1]
+    return min(0.5 * float(np.median(periods)), max_offset_s) if periods else max_offset_s
+
+
 def centre_residual_m(sfm_from_cam: dict[str, np.ndarray], world_from_eef: dict[str, np.ndarray],
                       eef_from_cam: np.ndarray | None, options: SfmOptions) -> float:
     """Median distance between the aligned SfM camera centres and the robot-frame ones (inf if no alignment)."""
@@ -115,8 +127,7 @@ def time_offset_search(sfm_from_cam: dict[str, np.ndarray], frame_times: dict[st
             cache[offset] = centre_residual_m(model, poses, eef_from_cam, fast)
         return cache[offset]
 
-    n_side = max(1, int(np.ceil(max_offset_s / step_s - 1e-9)))
-    grid = np.clip(np.arange(-n_side, n_side + 1) * step_s, -max_offset_s, max_offset_s)
+    grid = offset_grid(max_offset_s, step_s)
     values = np.array([residual(float(d)) for d in grid])
     if not np.isfinite(values).any():
         raise SfmError(f"no offset in [-{max_offset_s:g}, {max_offset_s:g}] s aligns the model to the robot poses")
@@ -161,23 +172,23 @@ def frame_tracks(frames: Frames) -> dict[str, PoseTrack]:
 
 
 def epipolar_time_offset(database: Path, frames: Frames, eef_from_cam: np.ndarray, K: np.ndarray, upscale: int,
-                         *, max_offset_s: float, step_s: float, seed: int = 0) -> EpipolarOffset | None:
+                         *, max_offset_s: float, step_s: float | None = None, seed: int = 0) -> EpipolarOffset | None:
     """The calibration check (:func:`pipeline.sfm.epipolar.epipolar_check`) with the robot poses resampled at
     frame time + offset, on a grid of ``step_s`` over [-max_offset_s, max_offset_s]: the offset whose poses leave
     the verified matches closest to their epipolar lines. For a known-pose run whose check failed: a time offset
     tilts the epipolar lines as a wrong mount does. None when the frames carry no times or too few (< 3) have a
-    robot record over the whole range."""
-    if frames.time is None or max_offset_s <= 0 or step_s <= 0:
+    robot record over the whole range. ``step_s`` None: :func:`offset_step` of the frames' own tracks."""
+    if frames.time is None or max_offset_s <= 0:
         return None
     tracks = frame_tracks(frames)
+    step_s = offset_step(tracks, max_offset_s) if step_s is None else step_s
     keep = [i for i in range(len(frames))
             if tracks[str(frames.episode[i])].times[0] <= frames.time[i] - max_offset_s
             and frames.time[i] + max_offset_s <= tracks[str(frames.episode[i])].times[-1]]
     if len(keep) < 3:
         return None
-    n_side = max(1, int(np.ceil(max_offset_s / step_s - 1e-9)))
     ratios = {}
-    for offset in np.clip(np.arange(-n_side, n_side + 1) * step_s, -max_offset_s, max_offset_s):
+    for offset in offset_grid(max_offset_s, step_s):
         poses = {}
         for e, track in tracks.items():
             members = [i for i in keep if str(frames.episode[i]) == e]
@@ -191,4 +202,4 @@ def epipolar_time_offset(database: Path, frames: Frames, eef_from_cam: np.ndarra
 
 
 __all__ = ["EpipolarOffset", "PoseTrack", "TimeOffset", "centre_residual_m", "epipolar_time_offset", "frame_tracks",
-           "time_offset_search"]
+           "offset_grid", "offset_step", "time_offset_search"]
