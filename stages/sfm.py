@@ -160,9 +160,7 @@ def measure_time_offset(res: SfmResult, frames: Frames, episodes: list[Episode],
     used, or None when it was estimated (then re-estimated at every offset)."""
     tracks = {}
     for ep in episodes:
-        t = np.asarray(ep.timestamps, np.float64)
-        first = np.concatenate([[True], np.diff(t) > 0])  # a repeated stamp keeps its first pose
-        tracks[ep.name] = PoseTrack(t[first], np.asarray(ep.world_from_eef, np.float64)[first])
+        tracks[ep.name] = PoseTrack.from_stamps(ep.timestamps, ep.world_from_eef)
     frame_times = {n: (episodes[e].name, float(episodes[e].timestamps[f]))
                    for n, e, f in zip(frames.names, frames.episode, frames.frame, strict=True)}
     return time_offset_search(sfm_from_cam_poses(res.reconstruction), frame_times, tracks, eef_from_cam, cfg,

@@ -133,7 +133,7 @@ def _registered_known(rec: Any, min_obs: int) -> int:
 
 
 def _time_offset_hint(database: Path, frames: Frames, eef_from_cam: np.ndarray, K: np.ndarray, upscale: int,
-                      options: SfmOptions, ratio: float) -> str:
+                      options: SfmOptions) -> str:
     """When a failed calibration check is a camera-robot time offset, not the mount: the words to add to its warning
     (empty when no offset within ``options.time_offset_max_s`` brings the ratio under the check's bar)."""
     got = epipolar_time_offset(database, frames, eef_from_cam, K, upscale, max_offset_s=options.time_offset_max_s,
@@ -239,7 +239,7 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
                        f"{epi.robot_px:.2f} px off their epipolar lines, {epi.ratio:.1f}x the match noise of "
                        f"{epi.own_px:.2f} px (max {auto_max_epipolar_ratio}x; {epi.camera_fixed_fraction:.0%} of "
                        "the matches left out as fixed to the camera)")
-            timing = _time_offset_hint(database, frames, eef_from_cam, K, features.upscale, options, epi.ratio)
+            timing = _time_offset_hint(database, frames, eef_from_cam, K, features.upscale, options)
             if timing:
                 warning += timing
             log.warning("%s: using it as given%s", warning, "; set sfm.trust_calibration false to estimate the "

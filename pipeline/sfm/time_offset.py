@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.sfm.align import align_to_robot
+from pipeline.sfm.align import _centre_errors, align_to_robot
 from pipeline.sfm.epipolar import epipolar_check
 from pipeline.sfm.errors import SfmError
 from pipeline.sfm.frames import Frames
@@ -33,6 +33,13 @@ class PoseTrack:
 
     times: np.ndarray
     world_from_eef: np.ndarray
+
+    @classmethod
+    def from_stamps(cls, times: np.ndarray, world_from_eef: np.ndarray) -> PoseTrack:
+        """The track of poses stamped ``times`` (non-decreasing): a repeated stamp keeps its first pose."""
+        t = np.asarray(times, np.float64)
+        first = np.concatenate([[True], np.diff(t) > 0])
+        return cls(t[first], np.asarray(world_from_eef, np.float64)[first])
 
 
 @dataclass(frozen=True)
@@ -77,9 +84,8 @@ def centre_residual_m(sfm_from_cam: dict[str, np.ndarray], world_from_eef: dict[
     except SfmError:
         return float("inf")
     names = sorted(sfm_from_cam)
-    c_model = al.robot_from_sfm.apply(np.stack([sfm_from_cam[n][:3, 3] for n in names]))
-    c_robot = np.stack([(world_from_eef[n] @ al.eef_from_cam)[:3, 3] for n in names])
-    return float(np.median(np.linalg.norm(c_model - c_robot, axis=1)))
+    robot = np.stack([world_from_eef[n] for n in names]) @ al.eef_from_cam
+    return float(np.median(_centre_errors(robot, np.stack([sfm_from_cam[n] for n in names]), al.robot_from_sfm)))
 
 
 def time_offset_search(sfm_from_cam: dict[str, np.ndarray], frame_times: dict[str, tuple[str, float]],
@@ -165,9 +171,7 @@ def frame_tracks(frames: Frames) -> dict[str, PoseTrack]:
     for e in np.unique(frames.episode):
         idx = np.flatnonzero(frames.episode == e)
         idx = idx[np.argsort(frames.time[idx], kind="stable")]
-        t = frames.time[idx]
-        first = np.concatenate([[True], np.diff(t) > 0])
-        tracks[str(e)] = PoseTrack(t[first], frames.world_from_eef[idx][first])
+        tracks[str(e)] = PoseTrack.from_stamps(frames.time[idx], frames.world_from_eef[idx])
     return tracks
 
 
