@@ -31,9 +31,11 @@ from pipeline.sfm import (
     pose_prior_pairs,
     sequential_pairs,
 )
+from pipeline.sfm.align import align_to_robot
+from pipeline.sfm.mapping import reregister_images, sfm_from_cam_poses
 from pipeline.sources.synthetic import SyntheticConfig, make_synthetic
 from pipeline.synthetic import LABEL_GRIPPER, SceneConfig, TabletopScene
-from safeset.conventions import make_pose, so3_exp
+from safeset.conventions import invert_pose, make_pose, so3_exp
 from safeset.errors import ConfigError, SafesetInputError
 from stages.sfm import SfmConfig, run
 
@@ -250,10 +252,17 @@ def _point_distances(out: Path, ds: DemoDataset) -> np.ndarray:
     return surfaces.compute_distance(o3d.core.Tensor(pts)).numpy()
 
 
+@pytest.fixture(scope="module")
+def incremental_run(sfm_demos: DemoDataset, tmp_path_factory) -> tuple[Path, Path, dict, dict]:
+    """The sfm stage in incremental mode, its scratch folder kept: (scratch, out, metrics, alignment)."""
+    tmp = tmp_path_factory.mktemp("incremental")
+    return (tmp / "work", *_run(_store(sfm_demos, tmp), tmp, mode="incremental", work_dir=str(tmp / "work")))
+
+
 @pytest.mark.slow
-def test_incremental_aligns_to_robot_frame(sfm_demos: DemoDataset, tmp_path: Path) -> None:
+def test_incremental_aligns_to_robot_frame(sfm_demos: DemoDataset, incremental_run) -> None:
     ds = sfm_demos
-    out, metrics, align = _run(_store(ds, tmp_path), tmp_path, mode="incremental")
+    _, out, metrics, align = incremental_run
     assert align["mode"] == "incremental"
     assert metrics["registration_rate"] >= MIN_REGISTRATION
     assert metrics["alignment_rmse_m"] <= CENTER_RMSE_TOL_M
@@ -267,6 +276,36 @@ def test_incremental_aligns_to_robot_frame(sfm_demos: DemoDataset, tmp_path: Pat
     offset = metrics["time_offset"]
     assert abs(offset["offset_s"]) <= 0.02 and offset["frames"] >= 0.5 * metrics["images"]
     _check_artifacts(out, ds, metrics["images"])
+
+
+@pytest.mark.slow
+def test_misplaced_cameras_are_registered_again(sfm_demos: DemoDataset, incremental_run, tmp_path: Path) -> None:
+    """Cameras misplaced in the model (what a start from a two-fold ambiguous, near-planar pair grows) disagree
+    with the robot poses; dropped and registered again against the rest, they are back within the tolerance."""
+    import pycolmap
+
+    work, _, metrics, _ = incremental_run
+    cfg = SfmConfig()
+    frames, _ = drop_stationary(collect_frames(sfm_demos.episodes, cfg.frame_stride), cfg.min_frame_motion_m,
+                                cfg.min_frame_motion_deg)
+    world_from_eef = dict(zip(frames.names, frames.world_from_eef, strict=True))
+    rec = pycolmap.Reconstruction(str(work / "incremental_0" / "0"))  # the SfM frame, upscaled pixels
+    # Six frames of one demo swung 30 deg about the model's centre (their points left where the rest put them).
+    centre = np.median([p.xyz for p in rec.points3D.values()], axis=0)
+    swing = make_pose(so3_exp(np.deg2rad([0.0, 0.0, 30.0])), centre) @ make_pose(np.eye(3), -centre)
+    moved = sorted(n for n in sfm_from_cam_poses(rec) if n.startswith("demo_000/"))[:6]
+    for im in rec.images.values():
+        if im.name in moved:
+            cam_from_world = invert_pose(swing @ invert_pose(np.vstack([im.cam_from_world().matrix(), [0, 0, 0, 1]])))
+            rec.frames[im.frame_id].rig_from_world = pycolmap.Rigid3d(cam_from_world[:3])
+    before = align_to_robot(sfm_from_cam_poses(rec), world_from_eef, sfm_demos.eef_from_cam, cfg)
+    assert sorted(before.outliers) == moved
+    again = reregister_images(rec, moved, work / "database.db", work / "images", tmp_path, cfg.mapper, cfg.seed,
+                              cfg.features.upscale)
+    assert len(sfm_from_cam_poses(rec)) == metrics["registered_images"]  # the input model is left as it was
+    after = align_to_robot(sfm_from_cam_poses(again), world_from_eef, sfm_demos.eef_from_cam, cfg)
+    assert after.outliers == () and after.inliers == metrics["registered_images"]
+    assert after.camera_center_rmse_m <= CENTER_RMSE_TOL_M and after.rotation_error_deg <= ROTATION_TOL_DEG
 
 
 @pytest.fixture(scope="module")

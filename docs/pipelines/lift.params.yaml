@@ -312,6 +312,7 @@ sfm:
     num_threads: 1
     attempts: 2
     min_inlier_fraction: 0.9
+    reregister_outliers: true
   sim3_max_error_m: 0.01
   sim3_max_error_depth_fraction: 0.02
   refine_alignment: true

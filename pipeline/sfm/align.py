@@ -49,6 +49,7 @@ class RobotAlignment:
     rotation_error_deg: float
     scene_depth_m: float | None = None  # median camera-to-scene depth (None: the optical axes do not converge)
     inlier_threshold_m: float = 0.0  # the scene-scaled inlier threshold the inliers are counted with
+    outliers: tuple[str, ...] = ()  # the registered cameras outside it, by name
 
 
 @dataclass(frozen=True)
@@ -261,7 +262,7 @@ def align_to_robot(sfm_from_cam: dict[str, np.ndarray], world_from_eef: dict[str
     rmse, rot = _alignment_errors(robot_d, sfm_from_cam, S, in_names)
     return RobotAlignment(robot_from_sfm=S, eef_from_cam=X, inliers=int(inl.sum()), hand_eye=he,
                           camera_center_rmse_m=rmse, rotation_error_deg=rot, scene_depth_m=depth,
-                          inlier_threshold_m=thr)
+                          inlier_threshold_m=thr, outliers=tuple(n for n, k in zip(names, inl, strict=True) if not k))
 
 
 def _note(he: HandEyeResult | None) -> str:

@@ -68,6 +68,37 @@ def incremental_reconstruction(database: Path, image_dir: Path, out_dir: Path, o
     return best, len(models)
 
 
+def reregister_images(rec: Any, names: list[str], database: Path, image_dir: Path, work_dir: Path,
+                      opts: MapperOptions, seed: int = 0, upscale: int = 1) -> Any:
+    """Drop ``names`` from ``rec`` (their observations, and the points no other image keeps) and let COLMAP's
+    incremental mapper register them again against the rest, then triangulate and bundle-adjust the whole.
+
+    For the cameras an alignment found misplaced (a model seeded from a planar, two-fold ambiguous pair grows a
+    wrong branch): absolute pose against the consistent structure is well posed where the two-view start was not.
+    Returns the model that contains the kept images (SfM frame of ``rec``); ``rec`` itself is left as it is.
+
+    Raises:
+        SfmError: the mapper returned no model.
+    """
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(rec)  # a copy
+    by_name = {im.name: im for im in rec.images.values()}
+    for n in names:
+        rec.deregister_frame(by_name[n].frame_id)
+    kept = next(iter(rec.reg_image_ids()), None)
+    in_dir, out_dir = work_dir / "input", work_dir / "output"
+    in_dir.mkdir(parents=True, exist_ok=True)
+    rec.write_binary(str(in_dir))
+    pycolmap.set_random_seed(seed)
+    models = pycolmap.incremental_mapping(database, image_dir, out_dir, options=_pipeline_options(opts, seed, upscale),
+                                          input_path=in_dir)
+    for model in models.values():
+        if kept is not None and model.exists_image(kept) and model.image(kept).has_pose:
+            return model
+    raise SfmError(f"re-registering {len(names)} images: the mapper returned no model with the kept images")
+
+
 def known_pose_reconstruction(database: Path, image_dir: Path, out_dir: Path, world_from_cam: dict[str, np.ndarray],
                               opts: MapperOptions, seed: int = 0, upscale: int = 1) -> Any:
     """Triangulate the matched features with every camera fixed at its robot-frame pose.
@@ -157,5 +188,5 @@ def camera_pose_errors(rec: Any, world_from_cam_gt: dict[str, np.ndarray]) -> tu
     return rmse, float(np.mean(rotation_angle_deg(a[:, :3, :3], b[:, :3, :3])))
 
 
-__all__ = ["camera_pose_errors", "incremental_reconstruction", "known_pose_reconstruction", "rescale_to_native",
-           "sfm_from_cam_poses", "transform_reconstruction", "write_points_ply"]
+__all__ = ["camera_pose_errors", "incremental_reconstruction", "known_pose_reconstruction", "reregister_images",
+           "rescale_to_native", "sfm_from_cam_poses", "transform_reconstruction", "write_points_ply"]

@@ -120,6 +120,12 @@ class MapperOptions:
     `min_inlier_fraction` of the registered cameras agree with the robot poses; the best run is kept."""
     min_inlier_fraction: float = 0.9
     """Fraction of registered cameras that must be alignment inliers for a run to be accepted."""
+    reregister_outliers: bool = True
+    """When fewer than `min_inlier_fraction` of the registered cameras agree with the robot poses, drop those that
+    do not (with the points only they keep) and register them again against the rest before mapping anew: on a
+    near-planar tabletop the mapper can start from a two-fold ambiguous pair and grow a misplaced branch (the
+    fisheye variant: the early frames of 5 of 24 demos, 127 cameras ~140 mm off), where absolute pose against
+    the consistent structure is well posed."""
 
     def __post_init__(self) -> None:
         if self.ba_global_ratio <= 1.0:

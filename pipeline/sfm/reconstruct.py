@@ -23,6 +23,7 @@ from pipeline.sfm.frames import Frames
 from pipeline.sfm.mapping import (
     incremental_reconstruction,
     known_pose_reconstruction,
+    reregister_images,
     rescale_to_native,
     sfm_from_cam_poses,
     transform_reconstruction,
@@ -288,6 +289,21 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
         frac = aligned.inliers / max(len(sfm_from_cam), 1)
         log.info("incremental (seed %d): %d/%d images registered, %d points, %d model(s), %.0f%% alignment inliers",
                  seed + attempt, rec.num_reg_images(), len(frames), rec.num_points3D(), n_models, 100 * frac)
+        if frac < mapper.min_inlier_fraction and mapper.reregister_outliers and aligned.outliers:
+            t = time.perf_counter()
+            again = reregister_images(rec, list(aligned.outliers), database, image_dir,
+                                      work_dir / f"reregister_{attempt}", mapper, seed + attempt, features.upscale)
+            timings["reconstruction_s"] += time.perf_counter() - t
+            t = time.perf_counter()
+            again_cams = sfm_from_cam_poses(again)
+            again_aligned = align_to_robot(again_cams, world_from_eef, align_mount, options)
+            timings["alignment_s"] += time.perf_counter() - t
+            again_frac = again_aligned.inliers / max(len(again_cams), 1)
+            log.info("re-registered the %d cameras that disagreed against the rest: %d/%d images registered, %d "
+                     "points, %.0f%% alignment inliers (%d before)", len(aligned.outliers), again.num_reg_images(),
+                     len(frames), again.num_points3D(), 100 * again_frac, aligned.inliers)
+            if again_aligned.inliers > aligned.inliers:
+                rec, sfm_from_cam, aligned, frac = again, again_cams, again_aligned, again_frac
         if best is None or aligned.inliers > best[3].inliers:
             best = (rec, n_models, sfm_from_cam, aligned)
         if frac >= mapper.min_inlier_fraction:
