@@ -6,7 +6,9 @@ Two ways to a reconstruction in the robot frame:
   similarity), then a robust Sim(3) ``robot_from_sfm`` from the SfM camera centres to the robot-frame
   camera centres ``world_from_eef @ eef_from_cam``. When ``eef_from_cam`` is unknown it is estimated
   first (hand-eye AX = XB with the SfM scale, :mod:`pipeline.sim3`), then refined jointly with the
-  alignment.
+  alignment. When fewer than ``mapper.min_inlier_fraction`` of the cameras agree with the robot poses, those
+  that do not are dropped and registered again against the rest (:func:`reregister_images`) before mapping
+  with the next seed.
 - ``known_poses``: cameras fixed at ``world_from_eef @ eef_from_cam``; pycolmap only triangulates.
   Needs a trusted calibration; much faster and exact in pose when the calibration is right.
 
@@ -62,6 +64,7 @@ from pipeline.sfm.mapping import (
     camera_pose_errors,
     incremental_reconstruction,
     known_pose_reconstruction,
+    reregister_images,
     rescale_to_native,
     sfm_from_cam_poses,
     transform_reconstruction,
@@ -104,6 +107,7 @@ __all__ = [
     "extract_features",
     "incremental_reconstruction",
     "known_pose_reconstruction",
+    "reregister_images",
     "match",
     "pose_prior_pairs",
     "reconstruct",
