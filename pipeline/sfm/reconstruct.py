@@ -277,16 +277,21 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
     best: tuple[Any, int, dict[str, np.ndarray], RobotAlignment] | None = None
     timings["reconstruction_s"] = timings.get("reconstruction_s", 0.0)
     timings["alignment_s"] = 0.0
+
+    def aligned_to_robot(model: Any) -> tuple[dict[str, np.ndarray], RobotAlignment, float]:
+        """A model's registered poses, their alignment to the robot frame, and the fraction of them it keeps."""
+        t = time.perf_counter()
+        cams = sfm_from_cam_poses(model)
+        al = align_to_robot(cams, world_from_eef, align_mount, options)
+        timings["alignment_s"] += time.perf_counter() - t
+        return cams, al, al.inliers / max(len(cams), 1)
+
     for attempt in range(mapper.attempts):
         t = time.perf_counter()
         rec, n_models = incremental_reconstruction(database, image_dir, work_dir / f"incremental_{attempt}", mapper,
                                                    seed + attempt, features.upscale)
         timings["reconstruction_s"] += time.perf_counter() - t
-        t = time.perf_counter()
-        sfm_from_cam = sfm_from_cam_poses(rec)
-        aligned = align_to_robot(sfm_from_cam, world_from_eef, align_mount, options)
-        timings["alignment_s"] += time.perf_counter() - t
-        frac = aligned.inliers / max(len(sfm_from_cam), 1)
+        sfm_from_cam, aligned, frac = aligned_to_robot(rec)
         log.info("incremental (seed %d): %d/%d images registered, %d points, %d model(s), %.0f%% alignment inliers",
                  seed + attempt, rec.num_reg_images(), len(frames), rec.num_points3D(), n_models, 100 * frac)
         if frac < mapper.min_inlier_fraction and mapper.reregister_outliers and aligned.outliers:
@@ -294,11 +299,7 @@ def reconstruct(frames: Frames, K: np.ndarray, image_size: tuple[int, int], eef_
             again = reregister_images(rec, list(aligned.outliers), database, image_dir,
                                       work_dir / f"reregister_{attempt}", mapper, seed + attempt, features.upscale)
             timings["reconstruction_s"] += time.perf_counter() - t
-            t = time.perf_counter()
-            again_cams = sfm_from_cam_poses(again)
-            again_aligned = align_to_robot(again_cams, world_from_eef, align_mount, options)
-            timings["alignment_s"] += time.perf_counter() - t
-            again_frac = again_aligned.inliers / max(len(again_cams), 1)
+            again_cams, again_aligned, again_frac = aligned_to_robot(again)
             log.info("re-registered the %d cameras that disagreed against the rest: %d/%d images registered, %d "
                      "points, %.0f%% alignment inliers (%d before)", len(aligned.outliers), again.num_reg_images(),
                      len(frames), again.num_points3D(), 100 * again_frac, aligned.inliers)
